@@ -1,0 +1,67 @@
+// Thread count control for forediff's OpenMP kernels. Eigen's own threading is always off: forediff
+// splits work itself, in fixed-size chunks, so results are bitwise identical for any thread count.
+#pragma once
+
+#include <algorithm>
+
+#ifdef _OPENMP
+#include <omp.h>
+#endif
+
+#ifndef EIGEN_DONT_PARALLELIZE
+#define EIGEN_DONT_PARALLELIZE
+#endif
+
+namespace forediff {
+
+namespace detail {
+inline int& thread_setting() {
+  static int n = 0;  // 0 = OpenMP's default
+  return n;
+}
+}  // namespace detail
+
+// Number of threads forediff's kernels use (1 without OpenMP).
+inline int get_num_threads() {
+#ifdef _OPENMP
+  int n = detail::thread_setting();
+  return n > 0 ? n : omp_get_max_threads();
+#else
+  return 1;
+#endif
+}
+
+// Sets the thread count for forediff's kernels; n <= 0 restores OpenMP's default.
+inline void set_num_threads(int n) { detail::thread_setting() = std::max(0, n); }
+
+// Sets the thread count for a scope and restores the previous setting on exit.
+class ThreadCountGuard {
+ public:
+  explicit ThreadCountGuard(int n) : previous_(detail::thread_setting()) { set_num_threads(n); }
+  ~ThreadCountGuard() { detail::thread_setting() = previous_; }
+  ThreadCountGuard(const ThreadCountGuard&) = delete;
+  ThreadCountGuard& operator=(const ThreadCountGuard&) = delete;
+
+ private:
+  int previous_;
+};
+
+// Runs body(begin, end) over [0, n) split into chunks of `chunk` items, in parallel. The split depends
+// only on n and chunk, never on the thread count, so a per-chunk computation is reproducible.
+template <class F>
+void parallel_for_chunks(int64_t n, int64_t chunk, F&& body) {
+  if (n <= 0) return;
+  chunk = std::max<int64_t>(1, chunk);
+  const int64_t nchunks = (n + chunk - 1) / chunk;
+#ifdef _OPENMP
+  const int threads = static_cast<int>(std::min<int64_t>(get_num_threads(), nchunks));
+  if (threads > 1 && !omp_in_parallel()) {
+#pragma omp parallel for num_threads(threads) schedule(static)
+    for (int64_t c = 0; c < nchunks; ++c) body(c * chunk, std::min(n, (c + 1) * chunk));
+    return;
+  }
+#endif
+  for (int64_t c = 0; c < nchunks; ++c) body(c * chunk, std::min(n, (c + 1) * chunk));
+}
+
+}  // namespace forediff

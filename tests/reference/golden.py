@@ -1,0 +1,63 @@
+#!/usr/bin/python3
+"""Shared helpers for the golden-file generators: a minimal safetensors writer (Debian ships no
+safetensors package for Python), so each generator can save torch/numpy arrays by name."""
+import json
+import os
+import struct
+
+import numpy as np
+
+_DTYPES = {
+    np.dtype("float32"): "F32", np.dtype("float64"): "F64", np.dtype("float16"): "F16",
+    np.dtype("int64"): "I64", np.dtype("int32"): "I32", np.dtype("int16"): "I16",
+    np.dtype("int8"): "I8", np.dtype("uint8"): "U8", np.dtype("bool"): "BOOL",
+}
+
+
+def to_numpy(value):
+    """torch tensors and array-likes to a C-ordered numpy array."""
+    if hasattr(value, "detach"):
+        value = value.detach().cpu().numpy()
+    return np.ascontiguousarray(np.asarray(value))
+
+
+def save_safetensors(path, tensors, metadata=None):
+    """Writes `tensors` (name -> array) as a safetensors file, atomically."""
+    header = {}
+    blobs = []
+    offset = 0
+    for name in sorted(tensors):
+        arr = to_numpy(tensors[name])
+        if arr.dtype not in _DTYPES:
+            raise TypeError(f"{name}: unsupported dtype {arr.dtype}")
+        data = arr.astype(arr.dtype.newbyteorder("<"), copy=False).tobytes()
+        header[name] = {"dtype": _DTYPES[arr.dtype], "shape": list(arr.shape),
+                        "data_offsets": [offset, offset + len(data)]}
+        blobs.append(data)
+        offset += len(data)
+    if metadata:
+        header["__metadata__"] = {str(k): str(v) for k, v in metadata.items()}
+    text = json.dumps(header, separators=(",", ":")).encode()
+    text += b" " * ((8 - len(text) % 8) % 8)
+    tmp = path + ".tmp"
+    with open(tmp, "wb") as f:
+        f.write(struct.pack("<Q", len(text)))
+        f.write(text)
+        for b in blobs:
+            f.write(b)
+    os.replace(tmp, path)
+
+
+def load_safetensors(path):
+    """Reads a safetensors file into name -> numpy array (and returns the metadata too)."""
+    rev = {v: k for k, v in _DTYPES.items()}
+    with open(path, "rb") as f:
+        raw = f.read()
+    (n,) = struct.unpack("<Q", raw[:8])
+    header = json.loads(raw[8:8 + n])
+    meta = header.pop("__metadata__", {})
+    out = {}
+    for name, info in header.items():
+        a, b = info["data_offsets"]
+        out[name] = np.frombuffer(raw[8 + n + a:8 + n + b], dtype=rev[info["dtype"]]).reshape(info["shape"])
+    return out, meta
