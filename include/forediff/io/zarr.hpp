@@ -1,0 +1,754 @@
+// Zarr v2 directory stores, the format of DP3's datasets: ZarrArray reads one array (all of it, or a
+// range of frames along axis 0 touching only the chunks it needs), ZarrGroup lists and creates members,
+// write_zarr_array writes an array (uncompressed or Blosc) that python zarr and DP3's loader read.
+#pragma once
+
+#include <algorithm>
+#include <atomic>
+#include <chrono>
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <filesystem>
+#include <fstream>
+#include <limits>
+#include <nlohmann/json.hpp>
+#include <optional>
+#include <string>
+#include <system_error>
+#include <type_traits>
+#include <vector>
+
+#include "forediff/core/error.hpp"
+#include "forediff/core/tensor.hpp"
+#include "forediff/io/blosc_codec.hpp"
+
+namespace forediff {
+
+// The element types a forediff zarr store may hold (numpy's typestr in parentheses).
+enum class ZarrDType { kFloat32, kFloat64, kInt64, kInt32, kUInt8, kBool };
+
+inline const char* zarr_dtype_string(ZarrDType d) {
+  switch (d) {
+    case ZarrDType::kFloat32: return "<f4";
+    case ZarrDType::kFloat64: return "<f8";
+    case ZarrDType::kInt64: return "<i8";
+    case ZarrDType::kInt32: return "<i4";
+    case ZarrDType::kUInt8: return "|u1";
+    case ZarrDType::kBool: return "|b1";
+  }
+  return "?";
+}
+
+inline size_t zarr_dtype_size(ZarrDType d) {
+  switch (d) {
+    case ZarrDType::kFloat32: return 4;
+    case ZarrDType::kFloat64: return 8;
+    case ZarrDType::kInt64: return 8;
+    case ZarrDType::kInt32: return 4;
+    case ZarrDType::kUInt8: return 1;
+    case ZarrDType::kBool: return 1;
+  }
+  return 0;
+}
+
+inline bool zarr_dtype_is_float(ZarrDType d) { return d == ZarrDType::kFloat32 || d == ZarrDType::kFloat64; }
+
+// Parses a numpy typestr; `what` names the .zarray file for the error message.
+inline ZarrDType parse_zarr_dtype(const std::string& s, const std::string& what) {
+  if (s == "<f4") return ZarrDType::kFloat32;
+  if (s == "<f8") return ZarrDType::kFloat64;
+  if (s == "<i8") return ZarrDType::kInt64;
+  if (s == "<i4") return ZarrDType::kInt32;
+  if (s == "|u1" || s == "<u1") return ZarrDType::kUInt8;
+  if (s == "|b1" || s == "<b1") return ZarrDType::kBool;
+  fail("zarr: ", what, ": dtype '", s, "' is not supported (supported: <f4 <f8 <i8 <i4 |u1 |b1",
+       s.size() > 0 && s[0] == '>' ? "; big-endian data must be converted to little-endian first" : "", ")");
+}
+
+// The natural zarr dtype of a C++ element type (used when writing without a dtype override).
+template <class T>
+constexpr ZarrDType zarr_dtype_of() {
+  if constexpr (std::is_same_v<T, float>) return ZarrDType::kFloat32;
+  else if constexpr (std::is_same_v<T, double>) return ZarrDType::kFloat64;
+  else if constexpr (std::is_same_v<T, int64_t>) return ZarrDType::kInt64;
+  else if constexpr (std::is_same_v<T, int32_t>) return ZarrDType::kInt32;
+  else if constexpr (std::is_same_v<T, uint8_t>) return ZarrDType::kUInt8;
+  else static_assert(std::is_same_v<T, float>, "zarr: element type must be float, double, int64, int32 or uint8");
+}
+
+// The chunk codec. An empty id means uncompressed (JSON null). Blosc fields follow numcodecs.Blosc:
+// shuffle 0 none, 1 byte, 2 bit; blocksize 0 lets Blosc choose.
+struct ZarrCompressor {
+  std::string id;
+  std::string cname = "zstd";
+  int clevel = 3;
+  int shuffle = 1;
+  int blocksize = 0;
+
+  static ZarrCompressor none() { return ZarrCompressor{}; }
+  static ZarrCompressor blosc(std::string cname = "zstd", int clevel = 3, int shuffle = 1) {
+    ZarrCompressor c;
+    c.id = "blosc";
+    c.cname = std::move(cname);
+    c.clevel = clevel;
+    c.shuffle = shuffle;
+    return c;
+  }
+  bool is_none() const { return id.empty(); }
+};
+
+namespace detail {
+
+// A Blosc frame is at most its payload plus a 16-byte header (BLOSC_MAX_OVERHEAD); bounds the read.
+inline constexpr size_t kZarrBloscMaxOverhead = 16;
+// Metadata files larger than this are refused rather than parsed.
+inline constexpr uintmax_t kZarrMaxMetadataBytes = 64u << 20;
+
+inline bool host_is_little_endian() {
+  const uint16_t probe = 1;
+  unsigned char first;
+  std::memcpy(&first, &probe, 1);
+  return first == 1;
+}
+
+inline int64_t zarr_checked_mul(int64_t a, int64_t b, const std::string& what) {
+  FOREDIFF_CHECK(a >= 0 && b >= 0 && (a == 0 || b <= std::numeric_limits<int64_t>::max() / a), "zarr: ", what,
+                 ": size overflows 64 bits (", a, " * ", b, ")");
+  return a * b;
+}
+
+inline std::vector<unsigned char> zarr_read_file(const std::filesystem::path& p, uintmax_t max_bytes,
+                                                 const std::string& what) {
+  std::error_code ec;
+  const uintmax_t size = std::filesystem::file_size(p, ec);
+  FOREDIFF_CHECK(!ec, "zarr: cannot read ", what, " '", p.string(), "': ", ec.message());
+  FOREDIFF_CHECK(size <= max_bytes, "zarr: ", what, " '", p.string(), "' is ", size, " bytes, more than the ",
+                 max_bytes, " bytes it can hold");
+  std::ifstream in(p, std::ios::binary);
+  FOREDIFF_CHECK(in.good(), "zarr: cannot open ", what, " '", p.string(), "'");
+  std::vector<unsigned char> bytes(static_cast<size_t>(size));
+  if (size > 0) in.read(reinterpret_cast<char*>(bytes.data()), static_cast<std::streamsize>(size));
+  FOREDIFF_CHECK(in.good() || (size == 0), "zarr: short read of ", what, " '", p.string(), "'");
+  return bytes;
+}
+
+// Writes a whole file through a temporary beside it and a rename, so readers never see half a file.
+inline void zarr_write_file_atomic(const std::filesystem::path& p, const void* data, size_t n) {
+  static std::atomic<uint64_t> counter{0};
+  const auto stamp = std::chrono::steady_clock::now().time_since_epoch().count();
+  std::filesystem::path tmp = p;
+  tmp += ".tmp" + std::to_string(stamp) + "_" + std::to_string(counter++);
+  {
+    std::ofstream out(tmp, std::ios::binary | std::ios::trunc);
+    FOREDIFF_CHECK(out.good(), "zarr: cannot create '", tmp.string(), "'");
+    if (n > 0) out.write(static_cast<const char*>(data), static_cast<std::streamsize>(n));
+    out.flush();
+    FOREDIFF_CHECK(out.good(), "zarr: failed writing '", tmp.string(), "' (disk full?)");
+  }
+  std::error_code ec;
+  std::filesystem::rename(tmp, p, ec);
+  if (ec) {
+    std::filesystem::remove(tmp, ec);
+    fail("zarr: cannot move '", tmp.string(), "' to '", p.string(), "'");
+  }
+}
+
+inline nlohmann::json zarr_read_json(const std::filesystem::path& p, const std::string& what) {
+  const std::vector<unsigned char> bytes = zarr_read_file(p, kZarrMaxMetadataBytes, what);
+  nlohmann::json j = nlohmann::json::parse(bytes.begin(), bytes.end(), nullptr, /*allow_exceptions=*/false);
+  FOREDIFF_CHECK(!j.is_discarded(), "zarr: ", what, " '", p.string(), "' is not valid JSON");
+  return j;
+}
+
+inline void zarr_write_json(const std::filesystem::path& p, const nlohmann::json& j) {
+  const std::string text = j.dump(4) + "\n";
+  zarr_write_file_atomic(p, text.data(), text.size());
+}
+
+inline int64_t zarr_json_int(const nlohmann::json& j, const std::string& what, const char* field) {
+  FOREDIFF_CHECK(j.is_number_integer(), "zarr: ", what, ": '", field, "' must hold integers, got ", j.dump());
+  if (j.is_number_unsigned()) {
+    const uint64_t u = j.get<uint64_t>();
+    FOREDIFF_CHECK(u <= static_cast<uint64_t>(std::numeric_limits<int64_t>::max()), "zarr: ", what, ": '", field,
+                   "' value ", u, " is too large");
+    return static_cast<int64_t>(u);
+  }
+  return j.get<int64_t>();
+}
+
+// A member name inside a group: relative, '/'-separated, no empty, '.' or '..' components.
+inline void zarr_check_member_name(const std::string& name, const char* op) {
+  FOREDIFF_CHECK(!name.empty() && name.front() != '/' && name.back() != '/', op, ": invalid member name '", name,
+                 "'");
+  size_t start = 0;
+  while (start <= name.size()) {
+    const size_t end = std::min(name.find('/', start), name.size());
+    const std::string part = name.substr(start, end - start);
+    FOREDIFF_CHECK(!part.empty() && part != "." && part != "..", op, ": invalid member name '", name, "'");
+    start = end + 1;
+  }
+}
+
+// Converts one stored value to T; integer targets refuse values they cannot hold (and NaN).
+template <class T, class S>
+T zarr_convert(S v, const std::string& what) {
+  if constexpr (std::is_integral_v<T> && std::is_floating_point_v<S>) {
+    FOREDIFF_CHECK(std::isfinite(v) && v >= static_cast<S>(std::numeric_limits<T>::lowest()) &&
+                       v <= static_cast<S>(std::numeric_limits<T>::max()),
+                   "zarr: ", what, ": value ", v, " does not fit the requested integer type");
+    return static_cast<T>(v);
+  } else if constexpr (std::is_integral_v<T> && std::is_integral_v<S>) {
+    if constexpr (std::is_signed_v<S> && std::is_unsigned_v<T>) {
+      FOREDIFF_CHECK(v >= 0 && static_cast<uint64_t>(v) <= static_cast<uint64_t>(std::numeric_limits<T>::max()),
+                     "zarr: ", what, ": value ", static_cast<int64_t>(v), " does not fit the requested type");
+    } else if constexpr (std::is_signed_v<S> && std::is_signed_v<T>) {
+      FOREDIFF_CHECK(static_cast<int64_t>(v) >= static_cast<int64_t>(std::numeric_limits<T>::lowest()) &&
+                         static_cast<int64_t>(v) <= static_cast<int64_t>(std::numeric_limits<T>::max()),
+                     "zarr: ", what, ": value ", static_cast<int64_t>(v), " does not fit the requested type");
+    } else {
+      FOREDIFF_CHECK(static_cast<uint64_t>(v) <= static_cast<uint64_t>(std::numeric_limits<T>::max()), "zarr: ",
+                     what, ": value ", static_cast<uint64_t>(v), " does not fit the requested type");
+    }
+    return static_cast<T>(v);
+  } else {
+    return static_cast<T>(v);
+  }
+}
+
+template <class T, class S>
+void zarr_decode_as(const unsigned char* src, T* dst, int64_t n, const std::string& what) {
+  if constexpr (std::is_same_v<T, S>) {
+    std::memcpy(dst, src, static_cast<size_t>(n) * sizeof(S));
+  } else {
+    for (int64_t i = 0; i < n; ++i) {
+      S v;
+      std::memcpy(&v, src + static_cast<size_t>(i) * sizeof(S), sizeof(S));
+      dst[i] = zarr_convert<T>(v, what);
+    }
+  }
+}
+
+// Decodes n little-endian elements of dtype dt into T.
+template <class T>
+void zarr_decode(const unsigned char* src, ZarrDType dt, T* dst, int64_t n, const std::string& what) {
+  switch (dt) {
+    case ZarrDType::kFloat32: zarr_decode_as<T, float>(src, dst, n, what); return;
+    case ZarrDType::kFloat64: zarr_decode_as<T, double>(src, dst, n, what); return;
+    case ZarrDType::kInt64: zarr_decode_as<T, int64_t>(src, dst, n, what); return;
+    case ZarrDType::kInt32: zarr_decode_as<T, int32_t>(src, dst, n, what); return;
+    case ZarrDType::kUInt8: zarr_decode_as<T, uint8_t>(src, dst, n, what); return;
+    case ZarrDType::kBool:
+      for (int64_t i = 0; i < n; ++i) dst[i] = static_cast<T>(src[i] != 0 ? 1 : 0);
+      return;
+  }
+}
+
+template <class T>
+void zarr_encode(const T* src, int64_t n, ZarrDType dt, unsigned char* dst, const std::string& what) {
+  auto put = [&](auto tag) {
+    using S = decltype(tag);
+    for (int64_t i = 0; i < n; ++i) {
+      const S v = zarr_convert<S>(src[i], what);
+      std::memcpy(dst + static_cast<size_t>(i) * sizeof(S), &v, sizeof(S));
+    }
+  };
+  switch (dt) {
+    case ZarrDType::kFloat32: put(float{}); return;
+    case ZarrDType::kFloat64: put(double{}); return;
+    case ZarrDType::kInt64: put(int64_t{}); return;
+    case ZarrDType::kInt32: put(int32_t{}); return;
+    case ZarrDType::kUInt8: put(uint8_t{}); return;
+    case ZarrDType::kBool:
+      for (int64_t i = 0; i < n; ++i) dst[i] = src[i] != T(0) ? 1 : 0;
+      return;
+  }
+}
+
+}  // namespace detail
+
+// One zarr v2 array (a directory holding .zarray, optional .zattrs and chunk files). Opening parses and
+// validates the metadata only; chunks are read on demand. Reads convert the stored dtype to T.
+class ZarrArray {
+ public:
+  static ZarrArray open(const std::string& dir) {
+    ZarrArray a;
+    a.dir_ = dir;
+    const std::filesystem::path meta_path = std::filesystem::path(dir) / ".zarray";
+    const std::string what = meta_path.string();
+    FOREDIFF_CHECK(std::filesystem::is_regular_file(meta_path), "ZarrArray::open: '", dir,
+                   "' is not a zarr array (no .zarray file)");
+    FOREDIFF_CHECK(detail::host_is_little_endian(), "ZarrArray::open: big-endian hosts are not supported");
+    const nlohmann::json j = detail::zarr_read_json(meta_path, ".zarray");
+    a.parse_metadata(j, what);
+    return a;
+  }
+
+  const std::string& path() const { return dir_; }
+  const Shape& shape() const { return shape_; }
+  const Shape& chunks() const { return chunks_; }
+  int64_t dim() const { return static_cast<int64_t>(shape_.size()); }
+  int64_t numel() const { return shape_numel(shape_); }
+  ZarrDType dtype() const { return dtype_; }
+  std::string dtype_string() const { return zarr_dtype_string(dtype_); }
+  const ZarrCompressor& compressor() const { return compressor_; }
+  char dimension_separator() const { return separator_; }
+  // The user attributes (.zattrs), or an empty object when the file is absent.
+  nlohmann::json attrs() const {
+    const std::filesystem::path p = std::filesystem::path(dir_) / ".zattrs";
+    if (!std::filesystem::exists(p)) return nlohmann::json::object();
+    nlohmann::json j = detail::zarr_read_json(p, ".zattrs");
+    FOREDIFF_CHECK(j.is_object(), "zarr: '", p.string(), "' must hold a JSON object");
+    return j;
+  }
+
+  // The whole array, shape shape().
+  template <class T>
+  Tensor<T> read() const {
+    if (shape_.empty()) {
+      Tensor<T> out(Shape{});
+      read_region<T>(0, 1, out.data());
+      return out;
+    }
+    return read_rows<T>(0, shape_[0]);
+  }
+
+  // Frames [begin, end) along axis 0, shape [end-begin, shape()[1:]...]; reads only the chunks that
+  // overlap the range.
+  template <class T>
+  Tensor<T> read_rows(int64_t begin, int64_t end) const {
+    FOREDIFF_CHECK(!shape_.empty(), "ZarrArray::read_rows: '", dir_, "' is 0-dimensional; use read()");
+    FOREDIFF_CHECK(0 <= begin && begin <= end && end <= shape_[0], "ZarrArray::read_rows: rows [", begin, ", ", end,
+                   ") are outside [0, ", shape_[0], "] of '", dir_, "' (shape ", to_string(shape_), ")");
+    Shape out_shape = shape_;
+    out_shape[0] = end - begin;
+    detail::zarr_checked_mul(shape_numel(out_shape), static_cast<int64_t>(sizeof(T)), dir_);
+    Tensor<T> out(out_shape);
+    read_region<T>(begin, end, out.data());
+    return out;
+  }
+
+ private:
+  void parse_metadata(const nlohmann::json& j, const std::string& what) {
+    FOREDIFF_CHECK(j.is_object(), "zarr: ", what, ": metadata must be a JSON object");
+    FOREDIFF_CHECK(j.contains("zarr_format") && j["zarr_format"].is_number_integer() &&
+                       j["zarr_format"].get<int64_t>() == 2,
+                   "zarr: ", what, ": 'zarr_format' must be 2 (only zarr v2 stores are supported)");
+    for (const char* key : {"shape", "chunks", "dtype", "compressor", "fill_value", "order", "filters"}) {
+      FOREDIFF_CHECK(j.contains(key), "zarr: ", what, ": missing required field '", key, "'");
+    }
+    const auto& js = j["shape"];
+    const auto& jc = j["chunks"];
+    FOREDIFF_CHECK(js.is_array() && jc.is_array(), "zarr: ", what, ": 'shape' and 'chunks' must be arrays");
+    FOREDIFF_CHECK(js.size() == jc.size(), "zarr: ", what, ": 'shape' ", js.dump(), " and 'chunks' ", jc.dump(),
+                   " differ in length");
+    for (size_t i = 0; i < js.size(); ++i) {
+      const int64_t s = detail::zarr_json_int(js[i], what, "shape");
+      const int64_t c = detail::zarr_json_int(jc[i], what, "chunks");
+      FOREDIFF_CHECK(s >= 0, "zarr: ", what, ": negative size in 'shape' ", js.dump());
+      FOREDIFF_CHECK(c >= 1, "zarr: ", what, ": 'chunks' ", jc.dump(), " must be positive");
+      shape_.push_back(s);
+      chunks_.push_back(c);
+    }
+    FOREDIFF_CHECK(j["dtype"].is_string(), "zarr: ", what, ": dtype ", j["dtype"].dump(),
+                   " is not supported (structured dtypes are not; supported: <f4 <f8 <i8 <i4 |u1 |b1)");
+    dtype_ = parse_zarr_dtype(j["dtype"].get<std::string>(), what);
+    int64_t elems = 1, chunk_elems = 1;
+    for (size_t i = 0; i < shape_.size(); ++i) {
+      elems = detail::zarr_checked_mul(elems, shape_[i], what);
+      chunk_elems = detail::zarr_checked_mul(chunk_elems, chunks_[i], what);
+    }
+    detail::zarr_checked_mul(elems, static_cast<int64_t>(zarr_dtype_size(dtype_)), what);
+    chunk_bytes_ = detail::zarr_checked_mul(chunk_elems, static_cast<int64_t>(zarr_dtype_size(dtype_)), what);
+    FOREDIFF_CHECK(chunk_bytes_ <= (int64_t{1} << 40), "zarr: ", what, ": chunks ", to_string(chunks_), " of ",
+                   chunk_bytes_, " bytes are unreasonably large");
+
+    FOREDIFF_CHECK(j["order"].is_string(), "zarr: ", what, ": 'order' must be \"C\" or \"F\"");
+    const std::string order = j["order"].get<std::string>();
+    FOREDIFF_CHECK(order != "F", "zarr: ", what,
+                   ": order \"F\" (Fortran-ordered chunks) is not supported; rewrite the array with order=\"C\"");
+    FOREDIFF_CHECK(order == "C", "zarr: ", what, ": unknown order \"", order, "\"");
+
+    const auto& jf = j["filters"];
+    FOREDIFF_CHECK(jf.is_null() || (jf.is_array() && jf.empty()), "zarr: ", what, ": filters ", jf.dump(),
+                   " are not supported (only null); rewrite the array without filters");
+
+    if (j.contains("dimension_separator") && !j["dimension_separator"].is_null()) {
+      const auto& jd = j["dimension_separator"];
+      FOREDIFF_CHECK(jd.is_string() && (jd.get<std::string>() == "." || jd.get<std::string>() == "/"), "zarr: ",
+                     what, ": dimension_separator ", jd.dump(), " must be \".\" or \"/\"");
+      separator_ = jd.get<std::string>()[0];
+    }
+
+    const auto& jz = j["compressor"];
+    if (!jz.is_null()) {
+      FOREDIFF_CHECK(jz.is_object() && jz.contains("id") && jz["id"].is_string(), "zarr: ", what,
+                     ": 'compressor' must be null or an object with a string 'id', got ", jz.dump());
+      const std::string id = jz["id"].get<std::string>();
+      FOREDIFF_CHECK(id == "blosc", "zarr: ", what, ": compressor '", id,
+                     "' is not supported (supported: null, blosc)");
+      compressor_.id = id;
+      if (jz.contains("cname") && jz["cname"].is_string()) compressor_.cname = jz["cname"].get<std::string>();
+      if (jz.contains("clevel") && jz["clevel"].is_number_integer()) compressor_.clevel = jz["clevel"].get<int>();
+      if (jz.contains("shuffle") && jz["shuffle"].is_number_integer()) compressor_.shuffle = jz["shuffle"].get<int>();
+      if (jz.contains("blocksize") && jz["blocksize"].is_number_integer())
+        compressor_.blocksize = jz["blocksize"].get<int>();
+    }
+    parse_fill_value(j["fill_value"], what);
+  }
+
+  // zarr v2 fill values: null (missing chunks read as 0 here), numbers, "NaN" / "Infinity" /
+  // "-Infinity" for floats, true / false for bools.
+  void parse_fill_value(const nlohmann::json& f, const std::string& what) {
+    fill_double_ = 0.0;
+    fill_int_ = 0;
+    if (f.is_null()) return;
+    if (zarr_dtype_is_float(dtype_)) {
+      if (f.is_string()) {
+        const std::string s = f.get<std::string>();
+        if (s == "NaN") fill_double_ = std::numeric_limits<double>::quiet_NaN();
+        else if (s == "Infinity") fill_double_ = std::numeric_limits<double>::infinity();
+        else if (s == "-Infinity") fill_double_ = -std::numeric_limits<double>::infinity();
+        else fail("zarr: ", what, ": fill_value \"", s, "\" is not a number, \"NaN\", \"Infinity\" or \"-Infinity\"");
+      } else {
+        FOREDIFF_CHECK(f.is_number(), "zarr: ", what, ": fill_value ", f.dump(), " is not a number");
+        fill_double_ = f.get<double>();
+      }
+      return;
+    }
+    if (dtype_ == ZarrDType::kBool) {
+      if (f.is_boolean()) {
+        fill_int_ = f.get<bool>() ? 1 : 0;
+        return;
+      }
+      FOREDIFF_CHECK(f.is_number_integer() && (f.get<int64_t>() == 0 || f.get<int64_t>() == 1), "zarr: ", what,
+                     ": fill_value ", f.dump(), " is not a boolean");
+      fill_int_ = f.get<int64_t>();
+      return;
+    }
+    FOREDIFF_CHECK(f.is_number_integer() || (f.is_number_float() && std::floor(f.get<double>()) == f.get<double>()),
+                   "zarr: ", what, ": fill_value ", f.dump(), " is not an integer for dtype ", zarr_dtype_string(dtype_));
+    fill_int_ = f.is_number_integer() ? detail::zarr_json_int(f, what, "fill_value")
+                                      : static_cast<int64_t>(f.get<double>());
+    const int64_t lo = dtype_ == ZarrDType::kUInt8 ? 0 : dtype_ == ZarrDType::kInt32 ? INT32_MIN : INT64_MIN;
+    const int64_t hi = dtype_ == ZarrDType::kUInt8 ? 255 : dtype_ == ZarrDType::kInt32 ? INT32_MAX : INT64_MAX;
+    FOREDIFF_CHECK(fill_int_ >= lo && fill_int_ <= hi, "zarr: ", what, ": fill_value ", fill_int_,
+                   " does not fit dtype ", zarr_dtype_string(dtype_));
+  }
+
+  std::string chunk_key(const std::vector<int64_t>& cidx) const {
+    if (cidx.empty()) return "0";
+    std::string key;
+    for (size_t i = 0; i < cidx.size(); ++i) {
+      if (i > 0) key += separator_;
+      key += std::to_string(cidx[i]);
+    }
+    return key;
+  }
+
+  // The decoded bytes of one chunk (chunk_bytes_ of them), or nullopt when its file does not exist.
+  std::optional<std::vector<unsigned char>> load_chunk(const std::string& key) const {
+    const std::filesystem::path p = std::filesystem::path(dir_) / key;
+    const std::string what = p.string();
+    std::error_code ec;
+    if (!std::filesystem::exists(p, ec)) return std::nullopt;
+    FOREDIFF_CHECK(std::filesystem::is_regular_file(p, ec), "zarr: chunk ", what, " is not a regular file");
+    const size_t expected = static_cast<size_t>(chunk_bytes_);
+    if (compressor_.is_none()) {
+      const uintmax_t size = std::filesystem::file_size(p, ec);
+      FOREDIFF_CHECK(!ec, "zarr: cannot read chunk ", what);
+      FOREDIFF_CHECK(size == expected, "zarr: chunk ", what, " is ", size, " bytes but an uncompressed chunk of ",
+                     to_string(chunks_), " ", zarr_dtype_string(dtype_), " must be ", expected, " bytes");
+      return detail::zarr_read_file(p, expected, "chunk");
+    }
+    const std::vector<unsigned char> frame =
+        detail::zarr_read_file(p, expected + detail::kZarrBloscMaxOverhead, "Blosc chunk");
+    return blosc_decompress_chunk(frame, expected, what);
+  }
+
+  // Reads rows [r0, r1) of every axis-0 chunk overlapping them into `out` (C order, full other axes).
+  template <class T>
+  void read_region(int64_t r0, int64_t r1, T* out) const {
+    const size_t nd = shape_.size();
+    const size_t itemsize = zarr_dtype_size(dtype_);
+    // Converted only when a chunk is missing, so a NaN fill never stops an integer read of a full store.
+    auto fill_value = [&]() -> T {
+      const std::string fill_what = dir_ + " fill_value";
+      return zarr_dtype_is_float(dtype_) ? detail::zarr_convert<T>(fill_double_, fill_what)
+                                         : detail::zarr_convert<T>(fill_int_, fill_what);
+    };
+    if (nd == 0) {
+      const auto bytes = load_chunk("0");
+      if (bytes) detail::zarr_decode<T>(bytes->data(), dtype_, out, 1, dir_);
+      else out[0] = fill_value();
+      return;
+    }
+    if (r1 <= r0) return;
+    for (size_t d = 0; d < nd; ++d) {
+      if (shape_[d] == 0) return;
+    }
+    // Region shape and strides (in elements) of the output and of one chunk.
+    Shape region = shape_;
+    region[0] = r1 - r0;
+    const Shape out_strides = contiguous_strides(region);
+    const Shape chunk_strides = contiguous_strides(chunks_);
+    std::vector<int64_t> grid_lo(nd, 0), grid_hi(nd);
+    for (size_t d = 0; d < nd; ++d) grid_hi[d] = (shape_[d] + chunks_[d] - 1) / chunks_[d];
+    grid_lo[0] = r0 / chunks_[0];
+    grid_hi[0] = (r1 + chunks_[0] - 1) / chunks_[0];
+
+    std::vector<int64_t> cidx = grid_lo;
+    std::vector<int64_t> lo(nd), hi(nd), pos(nd);
+    while (true) {
+      // The part of this chunk inside the region, in array coordinates.
+      for (size_t d = 0; d < nd; ++d) {
+        lo[d] = cidx[d] * chunks_[d];
+        hi[d] = std::min(lo[d] + chunks_[d], shape_[d]);
+      }
+      lo[0] = std::max(lo[0], r0);
+      hi[0] = std::min(hi[0], r1);
+      const std::string key = chunk_key(cidx);
+      const auto bytes = load_chunk(key);
+      const std::string what = (std::filesystem::path(dir_) / key).string();
+      const T fill = bytes ? T(0) : fill_value();
+      const int64_t run = hi[nd - 1] - lo[nd - 1];
+      pos = lo;
+      while (true) {
+        int64_t out_off = 0, chunk_off = 0;
+        for (size_t d = 0; d < nd; ++d) {
+          out_off += (pos[d] - (d == 0 ? r0 : 0)) * out_strides[d];
+          chunk_off += (pos[d] - cidx[d] * chunks_[d]) * chunk_strides[d];
+        }
+        if (bytes) {
+          detail::zarr_decode<T>(bytes->data() + static_cast<size_t>(chunk_off) * itemsize, dtype_, out + out_off, run,
+                                 what);
+        } else {
+          std::fill(out + out_off, out + out_off + run, fill);
+        }
+        // Next run: advance every axis but the last, odometer style.
+        int64_t d = static_cast<int64_t>(nd) - 2;
+        for (; d >= 0; --d) {
+          if (++pos[d] < hi[d]) break;
+          pos[d] = lo[d];
+        }
+        if (d < 0) break;
+      }
+      int64_t d = static_cast<int64_t>(nd) - 1;
+      for (; d >= 0; --d) {
+        if (++cidx[d] < grid_hi[d]) break;
+        cidx[d] = grid_lo[d];
+      }
+      if (d < 0) break;
+    }
+  }
+
+  std::string dir_;
+  Shape shape_, chunks_;
+  ZarrDType dtype_ = ZarrDType::kFloat32;
+  ZarrCompressor compressor_;
+  char separator_ = '.';
+  int64_t chunk_bytes_ = 0;
+  double fill_double_ = 0.0;
+  int64_t fill_int_ = 0;
+};
+
+// How write_zarr_array lays an array out. chunk_rows: frames per chunk along axis 0 (other axes are
+// whole); <= 0 means one chunk for the whole array. dtype: stored type (default: T's own).
+struct ZarrWriteOptions {
+  int64_t chunk_rows = 100;
+  ZarrCompressor compressor = ZarrCompressor::blosc("zstd", 3, 1);
+  std::optional<ZarrDType> dtype;
+  nlohmann::json attrs;  // written to .zattrs when not null
+};
+
+// Writes `t` as a zarr v2 array at `dir` (C order, fill_value 0, dimension_separator "."). An existing
+// zarr array there is replaced; any other non-empty directory is refused. Every file is written
+// atomically; the edge chunk is padded with zeros to the full chunk shape as zarr requires.
+template <class T>
+ZarrArray write_zarr_array(const std::string& dir, const Tensor<T>& t, const ZarrWriteOptions& opt = {}) {
+  namespace fs = std::filesystem;
+  FOREDIFF_CHECK(t.defined(), "write_zarr_array: tensor for '", dir, "' is undefined");
+  FOREDIFF_CHECK(opt.compressor.is_none() || opt.compressor.id == "blosc", "write_zarr_array: compressor '",
+                 opt.compressor.id, "' is not supported (supported: none, blosc)");
+  const ZarrDType dt = opt.dtype ? *opt.dtype : zarr_dtype_of<T>();
+  const Tensor<T> c = t.contiguous();
+  const Shape shape = c.shape();
+  Shape chunks = shape;
+  for (auto& s : chunks) s = std::max<int64_t>(s, 1);
+  if (!shape.empty() && opt.chunk_rows > 0) chunks[0] = opt.chunk_rows;
+
+  std::error_code ec;
+  const fs::path root(dir);
+  if (fs::exists(root, ec)) {
+    FOREDIFF_CHECK(fs::is_directory(root, ec), "write_zarr_array: '", dir, "' exists and is not a directory");
+    const bool is_array = fs::exists(root / ".zarray", ec);
+    const bool is_empty = fs::is_empty(root, ec);
+    FOREDIFF_CHECK(is_array || is_empty, "write_zarr_array: '", dir,
+                   "' is a non-empty directory that is not a zarr array; refusing to overwrite it");
+    if (is_array) {
+      fs::remove_all(root, ec);
+      FOREDIFF_CHECK(!ec, "write_zarr_array: cannot remove the old array at '", dir, "': ", ec.message());
+    }
+  }
+  fs::create_directories(root, ec);
+  FOREDIFF_CHECK(!ec, "write_zarr_array: cannot create '", dir, "': ", ec.message());
+
+  nlohmann::json meta;
+  meta["zarr_format"] = 2;
+  meta["shape"] = shape;
+  meta["chunks"] = chunks;
+  meta["dtype"] = zarr_dtype_string(dt);
+  meta["order"] = "C";
+  meta["filters"] = nullptr;
+  meta["dimension_separator"] = ".";
+  if (dt == ZarrDType::kBool) meta["fill_value"] = false;
+  else if (zarr_dtype_is_float(dt)) meta["fill_value"] = 0.0;
+  else meta["fill_value"] = 0;
+  if (opt.compressor.is_none()) {
+    meta["compressor"] = nullptr;
+  } else {
+    meta["compressor"] = {{"id", "blosc"},
+                          {"cname", opt.compressor.cname},
+                          {"clevel", opt.compressor.clevel},
+                          {"shuffle", opt.compressor.shuffle},
+                          {"blocksize", opt.compressor.blocksize}};
+  }
+  detail::zarr_write_json(root / ".zarray", meta);
+  if (!opt.attrs.is_null()) {
+    FOREDIFF_CHECK(opt.attrs.is_object(), "write_zarr_array: attrs for '", dir, "' must be a JSON object");
+    detail::zarr_write_json(root / ".zattrs", opt.attrs);
+  }
+
+  const size_t itemsize = zarr_dtype_size(dt);
+  const int64_t row_elems = shape.empty() ? 1 : shape_numel(shape) / std::max<int64_t>(shape[0], 1);
+  const int64_t rows = shape.empty() ? 1 : shape[0];
+  const int64_t rows_per_chunk = shape.empty() ? 1 : chunks[0];
+  if (shape_numel(shape) == 0) return ZarrArray::open(dir);
+  const int64_t chunk_elems = rows_per_chunk * row_elems;
+  std::vector<unsigned char> raw(static_cast<size_t>(chunk_elems) * itemsize);
+  std::string suffix;
+  for (size_t d = 1; d < shape.size(); ++d) suffix += ".0";
+  for (int64_t ci = 0; ci * rows_per_chunk < rows; ++ci) {
+    const int64_t r0 = ci * rows_per_chunk;
+    const int64_t n_rows = std::min(rows_per_chunk, rows - r0);
+    std::fill(raw.begin(), raw.end(), 0);
+    detail::zarr_encode<T>(c.data() + r0 * row_elems, n_rows * row_elems, dt, raw.data(), dir);
+    const std::string key = shape.empty() ? "0" : std::to_string(ci) + suffix;
+    if (opt.compressor.is_none()) {
+      detail::zarr_write_file_atomic(root / key, raw.data(), raw.size());
+    } else {
+      const auto frame = blosc_compress_chunk(raw.data(), raw.size(), itemsize, opt.compressor.cname,
+                                              opt.compressor.clevel, opt.compressor.shuffle);
+      detail::zarr_write_file_atomic(root / key, frame.data(), frame.size());
+    }
+  }
+  return ZarrArray::open(dir);
+}
+
+// A zarr v2 group (a directory holding .zgroup); members are sub-directories with .zarray or .zgroup.
+class ZarrGroup {
+ public:
+  static ZarrGroup open(const std::string& dir) {
+    const std::filesystem::path p = std::filesystem::path(dir) / ".zgroup";
+    FOREDIFF_CHECK(std::filesystem::is_regular_file(p), "ZarrGroup::open: '", dir,
+                   "' is not a zarr group (no .zgroup file)");
+    const nlohmann::json j = detail::zarr_read_json(p, ".zgroup");
+    FOREDIFF_CHECK(j.is_object() && j.contains("zarr_format") && j["zarr_format"].is_number_integer() &&
+                       j["zarr_format"].get<int64_t>() == 2,
+                   "zarr: '", p.string(), "': 'zarr_format' must be 2 (only zarr v2 stores are supported)");
+    ZarrGroup g;
+    g.dir_ = dir;
+    return g;
+  }
+  // Opens the group at dir, creating the directory and its .zgroup when absent.
+  static ZarrGroup create(const std::string& dir) {
+    std::error_code ec;
+    std::filesystem::create_directories(dir, ec);
+    FOREDIFF_CHECK(!ec, "ZarrGroup::create: cannot create '", dir, "': ", ec.message());
+    const std::filesystem::path p = std::filesystem::path(dir) / ".zgroup";
+    FOREDIFF_CHECK(!std::filesystem::exists(std::filesystem::path(dir) / ".zarray"), "ZarrGroup::create: '", dir,
+                   "' is already a zarr array");
+    if (!std::filesystem::exists(p)) detail::zarr_write_json(p, nlohmann::json{{"zarr_format", 2}});
+    return open(dir);
+  }
+
+  const std::string& path() const { return dir_; }
+
+  // Direct members, sorted by name.
+  std::vector<std::string> members() const { return list(true, true); }
+  std::vector<std::string> arrays() const { return list(true, false); }
+  std::vector<std::string> groups() const { return list(false, true); }
+  // `name` may be a path below this group ("data/action").
+  bool has_array(const std::string& name) const {
+    detail::zarr_check_member_name(name, "ZarrGroup::has_array");
+    return std::filesystem::is_regular_file(std::filesystem::path(dir_) / name / ".zarray");
+  }
+  bool has_group(const std::string& name) const {
+    detail::zarr_check_member_name(name, "ZarrGroup::has_group");
+    return std::filesystem::is_regular_file(std::filesystem::path(dir_) / name / ".zgroup");
+  }
+  ZarrArray array(const std::string& name) const {
+    detail::zarr_check_member_name(name, "ZarrGroup::array");
+    if (!has_array(name)) {
+      // List what the innermost existing parent group does hold, to make the typo obvious.
+      const size_t slash = name.rfind('/');
+      const std::filesystem::path parent = std::filesystem::path(dir_) / name.substr(0, slash == std::string::npos ? 0 : slash);
+      ZarrGroup p;
+      p.dir_ = parent.string();
+      fail("ZarrGroup::array: no array '", name, "' in '", dir_, "' (arrays in '", parent.lexically_normal().string(),
+           "': ", std::filesystem::is_directory(parent) ? join(p.arrays()) : "none", ")");
+    }
+    return ZarrArray::open((std::filesystem::path(dir_) / name).string());
+  }
+  ZarrGroup group(const std::string& name) const {
+    detail::zarr_check_member_name(name, "ZarrGroup::group");
+    FOREDIFF_CHECK(has_group(name), "ZarrGroup::group: no group '", name, "' in '", dir_, "' (groups: ",
+                   join(groups()), ")");
+    return open((std::filesystem::path(dir_) / name).string());
+  }
+  ZarrGroup create_group(const std::string& name) const {
+    detail::zarr_check_member_name(name, "ZarrGroup::create_group");
+    return create((std::filesystem::path(dir_) / name).string());
+  }
+  template <class T>
+  ZarrArray create_array(const std::string& name, const Tensor<T>& t, const ZarrWriteOptions& opt = {}) const {
+    detail::zarr_check_member_name(name, "ZarrGroup::create_array");
+    FOREDIFF_CHECK(!has_group(name), "ZarrGroup::create_array: '", name, "' in '", dir_, "' is a group");
+    return write_zarr_array<T>((std::filesystem::path(dir_) / name).string(), t, opt);
+  }
+
+  nlohmann::json attrs() const {
+    const std::filesystem::path p = std::filesystem::path(dir_) / ".zattrs";
+    if (!std::filesystem::exists(p)) return nlohmann::json::object();
+    nlohmann::json j = detail::zarr_read_json(p, ".zattrs");
+    FOREDIFF_CHECK(j.is_object(), "zarr: '", p.string(), "' must hold a JSON object");
+    return j;
+  }
+  void set_attrs(const nlohmann::json& attrs) const {
+    FOREDIFF_CHECK(attrs.is_object(), "ZarrGroup::set_attrs: attributes must be a JSON object");
+    detail::zarr_write_json(std::filesystem::path(dir_) / ".zattrs", attrs);
+  }
+
+ private:
+  static std::string join(const std::vector<std::string>& names) {
+    std::string s;
+    for (const auto& n : names) s += (s.empty() ? "" : ", ") + n;
+    return s.empty() ? "none" : s;
+  }
+  std::vector<std::string> list(bool want_arrays, bool want_groups) const {
+    std::vector<std::string> out;
+    std::error_code ec;
+    for (const auto& entry : std::filesystem::directory_iterator(dir_, ec)) {
+      if (!entry.is_directory()) continue;
+      const bool is_array = std::filesystem::is_regular_file(entry.path() / ".zarray");
+      const bool is_group = std::filesystem::is_regular_file(entry.path() / ".zgroup");
+      if ((want_arrays && is_array) || (want_groups && is_group)) out.push_back(entry.path().filename().string());
+    }
+    std::sort(out.begin(), out.end());
+    return out;
+  }
+
+  std::string dir_;
+};
+
+}  // namespace forediff
