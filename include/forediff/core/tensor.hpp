@@ -194,7 +194,8 @@ class Tensor {
     std::vector<bool> seen(dims.size(), false);
     for (size_t i = 0; i < dims.size(); ++i) {
       const int64_t d = wrap_dim(dims[i], dim(), "permute");
-      FOREDIFF_CHECK(!seen[d], "permute: dimension ", d, " repeated in ", to_string(dims));
+      FOREDIFF_CHECK(!seen[d], "permute: dimension ", d, " repeated in ", to_string(dims), " for a tensor of shape ",
+                     to_string(shape_));
       seen[d] = true;
       shape[i] = shape_[d];
       strides[i] = strides_[d];
