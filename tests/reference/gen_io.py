@@ -81,7 +81,8 @@ np.savez_compressed(path("io_savez_compressed.npz"), big=big, f64=arrays["f64"],
 np.savez(path("io_savez_positional.npz"), arrays["i32"], arrays["f16"])
 
 # ---- safetensors ----
-st = {k: arrays[k] for k in ["f32", "f64", "f16", "i64", "i32", "i16", "i8", "u8", "bool", "scalar", "empty"]}
+# (golden.to_numpy makes 0-d arrays 1-d, so the 0-d tensor goes into the hand-written file below.)
+st = {k: arrays[k] for k in ["f32", "f64", "f16", "i64", "i32", "i16", "i8", "u8", "bool", "empty"]}
 golden.save_safetensors(path("io_golden.safetensors"), st, metadata={"format": "pt", "note": "golden io"})
 
 # BF16 (numpy has no bfloat16): written by hand with an unpadded header, so the data buffer starts at
@@ -91,7 +92,8 @@ bf = bf16_bits(bf_src)
 remember("bf16", bf16_decode(bf))
 odd = np.array([1.5, -2.25, 1e-3], dtype=np.float32)
 remember("odd_f32", odd)
-blobs = [("bf16", "BF16", [4, 3], bf.astype("<u2").tobytes()), ("odd_f32", "F32", [3], odd.astype("<f4").tobytes())]
+blobs = [("bf16", "BF16", [4, 3], bf.astype("<u2").tobytes()), ("odd_f32", "F32", [3], odd.astype("<f4").tobytes()),
+         ("scalar", "F64", [], arrays["scalar"].astype("<f8").tobytes())]
 header, offset = {}, 0
 for name, dt, shape, data in blobs:
     header[name] = {"dtype": dt, "shape": shape, "data_offsets": [offset, offset + len(data)]}
