@@ -1,0 +1,154 @@
+// DDPMScheduler: the ancestral DDPM sampler of diffusers 0.11.1 (set_timesteps, step with fixed_small /
+// fixed_small_log / fixed_large noise, add_noise, get_velocity) on forediff tensors. Tables float32,
+// elementwise math in T. With fewer inference than training steps, the later diffusers rule is used.
+#pragma once
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <vector>
+
+#include "forediff/core/rng.hpp"
+#include "forediff/core/tensor.hpp"
+#include "forediff/diffusion/ddim.hpp"
+#include "forediff/diffusion/noising.hpp"
+#include "forediff/diffusion/schedule.hpp"
+#include "forediff/diffusion/scheduler_config.hpp"
+
+namespace forediff {
+
+class DDPMScheduler {
+ public:
+  explicit DDPMScheduler(const SchedulerConfig& config = SchedulerConfig{})
+      : config_(config), schedule_((config.validate(), config.make_schedule())) {
+    set_timesteps(config_.num_train_timesteps);
+  }
+
+  const SchedulerConfig& config() const { return config_; }
+  const NoiseSchedule& schedule() const { return schedule_; }
+  const std::vector<int64_t>& timesteps() const { return timesteps_; }
+  int64_t num_inference_steps() const { return num_inference_steps_; }
+  int64_t step_ratio() const { return config_.num_train_timesteps / num_inference_steps_; }
+
+  // diffusers 0.11.1: n = min(N, n); timesteps = arange(0, N, N // n) reversed. That grid can hold more
+  // than n entries when n does not divide N (e.g. N 100, n 30 gives 34); steps_offset is not applied.
+  void set_timesteps(int64_t n) {
+    const int64_t N = config_.num_train_timesteps;
+    FOREDIFF_CHECK(n >= 1, "DDPMScheduler::set_timesteps: num_inference_steps must be >= 1, got ", n);
+    n = std::min(N, n);
+    num_inference_steps_ = n;
+    const int64_t ratio = N / n;
+    std::vector<int64_t> ts;
+    for (int64_t t = 0; t < N; t += ratio) ts.push_back(t);
+    timesteps_.assign(ts.rbegin(), ts.rend());
+  }
+
+  // The standard deviation the step multiplies its noise by at `timestep` (0 is never used: t = 0
+  // adds no noise), in float.
+  float noise_std(int64_t timestep) const {
+    detail::check_timestep(schedule_, timestep, "DDPMScheduler::noise_std");
+    const Coefficients c = coefficients(timestep);
+    const float variance = (1.0f - c.a_prev) / (1.0f - c.a_t) * c.beta_t;
+    switch (config_.variance_type) {
+      case VarianceType::FixedSmall: return std::sqrt(std::max(variance, 1e-20f));
+      case VarianceType::FixedSmallLog: return std::exp(0.5f * std::log(std::max(variance, 1e-20f)));
+      case VarianceType::FixedLarge:
+      default: return std::sqrt(c.beta_t);
+    }
+  }
+
+  // One ancestral step from `timestep` to timestep - step_ratio. For timestep > 0 the noise is
+  // `variance_noise` when given, else drawn from `generator` (randn in T); one of them is required
+  // then, and both together are an error. timestep 0 adds no noise and draws nothing.
+  template <class T>
+  SchedulerStepOutput<T> step(const Tensor<T>& model_output, int64_t timestep, const Tensor<T>& sample,
+                              Generator* generator = nullptr, const Tensor<T>* variance_noise = nullptr) const {
+    static_assert(std::is_floating_point_v<T>, "DDPMScheduler::step needs a floating-point tensor");
+    const char* op = "DDPMScheduler::step";
+    detail::check_same_shape(model_output, "model_output", sample, "sample", op);
+    detail::check_timestep(schedule_, timestep, op);
+    const Coefficients c = coefficients(timestep);
+    const float b_t = 1.0f - c.a_t;
+    const float b_prev = 1.0f - c.a_prev;
+    const T sqrt_a = static_cast<T>(std::sqrt(c.a_t));
+    const T sqrt_b = static_cast<T>(std::sqrt(b_t));
+    const T coeff_x0 = static_cast<T>((std::sqrt(c.a_prev) * c.beta_t) / b_t);
+    const T coeff_xt = static_cast<T>(std::sqrt(c.alpha_t) * b_prev / b_t);
+
+    Tensor<T> noise;
+    const bool add_noise_term = timestep > 0;
+    if (add_noise_term) {
+      FOREDIFF_CHECK(!(generator && variance_noise), op, ": give either a generator or variance_noise, not both");
+      FOREDIFF_CHECK(generator || variance_noise, op, ": timestep ", timestep,
+                     " > 0 needs a generator or variance_noise");
+      if (variance_noise) {
+        detail::check_same_shape(*variance_noise, "variance_noise", sample, "sample", op);
+        noise = variance_noise->contiguous();
+      } else {
+        noise = Tensor<T>::randn(sample.shape(), *generator);
+      }
+    }
+    const T c_noise = add_noise_term ? static_cast<T>(noise_std(timestep)) : T(0);
+
+    const Tensor<T> m = model_output.contiguous(), x = sample.contiguous();
+    SchedulerStepOutput<T> out{Tensor<T>(sample.shape()), Tensor<T>(sample.shape())};
+    const T* pm = m.data();
+    const T* px = x.data();
+    const T* pn = add_noise_term ? noise.data() : nullptr;
+    T* prev = out.prev_sample.data();
+    T* x0_out = out.pred_original_sample.data();
+    for (int64_t i = 0; i < x.numel(); ++i) {
+      T x0;
+      switch (config_.prediction_type) {
+        case PredictionType::Epsilon: x0 = (px[i] - sqrt_b * pm[i]) / sqrt_a; break;
+        case PredictionType::Sample: x0 = pm[i]; break;
+        case PredictionType::VPrediction:
+        default: x0 = sqrt_a * px[i] - sqrt_b * pm[i]; break;
+      }
+      if (config_.clip_sample) x0 = std::clamp(x0, T(-1), T(1));
+      T p = coeff_x0 * x0 + coeff_xt * px[i];
+      if (add_noise_term) p = p + c_noise * pn[i];
+      prev[i] = p;
+      x0_out[i] = x0;
+    }
+    return out;
+  }
+
+  template <class T, class Timesteps>
+  Tensor<T> add_noise(const Tensor<T>& original, const Tensor<T>& noise, const Timesteps& timesteps) const {
+    return forediff::add_noise(schedule_, original, noise, timesteps);
+  }
+  template <class T, class Timesteps>
+  Tensor<T> get_velocity(const Tensor<T>& sample, const Tensor<T>& noise, const Timesteps& timesteps) const {
+    return forediff::get_velocity(schedule_, sample, noise, timesteps);
+  }
+
+ private:
+  struct Coefficients {
+    float a_t, a_prev, beta_t, alpha_t;
+  };
+  // With every training step in use (step_ratio 1) these are 0.11.1's betas[t] and alphas[t]; otherwise
+  // beta and alpha of the jump t -> t - step_ratio, from the ratio of cumulative products (0.11.1 still
+  // stepped to t - 1 there, which does not denoise; later diffusers does this).
+  Coefficients coefficients(int64_t t) const {
+    const int64_t prev = t - step_ratio();
+    Coefficients c;
+    c.a_t = schedule_.alphas_cumprod[static_cast<size_t>(t)];
+    c.a_prev = prev >= 0 ? schedule_.alphas_cumprod[static_cast<size_t>(prev)] : 1.0f;
+    if (prev == t - 1) {
+      c.beta_t = schedule_.betas[static_cast<size_t>(t)];
+      c.alpha_t = schedule_.alphas[static_cast<size_t>(t)];
+    } else {
+      c.alpha_t = c.a_t / c.a_prev;
+      c.beta_t = 1.0f - c.alpha_t;
+    }
+    return c;
+  }
+
+  SchedulerConfig config_;
+  NoiseSchedule schedule_;
+  int64_t num_inference_steps_ = 0;
+  std::vector<int64_t> timesteps_;
+};
+
+}  // namespace forediff
