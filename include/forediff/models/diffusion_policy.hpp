@@ -1,0 +1,279 @@
+// DiffusionPolicy: the zoo's full policies behind one interface. The config's `policy` picks
+//   "lowdim"    Diffusion Policy on robot state only (G = the n_obs_steps normalised states),
+//   "dp3"       3D Diffusion Policy (G = DP3 encoder features of the n_obs_steps frames),
+//   "foresight" ForeDiffusion (DP3 plus the future-view predictor G_hat and the dual loss).
+// Parameter names are those of the PyTorch policies: obs_encoder.*, model.* (model.feature_predictor.*
+// for ForeDiffusion); the normaliser is saved beside them under normalizer.params_dict.*.
+#pragma once
+
+#include <memory>
+#include <string>
+#include <vector>
+
+#include "forediff/autograd/nn_functions.hpp"
+#include "forediff/diffusion/ddim.hpp"
+#include "forediff/diffusion/ddpm.hpp"
+#include "forediff/models/dp3_encoder.hpp"
+#include "forediff/models/foresight.hpp"
+#include "forediff/models/normalizer.hpp"
+#include "forediff/models/policy_config.hpp"
+
+namespace forediff {
+
+// Raw (unnormalised) observations: point_cloud [B, frames, N, C] (C = 3 or 6; ignored by lowdim),
+// agent_pos [B, frames, state_dim]. predict_action reads frames [0, n_obs_steps).
+template <class T>
+struct Observation {
+  Tensor<T> point_cloud;
+  Tensor<T> agent_pos;
+};
+
+// A training window: observations over the window (at least n_obs_steps frames, n_obs_steps + 1 for
+// ForeDiffusion, whose target is frame n_obs_steps) and actions [B, horizon, action_dim], raw.
+template <class T>
+struct PolicyBatch {
+  Observation<T> obs;
+  Tensor<T> action;
+};
+
+template <class T>
+struct PolicyOutput {
+  Tensor<T> action;       // [B, n_action_steps, action_dim], unnormalised, the steps to execute
+  Tensor<T> action_pred;  // [B, horizon, action_dim], the whole unnormalised trajectory
+};
+
+template <class T>
+struct LossTerms {
+  Variable<T> loss;           // L_diff + beta * L_cons, the value to back-propagate
+  T diffusion_loss = 0;       // L_diff
+  T consistency_loss = 0;     // L_cons (0 for dp3 / lowdim)
+  double beta = 0;            // the weight applied to L_cons
+};
+
+// Optional overrides that make predict_action / compute_loss deterministic functions of their inputs.
+template <class T>
+struct SampleOptions {
+  const Tensor<T>* initial_noise = nullptr;       // [B, horizon, action_dim]
+  Generator* generator = nullptr;                 // used when noise is not given
+};
+template <class T>
+struct LossOptions {
+  const Tensor<T>* noise = nullptr;                // [B, horizon, action_dim]
+  const std::vector<int64_t>* timesteps = nullptr; // [B]
+  Generator* generator = nullptr;                  // used for what is not given
+  double epoch = 0;                                // for the dynamic beta schedule
+};
+
+template <class T>
+class DiffusionPolicy : public Module<T> {
+ public:
+  DiffusionPolicy(const PolicyConfig& config, Generator& gen) : config_(config) {
+    config_.validate();
+    if (config_.uses_point_cloud()) {
+      Dp3EncoderOptions eo;
+      eo.state_dim = config_.state_dim;
+      eo.use_pc_color = config_.use_pc_color;
+      eo.encoder_output_dim = config_.encoder_output_dim;
+      eo.state_mlp_size = config_.state_mlp_size;
+      obs_encoder = this->register_module("obs_encoder", std::make_shared<Dp3Encoder<T>>(eo, gen));
+    }
+    UnetOptions uo;
+    uo.input_dim = config_.action_dim;
+    uo.global_cond_dim = config_.global_cond_dim();
+    uo.diffusion_step_embed_dim = config_.diffusion_step_embed_dim;
+    uo.down_dims = config_.down_dims;
+    uo.kernel_size = config_.kernel_size;
+    uo.n_groups = config_.n_groups;
+    uo.cond_predict_scale = config_.cond_predict_scale;
+    if (config_.uses_foresight()) {
+      const std::string& inj = config_.foresight.injection;
+      if (inj != "none") {
+        uo.extra_cond_dim = config_.frame_feature_dim();
+        uo.extra_cond_blocks = inj == "early" ? ExtraConditionBlocks::kAll : ExtraConditionBlocks::kMidAndUp;
+      }
+      auto unet = std::make_shared<ForesightUnet1D<T>>(uo, config_.frame_feature_dim(), gen);
+      predictor_ = unet->feature_predictor;
+      model = this->register_module("model", std::static_pointer_cast<ConditionalUnet1D<T>>(unet));
+    } else {
+      model = this->register_module("model", std::make_shared<ConditionalUnet1D<T>>(uo, gen));
+    }
+  }
+
+  std::string type_name() const override { return "DiffusionPolicy(" + config_.policy + ")"; }
+  const PolicyConfig& config() const { return config_; }
+  LinearNormalizer<T>& normalizer() { return normalizer_; }
+  const LinearNormalizer<T>& normalizer() const { return normalizer_; }
+  const std::shared_ptr<FeaturePredictor<T>>& feature_predictor() const { return predictor_; }
+
+  // Every tensor a checkpoint holds: parameters, buffers and the normaliser.
+  StateDict<T> full_state_dict() const {
+    StateDict<T> sd = this->state_dict();
+    for (auto& [k, v] : normalizer_.state_dict("normalizer.")) sd.emplace(k, v);
+    return sd;
+  }
+
+  // ---- conditioning ----
+  struct Condition {
+    Variable<T> global_cond;   // G [B, global_cond_dim]
+    Variable<T> foresight;     // G_hat [B, frame feature] (ForeDiffusion only)
+    Variable<T> future_feature;  // encoder feature of frame n_obs_steps (training, ForeDiffusion only)
+  };
+
+  // Normalises and encodes observations. With with_future, frame n_obs_steps is encoded too (the
+  // foresight target).
+  Condition encode(const Observation<T>& obs, bool with_future) const {
+    const int64_t to = config_.n_obs_steps;
+    const int64_t frames = with_future ? to + 1 : to;
+    const Tensor<T>& ap = obs.agent_pos;
+    FOREDIFF_CHECK(ap.defined() && ap.dim() == 3 && ap.size(1) >= frames && ap.size(2) == config_.state_dim,
+                   "DiffusionPolicy: agent_pos ", ap.defined() ? to_string(ap.shape()) : "undefined", " must be [B, >= ",
+                   frames, ", ", config_.state_dim, "]");
+    const int64_t batch = ap.size(0);
+    const Tensor<T> state = normalizer_.normalize("agent_pos", ap.narrow(1, 0, frames).contiguous());
+    Condition c;
+    if (!config_.uses_point_cloud()) {
+      c.global_cond = Variable<T>(state.narrow(1, 0, to).reshape({batch, to * config_.state_dim}));
+      return c;
+    }
+    const Tensor<T>& pc = obs.point_cloud;
+    const int64_t channels = config_.use_pc_color ? 6 : 3;
+    FOREDIFF_CHECK(pc.defined() && pc.dim() == 4 && pc.size(0) == batch && pc.size(1) >= frames &&
+                       pc.size(2) > 0 && pc.size(3) >= channels,
+                   "DiffusionPolicy: point_cloud ", pc.defined() ? to_string(pc.shape()) : "undefined", " must be [",
+                   batch, ", >= ", frames, ", N, >= ", channels, "]");
+    const int64_t n = pc.size(2);
+    const Tensor<T> points = normalizer_.normalize("point_cloud", pc.narrow(1, 0, frames).contiguous());
+    Variable<T> feats = obs_encoder->forward(Variable<T>(points.reshape({batch * frames, n, pc.size(3)})),
+                                             Variable<T>(state.reshape({batch * frames, config_.state_dim})));
+    const int64_t f = config_.frame_feature_dim();
+    feats = reshape(feats, {batch, frames, f});
+    c.global_cond = reshape(contiguous(narrow(feats, 1, 0, to)), {batch, to * f});
+    if (with_future) c.future_feature = reshape(contiguous(narrow(feats, 1, to, 1)), {batch, f});
+    if (predictor_) c.foresight = predictor_->forward(c.global_cond);
+    return c;
+  }
+
+  // The denoiser on a normalised trajectory [B, horizon, Da] at timesteps [B].
+  Variable<T> denoise(const Variable<T>& trajectory, const Tensor<T>& timesteps, const Condition& c) const {
+    const bool inject = predictor_ && config_.foresight.injection != "none";
+    return model->forward(trajectory, timesteps, c.global_cond, inject ? c.foresight : Variable<T>());
+  }
+
+  // ---- inference ----
+  // Normalise, encode n_obs_steps frames, run the reverse process from the initial noise, unnormalise.
+  PolicyOutput<T> predict_action(const Observation<T>& obs, const SampleOptions<T>& opt = {}) const {
+    NoGradGuard no_grad;
+    const Condition cond = encode(obs, /*with_future=*/false);
+    const int64_t batch = cond.global_cond.size(0);
+    const Shape traj_shape{batch, config_.horizon, config_.action_dim};
+    Tensor<T> x;
+    if (opt.initial_noise) {
+      FOREDIFF_CHECK(opt.initial_noise->shape() == traj_shape, "predict_action: initial noise ",
+                     to_string(opt.initial_noise->shape()), " must be ", to_string(traj_shape));
+      x = opt.initial_noise->contiguous().clone();
+    } else {
+      FOREDIFF_CHECK(opt.generator, "predict_action: give either initial noise or a generator");
+      x = Tensor<T>::randn(traj_shape, *opt.generator);
+    }
+    x = run_reverse_process(x, cond, opt.generator);
+    return finish(x);
+  }
+
+  // The reverse diffusion loop on a normalised trajectory; public so that alternative inference paths
+  // can reuse the encoding and compare.
+  Tensor<T> run_reverse_process(Tensor<T> x, const Condition& cond, Generator* gen) const {
+    const int64_t batch = x.size(0);
+    auto loop = [&](auto scheduler) {
+      scheduler.set_timesteps(config_.num_inference_steps);
+      for (int64_t t : scheduler.timesteps()) {
+        const Tensor<T> ts = Tensor<T>::full({batch}, static_cast<T>(t));
+        const Tensor<T> out = denoise(Variable<T>(x), ts, cond).value();
+        x = scheduler.step(out, t, x, gen).prev_sample;
+      }
+    };
+    if (config_.noise_scheduler.type == SchedulerType::DDIM) loop(DDIMScheduler(config_.noise_scheduler));
+    else loop(DDPMScheduler(config_.noise_scheduler));
+    return x;
+  }
+
+  // Unnormalise a normalised trajectory and cut the executed steps n_obs_steps-1 .. +n_action_steps.
+  PolicyOutput<T> finish(const Tensor<T>& normalised_trajectory) const {
+    PolicyOutput<T> out;
+    out.action_pred = normalizer_.unnormalize("action", normalised_trajectory);
+    out.action = out.action_pred.narrow(1, config_.n_obs_steps - 1, config_.n_action_steps).contiguous();
+    return out;
+  }
+
+  // ---- training ----
+  LossTerms<T> compute_loss(const PolicyBatch<T>& batch, const LossOptions<T>& opt = {}) const {
+    const Tensor<T>& act = batch.action;
+    FOREDIFF_CHECK(act.defined() && act.dim() == 3 && act.size(1) == config_.horizon && act.size(2) == config_.action_dim,
+                   "compute_loss: action ", act.defined() ? to_string(act.shape()) : "undefined", " must be [B, ",
+                   config_.horizon, ", ", config_.action_dim, "]");
+    const int64_t b = act.size(0);
+    const bool foresight = static_cast<bool>(predictor_);
+    const Condition cond = encode(batch.obs, /*with_future=*/foresight);
+    FOREDIFF_CHECK(cond.global_cond.size(0) == b, "compute_loss: observations have batch ", cond.global_cond.size(0),
+                   ", actions ", b);
+    const Tensor<T> trajectory = normalizer_.normalize("action", act.contiguous());
+    Tensor<T> noise;
+    if (opt.noise) {
+      FOREDIFF_CHECK(opt.noise->shape() == trajectory.shape(), "compute_loss: noise ", to_string(opt.noise->shape()),
+                     " must be ", to_string(trajectory.shape()));
+      noise = opt.noise->contiguous();
+    } else {
+      FOREDIFF_CHECK(opt.generator, "compute_loss: give noise or a generator");
+      noise = Tensor<T>::randn(trajectory.shape(), *opt.generator);
+    }
+    std::vector<int64_t> timesteps;
+    if (opt.timesteps) {
+      FOREDIFF_CHECK(static_cast<int64_t>(opt.timesteps->size()) == b, "compute_loss: ", opt.timesteps->size(),
+                     " timesteps for a batch of ", b);
+      timesteps = *opt.timesteps;
+    } else {
+      FOREDIFF_CHECK(opt.generator, "compute_loss: give timesteps or a generator");
+      for (int64_t i = 0; i < b; ++i) timesteps.push_back(opt.generator->randint(0, config_.noise_scheduler.num_train_timesteps));
+    }
+    const NoiseSchedule schedule = config_.noise_scheduler.make_schedule();
+    const Tensor<T> noisy = add_noise(schedule, trajectory, noise, timesteps);
+    Tensor<T> ts({b});
+    for (int64_t i = 0; i < b; ++i) ts.data()[i] = static_cast<T>(timesteps[i]);
+    Variable<T> pred = denoise(Variable<T>(noisy), ts, cond);
+    Tensor<T> target;
+    switch (config_.noise_scheduler.prediction_type) {
+      case PredictionType::Epsilon: target = noise; break;
+      case PredictionType::Sample: target = trajectory; break;
+      case PredictionType::VPrediction: target = get_velocity(schedule, trajectory, noise, timesteps); break;
+    }
+    LossTerms<T> terms;
+    Variable<T> l_diff = mse_loss(pred, Variable<T>(target));
+    terms.diffusion_loss = l_diff.value().item();
+    terms.loss = l_diff;
+    if (foresight) {
+      Variable<T> future = config_.foresight.detach_target ? cond.future_feature.detach() : cond.future_feature;
+      Variable<T> l_cons = mse_loss(cond.foresight, future);
+      terms.consistency_loss = l_cons.value().item();
+      terms.beta = config_.foresight.beta_at(opt.epoch);
+      if (terms.beta != 0) terms.loss = add(l_diff, mul_scalar(l_cons, static_cast<T>(terms.beta)));
+    }
+    return terms;
+  }
+
+  std::shared_ptr<Module<T>> clone() const override {
+    Generator unused(0);
+    auto c = std::make_shared<DiffusionPolicy>(config_, unused);
+    c->copy_state_from(*this);
+    c->normalizer_ = normalizer_;
+    return c;
+  }
+
+  std::shared_ptr<Dp3Encoder<T>> obs_encoder;  // null for lowdim
+  std::shared_ptr<ConditionalUnet1D<T>> model;
+
+ private:
+  PolicyConfig config_;
+  LinearNormalizer<T> normalizer_;
+  std::shared_ptr<FeaturePredictor<T>> predictor_;
+};
+
+}  // namespace forediff

@@ -1,0 +1,194 @@
+// PolicyConfig: the `config` JSON object of a policy checkpoint (CHECKPOINT.md), shared by every zoo
+// member. Reading is strict: unknown keys, wrong JSON types and sizes that do not fit give
+// forediff::Error naming the key. Absent keys take DP3's MetaWorld settings.
+#pragma once
+
+#include <cmath>
+#include <string>
+#include <vector>
+
+#include <nlohmann/json.hpp>
+
+#include "forediff/core/error.hpp"
+#include "forediff/diffusion/scheduler_config.hpp"
+
+namespace forediff {
+
+// ForeDiffusion's foresight options. injection: "early" (the released code: every residual block sees
+// [t|G|G_hat]), "mid" (the paper's text: down blocks [t|G], mid and up blocks [t|G|G_hat]) or "none".
+// beta_schedule: "fixed" (beta, as the released code applies it), "dynamic" (the paper's exponential
+// ramp beta_start * (beta/beta_start)^(epoch/ramp_epochs), capped at beta) or "none" (no L_cons).
+struct ForesightConfig {
+  std::string injection = "early";
+  double beta = 0.1;
+  std::string beta_schedule = "fixed";
+  double beta_start = 0.01;
+  double ramp_epochs = 1000.0;
+  bool detach_target = false;  // the released code does not detach the future feature
+
+  // beta at a (fractional) epoch.
+  double beta_at(double epoch) const {
+    if (beta_schedule == "none") return 0.0;
+    if (beta_schedule == "fixed") return beta;
+    const double w = beta_start * std::pow(beta / beta_start, std::max(0.0, epoch) / ramp_epochs);
+    return std::min(w, beta);
+  }
+};
+
+struct PolicyConfig {
+  std::string policy = "dp3";  // "dp3", "foresight" (ForeDiffusion) or "lowdim" (state-only Diffusion Policy)
+  int64_t horizon = 16, n_obs_steps = 2, n_action_steps = 8;
+  int64_t action_dim = 4, state_dim = 9;
+  bool use_pc_color = false;
+  int64_t encoder_output_dim = 64;
+  std::vector<int64_t> state_mlp_size{64, 64};
+  std::vector<int64_t> down_dims{512, 1024, 2048};
+  int64_t kernel_size = 5, n_groups = 8, diffusion_step_embed_dim = 128;
+  bool cond_predict_scale = true;  // FiLM with scale and bias (false: additive bias only)
+  int64_t num_inference_steps = 10;
+  SchedulerConfig noise_scheduler = SchedulerConfig::dp3_published();
+  ForesightConfig foresight;
+
+  bool uses_point_cloud() const { return policy != "lowdim"; }
+  // ForeDiffusion always has the future-view predictor (and L_cons); injection "none" only keeps G_hat
+  // out of the U-Net, which is the paper's "no injection" ablation.
+  bool uses_foresight() const { return policy == "foresight"; }
+  int64_t frame_feature_dim() const { return encoder_output_dim + state_mlp_size.back(); }
+  int64_t global_cond_dim() const {
+    return uses_point_cloud() ? n_obs_steps * frame_feature_dim() : n_obs_steps * state_dim;
+  }
+  // Frames an observation window needs at training time (ForeDiffusion also reads frame n_obs_steps).
+  int64_t observation_frames_for_training() const { return policy == "foresight" ? n_obs_steps + 1 : n_obs_steps; }
+
+  void validate() const {
+    FOREDIFF_CHECK(policy == "dp3" || policy == "foresight" || policy == "lowdim", "config.policy: unknown policy \"",
+                   policy, "\" (expected dp3, foresight or lowdim)");
+    FOREDIFF_CHECK(horizon > 0 && n_obs_steps > 0 && n_action_steps > 0, "config.horizon/n_obs_steps/n_action_steps: ",
+                   "must be positive, got ", horizon, ", ", n_obs_steps, ", ", n_action_steps);
+    FOREDIFF_CHECK(n_obs_steps - 1 + n_action_steps <= horizon, "config.n_action_steps: executing steps ",
+                   n_obs_steps - 1, "..", n_obs_steps - 2 + n_action_steps, " needs horizon >= ",
+                   n_obs_steps - 1 + n_action_steps, ", got ", horizon);
+    FOREDIFF_CHECK(observation_frames_for_training() <= horizon, "config.n_obs_steps: ", n_obs_steps,
+                   " observed frames (plus the foresight target) do not fit the horizon ", horizon);
+    FOREDIFF_CHECK(action_dim > 0 && state_dim > 0, "config.action_dim/state_dim: must be positive, got ", action_dim,
+                   " and ", state_dim);
+    FOREDIFF_CHECK(encoder_output_dim > 0, "config.encoder_output_dim: must be positive, got ", encoder_output_dim);
+    FOREDIFF_CHECK(!state_mlp_size.empty(), "config.state_mlp_size: must not be empty");
+    for (int64_t s : state_mlp_size) FOREDIFF_CHECK(s > 0, "config.state_mlp_size: entries must be positive, got ", s);
+    FOREDIFF_CHECK(!down_dims.empty(), "config.down_dims: must not be empty");
+    FOREDIFF_CHECK(n_groups > 0, "config.n_groups: must be positive, got ", n_groups);
+    for (int64_t d : down_dims)
+      FOREDIFF_CHECK(d > 0 && d % n_groups == 0, "config.down_dims: entry ", d, " must be a positive multiple of n_groups = ",
+                     n_groups);
+    FOREDIFF_CHECK(kernel_size > 0 && kernel_size % 2 == 1, "config.kernel_size: must be odd and positive, got ",
+                   kernel_size);
+    FOREDIFF_CHECK(diffusion_step_embed_dim >= 4 && diffusion_step_embed_dim % 2 == 0,
+                   "config.diffusion_step_embed_dim: must be even and >= 4, got ", diffusion_step_embed_dim);
+    const int64_t multiple = int64_t(1) << (down_dims.size() - 1);
+    FOREDIFF_CHECK(horizon % multiple == 0, "config.horizon: ", horizon, " must be divisible by ", multiple,
+                   " (the U-Net halves it ", down_dims.size() - 1, " times)");
+    FOREDIFF_CHECK(num_inference_steps > 0 && num_inference_steps <= noise_scheduler.num_train_timesteps,
+                   "config.num_inference_steps: must lie in [1, num_train_timesteps = ", noise_scheduler.num_train_timesteps,
+                   "], got ", num_inference_steps);
+    const auto& f = foresight;
+    FOREDIFF_CHECK(f.injection == "early" || f.injection == "mid" || f.injection == "none",
+                   "config.foresight.injection: unknown value \"", f.injection, "\" (expected early, mid or none)");
+    FOREDIFF_CHECK(f.beta_schedule == "fixed" || f.beta_schedule == "dynamic" || f.beta_schedule == "none",
+                   "config.foresight.beta_schedule: unknown value \"", f.beta_schedule,
+                   "\" (expected fixed, dynamic or none)");
+    FOREDIFF_CHECK(std::isfinite(f.beta) && f.beta >= 0 && std::isfinite(f.beta_start) && f.beta_start > 0 &&
+                       f.ramp_epochs > 0,
+                   "config.foresight: beta must be >= 0, beta_start and ramp_epochs > 0");
+    noise_scheduler.validate();
+  }
+
+  nlohmann::json to_json() const {
+    nlohmann::json j{{"policy", policy},
+                     {"horizon", horizon},
+                     {"n_obs_steps", n_obs_steps},
+                     {"n_action_steps", n_action_steps},
+                     {"action_dim", action_dim},
+                     {"state_dim", state_dim},
+                     {"use_pc_color", use_pc_color},
+                     {"encoder_output_dim", encoder_output_dim},
+                     {"state_mlp_size", state_mlp_size},
+                     {"down_dims", down_dims},
+                     {"kernel_size", kernel_size},
+                     {"n_groups", n_groups},
+                     {"diffusion_step_embed_dim", diffusion_step_embed_dim},
+                     {"cond_predict_scale", cond_predict_scale},
+                     {"num_inference_steps", num_inference_steps},
+                     {"noise_scheduler", noise_scheduler.to_json()}};
+    if (policy == "foresight")
+      j["foresight"] = {{"injection", foresight.injection},     {"beta", foresight.beta},
+                        {"beta_schedule", foresight.beta_schedule}, {"beta_start", foresight.beta_start},
+                        {"ramp_epochs", foresight.ramp_epochs}, {"detach_target", foresight.detach_target}};
+    return j;
+  }
+
+  static PolicyConfig from_json(const nlohmann::json& j) {
+    FOREDIFF_CHECK(j.is_object(), "config: expected a JSON object, got ", j.type_name());
+    PolicyConfig c;
+    auto get_int = [](const nlohmann::json& v, const std::string& key) {
+      FOREDIFF_CHECK(v.is_number_integer(), "config.", key, ": expected an integer, got ", v.type_name(), " ", v.dump());
+      return v.get<int64_t>();
+    };
+    auto get_bool = [](const nlohmann::json& v, const std::string& key) {
+      FOREDIFF_CHECK(v.is_boolean(), "config.", key, ": expected true or false, got ", v.type_name(), " ", v.dump());
+      return v.get<bool>();
+    };
+    auto get_number = [](const nlohmann::json& v, const std::string& key) {
+      FOREDIFF_CHECK(v.is_number(), "config.", key, ": expected a number, got ", v.type_name(), " ", v.dump());
+      return v.get<double>();
+    };
+    auto get_string = [](const nlohmann::json& v, const std::string& key) {
+      FOREDIFF_CHECK(v.is_string(), "config.", key, ": expected a string, got ", v.type_name(), " ", v.dump());
+      return v.get<std::string>();
+    };
+    auto get_int_list = [&](const nlohmann::json& v, const std::string& key) {
+      FOREDIFF_CHECK(v.is_array(), "config.", key, ": expected a list of integers, got ", v.type_name(), " ", v.dump());
+      std::vector<int64_t> out;
+      for (const auto& e : v) out.push_back(get_int(e, key));
+      return out;
+    };
+    for (auto it = j.begin(); it != j.end(); ++it) {
+      const std::string& k = it.key();
+      const nlohmann::json& v = it.value();
+      if (k == "policy") c.policy = get_string(v, k);
+      else if (k == "horizon") c.horizon = get_int(v, k);
+      else if (k == "n_obs_steps") c.n_obs_steps = get_int(v, k);
+      else if (k == "n_action_steps") c.n_action_steps = get_int(v, k);
+      else if (k == "action_dim") c.action_dim = get_int(v, k);
+      else if (k == "state_dim") c.state_dim = get_int(v, k);
+      else if (k == "use_pc_color") c.use_pc_color = get_bool(v, k);
+      else if (k == "encoder_output_dim") c.encoder_output_dim = get_int(v, k);
+      else if (k == "state_mlp_size") c.state_mlp_size = get_int_list(v, k);
+      else if (k == "down_dims") c.down_dims = get_int_list(v, k);
+      else if (k == "kernel_size") c.kernel_size = get_int(v, k);
+      else if (k == "n_groups") c.n_groups = get_int(v, k);
+      else if (k == "diffusion_step_embed_dim") c.diffusion_step_embed_dim = get_int(v, k);
+      else if (k == "cond_predict_scale") c.cond_predict_scale = get_bool(v, k);
+      else if (k == "num_inference_steps") c.num_inference_steps = get_int(v, k);
+      else if (k == "noise_scheduler") c.noise_scheduler = SchedulerConfig::from_json(v);
+      else if (k == "foresight") {
+        FOREDIFF_CHECK(v.is_object(), "config.foresight: expected a JSON object, got ", v.type_name());
+        for (auto f = v.begin(); f != v.end(); ++f) {
+          const std::string fk = "foresight." + f.key();
+          if (f.key() == "injection") c.foresight.injection = get_string(f.value(), fk);
+          else if (f.key() == "beta") c.foresight.beta = get_number(f.value(), fk);
+          else if (f.key() == "beta_schedule") c.foresight.beta_schedule = get_string(f.value(), fk);
+          else if (f.key() == "beta_start") c.foresight.beta_start = get_number(f.value(), fk);
+          else if (f.key() == "ramp_epochs") c.foresight.ramp_epochs = get_number(f.value(), fk);
+          else if (f.key() == "detach_target") c.foresight.detach_target = get_bool(f.value(), fk);
+          else fail("config.", fk, ": unknown key (known: injection, beta, beta_schedule, beta_start, ramp_epochs, detach_target)");
+        }
+      } else {
+        fail("config.", k, ": unknown key");
+      }
+    }
+    c.validate();
+    return c;
+  }
+};
+
+}  // namespace forediff
