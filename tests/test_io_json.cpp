@@ -38,14 +38,16 @@ TEST(Json, GetConvertsAndDefaults) {
 }
 
 TEST(Json, ErrorsNameContextKeyAndType) {
-  const auto cfg = nlohmann::json::parse(R"({"lr": "fast", "n": 2.5, "neg": -3, "dims": [1, "x"], "big": 300})");
+  const auto cfg =
+      nlohmann::json::parse(R"({"lr": "fast", "n": 2.5, "neg": -3, "dims": [1, "x"], "big": 300})");
   expect_error([&] { json_get<double>(cfg, "lr", 0.0, "train.json"); },
                "train.json: key 'lr' must be a number, got string");
   expect_error([&] { json_get<int>(cfg, "n", 0, "cfg"); }, "key 'n' must be an integer, got number");
   expect_error([&] { json_get<uint32_t>(cfg, "neg", 0u, "cfg"); }, "key 'neg' must be an integer in range");
   expect_error([&] { json_get<uint8_t>(cfg, "big", uint8_t(0), "cfg"); }, "in range");
   expect_error([&] { json_get<bool>(cfg, "n", false, "cfg"); }, "must be a boolean");
-  expect_error([&] { json_get<std::vector<int>>(cfg, "dims", {}, "cfg"); }, "key 'dims[1]' must be an integer");
+  expect_error([&] { json_get<std::vector<int>>(cfg, "dims", {}, "cfg"); },
+               "key 'dims[1]' must be an integer");
   expect_error([&] { json_require<int>(cfg, "absent", "model"); }, "model: missing required key 'absent'");
   expect_error([&] { json_get<int>(nlohmann::json::array(), "k", 0, "ctx"); }, "ctx: expected a JSON object");
 }

@@ -186,7 +186,8 @@ TEST(Npz, RejectsCorruptArchives) {
   {
     std::vector<uint8_t> b = good;
     size_t magic = 0;
-    while (magic + 10 < b.size() && !(b[magic] == 0x93 && b[magic + 1] == 'N' && b[magic + 2] == 'U')) ++magic;
+    while (magic + 10 < b.size() && !(b[magic] == 0x93 && b[magic + 1] == 'N' && b[magic + 2] == 'U'))
+      ++magic;
     ASSERT_LT(magic + 10, b.size());
     const size_t data = magic + 10 + (b[magic + 8] | (b[magic + 9] << 8));
     b[data + 3] ^= 0x40;
@@ -251,7 +252,8 @@ TEST(Npy, RejectsMalformedFiles) {
   bad(header_of("{'descr': [('a', '<f4')], 'fortran_order': False, 'shape': (1,), }\n"), "structured");
   bad(header_of("{'descr': '<f4', 'fortran_order': Maybe, 'shape': (1,), }\n"), "True or False");
   bad(header_of("{'descr': '<f4', 'fortran_order': False, 'shape': (1,), 'extra': 1}\n"), "unexpected key");
-  bad(header_of("{'descr': '<f4', 'fortran_order': False, 'shape': (99999999999999999999,), }\n"), "overflows");
+  bad(header_of("{'descr': '<f4', 'fortran_order': False, 'shape': (99999999999999999999,), }\n"),
+      "overflows");
   bad(header_of("{'descr': '<f4', 'fortran_order': False, 'shape': (4294967296, 4294967296), }\n"),
       "more elements than int64");
   bad(header_of("not a dict"), "bad header");

@@ -79,8 +79,8 @@ std::vector<std::string> files_in(const std::string& dir) {
 
 TEST(Safetensors, ReadsGoldenFileOfEveryDtype) {
   const SafetensorsFile f = SafetensorsFile::read(golden("io_golden.safetensors"));
-  EXPECT_EQ(f.names(), (std::vector<std::string>{"bool", "empty", "f16", "f32", "f64", "i16", "i32", "i64", "i8",
-                                                 "u8"}));
+  EXPECT_EQ(f.names(), (std::vector<std::string>{"bool", "empty", "f16", "f32", "f64", "i16", "i32", "i64",
+                                                 "i8", "u8"}));
   EXPECT_EQ(f.metadata().at("format"), "pt");
   EXPECT_EQ(f.metadata().at("note"), "golden io");
   EXPECT_EQ(f.dtype("f16"), DType::F16);
@@ -129,8 +129,10 @@ TEST(Safetensors, HalfDecodingMatchesNumpyForEveryBitPattern) {
   int mismatches = 0;
   for (uint32_t b = 0; b < 65536; ++b) {
     const float got = half_to_float(static_cast<uint16_t>(b)), want = ref.data()[b];
-    const bool same = std::isnan(want) ? std::isnan(got) : (got == want && std::signbit(got) == std::signbit(want));
-    if (!same && ++mismatches < 5) ADD_FAILURE() << "half bits " << b << ": got " << got << ", numpy " << want;
+    const bool same =
+        std::isnan(want) ? std::isnan(got) : (got == want && std::signbit(got) == std::signbit(want));
+    if (!same && ++mismatches < 5)
+      ADD_FAILURE() << "half bits " << b << ": got " << got << ", numpy " << want;
   }
   EXPECT_EQ(mismatches, 0);
 }
@@ -150,8 +152,10 @@ TEST(Safetensors, HalfAndBf16RoundingMatchNumpyAndTorch) {
       EXPECT_TRUE(std::isnan(bf16_to_float(b)));
       continue;
     }
-    if (h != f16.data()[i] && ++bad < 10) ADD_FAILURE() << "f16 of " << x << ": " << h << " vs " << f16.data()[i];
-    if (b != bf16.data()[i] && ++bad < 10) ADD_FAILURE() << "bf16 of " << x << ": " << b << " vs " << bf16.data()[i];
+    if (h != f16.data()[i] && ++bad < 10)
+      ADD_FAILURE() << "f16 of " << x << ": " << h << " vs " << f16.data()[i];
+    if (b != bf16.data()[i] && ++bad < 10)
+      ADD_FAILURE() << "bf16 of " << x << ": " << b << " vs " << bf16.data()[i];
   }
   EXPECT_EQ(bad, 0);
 }
@@ -170,13 +174,20 @@ TEST(Safetensors, RoundTripsEveryDtype) {
   const auto empty = Tensor<float>({0, 4});
   const std::string path = temp_path("rt.safetensors");
   SafetensorsWriter w;
-  w.add("f32", f32).add("f64", f64).add("i64", i64).add("i32", i32).add("i16", i16).add("i8", i8).add("u8", u8);
+  w.add("f32", f32)
+      .add("f64", f64)
+      .add("i64", i64)
+      .add("i32", i32)
+      .add("i16", i16)
+      .add("i8", i8)
+      .add("u8", u8);
   w.add("mask", mask, DType::BOOL).add_f16("f16", exact).add_bf16("bf16", f32).add("empty", empty);
   w.add("f64_as_f32", f64, DType::F32).add("scalar", Tensor<double>::scalar(-4.0));
   w.add("transposed", f32.transpose(0, 1));
   expect_error([&] { w.add("f32", f32); }, "duplicate tensor name 'f32'");
   expect_error([&] { w.add("__metadata__", f32); }, "reserved");
-  expect_error([&] { SafetensorsWriter().add("x", Tensor<double>::full({1}, 0.5), DType::I32); }, "not an integer");
+  expect_error([&] { SafetensorsWriter().add("x", Tensor<double>::full({1}, 0.5), DType::I32); },
+               "not an integer");
   w.write(path, {{"format", "pt"}, {"epoch", "3"}});
 
   const SafetensorsFile r = SafetensorsFile::read(path);
@@ -228,8 +239,8 @@ TEST(Safetensors, SaveSafetensorsMapAndPythonReadsIt) {
                            "assert meta == {'k': 'v'}, meta\n"
                            "assert t['a.bias'].tolist() == [0.5, -1.0], t['a.bias']\n"
                            "assert t['b.weight'].shape == (3, 2)\n";
-  const std::string cmd = std::string(FOREDIFF_PYTHON) + " " + script + " " + path + " " + FOREDIFF_SOURCE_DIR +
-                          "/tests/reference";
+  const std::string cmd = std::string(FOREDIFF_PYTHON) + " " + script + " " + path + " " +
+                          FOREDIFF_SOURCE_DIR + "/tests/reference";
   EXPECT_EQ(std::system(cmd.c_str()), 0) << cmd;
   std::remove(path.c_str());
   std::remove(script.c_str());
@@ -263,14 +274,20 @@ TEST(Safetensors, RejectsMalformedFiles) {
       {"truncated_data", truncated_data, "past the end"},
       {"offsets_past_end", make_file(R"({"a":{"dtype":"F32","shape":[4],"data_offsets":[0,16]}})", 8),
        "past the end"},
-      {"overlapping", make_file(R"({"a":{"dtype":"F32","shape":[2],"data_offsets":[0,8]},)"
-                                R"("b":{"dtype":"F32","shape":[2],"data_offsets":[4,12]}})", 12),
+      {"overlapping",
+       make_file(R"({"a":{"dtype":"F32","shape":[2],"data_offsets":[0,8]},)"
+                 R"("b":{"dtype":"F32","shape":[2],"data_offsets":[4,12]}})",
+                 12),
        "overlap"},
-      {"same_offsets", make_file(R"({"a":{"dtype":"F32","shape":[2],"data_offsets":[0,8]},)"
-                                 R"("b":{"dtype":"F32","shape":[2],"data_offsets":[0,8]}})", 8),
+      {"same_offsets",
+       make_file(R"({"a":{"dtype":"F32","shape":[2],"data_offsets":[0,8]},)"
+                 R"("b":{"dtype":"F32","shape":[2],"data_offsets":[0,8]}})",
+                 8),
        "overlap"},
-      {"gapped", make_file(R"({"a":{"dtype":"F32","shape":[2],"data_offsets":[0,8]},)"
-                           R"("b":{"dtype":"F32","shape":[2],"data_offsets":[12,20]}})", 20),
+      {"gapped",
+       make_file(R"({"a":{"dtype":"F32","shape":[2],"data_offsets":[0,8]},)"
+                 R"("b":{"dtype":"F32","shape":[2],"data_offsets":[12,20]}})",
+                 20),
        "gap"},
       {"not_starting_at_zero", make_file(R"({"a":{"dtype":"F32","shape":[2],"data_offsets":[4,12]}})", 12),
        "offset 0"},
@@ -291,24 +308,29 @@ TEST(Safetensors, RejectsMalformedFiles) {
        "non-negative"},
       {"shape_not_array", make_file(R"({"a":{"dtype":"F32","shape":2,"data_offsets":[0,8]}})", 8),
        "shape must be an array"},
-      {"shape_overflow", make_file(R"({"a":{"dtype":"F32","shape":[4294967296,4294967296],"data_offsets":[0,8]}})",
-                                   8),
+      {"shape_overflow",
+       make_file(R"({"a":{"dtype":"F32","shape":[4294967296,4294967296],"data_offsets":[0,8]}})", 8),
        "overflows"},
       {"shape_overflow_bytes",
-       make_file(R"({"a":{"dtype":"F64","shape":[2305843009213693952,4],"data_offsets":[0,8]}})", 8), "overflows"},
+       make_file(R"({"a":{"dtype":"F64","shape":[2305843009213693952,4],"data_offsets":[0,8]}})", 8),
+       "overflows"},
       {"shape_entry_overflow",
-       make_file(R"({"a":{"dtype":"U8","shape":[18446744073709551615,0],"data_offsets":[0,0]}})", 0), "overflows"},
+       make_file(R"({"a":{"dtype":"U8","shape":[18446744073709551615,0],"data_offsets":[0,0]}})", 0),
+       "overflows"},
       {"negative_offsets", make_file(R"({"a":{"dtype":"F32","shape":[2],"data_offsets":[-8,0]}})", 8),
        "data_offsets must"},
       {"three_offsets", make_file(R"({"a":{"dtype":"F32","shape":[2],"data_offsets":[0,8,8]}})", 8),
        "data_offsets must"},
-      {"duplicate_names", make_file(R"({"a":{"dtype":"F32","shape":[2],"data_offsets":[0,8]},)"
-                                    R"("a":{"dtype":"F32","shape":[2],"data_offsets":[8,16]}})", 16),
+      {"duplicate_names",
+       make_file(R"({"a":{"dtype":"F32","shape":[2],"data_offsets":[0,8]},)"
+                 R"("a":{"dtype":"F32","shape":[2],"data_offsets":[8,16]}})",
+                 16),
        "duplicate key 'a'"},
       {"duplicate_metadata_key", make_file(R"({"__metadata__":{"k":"1","k":"2"}})", 0), "duplicate key 'k'"},
       {"metadata_non_string", make_file(R"({"__metadata__":{"epoch":3}})", 0), "must be a string"},
       {"metadata_not_object", make_file(R"({"__metadata__":"x"})", 0), "__metadata__ must be an object"},
-      {"bool_byte_not_0_1", make_file(R"({"a":{"dtype":"BOOL","shape":[8],"data_offsets":[0,8]}})", 8), "BOOL"},
+      {"bool_byte_not_0_1", make_file(R"({"a":{"dtype":"BOOL","shape":[8],"data_offsets":[0,8]}})", 8),
+       "BOOL"},
   };
   for (const MalformedCase& c : cases) {
     SCOPED_TRACE(c.name);
@@ -338,9 +360,10 @@ TEST(Safetensors, RejectsMalformedFiles) {
 TEST(Safetensors, AcceptsEdgeCasesTheFormatAllows) {
   // Zero-size tensors sharing an offset, padding spaces, null metadata, header not a multiple of 8.
   const auto f = SafetensorsFile::parse(
-      make_file(R"({"__metadata__":null,"e":{"dtype":"F32","shape":[0,3],"data_offsets":[0,0]},)"
-                R"("a":{"dtype":"U8","shape":[3],"data_offsets":[0,3]},"z":{"dtype":"I64","shape":[0],"data_offsets":[3,3]}}   )",
-                3),
+      make_file(
+          R"({"__metadata__":null,"e":{"dtype":"F32","shape":[0,3],"data_offsets":[0,0]},)"
+          R"("a":{"dtype":"U8","shape":[3],"data_offsets":[0,3]},"z":{"dtype":"I64","shape":[0],"data_offsets":[3,3]}}   )",
+          3),
       "edge.safetensors");
   EXPECT_EQ(f.names(), (std::vector<std::string>{"a", "e", "z"}));
   EXPECT_EQ(f.get<int64_t>("a").to_vector(), (std::vector<int64_t>{0, 1, 2}));

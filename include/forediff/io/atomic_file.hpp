@@ -40,7 +40,8 @@ class AtomicFileWriter {
     tmp_ = path_ + ".tmp." + std::to_string(static_cast<long long>(::getpid())) + "." +
            std::to_string(counter.fetch_add(1));
     fd_ = ::open(tmp_.c_str(), O_WRONLY | O_CREAT | O_EXCL | O_CLOEXEC, 0666);
-    if (fd_ < 0) fail("write_file_atomic: cannot create temporary file for '", path_, "': ", detail::errno_text());
+    if (fd_ < 0)
+      fail("write_file_atomic: cannot create temporary file for '", path_, "': ", detail::errno_text());
   }
   AtomicFileWriter(const AtomicFileWriter&) = delete;
   AtomicFileWriter& operator=(const AtomicFileWriter&) = delete;

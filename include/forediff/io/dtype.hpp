@@ -15,8 +15,9 @@
 #include "forediff/core/tensor.hpp"
 
 #if defined(__BYTE_ORDER__) && defined(__ORDER_LITTLE_ENDIAN__)
-static_assert(__BYTE_ORDER__ == __ORDER_LITTLE_ENDIAN__,
-              "forediff/io reads and writes little-endian files by memcpy; big-endian hosts are not supported");
+static_assert(
+    __BYTE_ORDER__ == __ORDER_LITTLE_ENDIAN__,
+    "forediff/io reads and writes little-endian files by memcpy; big-endian hosts are not supported");
 #endif
 
 namespace forediff {
@@ -26,16 +27,26 @@ enum class DType { F64, F32, F16, BF16, I64, I32, I16, I8, U8, BOOL };
 // The safetensors spelling ("F32", "BF16", "BOOL", ...).
 inline const char* dtype_name(DType d) {
   switch (d) {
-    case DType::F64: return "F64";
-    case DType::F32: return "F32";
-    case DType::F16: return "F16";
-    case DType::BF16: return "BF16";
-    case DType::I64: return "I64";
-    case DType::I32: return "I32";
-    case DType::I16: return "I16";
-    case DType::I8: return "I8";
-    case DType::U8: return "U8";
-    case DType::BOOL: return "BOOL";
+    case DType::F64:
+      return "F64";
+    case DType::F32:
+      return "F32";
+    case DType::F16:
+      return "F16";
+    case DType::BF16:
+      return "BF16";
+    case DType::I64:
+      return "I64";
+    case DType::I32:
+      return "I32";
+    case DType::I16:
+      return "I16";
+    case DType::I8:
+      return "I8";
+    case DType::U8:
+      return "U8";
+    case DType::BOOL:
+      return "BOOL";
   }
   return "?";
 }
@@ -55,10 +66,20 @@ inline bool parse_dtype_name(const std::string& s, DType* out) {
 
 inline size_t dtype_size(DType d) {
   switch (d) {
-    case DType::F64: case DType::I64: return 8;
-    case DType::F32: case DType::I32: return 4;
-    case DType::F16: case DType::BF16: case DType::I16: return 2;
-    case DType::I8: case DType::U8: case DType::BOOL: return 1;
+    case DType::F64:
+    case DType::I64:
+      return 8;
+    case DType::F32:
+    case DType::I32:
+      return 4;
+    case DType::F16:
+    case DType::BF16:
+    case DType::I16:
+      return 2;
+    case DType::I8:
+    case DType::U8:
+    case DType::BOOL:
+      return 1;
   }
   return 0;
 }
@@ -70,15 +91,24 @@ inline bool dtype_is_floating(DType d) {
 // The natural file dtype of a C++ element type (bool maps to BOOL).
 template <class T>
 constexpr DType dtype_of() {
-  if constexpr (std::is_same_v<T, double>) return DType::F64;
-  else if constexpr (std::is_same_v<T, float>) return DType::F32;
-  else if constexpr (std::is_same_v<T, bool>) return DType::BOOL;
-  else if constexpr (std::is_same_v<T, int64_t>) return DType::I64;
-  else if constexpr (std::is_same_v<T, int32_t>) return DType::I32;
-  else if constexpr (std::is_same_v<T, int16_t>) return DType::I16;
-  else if constexpr (std::is_same_v<T, int8_t>) return DType::I8;
-  else if constexpr (std::is_same_v<T, uint8_t>) return DType::U8;
-  else static_assert(sizeof(T) == 0, "dtype_of: no file dtype for this element type");
+  if constexpr (std::is_same_v<T, double>)
+    return DType::F64;
+  else if constexpr (std::is_same_v<T, float>)
+    return DType::F32;
+  else if constexpr (std::is_same_v<T, bool>)
+    return DType::BOOL;
+  else if constexpr (std::is_same_v<T, int64_t>)
+    return DType::I64;
+  else if constexpr (std::is_same_v<T, int32_t>)
+    return DType::I32;
+  else if constexpr (std::is_same_v<T, int16_t>)
+    return DType::I16;
+  else if constexpr (std::is_same_v<T, int8_t>)
+    return DType::I8;
+  else if constexpr (std::is_same_v<T, uint8_t>)
+    return DType::U8;
+  else
+    static_assert(sizeof(T) == 0, "dtype_of: no file dtype for this element type");
 }
 
 // ---- IEEE binary16 and bfloat16 ----
@@ -115,7 +145,7 @@ inline uint16_t float_to_half(float f) {
   if (absx >= 0x47800000u) return static_cast<uint16_t>(sign | 0x7C00u);  // >= 2^16 (and inf)
   const uint32_t e = absx >> 23;
   const uint32_t mant = absx & 0x7FFFFFu;
-  if (e < 113) {  // below 2^-14: half subnormal (h * 2^-24) or zero
+  if (e < 113) {                          // below 2^-14: half subnormal (h * 2^-24) or zero
     if (absx < 0x33000000u) return sign;  // below 2^-25 rounds to zero
     const uint32_t m = mant | 0x800000u;
     const uint32_t shift = 126u - e;  // 14..24
@@ -171,9 +201,10 @@ T convert_element(S v, const std::string& what, int64_t index) {
     const Wide w = static_cast<Wide>(v);
     bool ok;
     if constexpr (std::is_signed_v<S>) {
-      ok = w >= static_cast<int64_t>(std::numeric_limits<T>::min()) &&
-           (sizeof(T) == 8 && !std::is_signed_v<T> ? true
-                                                   : w <= static_cast<int64_t>(std::numeric_limits<T>::max()));
+      ok =
+          w >= static_cast<int64_t>(std::numeric_limits<T>::min()) &&
+          (sizeof(T) == 8 && !std::is_signed_v<T> ? true
+                                                  : w <= static_cast<int64_t>(std::numeric_limits<T>::max()));
     } else {
       ok = w <= static_cast<uint64_t>(std::numeric_limits<T>::max());
     }
@@ -207,13 +238,20 @@ inline uint16_t load_u16(const uint8_t* p) {
 template <class T>
 void decode_elements(DType src, const uint8_t* bytes, int64_t n, T* out, const std::string& what) {
   switch (src) {
-    case DType::F64: return detail::decode_as<double>(bytes, n, out, what);
-    case DType::F32: return detail::decode_as<float>(bytes, n, out, what);
-    case DType::I64: return detail::decode_as<int64_t>(bytes, n, out, what);
-    case DType::I32: return detail::decode_as<int32_t>(bytes, n, out, what);
-    case DType::I16: return detail::decode_as<int16_t>(bytes, n, out, what);
-    case DType::I8: return detail::decode_as<int8_t>(bytes, n, out, what);
-    case DType::U8: return detail::decode_as<uint8_t>(bytes, n, out, what);
+    case DType::F64:
+      return detail::decode_as<double>(bytes, n, out, what);
+    case DType::F32:
+      return detail::decode_as<float>(bytes, n, out, what);
+    case DType::I64:
+      return detail::decode_as<int64_t>(bytes, n, out, what);
+    case DType::I32:
+      return detail::decode_as<int32_t>(bytes, n, out, what);
+    case DType::I16:
+      return detail::decode_as<int16_t>(bytes, n, out, what);
+    case DType::I8:
+      return detail::decode_as<int8_t>(bytes, n, out, what);
+    case DType::U8:
+      return detail::decode_as<uint8_t>(bytes, n, out, what);
     case DType::F16:
       for (int64_t i = 0; i < n; ++i)
         out[i] = detail::convert_element<T>(half_to_float(detail::load_u16(bytes + 2 * i)), what, i);
@@ -224,7 +262,8 @@ void decode_elements(DType src, const uint8_t* bytes, int64_t n, T* out, const s
       return;
     case DType::BOOL:
       for (int64_t i = 0; i < n; ++i) {
-        if (bytes[i] > 1) fail(what, ": BOOL element ", i, " has byte value ", int(bytes[i]), " (must be 0 or 1)");
+        if (bytes[i] > 1)
+          fail(what, ": BOOL element ", i, " has byte value ", int(bytes[i]), " (must be 0 or 1)");
         out[i] = static_cast<T>(bytes[i]);
       }
       return;
@@ -234,10 +273,11 @@ void decode_elements(DType src, const uint8_t* bytes, int64_t n, T* out, const s
 
 // A contiguous Tensor<T> from a byte buffer holding shape_numel(shape) elements of dtype `src`.
 template <class T>
-Tensor<T> decode_tensor(DType src, const Shape& shape, const uint8_t* bytes, size_t nbytes, const std::string& what) {
+Tensor<T> decode_tensor(DType src, const Shape& shape, const uint8_t* bytes, size_t nbytes,
+                        const std::string& what) {
   const int64_t n = shape_numel(shape);
-  FOREDIFF_CHECK(static_cast<uint64_t>(n) * dtype_size(src) == nbytes, what, ": ", nbytes, " bytes do not hold ",
-                 dtype_name(src), " data of shape ", to_string(shape));
+  FOREDIFF_CHECK(static_cast<uint64_t>(n) * dtype_size(src) == nbytes, what, ": ", nbytes,
+                 " bytes do not hold ", dtype_name(src), " data of shape ", to_string(shape));
   Tensor<T> t(shape);
   if (n > 0) decode_elements<T>(src, bytes, n, t.data(), what);
   return t;
@@ -265,13 +305,27 @@ void encode_tensor(const Tensor<T>& t, DType dst, std::vector<uint8_t>& out, con
     }
   };
   switch (dst) {
-    case DType::F64: put(double{}); return;
-    case DType::F32: put(float{}); return;
-    case DType::I64: put(int64_t{}); return;
-    case DType::I32: put(int32_t{}); return;
-    case DType::I16: put(int16_t{}); return;
-    case DType::I8: put(int8_t{}); return;
-    case DType::U8: put(uint8_t{}); return;
+    case DType::F64:
+      put(double{});
+      return;
+    case DType::F32:
+      put(float{});
+      return;
+    case DType::I64:
+      put(int64_t{});
+      return;
+    case DType::I32:
+      put(int32_t{});
+      return;
+    case DType::I16:
+      put(int16_t{});
+      return;
+    case DType::I8:
+      put(int8_t{});
+      return;
+    case DType::U8:
+      put(uint8_t{});
+      return;
     case DType::BOOL:
       for (int64_t i = 0; i < n; ++i) p[i] = src[i] != T(0) ? 1 : 0;
       return;

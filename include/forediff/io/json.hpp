@@ -67,7 +67,8 @@ T json_convert(const nlohmann::json& v, const std::string& key, const std::strin
 // obj[key] converted to T, or default_value when the key is absent. T: bool, integers, float,
 // double, std::string, std::vector of those, nlohmann::json. An explicit null counts as absent.
 template <class T>
-T json_get(const nlohmann::json& obj, const std::string& key, const T& default_value, const std::string& context) {
+T json_get(const nlohmann::json& obj, const std::string& key, const T& default_value,
+           const std::string& context) {
   FOREDIFF_CHECK(obj.is_object(), context, ": expected a JSON object, got ", obj.type_name());
   auto it = obj.find(key);
   if (it == obj.end() || it->is_null()) return default_value;

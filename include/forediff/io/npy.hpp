@@ -44,16 +44,26 @@ namespace detail {
 // The numpy descr for a dtype ('<f4', '|u1', ...); BF16 has none.
 inline const char* npy_descr(DType d) {
   switch (d) {
-    case DType::F64: return "<f8";
-    case DType::F32: return "<f4";
-    case DType::F16: return "<f2";
-    case DType::I64: return "<i8";
-    case DType::I32: return "<i4";
-    case DType::I16: return "<i2";
-    case DType::I8: return "|i1";
-    case DType::U8: return "|u1";
-    case DType::BOOL: return "|b1";
-    case DType::BF16: return nullptr;
+    case DType::F64:
+      return "<f8";
+    case DType::F32:
+      return "<f4";
+    case DType::F16:
+      return "<f2";
+    case DType::I64:
+      return "<i8";
+    case DType::I32:
+      return "<i4";
+    case DType::I16:
+      return "<i2";
+    case DType::I8:
+      return "|i1";
+    case DType::U8:
+      return "|u1";
+    case DType::BOOL:
+      return "|b1";
+    case DType::BF16:
+      return nullptr;
   }
   return nullptr;
 }
@@ -99,11 +109,14 @@ class NpyHeaderParser {
     }
     skip_ws();
     if (i_ != s_.size()) bad("unexpected characters after the dict");
-    if (!have_descr || !have_fortran || !have_shape) bad("the dict needs the keys descr, fortran_order and shape");
+    if (!have_descr || !have_fortran || !have_shape)
+      bad("the dict needs the keys descr, fortran_order and shape");
   }
 
  private:
-  [[noreturn]] void bad(const std::string& why) const { fail("read_npy: '", source_, "': bad header: ", why); }
+  [[noreturn]] void bad(const std::string& why) const {
+    fail("read_npy: '", source_, "': bad header: ", why);
+  }
   char peek() const { return i_ < s_.size() ? s_[i_] : '\0'; }
   void skip_ws() {
     while (i_ < s_.size() && (s_[i_] == ' ' || s_[i_] == '\t' || s_[i_] == '\n' || s_[i_] == '\r')) ++i_;
@@ -186,7 +199,8 @@ inline DType npy_dtype_from_descr(const std::string& descr, const std::string& s
       {"i2", DType::I16}, {"i1", DType::I8},  {"u1", DType::U8},  {"b1", DType::BOOL}};
   for (const auto& e : table)
     if (kind == e.first) return e.second;
-  fail("read_npy: '", source, "': unsupported dtype '", descr, "' (supported: <f8 <f4 <f2 <i8 <i4 <i2 |i1 |u1 |b1)");
+  fail("read_npy: '", source, "': unsupported dtype '", descr,
+       "' (supported: <f8 <f4 <f2 <i8 <i4 <i2 |i1 |u1 |b1)");
 }
 
 }  // namespace detail
@@ -211,8 +225,8 @@ inline NpyArray parse_npy(const uint8_t* data, size_t size, const std::string& s
     prefix = 12;
   }
   if (header_len > size - prefix)
-    fail("read_npy: '", source, "': truncated header (", header_len, " header bytes announced, ", size - prefix,
-         " present)");
+    fail("read_npy: '", source, "': truncated header (", header_len, " header bytes announced, ",
+         size - prefix, " present)");
   // Versions 1 and 2 store latin-1, version 3 UTF-8; the keys and values we accept are ASCII either way.
   const std::string header(reinterpret_cast<const char*>(data + prefix), header_len);
   std::string descr;
@@ -220,7 +234,8 @@ inline NpyArray parse_npy(const uint8_t* data, size_t size, const std::string& s
   NpyArray a;
   detail::NpyHeaderParser(header, source).parse(&descr, &fortran, &a.shape);
   if (fortran)
-    fail("read_npy: '", source, "': fortran_order True is not supported; save np.ascontiguousarray(arr) instead");
+    fail("read_npy: '", source,
+         "': fortran_order True is not supported; save np.ascontiguousarray(arr) instead");
   a.dtype = detail::npy_dtype_from_descr(descr, source);
   a.source = source;
   int64_t numel;
@@ -255,7 +270,8 @@ template <class T>
 std::vector<uint8_t> npy_bytes(const Tensor<T>& t) {
   FOREDIFF_CHECK(t.defined(), "save_npy: tensor is undefined");
   const DType dtype = dtype_of<T>();
-  std::string dict = std::string("{'descr': '") + detail::npy_descr(dtype) + "', 'fortran_order': False, 'shape': (";
+  std::string dict =
+      std::string("{'descr': '") + detail::npy_descr(dtype) + "', 'fortran_order': False, 'shape': (";
   for (size_t i = 0; i < t.shape().size(); ++i) {
     if (i) dict += ", ";
     dict += std::to_string(t.shape()[i]);
@@ -323,7 +339,8 @@ class ZipReader {
   ZipReader(const std::vector<uint8_t>& b, const std::string& source) : b_(b), source_(source) {}
   [[noreturn]] void bad(const std::string& why) const { fail("read_npz: '", source_, "': ", why); }
   void need(uint64_t pos, uint64_t len, const char* what) const {
-    if (pos > b_.size() || len > b_.size() - pos) bad(std::string(what) + " lies outside the file (corrupt archive)");
+    if (pos > b_.size() || len > b_.size() - pos)
+      bad(std::string(what) + " lies outside the file (corrupt archive)");
   }
   template <class U>
   U get(uint64_t pos) const {
@@ -381,7 +398,8 @@ inline std::vector<uint8_t> zip_inflate(const uint8_t* src, uint64_t src_len, ui
   (void)src;
   (void)src_len;
   (void)out_len;
-  fail(where, ": member is deflate-compressed but forediff was built without zlib (the deflate codec is missing)");
+  fail(where,
+       ": member is deflate-compressed but forediff was built without zlib (the deflate codec is missing)");
 #endif
 }
 
@@ -414,10 +432,12 @@ class NpzFile {
     uint64_t count = z.get<uint16_t>(eocd + 10);
     uint64_t cd_size = z.get<uint32_t>(eocd + 12);
     uint64_t cd_offset = z.get<uint32_t>(eocd + 16);
-    if (z.get<uint16_t>(eocd + 4) != 0 || z.get<uint16_t>(eocd + 6) != 0) z.bad("multi-disk archives are not supported");
+    if (z.get<uint16_t>(eocd + 4) != 0 || z.get<uint16_t>(eocd + 6) != 0)
+      z.bad("multi-disk archives are not supported");
     if (count == 0xFFFF || cd_size == 0xFFFFFFFFu || cd_offset == 0xFFFFFFFFu) {
       // zip64: the locator sits just before the classic record and points at the zip64 record.
-      if (eocd < 20 || z.get<uint32_t>(eocd - 20) != 0x07064b50u) z.bad("zip64 end-of-central-directory locator missing");
+      if (eocd < 20 || z.get<uint32_t>(eocd - 20) != 0x07064b50u)
+        z.bad("zip64 end-of-central-directory locator missing");
       const uint64_t rec = z.get<uint64_t>(eocd - 20 + 8);
       if (z.get<uint32_t>(rec) != 0x06064b50u) z.bad("zip64 end-of-central-directory record missing");
       count = z.get<uint64_t>(rec + 32);
@@ -475,8 +495,8 @@ class NpzFile {
         data.assign(b.data() + start, b.data() + start + csize);
       } else if (method == 8) {
         // deflate expands at most ~1032:1; a larger claim is a corrupt (or hostile) header.
-        if (usize > csize * 1032 + 1024) fail(where, ": declared size ", usize, " is impossible for ", csize,
-                                             " compressed bytes");
+        if (usize > csize * 1032 + 1024)
+          fail(where, ": declared size ", usize, " is impossible for ", csize, " compressed bytes");
         data = detail::zip_inflate(b.data() + start, csize, usize, where);
       } else {
         fail(where, ": unsupported compression method ", method, " (only stored and deflate)");

@@ -107,7 +107,8 @@ class SafetensorsFile {
 
   void parse_header() {
     const std::vector<uint8_t>& b = *bytes_;
-    if (b.size() < 8) bad("file is " + std::to_string(b.size()) + " bytes, shorter than the 8-byte header length");
+    if (b.size() < 8)
+      bad("file is " + std::to_string(b.size()) + " bytes, shorter than the 8-byte header length");
     uint64_t n;
     std::memcpy(&n, b.data(), 8);
     if (n > kSafetensorsMaxHeaderBytes)
@@ -150,10 +151,12 @@ class SafetensorsFile {
       const nlohmann::json& v = it.value();
       if (name == "__metadata__") {
         if (v.is_null()) continue;
-        if (!v.is_object()) bad(std::string("__metadata__ must be an object of strings, got ") + v.type_name());
+        if (!v.is_object())
+          bad(std::string("__metadata__ must be an object of strings, got ") + v.type_name());
         for (auto m = v.begin(); m != v.end(); ++m) {
           if (!m.value().is_string())
-            bad("__metadata__ value for key '" + m.key() + "' must be a string, got " + m.value().type_name());
+            bad("__metadata__ value for key '" + m.key() + "' must be a string, got " +
+                m.value().type_name());
           metadata_[m.key()] = m.value().get<std::string>();
         }
         continue;
@@ -183,7 +186,8 @@ class SafetensorsFile {
         if (dim > static_cast<uint64_t>(std::numeric_limits<int64_t>::max()))
           bad(where + "shape entry " + d.dump() + " overflows int64");
         e.shape.push_back(static_cast<int64_t>(dim));
-        if (dim != 0 && numel > static_cast<uint64_t>(std::numeric_limits<int64_t>::max()) / dim) overflow = true;
+        if (dim != 0 && numel > static_cast<uint64_t>(std::numeric_limits<int64_t>::max()) / dim)
+          overflow = true;
         numel *= dim;
       }
       if (std::find(e.shape.begin(), e.shape.end(), 0) != e.shape.end()) overflow = false;
@@ -197,7 +201,8 @@ class SafetensorsFile {
             "] end before they begin");
       if (e.end > buffer_size)
         bad(where + "data_offsets [" + std::to_string(e.begin) + ", " + std::to_string(e.end) +
-            "] run past the end of the " + std::to_string(buffer_size) + "-byte data buffer (truncated file?)");
+            "] run past the end of the " + std::to_string(buffer_size) +
+            "-byte data buffer (truncated file?)");
       const uint64_t need = numel * dtype_size(e.dtype);
       if (e.end - e.begin != need)
         bad(where + "data_offsets span " + std::to_string(e.end - e.begin) + " bytes but dtype " +
@@ -207,7 +212,8 @@ class SafetensorsFile {
       order.push_back(&ins.first->second);
     }
 
-    // The tensors must tile the data buffer exactly: sorted by begin, no gaps, no overlaps, from 0 to the end.
+    // The tensors must tile the data buffer exactly: sorted by begin, no gaps, no overlaps, from 0 to the
+    // end.
     std::sort(order.begin(), order.end(), [](const SafetensorsEntry* a, const SafetensorsEntry* x) {
       return a->begin != x->begin ? a->begin < x->begin : a->end < x->end;
     });
@@ -216,7 +222,8 @@ class SafetensorsFile {
       const std::string range = "[" + std::to_string(e->begin) + ", " + std::to_string(e->end) + "]";
       if (e->begin > expected) {
         if (expected == 0)
-          bad("tensor '" + e->name + "' data_offsets " + range + ": the data buffer does not start at offset 0");
+          bad("tensor '" + e->name + "' data_offsets " + range +
+              ": the data buffer does not start at offset 0");
         bad("tensor '" + e->name + "' data_offsets " + range + " leave a gap after offset " +
             std::to_string(expected));
       }
@@ -260,8 +267,12 @@ class SafetensorsWriter {
     entries_.emplace(name, std::move(p));
     return *this;
   }
-  SafetensorsWriter& add_bf16(const std::string& name, const Tensor<float>& t) { return add(name, t, DType::BF16); }
-  SafetensorsWriter& add_f16(const std::string& name, const Tensor<float>& t) { return add(name, t, DType::F16); }
+  SafetensorsWriter& add_bf16(const std::string& name, const Tensor<float>& t) {
+    return add(name, t, DType::BF16);
+  }
+  SafetensorsWriter& add_f16(const std::string& name, const Tensor<float>& t) {
+    return add(name, t, DType::F16);
+  }
 
   bool contains(const std::string& name) const { return entries_.count(name) != 0; }
   size_t size() const { return entries_.size(); }
