@@ -18,7 +18,7 @@ def to_numpy(value):
     """torch tensors and array-likes to a C-ordered numpy array."""
     if hasattr(value, "detach"):
         value = value.detach().cpu().numpy()
-    return np.ascontiguousarray(np.asarray(value))
+    return np.asarray(value, order="C")
 
 
 def save_safetensors(path, tensors, metadata=None):
