@@ -36,7 +36,9 @@ class Golden {
     const json& a = index_.at("arrays").at(name);
     const std::string dtype = a.at("dtype");
     Shape shape = a.at("shape").get<Shape>();
-    const std::string want = std::is_same_v<T, float> ? "float32" : std::is_same_v<T, double> ? "float64" : "int64";
+    const std::string want = std::is_same_v<T, float>    ? "float32"
+                             : std::is_same_v<T, double> ? "float64"
+                                                         : "int64";
     if (dtype != want) throw std::runtime_error(name + ": dtype " + dtype + ", wanted " + want);
     std::ifstream f(dir_ + a.at("file").get<std::string>(), std::ios::binary);
     Tensor<T> t(shape);
@@ -63,8 +65,8 @@ const Golden& golden() {
 template <class T>
 ::testing::AssertionResult close(const Tensor<T>& actual, const Tensor<T>& expected, double ulps = 4) {
   if (actual.shape() != expected.shape())
-    return ::testing::AssertionFailure() << "shape " << to_string(actual.shape()) << " vs "
-                                         << to_string(expected.shape());
+    return ::testing::AssertionFailure()
+           << "shape " << to_string(actual.shape()) << " vs " << to_string(expected.shape());
   const auto a = actual.to_vector(), b = expected.to_vector();
   double worst = 0;
   size_t at = 0;
@@ -77,8 +79,8 @@ template <class T>
     }
   }
   if (worst > 0)
-    return ::testing::AssertionFailure() << "element " << at << ": " << a[at] << " vs " << b[at] << " ("
-                                         << worst << " x tolerance)";
+    return ::testing::AssertionFailure()
+           << "element " << at << ": " << a[at] << " vs " << b[at] << " (" << worst << " x tolerance)";
   return ::testing::AssertionSuccess();
 }
 
@@ -134,10 +136,9 @@ TEST(Schedule, SpecCheckValues) {
   ASSERT_EQ(s.size(), 100);
   EXPECT_EQ(s.betas[0], 0.000631281582f);
   EXPECT_EQ(s.betas[99], 0.999f);
-  const std::pair<int, float> expect[] = {{90, 0.0195443723f}, {80, 0.0851461813f}, {70, 0.190727443f},
-                                          {60, 0.326115131f},  {50, 0.478264421f},  {40, 0.632515609f},
-                                          {30, 0.774006069f},  {20, 0.889102936f},  {10, 0.966716588f},
-                                          {0, 0.999368727f}};
+  const std::pair<int, float> expect[] = {
+      {90, 0.0195443723f}, {80, 0.0851461813f}, {70, 0.190727443f}, {60, 0.326115131f}, {50, 0.478264421f},
+      {40, 0.632515609f},  {30, 0.774006069f},  {20, 0.889102936f}, {10, 0.966716588f}, {0, 0.999368727f}};
   for (const auto& [t, v] : expect) EXPECT_EQ(s.alphas_cumprod[t], v) << "t = " << t;
 }
 
@@ -147,8 +148,9 @@ TEST(Schedule, TablesMatchGolden) {
     if (c.at("kind") != "table") continue;
     ++n;
     SCOPED_TRACE(c.dump());
-    const NoiseSchedule s = make_noise_schedule(parse_beta_schedule(c.at("beta_schedule")),
-                                                c.at("num_train_timesteps"), c.at("beta_start"), c.at("beta_end"));
+    const NoiseSchedule s =
+        make_noise_schedule(parse_beta_schedule(c.at("beta_schedule")), c.at("num_train_timesteps"),
+                            c.at("beta_start"), c.at("beta_end"));
     EXPECT_EQ(s.betas, golden().vec<float>(c.at("betas")));
     EXPECT_EQ(s.alphas, golden().vec<float>(c.at("alphas")));
     EXPECT_EQ(s.alphas_cumprod, golden().vec<float>(c.at("alphas_cumprod")));
@@ -288,7 +290,8 @@ TEST(DDIM, LegacyUpdateFormula) {
   const double abar_prev = s.schedule().alphas_cumprod[20];
   for (int i = 0; i < 3; ++i) {
     const double x0 = std::clamp(mo.data()[i], -1.0, 1.0);
-    EXPECT_NEAR(out.prev_sample.data()[i], std::sqrt(abar_prev) * x0 + std::sqrt(1 - abar_prev) * mo.data()[i], 1e-6);
+    EXPECT_NEAR(out.prev_sample.data()[i],
+                std::sqrt(abar_prev) * x0 + std::sqrt(1 - abar_prev) * mo.data()[i], 1e-6);
     EXPECT_EQ(out.pred_original_sample.data()[i], x0);
   }
 }
@@ -386,7 +389,7 @@ TEST(Schedulers, AddNoiseAndVelocityMatchGolden) {
 TEST(Schedulers, AddNoiseErrors) {
   const DDIMScheduler s;
   const auto x = Tensor<float>::zeros({3, 4});
-  EXPECT_THROW(s.add_noise(x, x, std::vector<int64_t>{1, 2}), Error);      // 2 timesteps, batch 3
+  EXPECT_THROW(s.add_noise(x, x, std::vector<int64_t>{1, 2}), Error);       // 2 timesteps, batch 3
   EXPECT_THROW(s.add_noise(x, x, std::vector<int64_t>{1, 2, 100}), Error);  // out of range
   EXPECT_THROW(s.add_noise(x, x, std::vector<int64_t>{1, -1, 2}), Error);
   EXPECT_THROW(s.add_noise(x, Tensor<float>::zeros({3, 5}), std::vector<int64_t>{1, 2, 3}), Error);
@@ -436,7 +439,8 @@ TEST(DDIM, TenStepLoopMatchesGolden) {
 // configuration
 
 TEST(SchedulerConfig, CheckpointObjectRoundTrip) {
-  const json j = json::parse(R"({"type": "ddim", "num_train_timesteps": 100, "beta_schedule": "squaredcos_cap_v2",
+  const json j =
+      json::parse(R"({"type": "ddim", "num_train_timesteps": 100, "beta_schedule": "squaredcos_cap_v2",
       "beta_start": 0.0001, "beta_end": 0.02, "clip_sample": true, "set_alpha_to_one": true,
       "steps_offset": 0, "prediction_type": "sample", "legacy_sample_direction": true})");
   const SchedulerConfig c = SchedulerConfig::from_json(j);
@@ -452,7 +456,8 @@ TEST(SchedulerConfig, CheckpointObjectRoundTrip) {
   // Defaults: the corrected update for new training.
   EXPECT_FALSE(SchedulerConfig::from_json(json::object()).legacy_sample_direction);
 
-  const json d = json::parse(R"({"type": "ddpm", "prediction_type": "v_prediction", "variance_type": "fixed_large",
+  const json d =
+      json::parse(R"({"type": "ddpm", "prediction_type": "v_prediction", "variance_type": "fixed_large",
       "beta_schedule": "linear", "num_train_timesteps": 1000, "eta": 0.5})");
   const SchedulerConfig e = SchedulerConfig::from_json(d);
   EXPECT_EQ(e.type, SchedulerType::DDPM);

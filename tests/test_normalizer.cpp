@@ -80,7 +80,8 @@ void run_fit_case(const json& c) {
   const auto probe = golden().get<T>(c.at("probe"));
   const auto normalized = n.normalize(c.at("field"), probe);
   EXPECT_TRUE(close(normalized, golden().get<T>(c.at("normalized")), 2 * eps));
-  EXPECT_TRUE(close(n.unnormalize(c.at("field"), normalized), golden().get<T>(c.at("unnormalized")), 2 * eps));
+  EXPECT_TRUE(
+      close(n.unnormalize(c.at("field"), normalized), golden().get<T>(c.at("unnormalized")), 2 * eps));
 }
 
 }  // namespace
@@ -124,8 +125,8 @@ TEST(LinearNormalizer, StateDictNamesAndRoundTrip) {
   const auto sd = n.state_dict();
   EXPECT_EQ(sd.size(), 18u);
   for (const char* name : {"action", "agent_pos", "point_cloud"})
-    for (const char* member : {"scale", "offset", "input_stats.min", "input_stats.max", "input_stats.mean",
-                               "input_stats.std"})
+    for (const char* member :
+         {"scale", "offset", "input_stats.min", "input_stats.max", "input_stats.mean", "input_stats.std"})
       EXPECT_EQ(sd.count(std::string("normalizer.params_dict.") + name + "." + member), 1u) << name << member;
   EXPECT_EQ(sd.at("normalizer.params_dict.agent_pos.scale").shape(), (Shape{9}));
   EXPECT_EQ(sd.at("normalizer.params_dict.point_cloud.input_stats.std").shape(), (Shape{6}));

@@ -41,13 +41,15 @@ class DDIMScheduler {
     return config_.num_train_timesteps / num_inference_steps_;
   }
 
-  // diffusers 0.11.1: step_ratio = N // n; timesteps = round(arange(n) * step_ratio) reversed, + steps_offset.
+  // diffusers 0.11.1: step_ratio = N // n; timesteps = round(arange(n) * step_ratio) reversed, +
+  // steps_offset.
   void set_timesteps(int64_t n) {
     const int64_t N = config_.num_train_timesteps;
     FOREDIFF_CHECK(n >= 1 && n <= N, "DDIMScheduler::set_timesteps: num_inference_steps must lie in [1, ", N,
                    "], got ", n);
     const int64_t ratio = N / n;
-    FOREDIFF_CHECK((n - 1) * ratio + config_.steps_offset < N, "DDIMScheduler::set_timesteps: the first timestep ",
+    FOREDIFF_CHECK((n - 1) * ratio + config_.steps_offset < N,
+                   "DDIMScheduler::set_timesteps: the first timestep ",
                    (n - 1) * ratio + config_.steps_offset, " (with steps_offset ", config_.steps_offset,
                    ") is outside [0, ", N, ")");
     num_inference_steps_ = n;
@@ -57,7 +59,8 @@ class DDIMScheduler {
 
   // abar at a previous timestep: alphas_cumprod[prev], or final_alpha_cumprod past the end.
   float alpha_prod_prev(int64_t prev_timestep) const {
-    return prev_timestep >= 0 ? schedule_.alphas_cumprod[static_cast<size_t>(prev_timestep)] : final_alpha_cumprod_;
+    return prev_timestep >= 0 ? schedule_.alphas_cumprod[static_cast<size_t>(prev_timestep)]
+                              : final_alpha_cumprod_;
   }
 
   // sigma_t^2 / eta^2 of DDIM eq. 16: (1 - abar_prev) / (1 - abar_t) * (1 - abar_t / abar_prev), in float.
@@ -77,7 +80,8 @@ class DDIMScheduler {
   // element, in T); giving both, or neither, is an error.
   template <class T>
   SchedulerStepOutput<T> step(const Tensor<T>& model_output, int64_t timestep, const Tensor<T>& sample,
-                              Generator* generator = nullptr, const Tensor<T>* variance_noise = nullptr) const {
+                              Generator* generator = nullptr,
+                              const Tensor<T>* variance_noise = nullptr) const {
     static_assert(std::is_floating_point_v<T>, "DDIMScheduler::step needs a floating-point tensor");
     const char* op = "DDIMScheduler::step";
     FOREDIFF_CHECK(num_inference_steps_ > 0, op, ": call set_timesteps before stepping");
@@ -101,7 +105,8 @@ class DDIMScheduler {
     Tensor<T> noise;
     const bool add_noise_term = config_.eta > 0;
     if (add_noise_term) {
-      FOREDIFF_CHECK(!(generator && variance_noise), op, ": give either a generator or variance_noise, not both");
+      FOREDIFF_CHECK(!(generator && variance_noise), op,
+                     ": give either a generator or variance_noise, not both");
       FOREDIFF_CHECK(generator || variance_noise, op, ": eta = ", config_.eta,
                      " > 0 needs a generator or variance_noise");
       if (variance_noise) {

@@ -50,10 +50,13 @@ class DDPMScheduler {
     const Coefficients c = coefficients(timestep);
     const float variance = (1.0f - c.a_prev) / (1.0f - c.a_t) * c.beta_t;
     switch (config_.variance_type) {
-      case VarianceType::FixedSmall: return std::sqrt(std::max(variance, 1e-20f));
-      case VarianceType::FixedSmallLog: return std::exp(0.5f * std::log(std::max(variance, 1e-20f)));
+      case VarianceType::FixedSmall:
+        return std::sqrt(std::max(variance, 1e-20f));
+      case VarianceType::FixedSmallLog:
+        return std::exp(0.5f * std::log(std::max(variance, 1e-20f)));
       case VarianceType::FixedLarge:
-      default: return std::sqrt(c.beta_t);
+      default:
+        return std::sqrt(c.beta_t);
     }
   }
 
@@ -62,7 +65,8 @@ class DDPMScheduler {
   // then, and both together are an error. timestep 0 adds no noise and draws nothing.
   template <class T>
   SchedulerStepOutput<T> step(const Tensor<T>& model_output, int64_t timestep, const Tensor<T>& sample,
-                              Generator* generator = nullptr, const Tensor<T>* variance_noise = nullptr) const {
+                              Generator* generator = nullptr,
+                              const Tensor<T>* variance_noise = nullptr) const {
     static_assert(std::is_floating_point_v<T>, "DDPMScheduler::step needs a floating-point tensor");
     const char* op = "DDPMScheduler::step";
     detail::check_same_shape(model_output, "model_output", sample, "sample", op);
@@ -78,7 +82,8 @@ class DDPMScheduler {
     Tensor<T> noise;
     const bool add_noise_term = timestep > 0;
     if (add_noise_term) {
-      FOREDIFF_CHECK(!(generator && variance_noise), op, ": give either a generator or variance_noise, not both");
+      FOREDIFF_CHECK(!(generator && variance_noise), op,
+                     ": give either a generator or variance_noise, not both");
       FOREDIFF_CHECK(generator || variance_noise, op, ": timestep ", timestep,
                      " > 0 needs a generator or variance_noise");
       if (variance_noise) {
@@ -100,10 +105,16 @@ class DDPMScheduler {
     for (int64_t i = 0; i < x.numel(); ++i) {
       T x0;
       switch (config_.prediction_type) {
-        case PredictionType::Epsilon: x0 = (px[i] - sqrt_b * pm[i]) / sqrt_a; break;
-        case PredictionType::Sample: x0 = pm[i]; break;
+        case PredictionType::Epsilon:
+          x0 = (px[i] - sqrt_b * pm[i]) / sqrt_a;
+          break;
+        case PredictionType::Sample:
+          x0 = pm[i];
+          break;
         case PredictionType::VPrediction:
-        default: x0 = sqrt_a * px[i] - sqrt_b * pm[i]; break;
+        default:
+          x0 = sqrt_a * px[i] - sqrt_b * pm[i];
+          break;
       }
       if (config_.clip_sample) x0 = std::clamp(x0, T(-1), T(1));
       T p = coeff_x0 * x0 + coeff_xt * px[i];

@@ -14,16 +14,16 @@ namespace forediff {
 namespace detail {
 
 inline void check_timestep(const NoiseSchedule& s, int64_t t, const char* op) {
-  FOREDIFF_CHECK(t >= 0 && t < s.size(), op, ": timestep ", t, " is outside [0, num_train_timesteps = ", s.size(),
-                 ")");
+  FOREDIFF_CHECK(t >= 0 && t < s.size(), op, ": timestep ", t,
+                 " is outside [0, num_train_timesteps = ", s.size(), ")");
 }
 
 template <class T>
 void check_same_shape(const Tensor<T>& a, const char* a_name, const Tensor<T>& b, const char* b_name,
                       const char* op) {
   FOREDIFF_CHECK(a.defined() && b.defined(), op, ": ", a_name, " and ", b_name, " must be defined tensors");
-  FOREDIFF_CHECK(a.shape() == b.shape(), op, ": ", a_name, " has shape ", to_string(a.shape()), " but ", b_name,
-                 " has shape ", to_string(b.shape()));
+  FOREDIFF_CHECK(a.shape() == b.shape(), op, ": ", a_name, " has shape ", to_string(a.shape()), " but ",
+                 b_name, " has shape ", to_string(b.shape()));
 }
 
 // Per-sample coefficients as diffusers' add_noise computes them: alphas_cumprod is first converted to
@@ -35,8 +35,8 @@ Tensor<T> forward_process_combine(const NoiseSchedule& s, const Tensor<T>& a, co
   FOREDIFF_CHECK(a.dim() >= 1, op, ": samples need a batch dimension, got shape ", to_string(a.shape()));
   const int64_t batch = a.size(0);
   FOREDIFF_CHECK(static_cast<int64_t>(timesteps.size()) == batch || timesteps.size() == 1, op, ": ",
-                 timesteps.size(), " timesteps given for a batch of ", batch, " (shape ", to_string(a.shape()),
-                 "); give one per sample or one for all");
+                 timesteps.size(), " timesteps given for a batch of ", batch, " (shape ",
+                 to_string(a.shape()), "); give one per sample or one for all");
   for (int64_t t : timesteps) check_timestep(s, t, op);
   const Tensor<T> ac = a.contiguous(), bc = b.contiguous();
   Tensor<T> out(a.shape());
@@ -49,13 +49,15 @@ Tensor<T> forward_process_combine(const NoiseSchedule& s, const Tensor<T>& a, co
     const T abar = static_cast<T>(s.alphas_cumprod[static_cast<size_t>(t)]);
     const T sqrt_abar = std::sqrt(abar);
     const T sqrt_one_minus = std::sqrt(T(1) - abar);
-    for (int64_t k = i * per; k < (i + 1) * per; ++k) po[k] = combine(sqrt_abar, sqrt_one_minus, pa[k], pb[k]);
+    for (int64_t k = i * per; k < (i + 1) * per; ++k)
+      po[k] = combine(sqrt_abar, sqrt_one_minus, pa[k], pb[k]);
   }
   return out;
 }
 
 inline std::vector<int64_t> timesteps_vector(const Tensor<int64_t>& timesteps, const char* op) {
-  FOREDIFF_CHECK(timesteps.defined() && timesteps.dim() <= 1, op, ": timesteps must be a 0-d or 1-d tensor, got ",
+  FOREDIFF_CHECK(timesteps.defined() && timesteps.dim() <= 1, op,
+                 ": timesteps must be a 0-d or 1-d tensor, got ",
                  timesteps.defined() ? to_string(timesteps.shape()) : std::string("an undefined tensor"));
   return timesteps.to_vector();
 }

@@ -16,9 +16,12 @@ enum class BetaSchedule { Linear, ScaledLinear, SquaredCosCapV2 };
 
 inline const char* beta_schedule_name(BetaSchedule s) {
   switch (s) {
-    case BetaSchedule::Linear: return "linear";
-    case BetaSchedule::ScaledLinear: return "scaled_linear";
-    case BetaSchedule::SquaredCosCapV2: return "squaredcos_cap_v2";
+    case BetaSchedule::Linear:
+      return "linear";
+    case BetaSchedule::ScaledLinear:
+      return "scaled_linear";
+    case BetaSchedule::SquaredCosCapV2:
+      return "squaredcos_cap_v2";
   }
   return "?";
 }
@@ -27,7 +30,8 @@ inline BetaSchedule parse_beta_schedule(const std::string& name) {
   if (name == "linear") return BetaSchedule::Linear;
   if (name == "scaled_linear") return BetaSchedule::ScaledLinear;
   if (name == "squaredcos_cap_v2") return BetaSchedule::SquaredCosCapV2;
-  fail("beta_schedule: unknown schedule \"", name, "\" (expected linear, scaled_linear or squaredcos_cap_v2)");
+  fail("beta_schedule: unknown schedule \"", name,
+       "\" (expected linear, scaled_linear or squaredcos_cap_v2)");
 }
 
 // torch.linspace(start, end, steps, dtype=float32) by its per-element rule: the endpoints are rounded
@@ -82,8 +86,8 @@ inline std::vector<float> betas_squaredcos_cap_v2(int64_t n, double max_beta = 0
 // beta_start / beta_end are used by linear and scaled_linear only (squaredcos_cap_v2 ignores them,
 // as diffusers does). alphas_cumprod is the sequential float product, which is what SPEC.md's check
 // values are; torch 1.13's CPU cumprod accumulates in double and can differ by an ulp or two.
-inline NoiseSchedule make_noise_schedule(BetaSchedule schedule, int64_t num_train_timesteps, double beta_start,
-                                         double beta_end) {
+inline NoiseSchedule make_noise_schedule(BetaSchedule schedule, int64_t num_train_timesteps,
+                                         double beta_start, double beta_end) {
   FOREDIFF_CHECK(num_train_timesteps >= 1, "make_noise_schedule: num_train_timesteps must be >= 1, got ",
                  num_train_timesteps);
   NoiseSchedule s;
@@ -93,8 +97,9 @@ inline NoiseSchedule make_noise_schedule(BetaSchedule schedule, int64_t num_trai
       s.betas = linspace_f32(beta_start, beta_end, num_train_timesteps);
       break;
     case BetaSchedule::ScaledLinear:
-      FOREDIFF_CHECK(beta_start >= 0 && beta_end >= 0, "make_noise_schedule: scaled_linear needs beta_start (",
-                     beta_start, ") and beta_end (", beta_end, ") >= 0");
+      FOREDIFF_CHECK(beta_start >= 0 && beta_end >= 0,
+                     "make_noise_schedule: scaled_linear needs beta_start (", beta_start, ") and beta_end (",
+                     beta_end, ") >= 0");
       s.betas = linspace_f32(std::sqrt(beta_start), std::sqrt(beta_end), num_train_timesteps);
       for (float& b : s.betas) b = b * b;
       break;
@@ -106,9 +111,10 @@ inline NoiseSchedule make_noise_schedule(BetaSchedule schedule, int64_t num_trai
   s.alphas_cumprod.resize(s.betas.size());
   float acc = 1.0f;
   for (size_t i = 0; i < s.betas.size(); ++i) {
-    FOREDIFF_CHECK(s.betas[i] > 0.0f && s.betas[i] < 1.0f, "make_noise_schedule: ", beta_schedule_name(schedule),
-                   " gives beta_", i, " = ", s.betas[i], ", outside (0, 1); check beta_start (", beta_start,
-                   ") and beta_end (", beta_end, ")");
+    FOREDIFF_CHECK(s.betas[i] > 0.0f && s.betas[i] < 1.0f,
+                   "make_noise_schedule: ", beta_schedule_name(schedule), " gives beta_", i, " = ",
+                   s.betas[i], ", outside (0, 1); check beta_start (", beta_start, ") and beta_end (",
+                   beta_end, ")");
     s.alphas[i] = 1.0f - s.betas[i];
     acc = acc * s.alphas[i];
     s.alphas_cumprod[i] = acc;

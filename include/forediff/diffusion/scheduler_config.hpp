@@ -24,17 +24,23 @@ enum class VarianceType { FixedSmall, FixedSmallLog, FixedLarge };
 inline const char* scheduler_type_name(SchedulerType t) { return t == SchedulerType::DDIM ? "ddim" : "ddpm"; }
 inline const char* prediction_type_name(PredictionType p) {
   switch (p) {
-    case PredictionType::Epsilon: return "epsilon";
-    case PredictionType::Sample: return "sample";
-    case PredictionType::VPrediction: return "v_prediction";
+    case PredictionType::Epsilon:
+      return "epsilon";
+    case PredictionType::Sample:
+      return "sample";
+    case PredictionType::VPrediction:
+      return "v_prediction";
   }
   return "?";
 }
 inline const char* variance_type_name(VarianceType v) {
   switch (v) {
-    case VarianceType::FixedSmall: return "fixed_small";
-    case VarianceType::FixedSmallLog: return "fixed_small_log";
-    case VarianceType::FixedLarge: return "fixed_large";
+    case VarianceType::FixedSmall:
+      return "fixed_small";
+    case VarianceType::FixedSmallLog:
+      return "fixed_small_log";
+    case VarianceType::FixedLarge:
+      return "fixed_large";
   }
   return "?";
 }
@@ -69,15 +75,15 @@ struct SchedulerConfig {
   BetaSchedule beta_schedule = BetaSchedule::SquaredCosCapV2;
   double beta_start = 0.0001;
   double beta_end = 0.02;
-  bool clip_sample = true;         // clamp the predicted x0 to [-1, 1]
-  bool set_alpha_to_one = true;    // DDIM: abar_prev = 1 past the last step (else abar_0)
-  int64_t steps_offset = 0;        // DDIM: added to every inference timestep
+  bool clip_sample = true;       // clamp the predicted x0 to [-1, 1]
+  bool set_alpha_to_one = true;  // DDIM: abar_prev = 1 past the last step (else abar_0)
+  int64_t steps_offset = 0;      // DDIM: added to every inference timestep
   PredictionType prediction_type = PredictionType::Sample;
   // DDIM: true = diffusers 0.11.1's direction term sqrt(1-abar_prev-sigma^2) * model_output, which for
   // prediction_type sample is the raw network output (x0) where eps belongs; false = the corrected
   // eps = (x_t - sqrt(abar_t) x0) / sqrt(1 - abar_t) from the unclipped x0. Only `sample` differs.
   bool legacy_sample_direction = false;
-  double eta = 0.0;                // DDIM: 0 deterministic, 1 DDPM-like
+  double eta = 0.0;                                       // DDIM: 0 deterministic, 1 DDPM-like
   VarianceType variance_type = VarianceType::FixedSmall;  // DDPM only
 
   // The configuration the published DP3 and ForeDiffusion results were sampled with.
@@ -93,11 +99,13 @@ struct SchedulerConfig {
                    num_train_timesteps);
     FOREDIFF_CHECK(std::isfinite(beta_start) && std::isfinite(beta_end) && beta_start > 0 && beta_end > 0 &&
                        beta_start < 1 && beta_end < 1,
-                   "noise_scheduler.beta_start/beta_end: must lie in (0, 1), got ", beta_start, " and ", beta_end);
+                   "noise_scheduler.beta_start/beta_end: must lie in (0, 1), got ", beta_start, " and ",
+                   beta_end);
     FOREDIFF_CHECK(steps_offset >= 0 && steps_offset < num_train_timesteps,
-                   "noise_scheduler.steps_offset: must lie in [0, num_train_timesteps = ", num_train_timesteps,
-                   "), got ", steps_offset);
-    FOREDIFF_CHECK(std::isfinite(eta) && eta >= 0, "noise_scheduler.eta: must be a finite number >= 0, got ", eta);
+                   "noise_scheduler.steps_offset: must lie in [0, num_train_timesteps = ",
+                   num_train_timesteps, "), got ", steps_offset);
+    FOREDIFF_CHECK(std::isfinite(eta) && eta >= 0, "noise_scheduler.eta: must be a finite number >= 0, got ",
+                   eta);
   }
 
   nlohmann::json to_json() const {
@@ -124,13 +132,13 @@ struct SchedulerConfig {
       const std::string& key = it.key();
       const nlohmann::json& v = it.value();
       auto want_string = [&]() -> std::string {
-        FOREDIFF_CHECK(v.is_string(), "noise_scheduler.", key, ": expected a string, got ", v.type_name(), " ",
-                       v.dump());
+        FOREDIFF_CHECK(v.is_string(), "noise_scheduler.", key, ": expected a string, got ", v.type_name(),
+                       " ", v.dump());
         return v.get<std::string>();
       };
       auto want_bool = [&]() {
-        FOREDIFF_CHECK(v.is_boolean(), "noise_scheduler.", key, ": expected true or false, got ", v.type_name(),
-                       " ", v.dump());
+        FOREDIFF_CHECK(v.is_boolean(), "noise_scheduler.", key, ": expected true or false, got ",
+                       v.type_name(), " ", v.dump());
         return v.get<bool>();
       };
       auto want_int = [&]() {
@@ -139,8 +147,8 @@ struct SchedulerConfig {
         return v.get<int64_t>();
       };
       auto want_number = [&]() {
-        FOREDIFF_CHECK(v.is_number(), "noise_scheduler.", key, ": expected a number, got ", v.type_name(), " ",
-                       v.dump());
+        FOREDIFF_CHECK(v.is_number(), "noise_scheduler.", key, ": expected a number, got ", v.type_name(),
+                       " ", v.dump());
         return v.get<double>();
       };
       if (key == "type") {

@@ -45,8 +45,9 @@ class LinearNormalizer {
     const Tensor<T> d = data.contiguous();
     const T* p = d.data();
     for (int64_t i = 0; i < d.numel(); ++i)
-      FOREDIFF_CHECK(std::isfinite(p[i]), "LinearNormalizer::fit: field '", name, "' holds a non-finite value (",
-                     p[i], ") at row ", i / C, ", channel ", i % C, " (shape ", to_string(data.shape()), ")");
+      FOREDIFF_CHECK(std::isfinite(p[i]), "LinearNormalizer::fit: field '", name,
+                     "' holds a non-finite value (", p[i], ") at row ", i / C, ", channel ", i % C,
+                     " (shape ", to_string(data.shape()), ")");
     NormalizerField<T> f;
     f.scale = Tensor<T>({C});
     f.offset = Tensor<T>({C});
@@ -89,8 +90,8 @@ class LinearNormalizer {
   }
 
   void fit(const std::string& name, const Tensor<T>& data, double range_eps = kRangeEps) {
-    FOREDIFF_CHECK(!name.empty() && name.find('.') == std::string::npos, "LinearNormalizer::fit: field name '",
-                   name, "' must be non-empty and contain no '.'");
+    FOREDIFF_CHECK(!name.empty() && name.find('.') == std::string::npos,
+                   "LinearNormalizer::fit: field name '", name, "' must be non-empty and contain no '.'");
     fields_[name] = fit_field(data, name, range_eps);
   }
 
@@ -102,7 +103,9 @@ class LinearNormalizer {
   }
 
   bool has(const std::string& name) const { return fields_.count(name) != 0; }
-  const NormalizerField<T>& field(const std::string& name) const { return require(name, "LinearNormalizer::field"); }
+  const NormalizerField<T>& field(const std::string& name) const {
+    return require(name, "LinearNormalizer::field");
+  }
   std::vector<std::string> names() const {
     std::vector<std::string> out;
     for (const auto& kv : fields_) out.push_back(kv.first);
@@ -136,7 +139,8 @@ class LinearNormalizer {
   // Replaces the fields with every <prefix>params_dict.<name>.* group found in `dict` (keys without the
   // prefix are ignored, so a whole checkpoint may be passed). A group missing one of its six tensors,
   // a tensor not of shape [C], an unknown member or a requested name absent from the dict is an error.
-  void load_state_dict(const std::map<std::string, Tensor<T>>& dict, const std::string& prefix = "normalizer.",
+  void load_state_dict(const std::map<std::string, Tensor<T>>& dict,
+                       const std::string& prefix = "normalizer.",
                        const std::vector<std::string>& required = {}) {
     const char* op = "LinearNormalizer::load_state_dict";
     const std::string head = prefix + "params_dict.";
@@ -169,14 +173,14 @@ class LinearNormalizer {
   static void check_field(const std::string& name, const NormalizerField<T>& f, const char* op,
                           const std::string& key_prefix = "") {
     const std::pair<const char*, const Tensor<T>*> members[] = {
-        {"scale", &f.scale},           {"offset", &f.offset},         {"input_stats.min", &f.min},
+        {"scale", &f.scale},         {"offset", &f.offset},         {"input_stats.min", &f.min},
         {"input_stats.max", &f.max}, {"input_stats.mean", &f.mean}, {"input_stats.std", &f.std}};
     FOREDIFF_CHECK(f.scale.defined(), op, ": field '", name, "' lacks ", key_prefix, "scale");
     const int64_t C = f.scale.numel();
     for (const auto& [member, t] : members) {
       FOREDIFF_CHECK(t->defined(), op, ": field '", name, "' lacks ", key_prefix, member);
-      FOREDIFF_CHECK(t->dim() == 1 && t->size(0) == C && C >= 1, op, ": field '", name, "': ", key_prefix, member,
-                     " has shape ", to_string(t->shape()), ", expected [", C, "] like scale");
+      FOREDIFF_CHECK(t->dim() == 1 && t->size(0) == C && C >= 1, op, ": field '", name, "': ", key_prefix,
+                     member, " has shape ", to_string(t->shape()), ", expected [", C, "] like scale");
     }
     const Tensor<T> scale = f.scale.contiguous();
     const T* s = scale.data();
