@@ -1,0 +1,132 @@
+// Fully connected layer kernels on plain tensors: linear(x, W, b) = x W^T + b and its backward
+// (dx, dW, db), plus gemm_tiled, the 2-D tiled GEMM driver that linear and conv layers share. Tiles are
+// chosen from the matrix sizes only, so results are bitwise identical for any thread count.
+#pragma once
+
+#include <algorithm>
+#include <vector>
+
+#include "forediff/core/tensor.hpp"
+#include "forediff/ops/gemm.hpp"
+#include "forediff/ops/reduce.hpp"
+
+namespace forediff {
+
+namespace detail {
+
+inline constexpr int64_t kTileCols = 256;     // gemm's own column chunk
+inline constexpr int64_t kTileMinRows = 64;   // never split M below this
+inline constexpr int64_t kTileTarget = 16;    // enough tiles to feed a many-core machine
+
+// gemm with the work split over a fixed grid of (row block, column block) tiles; each tile is one
+// serial Eigen product. Row blocks are only used when the column blocks alone are too few (the DP3
+// U-Net has short sequences, so N is often small while M is large). The grid depends on M, N only.
+template <class T>
+void gemm_tiled(bool trans_a, bool trans_b, int64_t M, int64_t N, int64_t K, T alpha, const T* A, int64_t lda,
+                const T* B, int64_t ldb, T beta, T* C, int64_t ldc) {
+  if (M == 0 || N == 0) return;
+  const int64_t col_tiles = (N + kTileCols - 1) / kTileCols;
+  int64_t mb = M;
+  if (col_tiles < kTileTarget && M > kTileMinRows) {
+    const int64_t want_rows = (kTileTarget + col_tiles - 1) / col_tiles;
+    mb = std::max<int64_t>(kTileMinRows, ((M + want_rows - 1) / want_rows + 15) / 16 * 16);
+  }
+  const int64_t row_tiles = (M + mb - 1) / mb;
+  parallel_for_chunks(row_tiles * col_tiles, 1, [&](int64_t t0, int64_t t1) {
+    for (int64_t t = t0; t < t1; ++t) {
+      const int64_t m0 = (t / col_tiles) * mb, n0 = (t % col_tiles) * kTileCols;
+      const int64_t m = std::min(mb, M - m0), n = std::min(kTileCols, N - n0);
+      const T* a = trans_a ? A + m0 : A + m0 * lda;
+      const T* b = trans_b ? B + n0 * ldb : B + n0;
+      gemm<T>(trans_a, trans_b, m, n, K, alpha, a, lda, b, ldb, beta, C + m0 * ldc + n0, ldc, /*parallel=*/false);
+    }
+  });
+}
+
+// out[j] (+)= sum over rows r of g[r * ld + j], for r in [0, rows), accumulated in double for float in
+// row order; columns are split in fixed chunks. Used for bias gradients.
+template <class T>
+void column_sums(const T* g, int64_t rows, int64_t cols, int64_t ld, T* out, bool accumulate) {
+  using A = accumulate_t<T>;
+  parallel_for_chunks(cols, 256, [&](int64_t j0, int64_t j1) {
+    std::vector<A> acc(static_cast<size_t>(j1 - j0), A(0));
+    for (int64_t r = 0; r < rows; ++r) {
+      const T* row = g + r * ld;
+      for (int64_t j = j0; j < j1; ++j) acc[j - j0] += static_cast<A>(row[j]);
+    }
+    for (int64_t j = j0; j < j1; ++j) out[j] = static_cast<T>((accumulate ? static_cast<A>(out[j]) : A(0)) + acc[j - j0]);
+  });
+}
+
+}  // namespace detail
+
+// Checks linear's operands: x [..., in], W [out, in], b [out] or undefined.
+template <class T>
+void check_linear_args(const Tensor<T>& x, const Tensor<T>& W, const Tensor<T>& b, const char* op) {
+  FOREDIFF_CHECK(x.defined() && W.defined(), op, ": input and weight must be defined");
+  FOREDIFF_CHECK(W.dim() == 2, op, ": weight must be [out_features, in_features], got ", to_string(W.shape()));
+  FOREDIFF_CHECK(x.dim() >= 1, op, ": input must have at least one dimension, got ", to_string(x.shape()));
+  FOREDIFF_CHECK(x.size(-1) == W.size(1), op, ": input ", to_string(x.shape()), " has ", x.size(-1),
+                 " features but weight ", to_string(W.shape()), " expects ", W.size(1));
+  if (b.defined())
+    FOREDIFF_CHECK(b.dim() == 1 && b.size(0) == W.size(0), op, ": bias must be [", W.size(0), "] for weight ",
+                   to_string(W.shape()), ", got ", to_string(b.shape()));
+}
+
+// y = x W^T + b with x [..., in], W [out, in] (PyTorch's nn.Linear layout), b [out] or undefined
+// (no bias). Returns [..., out], contiguous.
+template <class T>
+Tensor<T> linear(const Tensor<T>& x, const Tensor<T>& W, const Tensor<T>& b = Tensor<T>()) {
+  check_linear_args(x, W, b, "linear");
+  const int64_t in = W.size(1), outf = W.size(0);
+  const int64_t rows = in > 0 ? x.numel() / in : shape_numel(Shape(x.shape().begin(), x.shape().end() - 1));
+  const Tensor<T> xc = x.contiguous(), Wc = W.contiguous();
+  Shape out_shape = x.shape();
+  out_shape.back() = outf;
+  Tensor<T> out(out_shape);
+  T* y = out.data();
+  if (b.defined()) {
+    // Start from the bias (beta = 1 below) so the product adds onto it in one pass.
+    const Tensor<T> bc = b.contiguous();
+    const T* bp = bc.data();
+    parallel_for_chunks(rows, 256, [&](int64_t r0, int64_t r1) {
+      for (int64_t r = r0; r < r1; ++r) std::copy(bp, bp + outf, y + r * outf);
+    });
+  }
+  detail::gemm_tiled<T>(false, true, rows, outf, in, T(1), xc.data(), in, Wc.data(), in, b.defined() ? T(1) : T(0),
+                        y, outf);
+  return out;
+}
+
+// Gradients of linear for the cotangent g [..., out]. Each output pointer may be null (not needed);
+// dx [..., in], dW [out, in], db [out] are new tensors (not accumulated). Only the data the requested
+// gradients need is read: W for dx, x for dW; the other may be undefined.
+template <class T>
+void linear_backward(const Tensor<T>& g, const Tensor<T>& x, const Tensor<T>& W, Tensor<T>* dx, Tensor<T>* dW,
+                     Tensor<T>* db) {
+  const int64_t outf = g.size(-1);
+  const int64_t rows = shape_numel(Shape(g.shape().begin(), g.shape().end() - 1));
+  const Tensor<T> gc = g.contiguous();
+  if (dx) {
+    FOREDIFF_CHECK(W.defined(), "linear_backward: the input gradient needs the weight");
+    const int64_t in = W.size(1);
+    const Tensor<T> Wc = W.contiguous();
+    Shape xs = g.shape();
+    xs.back() = in;
+    *dx = Tensor<T>(xs);
+    detail::gemm_tiled<T>(false, false, rows, in, outf, T(1), gc.data(), outf, Wc.data(), in, T(0), dx->data(), in);
+  }
+  if (dW) {
+    FOREDIFF_CHECK(x.defined(), "linear_backward: the weight gradient needs the input");
+    const int64_t in = x.size(-1);
+    const Tensor<T> xc = x.contiguous();
+    *dW = Tensor<T>({outf, in});
+    detail::gemm_tiled<T>(true, false, outf, in, rows, T(1), gc.data(), outf, xc.data(), in, T(0), dW->data(), in);
+  }
+  if (db) {
+    *db = Tensor<T>({outf});
+    detail::column_sums(gc.data(), rows, outf, outf, db->data(), false);
+  }
+}
+
+}  // namespace forediff
