@@ -25,7 +25,8 @@ void expect_error(F&& f, std::initializer_list<std::string> parts) {
     ADD_FAILURE() << "expected forediff::Error";
   } catch (const Error& e) {
     const std::string msg = e.what();
-    for (const auto& p : parts) EXPECT_NE(msg.find(p), std::string::npos) << "message '" << msg << "' lacks '" << p << "'";
+    for (const auto& p : parts)
+      EXPECT_NE(msg.find(p), std::string::npos) << "message '" << msg << "' lacks '" << p << "'";
   }
 }
 
@@ -61,7 +62,8 @@ TEST(ReplayBuffer, ValidatesEpisodeEndsAndLengths) {
   ScratchDir tmp("data_rb");
   ZarrWriteOptions opt;
   opt.compressor = ZarrCompressor::none();
-  auto make = [&](const std::string& name, std::vector<int64_t> ends, int64_t state_frames, int64_t action_frames) {
+  auto make = [&](const std::string& name, std::vector<int64_t> ends, int64_t state_frames,
+                  int64_t action_frames) {
     const std::string store = tmp / name;
     const ZarrGroup root = ZarrGroup::create(store);
     root.create_group("data").create_array("state", Tensor<float>({state_frames, 3}), opt);
@@ -71,12 +73,21 @@ TEST(ReplayBuffer, ValidatesEpisodeEndsAndLengths) {
     return store;
   };
   EXPECT_NO_THROW(ReplayBuffer<float>::load(make("ok", {4, 4, 10}, 10, 10), {"state", "action"}));
-  expect_error([&] { ReplayBuffer<float>::load(make("dec", {4, 3, 10}, 10, 10), {"state"}); },
-               {"non-decreasing", "episode_ends[1] = 3"});
-  expect_error([&] { ReplayBuffer<float>::load(make("last", {4, 9}, 10, 10), {"state"}); },
-               {"'state' has 10 frames", "last episode end is 9"});
-  expect_error([&] { ReplayBuffer<float>::load(make("len", {4, 10}, 10, 11), {"state", "action"}); },
-               {"'action' has 11 frames"});
+  expect_error(
+      [&] {
+        ReplayBuffer<float>::load(make("dec", {4, 3, 10}, 10, 10), {"state"});
+      },
+      {"non-decreasing", "episode_ends[1] = 3"});
+  expect_error(
+      [&] {
+        ReplayBuffer<float>::load(make("last", {4, 9}, 10, 10), {"state"});
+      },
+      {"'state' has 10 frames", "last episode end is 9"});
+  expect_error(
+      [&] {
+        ReplayBuffer<float>::load(make("len", {4, 10}, 10, 11), {"state", "action"});
+      },
+      {"'action' has 11 frames"});
   expect_error([&] { ReplayBuffer<float>::load(tmp / "missing"); }, {"not a zarr group"});
 }
 
@@ -99,7 +110,8 @@ TEST(SequenceSampler, WindowsMatchIndependentPythonRule) {
         want_shape[0] = h;
         Tensor<float> want(want_shape);
         for (int64_t r = 0; r < h; ++r) want.select(0, r).copy_(src.select(0, frames.at({i, r})));
-        ASSERT_TRUE(tensors_equal(s.at(key), want)) << "case " << case_index << " window " << i << " key " << key;
+        ASSERT_TRUE(tensors_equal(s.at(key), want))
+            << "case " << case_index << " window " << i << " key " << key;
       }
     }
     ++case_index;
@@ -130,8 +142,13 @@ TEST(SequenceSampler, Dp3WindowCountAndPaddingLayout) {
   EXPECT_EQ(w.back().sample_start, 0);
   EXPECT_EQ(w.back().sample_end, 9);
   // Pads beyond sequence_length - 1 are clamped, as in DP3.
-  EXPECT_EQ(create_sequence_indices({10}, 4, {true}, 9, 9).size(), create_sequence_indices({10}, 4, {true}, 3, 3).size());
-  expect_error([] { create_sequence_indices({5, 10}, 4, {true}); }, {"episode_mask has 1 entries for 2 episodes"});
+  EXPECT_EQ(create_sequence_indices({10}, 4, {true}, 9, 9).size(),
+            create_sequence_indices({10}, 4, {true}, 3, 3).size());
+  expect_error(
+      [] {
+        create_sequence_indices({5, 10}, 4, {true});
+      },
+      {"episode_mask has 1 entries for 2 episodes"});
   expect_error([] { create_sequence_indices({5, 3}, 4, {true, true}); }, {"non-decreasing"});
 }
 
@@ -191,12 +208,12 @@ TEST(PointCloud, FarthestPointSamplingMatchesNumpy) {
 }
 
 TEST(PointCloud, BoxCropKeepsPointsInsideInOrder) {
-  const Tensor<float> cloud = Tensor<float>::from_vector(
-      {5, 4}, {0.f, 0.f, 0.f, 1.f,     // on the min corner
-               0.5f, 0.5f, 0.5f, 2.f,  // inside
-               2.f, 0.5f, 0.5f, 3.f,   // outside in x
-               1.f, 1.f, 1.f, 4.f,     // on the max corner
-               0.2f, -0.1f, 0.3f, 5.f});
+  const Tensor<float> cloud =
+      Tensor<float>::from_vector({5, 4}, {0.f,  0.f,   0.f,  1.f,  // on the min corner
+                                          0.5f, 0.5f,  0.5f, 2.f,  // inside
+                                          2.f,  0.5f,  0.5f, 3.f,  // outside in x
+                                          1.f,  1.f,   1.f,  4.f,  // on the max corner
+                                          0.2f, -0.1f, 0.3f, 5.f});
   const Tensor<float> inc = crop_box<float>(cloud, {0.f, 0.f, 0.f}, {1.f, 1.f, 1.f});
   EXPECT_EQ(inc.shape(), (Shape{3, 4}));
   EXPECT_EQ(inc.select(1, 3).to_vector(), (std::vector<float>{1.f, 2.f, 4.f}));

@@ -29,7 +29,8 @@ void expect_error(F&& f, std::initializer_list<std::string> parts) {
     ADD_FAILURE() << "expected forediff::Error";
   } catch (const Error& e) {
     const std::string msg = e.what();
-    for (const auto& p : parts) EXPECT_NE(msg.find(p), std::string::npos) << "message '" << msg << "' lacks '" << p << "'";
+    for (const auto& p : parts)
+      EXPECT_NE(msg.find(p), std::string::npos) << "message '" << msg << "' lacks '" << p << "'";
   }
 }
 
@@ -78,10 +79,11 @@ TEST(ZarrRead, RowRangesAcrossChunkBoundaries) {
   for (const char* store : {"dp3_raw.zarr", "dp3_blosc.zarr"}) {
     if (std::string(store) == "dp3_blosc.zarr" && !blosc_available()) continue;
     const ZarrArray a = ZarrArray::open(g(std::string(store) + "/data/state"));
-    for (auto [b, e] : std::vector<std::pair<int64_t, int64_t>>{{0, 1}, {0, 100}, {99, 101}, {37, 237}, {200, 250},
-                                                                 {249, 250}, {120, 120}, {0, 250}}) {
+    for (auto [b, e] : std::vector<std::pair<int64_t, int64_t>>{
+             {0, 1}, {0, 100}, {99, 101}, {37, 237}, {200, 250}, {249, 250}, {120, 120}, {0, 250}}) {
       const Tensor<float> part = a.read_rows<float>(b, e);
-      EXPECT_TRUE(tensors_equal(part, full.narrow(0, b, e - b).contiguous())) << store << " rows " << b << ".." << e;
+      EXPECT_TRUE(tensors_equal(part, full.narrow(0, b, e - b).contiguous()))
+          << store << " rows " << b << ".." << e;
     }
     expect_error([&] { a.read_rows<float>(10, 251); }, {"read_rows", "251"});
     expect_error([&] { a.read_rows<float>(20, 10); }, {"read_rows"});
@@ -277,7 +279,8 @@ TEST(ZarrBadChunks, CorruptBloscChunks) {
   // A valid frame of the wrong size (taken from another array).
   std::filesystem::copy_file(g("dp3_blosc.zarr/data/action/0.0"), arr + "/1.0",
                              std::filesystem::copy_options::overwrite_existing);
-  expect_error([&] { ZarrArray::open(arr).read<float>(); }, {"1.0", "decompresses to 1600 bytes", "3600 bytes"});
+  expect_error([&] { ZarrArray::open(arr).read<float>(); },
+               {"1.0", "decompresses to 1600 bytes", "3600 bytes"});
 }
 
 // ---- writing ----
@@ -291,7 +294,8 @@ nlohmann::json spec_of(const Tensor<T>& t, const std::string& dtype, Shape chunk
   s["dtype"] = dtype;
   s["shape"] = t.shape();
   s["chunks"] = chunks;
-  s["compressor"] = blosc ? nlohmann::json{{"cname", "zstd"}, {"clevel", 3}, {"shuffle", 1}} : nlohmann::json();
+  s["compressor"] =
+      blosc ? nlohmann::json{{"cname", "zstd"}, {"clevel", 3}, {"shuffle", 1}} : nlohmann::json();
   nlohmann::json values = nlohmann::json::array();
   for (const T v : t.to_vector()) values.push_back(v);
   s["values"] = values;
@@ -410,8 +414,8 @@ TEST(ZarrWrite, ThePythonCheckCanFail) {
   expect["arrays"]["a"]["values"][4] = 99.0;
   zarr_test::write_text(tmp / "expected.json", expect.dump());
   const std::string cmd = std::string(FOREDIFF_PYTHON) + " " + FOREDIFF_SOURCE_DIR +
-                          "/tests/reference/check_zarr_roundtrip.py " + store + " " + (tmp / "expected.json") +
-                          " > /dev/null";
+                          "/tests/reference/check_zarr_roundtrip.py " + store + " " +
+                          (tmp / "expected.json") + " > /dev/null";
   EXPECT_NE(std::system(cmd.c_str()), 0);
 }
 

@@ -3,6 +3,7 @@
 #pragma once
 
 #include <gtest/gtest.h>
+#include <unistd.h>
 
 #include <cstdint>
 #include <cstring>
@@ -48,12 +49,18 @@ forediff::Tensor<T> load_golden(const std::string& name) {
   if (!in.good()) throw std::runtime_error("missing golden " + name);
   std::vector<char> bytes((std::istreambuf_iterator<char>(in)), std::istreambuf_iterator<char>());
   std::vector<T> values;
-  if (dtype == "<f4") decode_raw<float>(bytes, values);
-  else if (dtype == "<f8") decode_raw<double>(bytes, values);
-  else if (dtype == "<i8") decode_raw<int64_t>(bytes, values);
-  else if (dtype == "<i4") decode_raw<int32_t>(bytes, values);
-  else if (dtype == "|u1" || dtype == "|b1") decode_raw<uint8_t>(bytes, values);
-  else throw std::runtime_error("golden dtype " + dtype);
+  if (dtype == "<f4")
+    decode_raw<float>(bytes, values);
+  else if (dtype == "<f8")
+    decode_raw<double>(bytes, values);
+  else if (dtype == "<i8")
+    decode_raw<int64_t>(bytes, values);
+  else if (dtype == "<i4")
+    decode_raw<int32_t>(bytes, values);
+  else if (dtype == "|u1" || dtype == "|b1")
+    decode_raw<uint8_t>(bytes, values);
+  else
+    throw std::runtime_error("golden dtype " + dtype);
   return forediff::Tensor<T>::from_vector(shape, values);
 }
 
@@ -81,8 +88,8 @@ class ScratchDir {
   explicit ScratchDir(const std::string& tag) {
     static int counter = 0;
     path_ = std::filesystem::temp_directory_path() /
-            ("forediff_" + tag + "_" + std::to_string(::testing::UnitTest::GetInstance()->random_seed()) + "_" +
-             std::to_string(reinterpret_cast<uintptr_t>(this) % 100000) + "_" + std::to_string(counter++));
+            ("forediff_" + tag + "_" + std::to_string(static_cast<long long>(::getpid())) + "_" +
+             std::to_string(counter++));
     std::filesystem::remove_all(path_);
     std::filesystem::create_directories(path_);
   }

@@ -73,7 +73,8 @@ Tensor<T> farthest_point_sample(const Tensor<T>& cloud, int64_t k) {
     return out;
   }
   const std::vector<int64_t> idx = farthest_point_sample_indices(c, k);
-  for (int64_t r = 0; r < k; ++r) std::copy(c.data() + idx[r] * ch, c.data() + (idx[r] + 1) * ch, out.data() + r * ch);
+  for (int64_t r = 0; r < k; ++r)
+    std::copy(c.data() + idx[r] * ch, c.data() + (idx[r] + 1) * ch, out.data() + r * ch);
   return out;
 }
 
@@ -94,7 +95,8 @@ Tensor<T> crop_box(const Tensor<T>& cloud, const std::array<T, 3>& min_xyz, cons
     bool inside = true;
     for (int a = 0; a < 3 && inside; ++a) {
       const T v = p[i * ch + a];
-      inside = bounds == BoxBounds::kStrict ? (v > min_xyz[a] && v < max_xyz[a]) : (v >= min_xyz[a] && v <= max_xyz[a]);
+      inside = bounds == BoxBounds::kStrict ? (v > min_xyz[a] && v < max_xyz[a])
+                                            : (v >= min_xyz[a] && v <= max_xyz[a]);
     }
     if (inside) keep.push_back(i);
   }

@@ -32,8 +32,8 @@ class ReplayBuffer {
     const ZarrGroup data = root.group("data");
     const std::vector<std::string> names = keys.empty() ? data.arrays() : keys;
     const ZarrArray ends_arr = root.array(episode_ends_path);
-    FOREDIFF_CHECK(ends_arr.dim() == 1, "ReplayBuffer::load: '", episode_ends_path, "' must be 1-D, has shape ",
-                   to_string(ends_arr.shape()));
+    FOREDIFF_CHECK(ends_arr.dim() == 1, "ReplayBuffer::load: '", episode_ends_path,
+                   "' must be 1-D, has shape ", to_string(ends_arr.shape()));
     const Tensor<int64_t> ends = ends_arr.read<int64_t>();
     std::map<std::string, Tensor<T>> arrays;
     for (const auto& k : names) {
@@ -51,14 +51,16 @@ class ReplayBuffer {
     rb.ends_ = std::move(episode_ends);
     int64_t prev = 0;
     for (size_t i = 0; i < rb.ends_.size(); ++i) {
-      FOREDIFF_CHECK(rb.ends_[i] >= prev, "ReplayBuffer: ", source, ": episode_ends must be non-decreasing and >= 0, ",
-                     "but episode_ends[", i, "] = ", rb.ends_[i], " follows ", prev);
+      FOREDIFF_CHECK(rb.ends_[i] >= prev, "ReplayBuffer: ", source,
+                     ": episode_ends must be non-decreasing and >= 0, ", "but episode_ends[", i,
+                     "] = ", rb.ends_[i], " follows ", prev);
       prev = rb.ends_[i];
     }
     rb.n_frames_ = rb.ends_.empty() ? 0 : rb.ends_.back();
     for (auto& [k, t] : arrays) {
       FOREDIFF_CHECK(t.defined() && t.dim() >= 1, "ReplayBuffer: ", source, ": array '", k,
-                     "' must have a leading frame axis, has shape ", to_string(t.defined() ? t.shape() : Shape{}));
+                     "' must have a leading frame axis, has shape ",
+                     to_string(t.defined() ? t.shape() : Shape{}));
       FOREDIFF_CHECK(t.size(0) == rb.n_frames_, "ReplayBuffer: ", source, ": array '", k, "' has ", t.size(0),
                      " frames (shape ", to_string(t.shape()), ") but the last episode end is ", rb.n_frames_,
                      "; every array must hold exactly the frames of all episodes");

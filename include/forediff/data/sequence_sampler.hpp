@@ -132,16 +132,19 @@ class SequenceSampler {
  public:
   // keys empty: every key of the buffer. episode_mask empty: every episode.
   SequenceSampler(const ReplayBuffer<T>& buffer, int64_t sequence_length, int64_t pad_before = 0,
-                  int64_t pad_after = 0, std::vector<bool> episode_mask = {}, std::vector<std::string> keys = {})
+                  int64_t pad_after = 0, std::vector<bool> episode_mask = {},
+                  std::vector<std::string> keys = {})
       : buffer_(&buffer), sequence_length_(sequence_length), keys_(std::move(keys)) {
     if (episode_mask.empty()) episode_mask.assign(static_cast<size_t>(buffer.n_episodes()), true);
-    FOREDIFF_CHECK(static_cast<int64_t>(episode_mask.size()) == buffer.n_episodes(), "SequenceSampler: episode_mask has ",
-                   episode_mask.size(), " entries for ", buffer.n_episodes(), " episodes");
+    FOREDIFF_CHECK(static_cast<int64_t>(episode_mask.size()) == buffer.n_episodes(),
+                   "SequenceSampler: episode_mask has ", episode_mask.size(), " entries for ",
+                   buffer.n_episodes(), " episodes");
     if (keys_.empty()) keys_ = buffer.keys();
     for (const auto& k : keys_) {
       FOREDIFF_CHECK(buffer.has(k), "SequenceSampler: the buffer has no key '", k, "'");
     }
-    windows_ = create_sequence_indices(buffer.episode_ends(), sequence_length, episode_mask, pad_before, pad_after);
+    windows_ =
+        create_sequence_indices(buffer.episode_ends(), sequence_length, episode_mask, pad_before, pad_after);
   }
 
   // DP3's setting: horizon frames, n_obs_steps - 1 padded before, n_action_steps - 1 after.
@@ -176,7 +179,7 @@ class SequenceSampler {
       const T* s = src.data();
       T* d = dst.data();
       for (int64_t r = 0; r < sequence_length_; ++r) {
-        const int64_t frame = r < w.sample_start ? w.buffer_start
+        const int64_t frame = r < w.sample_start  ? w.buffer_start
                               : r >= w.sample_end ? w.buffer_end - 1
                                                   : w.buffer_start + (r - w.sample_start);
         std::copy(s + frame * row, s + (frame + 1) * row, d + r * row);

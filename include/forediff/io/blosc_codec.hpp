@@ -34,14 +34,15 @@ inline std::vector<unsigned char> blosc_decompress_chunk(const std::vector<unsig
   FOREDIFF_CHECK(frame.size() >= BLOSC_MIN_HEADER_LENGTH, "zarr: chunk ", what, " is ", frame.size(),
                  " bytes, shorter than a Blosc header (", BLOSC_MIN_HEADER_LENGTH, " bytes)");
   FOREDIFF_CHECK(blosc_cbuffer_validate(frame.data(), frame.size(), &nbytes) == 0, "zarr: chunk ", what,
-                 " is not a valid Blosc frame (corrupt header or truncated file of ", frame.size(), " bytes)");
+                 " is not a valid Blosc frame (corrupt header or truncated file of ", frame.size(),
+                 " bytes)");
   FOREDIFF_CHECK(nbytes == expected_bytes, "zarr: chunk ", what, " decompresses to ", nbytes,
                  " bytes but the chunk shape and dtype need ", expected_bytes, " bytes");
   std::vector<unsigned char> out(expected_bytes);
   if (expected_bytes == 0) return out;
   const int got = blosc_decompress_ctx(frame.data(), out.data(), out.size(), 1);
-  FOREDIFF_CHECK(got >= 0, "zarr: chunk ", what, " holds corrupt Blosc data (blosc_decompress_ctx returned ", got,
-                 ")");
+  FOREDIFF_CHECK(got >= 0, "zarr: chunk ", what, " holds corrupt Blosc data (blosc_decompress_ctx returned ",
+                 got, ")");
   FOREDIFF_CHECK(static_cast<size_t>(got) == expected_bytes, "zarr: chunk ", what, " decompressed to ", got,
                  " bytes, expected ", expected_bytes);
   return out;
@@ -49,7 +50,8 @@ inline std::vector<unsigned char> blosc_decompress_chunk(const std::vector<unsig
   (void)frame;
   (void)expected_bytes;
   fail("zarr: chunk ", what,
-       " is Blosc-compressed, but this build of forediff has no Blosc codec (libblosc was not found at configure "
+       " is Blosc-compressed, but this build of forediff has no Blosc codec (libblosc was not found at "
+       "configure "
        "time; install libblosc-dev and reconfigure)");
 #endif
 }
@@ -62,13 +64,14 @@ inline std::vector<unsigned char> blosc_compress_chunk(const void* data, size_t 
   FOREDIFF_CHECK(shuffle >= 0 && shuffle <= 2, "blosc_compress_chunk: shuffle ", shuffle,
                  " is not 0 (none), 1 (byte) or 2 (bit)");
 #ifdef FOREDIFF_HAVE_BLOSC
-  FOREDIFF_CHECK(nbytes <= static_cast<size_t>(BLOSC_MAX_BUFFERSIZE), "blosc_compress_chunk: chunk of ", nbytes,
-                 " bytes exceeds Blosc's limit of ", BLOSC_MAX_BUFFERSIZE, " bytes; use smaller chunks");
+  FOREDIFF_CHECK(nbytes <= static_cast<size_t>(BLOSC_MAX_BUFFERSIZE), "blosc_compress_chunk: chunk of ",
+                 nbytes, " bytes exceeds Blosc's limit of ", BLOSC_MAX_BUFFERSIZE,
+                 " bytes; use smaller chunks");
   std::vector<unsigned char> out(nbytes + BLOSC_MAX_OVERHEAD);
-  const int got = blosc_compress_ctx(clevel, shuffle, typesize, nbytes, data, out.data(), out.size(), cname.c_str(),
-                                     0, 1);
-  FOREDIFF_CHECK(got > 0, "blosc_compress_chunk: Blosc failed to compress with cname '", cname, "' (code ", got,
-                 "); is this compressor built into libblosc?");
+  const int got = blosc_compress_ctx(clevel, shuffle, typesize, nbytes, data, out.data(), out.size(),
+                                     cname.c_str(), 0, 1);
+  FOREDIFF_CHECK(got > 0, "blosc_compress_chunk: Blosc failed to compress with cname '", cname, "' (code ",
+                 got, "); is this compressor built into libblosc?");
   out.resize(static_cast<size_t>(got));
   return out;
 #else
@@ -76,8 +79,9 @@ inline std::vector<unsigned char> blosc_compress_chunk(const void* data, size_t 
   (void)nbytes;
   (void)typesize;
   (void)cname;
-  fail("blosc_compress_chunk: this build of forediff has no Blosc codec (libblosc was not found at configure "
-       "time); write the store uncompressed or install libblosc-dev and reconfigure");
+  fail(
+      "blosc_compress_chunk: this build of forediff has no Blosc codec (libblosc was not found at configure "
+      "time); write the store uncompressed or install libblosc-dev and reconfigure");
 #endif
 }
 

@@ -4,8 +4,6 @@
 #pragma once
 
 #include <algorithm>
-#include <atomic>
-#include <chrono>
 #include <cmath>
 #include <cstdint>
 #include <cstring>
@@ -21,6 +19,7 @@
 
 #include "forediff/core/error.hpp"
 #include "forediff/core/tensor.hpp"
+#include "forediff/io/atomic_file.hpp"
 #include "forediff/io/blosc_codec.hpp"
 
 namespace forediff {
@@ -30,24 +29,36 @@ enum class ZarrDType { kFloat32, kFloat64, kInt64, kInt32, kUInt8, kBool };
 
 inline const char* zarr_dtype_string(ZarrDType d) {
   switch (d) {
-    case ZarrDType::kFloat32: return "<f4";
-    case ZarrDType::kFloat64: return "<f8";
-    case ZarrDType::kInt64: return "<i8";
-    case ZarrDType::kInt32: return "<i4";
-    case ZarrDType::kUInt8: return "|u1";
-    case ZarrDType::kBool: return "|b1";
+    case ZarrDType::kFloat32:
+      return "<f4";
+    case ZarrDType::kFloat64:
+      return "<f8";
+    case ZarrDType::kInt64:
+      return "<i8";
+    case ZarrDType::kInt32:
+      return "<i4";
+    case ZarrDType::kUInt8:
+      return "|u1";
+    case ZarrDType::kBool:
+      return "|b1";
   }
   return "?";
 }
 
 inline size_t zarr_dtype_size(ZarrDType d) {
   switch (d) {
-    case ZarrDType::kFloat32: return 4;
-    case ZarrDType::kFloat64: return 8;
-    case ZarrDType::kInt64: return 8;
-    case ZarrDType::kInt32: return 4;
-    case ZarrDType::kUInt8: return 1;
-    case ZarrDType::kBool: return 1;
+    case ZarrDType::kFloat32:
+      return 4;
+    case ZarrDType::kFloat64:
+      return 8;
+    case ZarrDType::kInt64:
+      return 8;
+    case ZarrDType::kInt32:
+      return 4;
+    case ZarrDType::kUInt8:
+      return 1;
+    case ZarrDType::kBool:
+      return 1;
   }
   return 0;
 }
@@ -69,12 +80,19 @@ inline ZarrDType parse_zarr_dtype(const std::string& s, const std::string& what)
 // The natural zarr dtype of a C++ element type (used when writing without a dtype override).
 template <class T>
 constexpr ZarrDType zarr_dtype_of() {
-  if constexpr (std::is_same_v<T, float>) return ZarrDType::kFloat32;
-  else if constexpr (std::is_same_v<T, double>) return ZarrDType::kFloat64;
-  else if constexpr (std::is_same_v<T, int64_t>) return ZarrDType::kInt64;
-  else if constexpr (std::is_same_v<T, int32_t>) return ZarrDType::kInt32;
-  else if constexpr (std::is_same_v<T, uint8_t>) return ZarrDType::kUInt8;
-  else static_assert(std::is_same_v<T, float>, "zarr: element type must be float, double, int64, int32 or uint8");
+  if constexpr (std::is_same_v<T, float>)
+    return ZarrDType::kFloat32;
+  else if constexpr (std::is_same_v<T, double>)
+    return ZarrDType::kFloat64;
+  else if constexpr (std::is_same_v<T, int64_t>)
+    return ZarrDType::kInt64;
+  else if constexpr (std::is_same_v<T, int32_t>)
+    return ZarrDType::kInt32;
+  else if constexpr (std::is_same_v<T, uint8_t>)
+    return ZarrDType::kUInt8;
+  else
+    static_assert(std::is_same_v<T, float>,
+                  "zarr: element type must be float, double, int64, int32 or uint8");
 }
 
 // The chunk codec. An empty id means uncompressed (JSON null). Blosc fields follow numcodecs.Blosc:
@@ -133,25 +151,10 @@ inline std::vector<unsigned char> zarr_read_file(const std::filesystem::path& p,
   return bytes;
 }
 
-// Writes a whole file through a temporary beside it and a rename, so readers never see half a file.
+// Every file of a store goes through io/atomic_file.hpp (temporary sibling, fsync, rename), so a
+// reader never sees half a chunk.
 inline void zarr_write_file_atomic(const std::filesystem::path& p, const void* data, size_t n) {
-  static std::atomic<uint64_t> counter{0};
-  const auto stamp = std::chrono::steady_clock::now().time_since_epoch().count();
-  std::filesystem::path tmp = p;
-  tmp += ".tmp" + std::to_string(stamp) + "_" + std::to_string(counter++);
-  {
-    std::ofstream out(tmp, std::ios::binary | std::ios::trunc);
-    FOREDIFF_CHECK(out.good(), "zarr: cannot create '", tmp.string(), "'");
-    if (n > 0) out.write(static_cast<const char*>(data), static_cast<std::streamsize>(n));
-    out.flush();
-    FOREDIFF_CHECK(out.good(), "zarr: failed writing '", tmp.string(), "' (disk full?)");
-  }
-  std::error_code ec;
-  std::filesystem::rename(tmp, p, ec);
-  if (ec) {
-    std::filesystem::remove(tmp, ec);
-    fail("zarr: cannot move '", tmp.string(), "' to '", p.string(), "'");
-  }
+  write_file_atomic(p.string(), data, n);
 }
 
 inline nlohmann::json zarr_read_json(const std::filesystem::path& p, const std::string& what) {
@@ -170,8 +173,8 @@ inline int64_t zarr_json_int(const nlohmann::json& j, const std::string& what, c
   FOREDIFF_CHECK(j.is_number_integer(), "zarr: ", what, ": '", field, "' must hold integers, got ", j.dump());
   if (j.is_number_unsigned()) {
     const uint64_t u = j.get<uint64_t>();
-    FOREDIFF_CHECK(u <= static_cast<uint64_t>(std::numeric_limits<int64_t>::max()), "zarr: ", what, ": '", field,
-                   "' value ", u, " is too large");
+    FOREDIFF_CHECK(u <= static_cast<uint64_t>(std::numeric_limits<int64_t>::max()), "zarr: ", what, ": '",
+                   field, "' value ", u, " is too large");
     return static_cast<int64_t>(u);
   }
   return j.get<int64_t>();
@@ -179,8 +182,8 @@ inline int64_t zarr_json_int(const nlohmann::json& j, const std::string& what, c
 
 // A member name inside a group: relative, '/'-separated, no empty, '.' or '..' components.
 inline void zarr_check_member_name(const std::string& name, const char* op) {
-  FOREDIFF_CHECK(!name.empty() && name.front() != '/' && name.back() != '/', op, ": invalid member name '", name,
-                 "'");
+  FOREDIFF_CHECK(!name.empty() && name.front() != '/' && name.back() != '/', op, ": invalid member name '",
+                 name, "'");
   size_t start = 0;
   while (start <= name.size()) {
     const size_t end = std::min(name.find('/', start), name.size());
@@ -200,15 +203,17 @@ T zarr_convert(S v, const std::string& what) {
     return static_cast<T>(v);
   } else if constexpr (std::is_integral_v<T> && std::is_integral_v<S>) {
     if constexpr (std::is_signed_v<S> && std::is_unsigned_v<T>) {
-      FOREDIFF_CHECK(v >= 0 && static_cast<uint64_t>(v) <= static_cast<uint64_t>(std::numeric_limits<T>::max()),
-                     "zarr: ", what, ": value ", static_cast<int64_t>(v), " does not fit the requested type");
+      FOREDIFF_CHECK(
+          v >= 0 && static_cast<uint64_t>(v) <= static_cast<uint64_t>(std::numeric_limits<T>::max()),
+          "zarr: ", what, ": value ", static_cast<int64_t>(v), " does not fit the requested type");
     } else if constexpr (std::is_signed_v<S> && std::is_signed_v<T>) {
       FOREDIFF_CHECK(static_cast<int64_t>(v) >= static_cast<int64_t>(std::numeric_limits<T>::lowest()) &&
                          static_cast<int64_t>(v) <= static_cast<int64_t>(std::numeric_limits<T>::max()),
                      "zarr: ", what, ": value ", static_cast<int64_t>(v), " does not fit the requested type");
     } else {
-      FOREDIFF_CHECK(static_cast<uint64_t>(v) <= static_cast<uint64_t>(std::numeric_limits<T>::max()), "zarr: ",
-                     what, ": value ", static_cast<uint64_t>(v), " does not fit the requested type");
+      FOREDIFF_CHECK(static_cast<uint64_t>(v) <= static_cast<uint64_t>(std::numeric_limits<T>::max()),
+                     "zarr: ", what, ": value ", static_cast<uint64_t>(v),
+                     " does not fit the requested type");
     }
     return static_cast<T>(v);
   } else {
@@ -233,11 +238,21 @@ void zarr_decode_as(const unsigned char* src, T* dst, int64_t n, const std::stri
 template <class T>
 void zarr_decode(const unsigned char* src, ZarrDType dt, T* dst, int64_t n, const std::string& what) {
   switch (dt) {
-    case ZarrDType::kFloat32: zarr_decode_as<T, float>(src, dst, n, what); return;
-    case ZarrDType::kFloat64: zarr_decode_as<T, double>(src, dst, n, what); return;
-    case ZarrDType::kInt64: zarr_decode_as<T, int64_t>(src, dst, n, what); return;
-    case ZarrDType::kInt32: zarr_decode_as<T, int32_t>(src, dst, n, what); return;
-    case ZarrDType::kUInt8: zarr_decode_as<T, uint8_t>(src, dst, n, what); return;
+    case ZarrDType::kFloat32:
+      zarr_decode_as<T, float>(src, dst, n, what);
+      return;
+    case ZarrDType::kFloat64:
+      zarr_decode_as<T, double>(src, dst, n, what);
+      return;
+    case ZarrDType::kInt64:
+      zarr_decode_as<T, int64_t>(src, dst, n, what);
+      return;
+    case ZarrDType::kInt32:
+      zarr_decode_as<T, int32_t>(src, dst, n, what);
+      return;
+    case ZarrDType::kUInt8:
+      zarr_decode_as<T, uint8_t>(src, dst, n, what);
+      return;
     case ZarrDType::kBool:
       for (int64_t i = 0; i < n; ++i) dst[i] = static_cast<T>(src[i] != 0 ? 1 : 0);
       return;
@@ -254,11 +269,21 @@ void zarr_encode(const T* src, int64_t n, ZarrDType dt, unsigned char* dst, cons
     }
   };
   switch (dt) {
-    case ZarrDType::kFloat32: put(float{}); return;
-    case ZarrDType::kFloat64: put(double{}); return;
-    case ZarrDType::kInt64: put(int64_t{}); return;
-    case ZarrDType::kInt32: put(int32_t{}); return;
-    case ZarrDType::kUInt8: put(uint8_t{}); return;
+    case ZarrDType::kFloat32:
+      put(float{});
+      return;
+    case ZarrDType::kFloat64:
+      put(double{});
+      return;
+    case ZarrDType::kInt64:
+      put(int64_t{});
+      return;
+    case ZarrDType::kInt32:
+      put(int32_t{});
+      return;
+    case ZarrDType::kUInt8:
+      put(uint8_t{});
+      return;
     case ZarrDType::kBool:
       for (int64_t i = 0; i < n; ++i) dst[i] = src[i] != T(0) ? 1 : 0;
       return;
@@ -318,8 +343,9 @@ class ZarrArray {
   template <class T>
   Tensor<T> read_rows(int64_t begin, int64_t end) const {
     FOREDIFF_CHECK(!shape_.empty(), "ZarrArray::read_rows: '", dir_, "' is 0-dimensional; use read()");
-    FOREDIFF_CHECK(0 <= begin && begin <= end && end <= shape_[0], "ZarrArray::read_rows: rows [", begin, ", ", end,
-                   ") are outside [0, ", shape_[0], "] of '", dir_, "' (shape ", to_string(shape_), ")");
+    FOREDIFF_CHECK(0 <= begin && begin <= end && end <= shape_[0], "ZarrArray::read_rows: rows [", begin,
+                   ", ", end, ") are outside [0, ", shape_[0], "] of '", dir_, "' (shape ", to_string(shape_),
+                   ")");
     Shape out_shape = shape_;
     out_shape[0] = end - begin;
     detail::zarr_checked_mul(shape_numel(out_shape), static_cast<int64_t>(sizeof(T)), dir_);
@@ -340,8 +366,8 @@ class ZarrArray {
     const auto& js = j["shape"];
     const auto& jc = j["chunks"];
     FOREDIFF_CHECK(js.is_array() && jc.is_array(), "zarr: ", what, ": 'shape' and 'chunks' must be arrays");
-    FOREDIFF_CHECK(js.size() == jc.size(), "zarr: ", what, ": 'shape' ", js.dump(), " and 'chunks' ", jc.dump(),
-                   " differ in length");
+    FOREDIFF_CHECK(js.size() == jc.size(), "zarr: ", what, ": 'shape' ", js.dump(), " and 'chunks' ",
+                   jc.dump(), " differ in length");
     for (size_t i = 0; i < js.size(); ++i) {
       const int64_t s = detail::zarr_json_int(js[i], what, "shape");
       const int64_t c = detail::zarr_json_int(jc[i], what, "chunks");
@@ -360,13 +386,14 @@ class ZarrArray {
     }
     detail::zarr_checked_mul(elems, static_cast<int64_t>(zarr_dtype_size(dtype_)), what);
     chunk_bytes_ = detail::zarr_checked_mul(chunk_elems, static_cast<int64_t>(zarr_dtype_size(dtype_)), what);
-    FOREDIFF_CHECK(chunk_bytes_ <= (int64_t{1} << 40), "zarr: ", what, ": chunks ", to_string(chunks_), " of ",
-                   chunk_bytes_, " bytes are unreasonably large");
+    FOREDIFF_CHECK(chunk_bytes_ <= (int64_t{1} << 40), "zarr: ", what, ": chunks ", to_string(chunks_),
+                   " of ", chunk_bytes_, " bytes are unreasonably large");
 
     FOREDIFF_CHECK(j["order"].is_string(), "zarr: ", what, ": 'order' must be \"C\" or \"F\"");
     const std::string order = j["order"].get<std::string>();
-    FOREDIFF_CHECK(order != "F", "zarr: ", what,
-                   ": order \"F\" (Fortran-ordered chunks) is not supported; rewrite the array with order=\"C\"");
+    FOREDIFF_CHECK(
+        order != "F", "zarr: ", what,
+        ": order \"F\" (Fortran-ordered chunks) is not supported; rewrite the array with order=\"C\"");
     FOREDIFF_CHECK(order == "C", "zarr: ", what, ": unknown order \"", order, "\"");
 
     const auto& jf = j["filters"];
@@ -375,8 +402,8 @@ class ZarrArray {
 
     if (j.contains("dimension_separator") && !j["dimension_separator"].is_null()) {
       const auto& jd = j["dimension_separator"];
-      FOREDIFF_CHECK(jd.is_string() && (jd.get<std::string>() == "." || jd.get<std::string>() == "/"), "zarr: ",
-                     what, ": dimension_separator ", jd.dump(), " must be \".\" or \"/\"");
+      FOREDIFF_CHECK(jd.is_string() && (jd.get<std::string>() == "." || jd.get<std::string>() == "/"),
+                     "zarr: ", what, ": dimension_separator ", jd.dump(), " must be \".\" or \"/\"");
       separator_ = jd.get<std::string>()[0];
     }
 
@@ -389,8 +416,10 @@ class ZarrArray {
                      "' is not supported (supported: null, blosc)");
       compressor_.id = id;
       if (jz.contains("cname") && jz["cname"].is_string()) compressor_.cname = jz["cname"].get<std::string>();
-      if (jz.contains("clevel") && jz["clevel"].is_number_integer()) compressor_.clevel = jz["clevel"].get<int>();
-      if (jz.contains("shuffle") && jz["shuffle"].is_number_integer()) compressor_.shuffle = jz["shuffle"].get<int>();
+      if (jz.contains("clevel") && jz["clevel"].is_number_integer())
+        compressor_.clevel = jz["clevel"].get<int>();
+      if (jz.contains("shuffle") && jz["shuffle"].is_number_integer())
+        compressor_.shuffle = jz["shuffle"].get<int>();
       if (jz.contains("blocksize") && jz["blocksize"].is_number_integer())
         compressor_.blocksize = jz["blocksize"].get<int>();
     }
@@ -406,10 +435,15 @@ class ZarrArray {
     if (zarr_dtype_is_float(dtype_)) {
       if (f.is_string()) {
         const std::string s = f.get<std::string>();
-        if (s == "NaN") fill_double_ = std::numeric_limits<double>::quiet_NaN();
-        else if (s == "Infinity") fill_double_ = std::numeric_limits<double>::infinity();
-        else if (s == "-Infinity") fill_double_ = -std::numeric_limits<double>::infinity();
-        else fail("zarr: ", what, ": fill_value \"", s, "\" is not a number, \"NaN\", \"Infinity\" or \"-Infinity\"");
+        if (s == "NaN")
+          fill_double_ = std::numeric_limits<double>::quiet_NaN();
+        else if (s == "Infinity")
+          fill_double_ = std::numeric_limits<double>::infinity();
+        else if (s == "-Infinity")
+          fill_double_ = -std::numeric_limits<double>::infinity();
+        else
+          fail("zarr: ", what, ": fill_value \"", s,
+               "\" is not a number, \"NaN\", \"Infinity\" or \"-Infinity\"");
       } else {
         FOREDIFF_CHECK(f.is_number(), "zarr: ", what, ": fill_value ", f.dump(), " is not a number");
         fill_double_ = f.get<double>();
@@ -421,17 +455,21 @@ class ZarrArray {
         fill_int_ = f.get<bool>() ? 1 : 0;
         return;
       }
-      FOREDIFF_CHECK(f.is_number_integer() && (f.get<int64_t>() == 0 || f.get<int64_t>() == 1), "zarr: ", what,
-                     ": fill_value ", f.dump(), " is not a boolean");
+      FOREDIFF_CHECK(f.is_number_integer() && (f.get<int64_t>() == 0 || f.get<int64_t>() == 1),
+                     "zarr: ", what, ": fill_value ", f.dump(), " is not a boolean");
       fill_int_ = f.get<int64_t>();
       return;
     }
-    FOREDIFF_CHECK(f.is_number_integer() || (f.is_number_float() && std::floor(f.get<double>()) == f.get<double>()),
-                   "zarr: ", what, ": fill_value ", f.dump(), " is not an integer for dtype ", zarr_dtype_string(dtype_));
+    FOREDIFF_CHECK(
+        f.is_number_integer() || (f.is_number_float() && std::floor(f.get<double>()) == f.get<double>()),
+        "zarr: ", what, ": fill_value ", f.dump(), " is not an integer for dtype ",
+        zarr_dtype_string(dtype_));
     fill_int_ = f.is_number_integer() ? detail::zarr_json_int(f, what, "fill_value")
                                       : static_cast<int64_t>(f.get<double>());
     const int64_t lo = dtype_ == ZarrDType::kUInt8 ? 0 : dtype_ == ZarrDType::kInt32 ? INT32_MIN : INT64_MIN;
-    const int64_t hi = dtype_ == ZarrDType::kUInt8 ? 255 : dtype_ == ZarrDType::kInt32 ? INT32_MAX : INT64_MAX;
+    const int64_t hi = dtype_ == ZarrDType::kUInt8   ? 255
+                       : dtype_ == ZarrDType::kInt32 ? INT32_MAX
+                                                     : INT64_MAX;
     FOREDIFF_CHECK(fill_int_ >= lo && fill_int_ <= hi, "zarr: ", what, ": fill_value ", fill_int_,
                    " does not fit dtype ", zarr_dtype_string(dtype_));
   }
@@ -457,8 +495,9 @@ class ZarrArray {
     if (compressor_.is_none()) {
       const uintmax_t size = std::filesystem::file_size(p, ec);
       FOREDIFF_CHECK(!ec, "zarr: cannot read chunk ", what);
-      FOREDIFF_CHECK(size == expected, "zarr: chunk ", what, " is ", size, " bytes but an uncompressed chunk of ",
-                     to_string(chunks_), " ", zarr_dtype_string(dtype_), " must be ", expected, " bytes");
+      FOREDIFF_CHECK(size == expected, "zarr: chunk ", what, " is ", size,
+                     " bytes but an uncompressed chunk of ", to_string(chunks_), " ",
+                     zarr_dtype_string(dtype_), " must be ", expected, " bytes");
       return detail::zarr_read_file(p, expected, "chunk");
     }
     const std::vector<unsigned char> frame =
@@ -479,8 +518,10 @@ class ZarrArray {
     };
     if (nd == 0) {
       const auto bytes = load_chunk("0");
-      if (bytes) detail::zarr_decode<T>(bytes->data(), dtype_, out, 1, dir_);
-      else out[0] = fill_value();
+      if (bytes)
+        detail::zarr_decode<T>(bytes->data(), dtype_, out, 1, dir_);
+      else
+        out[0] = fill_value();
       return;
     }
     if (r1 <= r0) return;
@@ -520,8 +561,8 @@ class ZarrArray {
           chunk_off += (pos[d] - cidx[d] * chunks_[d]) * chunk_strides[d];
         }
         if (bytes) {
-          detail::zarr_decode<T>(bytes->data() + static_cast<size_t>(chunk_off) * itemsize, dtype_, out + out_off, run,
-                                 what);
+          detail::zarr_decode<T>(bytes->data() + static_cast<size_t>(chunk_off) * itemsize, dtype_,
+                                 out + out_off, run, what);
         } else {
           std::fill(out + out_off, out + out_off + run, fill);
         }
@@ -601,9 +642,12 @@ ZarrArray write_zarr_array(const std::string& dir, const Tensor<T>& t, const Zar
   meta["order"] = "C";
   meta["filters"] = nullptr;
   meta["dimension_separator"] = ".";
-  if (dt == ZarrDType::kBool) meta["fill_value"] = false;
-  else if (zarr_dtype_is_float(dt)) meta["fill_value"] = 0.0;
-  else meta["fill_value"] = 0;
+  if (dt == ZarrDType::kBool)
+    meta["fill_value"] = false;
+  else if (zarr_dtype_is_float(dt))
+    meta["fill_value"] = 0.0;
+  else
+    meta["fill_value"] = 0;
   if (opt.compressor.is_none()) {
     meta["compressor"] = nullptr;
   } else {
@@ -666,8 +710,8 @@ class ZarrGroup {
     std::filesystem::create_directories(dir, ec);
     FOREDIFF_CHECK(!ec, "ZarrGroup::create: cannot create '", dir, "': ", ec.message());
     const std::filesystem::path p = std::filesystem::path(dir) / ".zgroup";
-    FOREDIFF_CHECK(!std::filesystem::exists(std::filesystem::path(dir) / ".zarray"), "ZarrGroup::create: '", dir,
-                   "' is already a zarr array");
+    FOREDIFF_CHECK(!std::filesystem::exists(std::filesystem::path(dir) / ".zarray"), "ZarrGroup::create: '",
+                   dir, "' is already a zarr array");
     if (!std::filesystem::exists(p)) detail::zarr_write_json(p, nlohmann::json{{"zarr_format", 2}});
     return open(dir);
   }
@@ -692,18 +736,20 @@ class ZarrGroup {
     if (!has_array(name)) {
       // List what the innermost existing parent group does hold, to make the typo obvious.
       const size_t slash = name.rfind('/');
-      const std::filesystem::path parent = std::filesystem::path(dir_) / name.substr(0, slash == std::string::npos ? 0 : slash);
+      const std::filesystem::path parent =
+          std::filesystem::path(dir_) / name.substr(0, slash == std::string::npos ? 0 : slash);
       ZarrGroup p;
       p.dir_ = parent.string();
-      fail("ZarrGroup::array: no array '", name, "' in '", dir_, "' (arrays in '", parent.lexically_normal().string(),
+      fail("ZarrGroup::array: no array '", name, "' in '", dir_, "' (arrays in '",
+           parent.lexically_normal().string(),
            "': ", std::filesystem::is_directory(parent) ? join(p.arrays()) : "none", ")");
     }
     return ZarrArray::open((std::filesystem::path(dir_) / name).string());
   }
   ZarrGroup group(const std::string& name) const {
     detail::zarr_check_member_name(name, "ZarrGroup::group");
-    FOREDIFF_CHECK(has_group(name), "ZarrGroup::group: no group '", name, "' in '", dir_, "' (groups: ",
-                   join(groups()), ")");
+    FOREDIFF_CHECK(has_group(name), "ZarrGroup::group: no group '", name, "' in '", dir_,
+                   "' (groups: ", join(groups()), ")");
     return open((std::filesystem::path(dir_) / name).string());
   }
   ZarrGroup create_group(const std::string& name) const {
@@ -711,7 +757,8 @@ class ZarrGroup {
     return create((std::filesystem::path(dir_) / name).string());
   }
   template <class T>
-  ZarrArray create_array(const std::string& name, const Tensor<T>& t, const ZarrWriteOptions& opt = {}) const {
+  ZarrArray create_array(const std::string& name, const Tensor<T>& t,
+                         const ZarrWriteOptions& opt = {}) const {
     detail::zarr_check_member_name(name, "ZarrGroup::create_array");
     FOREDIFF_CHECK(!has_group(name), "ZarrGroup::create_array: '", name, "' in '", dir_, "' is a group");
     return write_zarr_array<T>((std::filesystem::path(dir_) / name).string(), t, opt);
@@ -742,7 +789,8 @@ class ZarrGroup {
       if (!entry.is_directory()) continue;
       const bool is_array = std::filesystem::is_regular_file(entry.path() / ".zarray");
       const bool is_group = std::filesystem::is_regular_file(entry.path() / ".zgroup");
-      if ((want_arrays && is_array) || (want_groups && is_group)) out.push_back(entry.path().filename().string());
+      if ((want_arrays && is_array) || (want_groups && is_group))
+        out.push_back(entry.path().filename().string());
     }
     std::sort(out.begin(), out.end());
     return out;
