@@ -49,8 +49,9 @@ Tensor<T> stack(const std::vector<Tensor<T>>& parts, int64_t dim) {
 }
 
 namespace detail {
-inline void check_index(int64_t i, int64_t n, const char* op) {
-  FOREDIFF_CHECK(i >= 0 && i < n, op, ": index ", i, " is out of range for a dimension of size ", n);
+inline void check_index(int64_t i, const Shape& shape, int64_t dim, const char* op) {
+  FOREDIFF_CHECK(i >= 0 && i < shape[dim], op, ": index ", i, " is out of range for dimension ", dim, " of size ",
+                 shape[dim], " (input shape ", to_string(shape), ")");
 }
 }  // namespace detail
 
@@ -64,7 +65,7 @@ Tensor<T> index_select(const Tensor<T>& a, int64_t dim, const Tensor<int64_t>& i
   Tensor<T> out(shape);
   const Tensor<int64_t> idx = index.contiguous();
   for (int64_t i = 0; i < idx.numel(); ++i) {
-    detail::check_index(idx.data()[i], a.size(dim), "index_select");
+    detail::check_index(idx.data()[i], a.shape(), dim, "index_select");
     Tensor<T> dst = out.narrow(dim, i, 1);
     dst.copy_(a.narrow(dim, idx.data()[i], 1));
   }
@@ -108,14 +109,14 @@ Tensor<T> gather(const Tensor<T>& a, int64_t dim, const Tensor<int64_t>& index) 
   const T* src = a.data();
   const int64_t* ip = index.data();
   T* o = out.data();
-  const int64_t n = a.size(dim), sd = a.stride(dim);
+  const int64_t sd = a.stride(dim);
   // Offsets: 0 output, 1 index, 2 input with dim's stride zeroed (the index supplies it).
   Shape a_strides = a.strides();
   a_strides[dim] = 0;
   detail::for_each_strided<3>(index.shape(), {&out.strides(), &index.strides(), &a_strides},
                               [&](const std::array<int64_t, 3>& off) {
                                 const int64_t i = ip[off[1]];
-                                detail::check_index(i, n, "gather");
+                                detail::check_index(i, a.shape(), dim, "gather");
                                 o[off[0]] = src[off[2] + i * sd];
                               }, /*parallel=*/false);
   return out;
