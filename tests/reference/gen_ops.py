@@ -354,7 +354,10 @@ put("comp.gA", Ar.grad)
 put("comp.gB", Br.grad)
 put("comp.gc", cr.grad)
 
+# golden.save_safetensors stores 0-d arrays as shape [1] (np.ascontiguousarray is at least 1-d), so
+# the names of the 0-d results are listed in the metadata and the C++ side restores shape [].
+scalars = sorted(k for k, v in out.items() if np.ndim(v.numpy() if torch.is_tensor(v) else v) == 0)
 os.makedirs(sys.argv[1], exist_ok=True)
 save_safetensors(os.path.join(sys.argv[1], "ops.safetensors"), out,
-                 metadata={"generator": "gen_ops.py", "torch": torch.__version__})
+                 metadata={"generator": "gen_ops.py", "torch": torch.__version__, "zero_dim": ",".join(scalars)})
 print(f"ops.safetensors: {len(out)} arrays")
