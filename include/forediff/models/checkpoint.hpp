@@ -1,0 +1,105 @@
+// Policy checkpoints (CHECKPOINT.md): one safetensors file with every parameter and buffer under its
+// PyTorch name, the normaliser under normalizer.params_dict.*, and metadata format=forediff-policy/1
+// plus the policy configuration as JSON. Loading is strict: every tensor the policy needs must be
+// present with its shape; extra tensors under the release's unused modules are reported, not fatal.
+#pragma once
+
+#include <memory>
+#include <string>
+#include <vector>
+
+#include <nlohmann/json.hpp>
+
+#include "forediff/io/safetensors.hpp"
+#include "forediff/models/diffusion_policy.hpp"
+#include "forediff/nn/state_dict.hpp"
+
+namespace forediff {
+
+inline constexpr const char* kPolicyFormat = "forediff-policy/1";
+
+// Modules the ForeDiffusion release builds but never calls: reported as unused when present.
+inline const std::vector<std::string>& unused_release_prefixes() {
+  static const std::vector<std::string> p{"model.decs.", "model.pose_predictor."};
+  return p;
+}
+
+// Reads and validates the `config` metadata of a policy file.
+inline PolicyConfig read_policy_config(const SafetensorsFile& file) {
+  const auto& meta = file.metadata();
+  auto fmt = meta.find("format");
+  FOREDIFF_CHECK(fmt != meta.end(), file.source(), ": not a forediff policy checkpoint (no 'format' metadata)");
+  FOREDIFF_CHECK(fmt->second == kPolicyFormat, file.source(), ": unsupported checkpoint format '", fmt->second,
+                 "' (expected ", kPolicyFormat, ")");
+  auto cfg = meta.find("config");
+  FOREDIFF_CHECK(cfg != meta.end(), file.source(), ": checkpoint has no 'config' metadata");
+  nlohmann::json j;
+  try {
+    j = nlohmann::json::parse(cfg->second);
+  } catch (const nlohmann::json::exception& e) {
+    fail(file.source(), ": the 'config' metadata is not valid JSON: ", e.what());
+  }
+  try {
+    return PolicyConfig::from_json(j);
+  } catch (const Error& e) {
+    fail(file.source(), ": ", e.what());
+  }
+}
+
+template <class T>
+struct LoadedPolicy {
+  std::shared_ptr<DiffusionPolicy<T>> policy;
+  LoadStateDictReport report;  // `ignored` lists unused release modules found in the file
+};
+
+// Builds the policy its config describes and loads every tensor (converted to T).
+template <class T>
+LoadedPolicy<T> load_policy_checkpoint(const SafetensorsFile& file) {
+  const PolicyConfig config = read_policy_config(file);
+  Generator unused(0);
+  LoadedPolicy<T> out;
+  out.policy = std::make_shared<DiffusionPolicy<T>>(config, unused);
+  TensorSource<T> src;
+  for (const auto& name : file.names())
+    if (name.rfind("normalizer.", 0) != 0) src.names.push_back(name);
+  src.shape = [&file](const std::string& n) { return file.shape(n); };
+  src.get = [&file](const std::string& n) { return file.get<T>(n); };
+  LoadOptions opt;
+  opt.ignore_prefixes = unused_release_prefixes();
+  try {
+    out.report = load_state_dict(*out.policy, src, opt);
+  } catch (const Error& e) {
+    fail(file.source(), ": ", e.what());
+  }
+  StateDict<T> norm;
+  for (const auto& name : file.names())
+    if (name.rfind("normalizer.", 0) == 0) norm.emplace(name, file.get<T>(name));
+  std::vector<std::string> required{"action", "agent_pos"};
+  if (config.uses_point_cloud()) required.push_back("point_cloud");
+  try {
+    out.policy->normalizer().load_state_dict(norm, "normalizer.", required);
+  } catch (const Error& e) {
+    fail(file.source(), ": ", e.what());
+  }
+  out.policy->eval();
+  return out;
+}
+
+template <class T>
+LoadedPolicy<T> load_policy_checkpoint(const std::string& path) {
+  return load_policy_checkpoint<T>(SafetensorsFile::read(path));
+}
+
+// Writes the policy (its current weights: pass the EMA policy to save EMA weights) atomically, in F32.
+// Extra metadata entries (e.g. training provenance) are added beside format and config.
+template <class T>
+void save_policy_checkpoint(const std::string& path, const DiffusionPolicy<T>& policy,
+                            std::map<std::string, std::string> metadata = {}) {
+  SafetensorsWriter writer;
+  for (const auto& [name, t] : policy.full_state_dict()) writer.add(name, t.template to<float>());
+  metadata["format"] = kPolicyFormat;
+  metadata["config"] = policy.config().to_json().dump();
+  writer.write(path, metadata);
+}
+
+}  // namespace forediff

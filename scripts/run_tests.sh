@@ -1,0 +1,12 @@
+#!/usr/bin/env bash
+# The test command: installs what is missing, builds forediff (Release) and runs every test with CTest.
+# Usage: scripts/run_tests.sh [build-dir]   (default: build)
+set -euo pipefail
+root="$(cd "$(dirname "$0")/.." && pwd)"
+build="${1:-$root/build}"
+"$root/scripts/install_deps.sh"
+cmake -S "$root" -B "$build" -DCMAKE_BUILD_TYPE=Release
+cmake --build "$build" -j"$(nproc)"
+cd "$build"
+# Tests run side by side, one OpenMP thread each (the threading tests ask for their own thread counts).
+OMP_NUM_THREADS=1 ctest --output-on-failure -j"$(nproc)" --timeout 900
