@@ -195,7 +195,11 @@ class LayerNorm : public UnaryModule<T> {
    public:                                                                            \
     std::string type_name() const override { return #Name; }                          \
     Variable<T> forward(const Variable<T>& x) override { return fn(x); }              \
-    std::shared_ptr<Module<T>> clone() const override { return std::make_shared<Name>(); } \
+    std::shared_ptr<Module<T>> clone() const override {                              \
+      auto copy = std::make_shared<Name>();                                           \
+      copy->train(this->is_training());                                               \
+      return copy;                                                                    \
+    }                                                                                 \
   };
 FOREDIFF_ACTIVATION_MODULE(Mish, mish)
 FOREDIFF_ACTIVATION_MODULE(ReLU, relu)
@@ -207,7 +211,11 @@ class Identity : public UnaryModule<T> {
  public:
   std::string type_name() const override { return "Identity"; }
   Variable<T> forward(const Variable<T>& x) override { return x; }
-  std::shared_ptr<Module<T>> clone() const override { return std::make_shared<Identity>(); }
+  std::shared_ptr<Module<T>> clone() const override {
+    auto copy = std::make_shared<Identity>();
+    copy->train(this->is_training());
+    return copy;
+  }
 };
 
 }  // namespace forediff
