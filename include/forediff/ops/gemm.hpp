@@ -4,6 +4,10 @@
 // any number of threads.
 #pragma once
 
+// threading.hpp defines EIGEN_DONT_PARALLELIZE and must come before Eigen: Eigen's own OpenMP GEMM
+// picks its blocking from the thread count, which would break thread-count independence.
+#include "forediff/core/threading.hpp"
+
 #include <Eigen/Core>
 
 #include "forediff/core/tensor.hpp"
