@@ -13,7 +13,8 @@ function(forediff_add_test name)
     FOREDIFF_GOLDEN_DIR="${FOREDIFF_GOLDEN_DIR}"
     FOREDIFF_SOURCE_DIR="${PROJECT_SOURCE_DIR}"
     FOREDIFF_SHARED_DIR="${FOREDIFF_SHARED_DIR}"
-    FOREDIFF_PYTHON="${FOREDIFF_PYTHON}")
+    FOREDIFF_PYTHON="${FOREDIFF_PYTHON}"
+    FOREDIFF_TOOLS_DIR="${PROJECT_BINARY_DIR}/examples")
   target_include_directories(${name} PRIVATE ${CMAKE_CURRENT_SOURCE_DIR})
   gtest_discover_tests(${name} DISCOVERY_MODE PRE_TEST PROPERTIES FIXTURES_REQUIRED golden LABELS ${name})
 endfunction()
@@ -27,6 +28,18 @@ file(GLOB FOREDIFF_TEST_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/te
 foreach(src ${FOREDIFF_TEST_SOURCES})
   get_filename_component(name ${src} NAME_WE)
   forediff_add_test(${name} ${src})
+  # Tests of the command-line tools (test_cli_*) run the built tools from FOREDIFF_TOOLS_DIR.
+  if(name MATCHES "^test_cli_")
+    if(NOT FOREDIFF_BUILD_EXAMPLES)
+      message(FATAL_ERROR "${name} needs FOREDIFF_BUILD_EXAMPLES=ON")
+    endif()
+    file(GLOB tool_sources ${PROJECT_SOURCE_DIR}/examples/forediff_*.cpp)
+    foreach(tool_src ${tool_sources})
+      get_filename_component(stem ${tool_src} NAME_WE)
+      string(REPLACE "_" "-" tool ${stem})
+      add_dependencies(${name} ${tool})
+    endforeach()
+  endif()
 endforeach()
 
 add_subdirectory(downstream)
