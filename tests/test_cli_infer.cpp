@@ -1,0 +1,168 @@
+// forediff-infer end to end: a checkpoint written by forediff, observation files good and bad, the
+// action file it writes (compared with predict_action in-process), its benchmark line, and its error
+// contract (one line, exit status 2, no output file).
+#include <gtest/gtest.h>
+
+#include <cmath>
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+#include <limits>
+#include <sstream>
+#include <string>
+
+#include <nlohmann/json.hpp>
+
+#include "forediff/models/checkpoint.hpp"
+
+namespace fs = std::filesystem;
+using namespace forediff;
+
+namespace {
+
+struct CommandResult {
+  int status;
+  std::string output;
+};
+
+CommandResult run_tool(const std::string& args) {
+  const std::string cmd = std::string(FOREDIFF_TOOLS_DIR) + "/forediff-infer " + args + " 2>&1";
+  FILE* pipe = popen(cmd.c_str(), "r");
+  std::string out;
+  char buf[4096];
+  while (size_t n = fread(buf, 1, sizeof buf, pipe)) out.append(buf, n);
+  const int raw = pclose(pipe);
+  return {WIFEXITED(raw) ? WEXITSTATUS(raw) : -1, out};
+}
+
+class InferCli : public ::testing::Test {
+ protected:
+  void SetUp() override {
+    dir_ = fs::temp_directory_path() / ("forediff_cli_infer_" + std::to_string(::getpid()));
+    fs::create_directories(dir_);
+    config_.policy = "foresight";
+    config_.down_dims = {16, 32, 64};
+    config_.diffusion_step_embed_dim = 16;
+    config_.num_inference_steps = 4;
+    Generator gen(7);
+    policy_ = std::make_shared<DiffusionPolicy<float>>(config_, gen);
+    policy_->normalizer().fit("point_cloud", Tensor<float>::randn({64, 32, 6}, gen));
+    policy_->normalizer().fit("agent_pos", Tensor<float>::randn({64, 9}, gen));
+    policy_->normalizer().fit("action", Tensor<float>::randn({64, 4}, gen));
+    save_policy_checkpoint(path("policy.safetensors"), *policy_);
+    point_cloud_ = Tensor<float>::randn({2, 2, 32, 6}, gen);
+    agent_pos_ = Tensor<float>::randn({2, 2, 9}, gen);
+    noise_ = Tensor<float>::randn({2, 16, 4}, gen);
+  }
+  void TearDown() override { fs::remove_all(dir_); }
+  std::string path(const std::string& name) const { return (dir_ / name).string(); }
+  void write_obs(const std::string& name, const Tensor<float>& pc, const Tensor<float>& ap, const Tensor<float>& noise) {
+    SafetensorsWriter w;
+    if (pc.defined()) w.add("point_cloud", pc);
+    if (ap.defined()) w.add("agent_pos", ap);
+    if (noise.defined()) w.add("noise", noise);
+    w.write(path(name));
+  }
+  std::string args(const std::string& obs, const std::string& out) const {
+    return "--checkpoint " + path("policy.safetensors") + " --obs " + path(obs) + " --out " + path(out);
+  }
+  void expect_error(const std::string& obs, const std::string& needle) {
+    const auto r = run_tool(args(obs, "bad_out.safetensors"));
+    EXPECT_EQ(r.status, 2) << r.output;
+    EXPECT_NE(r.output.find("forediff-infer: error:"), std::string::npos) << r.output;
+    EXPECT_NE(r.output.find(needle), std::string::npos) << r.output;
+    EXPECT_EQ(std::count(r.output.begin(), r.output.end(), '\n'), 1) << "one line expected: " << r.output;
+    EXPECT_FALSE(fs::exists(path("bad_out.safetensors")));
+  }
+
+  fs::path dir_;
+  PolicyConfig config_;
+  std::shared_ptr<DiffusionPolicy<float>> policy_;
+  Tensor<float> point_cloud_, agent_pos_, noise_;
+};
+
+TEST_F(InferCli, WritesTheActionsPredictActionGives) {
+  write_obs("obs.safetensors", point_cloud_, agent_pos_, noise_);
+  const auto r = run_tool(args("obs.safetensors", "act.safetensors"));
+  ASSERT_EQ(r.status, 0) << r.output;
+  const auto file = SafetensorsFile::read(path("act.safetensors"));
+  const Tensor<float> action = file.get<float>("action"), pred = file.get<float>("action_pred");
+  EXPECT_EQ(action.shape(), Shape({2, 8, 4}));
+  EXPECT_EQ(pred.shape(), Shape({2, 16, 4}));
+  // The tool loads the checkpoint (F32) and runs the same computation: identical results.
+  SampleOptions<float> so;
+  so.initial_noise = &noise_;
+  const auto expected = policy_->predict_action({point_cloud_, agent_pos_}, so);
+  const auto a = pred.to_vector(), b = expected.action_pred.to_vector();
+  ASSERT_EQ(a.size(), b.size());
+  for (size_t i = 0; i < a.size(); ++i) EXPECT_EQ(a[i], b[i]) << i;
+  EXPECT_EQ(action.to_vector(), expected.action.to_vector());
+}
+
+TEST_F(InferCli, BenchmarkPrintsOneJsonLine) {
+  write_obs("obs.safetensors", point_cloud_, agent_pos_, noise_);
+  const auto r = run_tool(args("obs.safetensors", "act.safetensors") + " --benchmark 3 --threads 1");
+  ASSERT_EQ(r.status, 0) << r.output;
+  const auto j = nlohmann::json::parse(r.output);
+  EXPECT_GT(j.at("ms_per_action_median").get<double>(), 0.0);
+  EXPECT_LE(j.at("ms_per_action_min").get<double>(), j.at("ms_per_action_median").get<double>());
+  EXPECT_GT(j.at("ms_per_step_median").get<double>(), 0.0);
+  EXPECT_EQ(j.at("denoising_steps").get<int>(), 4);
+}
+
+TEST_F(InferCli, WithoutNoiseTheSeedDecides) {
+  write_obs("obs.safetensors", point_cloud_, agent_pos_, Tensor<float>());
+  ASSERT_EQ(run_tool(args("obs.safetensors", "a.safetensors") + " --seed 3").status, 0);
+  ASSERT_EQ(run_tool(args("obs.safetensors", "b.safetensors") + " --seed 3").status, 0);
+  ASSERT_EQ(run_tool(args("obs.safetensors", "c.safetensors") + " --seed 4").status, 0);
+  const auto a = SafetensorsFile::read(path("a.safetensors")).get<float>("action").to_vector();
+  EXPECT_EQ(a, SafetensorsFile::read(path("b.safetensors")).get<float>("action").to_vector());
+  EXPECT_NE(a, SafetensorsFile::read(path("c.safetensors")).get<float>("action").to_vector());
+}
+
+TEST_F(InferCli, NonFiniteObservationIsRejected) {
+  Tensor<float> ap = agent_pos_.clone();
+  ap.at({1, 0, 3}) = std::numeric_limits<float>::quiet_NaN();
+  write_obs("nan.safetensors", point_cloud_, ap, noise_);
+  expect_error("nan.safetensors", "non-finite");
+  Tensor<float> pc = point_cloud_.clone();
+  pc.at({0, 1, 2, 0}) = std::numeric_limits<float>::infinity();
+  write_obs("inf.safetensors", pc, agent_pos_, noise_);
+  expect_error("inf.safetensors", "non-finite");
+}
+
+TEST_F(InferCli, WrongShapesAreRejected) {
+  write_obs("frames.safetensors", point_cloud_, Tensor<float>::zeros({2, 3, 9}), noise_);
+  expect_error("frames.safetensors", "n_obs_steps");
+  write_obs("state.safetensors", point_cloud_, Tensor<float>::zeros({2, 2, 7}), noise_);
+  expect_error("state.safetensors", "agent_pos");
+  write_obs("noise.safetensors", point_cloud_, agent_pos_, Tensor<float>::zeros({2, 8, 4}));
+  expect_error("noise.safetensors", "noise");
+  write_obs("missing.safetensors", Tensor<float>(), agent_pos_, noise_);
+  expect_error("missing.safetensors", "point_cloud");
+}
+
+TEST_F(InferCli, BadFilesAndConfigsAreRejected) {
+  { std::ofstream(path("garbage.safetensors")) << "not a safetensors file"; }
+  expect_error("garbage.safetensors", "garbage.safetensors");
+  expect_error("does_not_exist.safetensors", "does_not_exist");
+  // A checkpoint whose config has an unknown key.
+  SafetensorsWriter w;
+  for (const auto& [name, t] : policy_->full_state_dict()) w.add(name, t);
+  nlohmann::json cfg = config_.to_json();
+  cfg["mystery_key"] = 1;
+  w.write(path("policy.safetensors"), {{"format", kPolicyFormat}, {"config", cfg.dump()}});
+  write_obs("obs.safetensors", point_cloud_, agent_pos_, noise_);
+  expect_error("obs.safetensors", "mystery_key");
+}
+
+TEST_F(InferCli, UsageErrors) {
+  const auto r = run_tool("--checkpoint x --bogus 1");
+  EXPECT_EQ(r.status, 2);
+  EXPECT_NE(r.output.find("unknown option --bogus"), std::string::npos) << r.output;
+  const auto m = run_tool("--obs x --out y");
+  EXPECT_EQ(m.status, 2);
+  EXPECT_NE(m.output.find("--checkpoint"), std::string::npos) << m.output;
+}
+
+}  // namespace
