@@ -1,0 +1,151 @@
+#!/usr/bin/python3
+"""Golden files for whole policies (tests/test_policies.cpp): the PyTorch twin of torch_policies.py at a
+small config, for dp3, dp3 with colour, foresight (injection early / mid / none) and lowdim, in float32 and
+float64. Each policies_<case>_<dtype>.safetensors holds every parameter by state-dict name, the normaliser,
+the config JSON (metadata "config"), raw observations, encoder features, U-Net outputs, predict_action
+from given noise (legacy and corrected DDIM direction) and compute_loss with its parameter gradients."""
+import json
+import os
+import sys
+
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from golden import save_safetensors  # noqa: E402
+import torch_policies as tp  # noqa: E402
+
+B, N, TO, H, NA, DA, DS = 3, 64, 2, 16, 8, 4, 9
+FRAMES = TO + 1  # ForeDiffusion reads frame TO as its target
+
+
+def make_config(policy, injection="early", use_pc_color=False, step_dim=16):
+    cfg = {
+        "policy": policy, "horizon": H, "n_obs_steps": TO, "n_action_steps": NA, "action_dim": DA,
+        "state_dim": DS, "use_pc_color": use_pc_color, "encoder_output_dim": 64, "state_mlp_size": [64, 64],
+        "down_dims": [32, 64, 128], "kernel_size": 5, "n_groups": 8, "diffusion_step_embed_dim": step_dim,
+        "num_inference_steps": 10,
+        "noise_scheduler": {"type": "ddim", "num_train_timesteps": 100, "beta_schedule": "squaredcos_cap_v2",
+                            "beta_start": 0.0001, "beta_end": 0.02, "clip_sample": True, "set_alpha_to_one": True,
+                            "steps_offset": 0, "prediction_type": "sample", "legacy_sample_direction": True},
+    }
+    if policy == "foresight":
+        cfg["foresight"] = {"injection": injection, "beta": 0.1, "detach_target": False}
+    return cfg
+
+
+def perturb_norms(policy, gen):
+    """Default init leaves norm weights at 1 and biases at 0; move them so that a swapped or ignored
+    affine parameter shows."""
+    with torch.no_grad():
+        for m in policy.modules():
+            if isinstance(m, (torch.nn.LayerNorm, torch.nn.GroupNorm)):
+                m.weight.add_(0.2 * torch.randn(m.weight.shape, generator=gen))
+                m.bias.add_(0.2 * torch.randn(m.bias.shape, generator=gen))
+
+
+def raw_data(gen, frames, n):
+    xyz = torch.rand(frames, N, 3, generator=gen) - 0.5
+    rgb = torch.rand(frames, N, 3, generator=gen) * 255
+    pc = torch.cat([xyz, rgb], dim=-1)
+    state = torch.randn(frames, DS, generator=gen)
+    state[:, 4] = 0.25  # a constant channel: scale 1, offset -min
+    action = torch.rand(frames, DA, generator=gen) * 2 - 1
+    return pc, state, action
+
+
+def build_case(name, cfg, seed):
+    torch.manual_seed(seed)
+    gen = torch.Generator().manual_seed(seed + 1)
+    policy = tp.Policy(cfg)
+    perturb_norms(policy, gen)
+    # normaliser fitted on a "dataset" of 400 frames
+    pc, state, action = raw_data(gen, 400, N)
+    uses_pc = cfg["policy"] != "lowdim"
+    policy.fit_normalizer(pc if uses_pc else None, state, action)
+    # one batch of raw observations (slightly beyond the fitted range in places)
+    obs_pc = torch.cat([torch.rand(B, FRAMES, N, 3, generator=gen) * 1.1 - 0.55,
+                        torch.rand(B, FRAMES, N, 3, generator=gen) * 255], dim=-1)
+    obs_state = torch.randn(B, FRAMES, DS, generator=gen)
+    obs_state[:, :, 4] = 0.25 + 0.01 * torch.randn(B, FRAMES, generator=gen)
+    act = torch.rand(B, H, DA, generator=gen) * 2 - 1
+    traj = torch.randn(B, H, DA, generator=gen)
+    pred_noise = torch.randn(B, H, DA, generator=gen)
+    loss_noise = torch.randn(B, H, DA, generator=gen)
+    loss_t = torch.tensor([3, 55, 97], dtype=torch.int64)
+    return policy, dict(obs_pc=obs_pc, obs_state=obs_state, act=act, traj=traj, pred_noise=pred_noise,
+                        loss_noise=loss_noise, loss_t=loss_t)
+
+
+def write(out_dir, name, cfg, seed, dtype):
+    policy, d = build_case(name, cfg, seed)
+    policy = policy.to(dtype)
+    for f in policy.normalizer.values():
+        for k in f:
+            f[k] = f[k].to(dtype)
+    d = {k: (v.to(dtype) if v.is_floating_point() else v) for k, v in d.items()}
+    uses_pc = cfg["policy"] != "lowdim"
+    fore = cfg["policy"] == "foresight"
+    t = {}
+    for k, v in policy.state_dict().items():
+        t[k] = v
+    t.update(policy.normalizer_state_dict())
+    t["obs.point_cloud"] = d["obs_pc"]
+    t["obs.agent_pos"] = d["obs_state"]
+    t["batch.action"] = d["act"]
+    with torch.no_grad():
+        feats = policy.frame_features(d["obs_pc"], d["obs_state"], FRAMES)
+        t["encode.frame_features"] = feats
+        g, g_hat, future = policy.condition(d["obs_pc"], d["obs_state"], fore)
+        t["encode.global_cond"] = g
+        if fore:
+            t["encode.foresight"] = g_hat
+            t["encode.future_feature"] = future
+        t["unet.trajectory"] = d["traj"]
+        for ts in (0, 37, 99):
+            t[f"unet.out_t{ts}"] = policy.denoise(d["traj"], torch.full((B,), ts, dtype=torch.int64), g, g_hat)
+        t["unet.mixed_timesteps"] = torch.tensor([5, 50, 95], dtype=torch.int64)
+        t["unet.out_mixed"] = policy.denoise(d["traj"], t["unet.mixed_timesteps"], g, g_hat)
+    t["predict.noise"] = d["pred_noise"]
+    for legacy, tag in ((True, "legacy"), (False, "corrected")):
+        a, ap = policy.predict_action(d["obs_pc"], d["obs_state"], d["pred_noise"], legacy)
+        t[f"predict.{tag}.action"] = a
+        t[f"predict.{tag}.action_pred"] = ap
+    t["loss.noise"] = d["loss_noise"]
+    t["loss.timesteps"] = d["loss_t"]
+    policy.zero_grad()
+    l_diff, l_cons, total = policy.compute_loss(d["obs_pc"], d["obs_state"], d["act"], d["loss_noise"], d["loss_t"])
+    total.backward()
+    t["loss.diffusion"] = l_diff.detach().reshape(1)
+    t["loss.consistency"] = l_cons.detach().reshape(1)
+    t["loss.total"] = total.detach().reshape(1)
+    for k, p in policy.named_parameters():
+        t["grad." + k] = p.grad if p.grad is not None else torch.zeros_like(p)
+    if not uses_pc:
+        del t["obs.point_cloud"]
+    tag = "f32" if dtype == torch.float32 else "f64"
+    save_safetensors(os.path.join(out_dir, f"policies_{name}_{tag}.safetensors"),
+                     {k: v.detach() for k, v in t.items()},
+                     {"format": "forediff-policy/1", "config": json.dumps(cfg)})
+
+
+CASES = [
+    ("dp3", make_config("dp3"), 11),
+    ("dp3_color", make_config("dp3", use_pc_color=True, step_dim=32), 12),
+    ("foresight_early", make_config("foresight", "early"), 13),
+    ("foresight_mid", make_config("foresight", "mid", step_dim=32), 14),
+    ("foresight_none", make_config("foresight", "none"), 15),
+    ("lowdim", make_config("lowdim"), 16),
+]
+
+
+def main():
+    out_dir = sys.argv[1] if len(sys.argv) > 1 else "."
+    os.makedirs(out_dir, exist_ok=True)
+    torch.set_num_threads(1)
+    for name, cfg, seed in CASES:
+        for dtype in (torch.float32, torch.float64):
+            write(out_dir, name, cfg, seed, dtype)
+
+
+if __name__ == "__main__":
+    main()

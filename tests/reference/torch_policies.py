@@ -1,0 +1,351 @@
+#!/usr/bin/python3
+"""An independent PyTorch twin of the zoo's whole policies (DP3, ForeDiffusion, state-only Diffusion
+Policy), written from /work/shared/reference/SPEC.md with torch 1.13 modules only. Attribute names give
+exactly the PyTorch state-dict names (obs_encoder.*, model.*, model.feature_predictor.model.{0,2,4}).
+
+Pieces: DP3Encoder (PointNet on xyz or xyz+rgb, state MLP), ConditionalUnet1D (FiLM with plain
+scale * h + bias), the foresight predictor and its three injection layouts (early / mid / none), the
+limits-mode LinearNormalizer, diffusers 0.11.1's DDIM with the legacy and the corrected direction term,
+and the policies' predict_action and compute_loss."""
+import math
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+
+# ---------------------------------------------------------------- observation encoder (SPEC 1)
+class PointNetEncoderXYZ(nn.Module):
+    """Per-point Linear/LayerNorm/ReLU x3, max over points, Linear + LayerNorm. The coloured variant
+    adds a plain Linear(256, 512) before the max."""
+
+    def __init__(self, in_channels, out_channels, colour):
+        super().__init__()
+        layers = []
+        prev = in_channels
+        for w in (64, 128, 256):
+            layers += [nn.Linear(prev, w), nn.LayerNorm(w), nn.ReLU()]
+            prev = w
+        if colour:
+            layers.append(nn.Linear(256, 512))
+            prev = 512
+        self.mlp = nn.Sequential(*layers)
+        self.final_projection = nn.Sequential(nn.Linear(prev, out_channels), nn.LayerNorm(out_channels))
+
+    def forward(self, points):  # [B, N, C] -> [B, out]
+        h = self.mlp(points)
+        h = torch.max(h, dim=1)[0]
+        return self.final_projection(h)
+
+
+class DP3Encoder(nn.Module):
+    def __init__(self, state_dim, use_pc_color=False, out_channels=64, state_mlp_size=(64, 64)):
+        super().__init__()
+        self.use_pc_color = use_pc_color
+        self.extractor = PointNetEncoderXYZ(6 if use_pc_color else 3, out_channels, use_pc_color)
+        layers = []
+        prev = state_dim
+        for i, s in enumerate(state_mlp_size):
+            layers.append(nn.Linear(prev, s))
+            if i + 1 < len(state_mlp_size):
+                layers.append(nn.ReLU())
+            prev = s
+        self.state_mlp = nn.Sequential(*layers)
+        self.out_dim = out_channels + state_mlp_size[-1]
+
+    def forward(self, points, state):  # [B, N, C>=3], [B, Ds] -> [B, out + state feature]
+        pts = points[..., :6] if self.use_pc_color else points[..., :3]
+        return torch.cat([self.extractor(pts), self.state_mlp(state)], dim=-1)
+
+
+# ---------------------------------------------------------------- conditional U-Net (SPEC 2)
+class SinusoidalStepEmbedding(nn.Module):
+    """[sin(t f_i), cos(t f_i)], f_i = exp(-i ln(10000) / (half - 1)); no parameters (index 0 of
+    diffusion_step_encoder)."""
+
+    def __init__(self, dim):
+        super().__init__()
+        self.dim = dim
+
+    def forward(self, t):
+        half = self.dim // 2
+        freq = torch.exp(torch.arange(half, dtype=t.dtype) * -(math.log(10000.0) / (half - 1)))
+        e = t[:, None] * freq[None, :]
+        return torch.cat([e.sin(), e.cos()], dim=-1)
+
+
+class Conv1dBlock(nn.Module):
+    def __init__(self, cin, cout, k, groups):
+        super().__init__()
+        self.block = nn.Sequential(nn.Conv1d(cin, cout, k, padding=k // 2), nn.GroupNorm(groups, cout), nn.Mish())
+
+    def forward(self, x):
+        return self.block(x)
+
+
+class ConditionalResidualBlock1D(nn.Module):
+    def __init__(self, cin, cout, cond_dim, k, groups):
+        super().__init__()
+        self.cout = cout
+        self.blocks = nn.ModuleList([Conv1dBlock(cin, cout, k, groups), Conv1dBlock(cout, cout, k, groups)])
+        self.cond_encoder = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * cout))
+        self.residual_conv = nn.Conv1d(cin, cout, 1) if cin != cout else None
+
+    def forward(self, x, cond):  # x [B, cin, H], cond [B, cond_dim]
+        h = self.blocks[0](x)
+        e = self.cond_encoder(cond)
+        scale, bias = e[:, :self.cout, None], e[:, self.cout:, None]
+        h = scale * h + bias
+        h = self.blocks[1](h)
+        return h + (self.residual_conv(x) if self.residual_conv is not None else x)
+
+
+class Downsample1d(nn.Module):
+    def __init__(self, d):
+        super().__init__()
+        self.conv = nn.Conv1d(d, d, 3, stride=2, padding=1)
+
+    def forward(self, x):
+        return self.conv(x)
+
+
+class Upsample1d(nn.Module):
+    def __init__(self, d):
+        super().__init__()
+        self.conv = nn.ConvTranspose1d(d, d, 4, stride=2, padding=1)
+
+    def forward(self, x):
+        return self.conv(x)
+
+
+class FeaturePredictor(nn.Module):
+    """ForeDiffusion's future-view predictor: G -> G_hat (one frame feature)."""
+
+    def __init__(self, g, f):
+        super().__init__()
+        self.model = nn.Sequential(nn.Linear(g, 2 * g), nn.ReLU(), nn.Linear(2 * g, g), nn.ReLU(), nn.Linear(g, f))
+
+    def forward(self, g):
+        return self.model(g)
+
+
+class ConditionalUnet1D(nn.Module):
+    """injection: None (plain), "early" (every block sees [t|G|G_hat]), "mid" (down blocks [t|G], mid
+    and up blocks [t|G|G_hat]). With foresight_dim the module owns model.feature_predictor."""
+
+    def __init__(self, input_dim, global_cond_dim, step_dim, down_dims, k, groups, injection=None,
+                 foresight_dim=None):
+        super().__init__()
+        self.injection = injection
+        self.diffusion_step_encoder = nn.Sequential(SinusoidalStepEmbedding(step_dim), nn.Linear(step_dim, 4 * step_dim),
+                                                    nn.Mish(), nn.Linear(4 * step_dim, step_dim))
+        base = step_dim + global_cond_dim
+        extra = base + (foresight_dim or 0)
+        c_down = extra if injection == "early" else base
+        c_rest = extra if injection in ("early", "mid") else base
+        dims = [input_dim] + list(down_dims)
+        in_out = list(zip(dims[:-1], dims[1:]))
+        self.down_modules = nn.ModuleList()
+        for i, (di, do) in enumerate(in_out):
+            stage = [ConditionalResidualBlock1D(di, do, c_down, k, groups),
+                     ConditionalResidualBlock1D(do, do, c_down, k, groups)]
+            if i + 1 < len(in_out):
+                stage.append(Downsample1d(do))
+            self.down_modules.append(nn.ModuleList(stage))
+        mid = dims[-1]
+        self.mid_modules = nn.ModuleList([ConditionalResidualBlock1D(mid, mid, c_rest, k, groups),
+                                          ConditionalResidualBlock1D(mid, mid, c_rest, k, groups)])
+        self.up_modules = nn.ModuleList()
+        for di, do in reversed(in_out[1:]):
+            self.up_modules.append(nn.ModuleList([ConditionalResidualBlock1D(2 * do, di, c_rest, k, groups),
+                                                  ConditionalResidualBlock1D(di, di, c_rest, k, groups),
+                                                  Upsample1d(di)]))
+        self.final_conv = nn.Sequential(Conv1dBlock(down_dims[0], down_dims[0], k, groups),
+                                        nn.Conv1d(down_dims[0], input_dim, 1))
+        if foresight_dim is not None:
+            self.feature_predictor = FeaturePredictor(global_cond_dim, foresight_dim)
+
+    def forward(self, sample, timesteps, global_cond, foresight=None):
+        """sample [B, H, Da], timesteps [B] (any dtype), global_cond [B, G], foresight [B, F]."""
+        x = sample.transpose(1, 2)
+        temb = self.diffusion_step_encoder(timesteps.to(sample.dtype))
+        c = torch.cat([temb, global_cond], dim=-1)
+        c_ext = torch.cat([temb, global_cond, foresight], dim=-1) if self.injection else c
+        c_down = c_ext if self.injection == "early" else c
+        skips = []
+        for stage in self.down_modules:
+            x = stage[0](x, c_down)
+            x = stage[1](x, c_down)
+            skips.append(x)
+            if len(stage) > 2:
+                x = stage[2](x)
+        for m in self.mid_modules:
+            x = m(x, c_ext)
+        for stage in self.up_modules:
+            x = torch.cat([x, skips.pop()], dim=1)
+            x = stage[0](x, c_ext)
+            x = stage[1](x, c_ext)
+            x = stage[2](x)
+        x = self.final_conv(x)
+        return x.transpose(1, 2)
+
+
+# ---------------------------------------------------------------- normaliser (SPEC 5)
+def fit_limits(data, range_eps=1e-4):
+    """Limits mode to [-1, 1] per last-axis channel; returns the six state-dict tensors."""
+    x = data.reshape(-1, data.shape[-1])
+    mn, mx = x.min(dim=0)[0], x.max(dim=0)[0]
+    rng = mx - mn
+    ignore = rng < range_eps
+    rng = torch.where(ignore, torch.full_like(rng, 2.0), rng)
+    scale = 2.0 / rng
+    offset = -1.0 - scale * mn
+    offset = torch.where(ignore, -mn, offset)
+    return {"scale": scale, "offset": offset, "input_stats.min": mn, "input_stats.max": mx,
+            "input_stats.mean": x.mean(dim=0), "input_stats.std": x.std(dim=0)}
+
+
+def normalize(field, x):
+    return x * field["scale"] + field["offset"]
+
+
+def unnormalize(field, x):
+    return (x - field["offset"]) / field["scale"]
+
+
+# ---------------------------------------------------------------- diffusion (SPEC 4), diffusers 0.11.1
+def squaredcos_alphas_cumprod(n=100, max_beta=0.999):
+    """Betas in double rounded to float32; abar the sequential float32 product (SPEC 4's values)."""
+    def alpha_bar(t):
+        return math.cos((t + 0.008) / 1.008 * math.pi / 2) ** 2
+    betas = np.array([min(1 - alpha_bar((i + 1) / n) / alpha_bar(i / n), max_beta) for i in range(n)], dtype=np.float32)
+    alphas = np.float32(1) - betas
+    out = np.empty(n, dtype=np.float32)
+    acc = np.float32(1)
+    for i in range(n):
+        acc = np.float32(acc * alphas[i])
+        out[i] = acc
+    return torch.from_numpy(out)
+
+
+class DDIM:
+    """prediction_type sample, clip_sample, set_alpha_to_one, steps_offset 0, eta 0. Coefficients are
+    float32 0-d tensors as in diffusers; the update runs in the sample's dtype."""
+
+    def __init__(self, num_train_timesteps=100, legacy=True):
+        self.n = num_train_timesteps
+        self.abar = squaredcos_alphas_cumprod(num_train_timesteps)
+        self.legacy = legacy
+        self.final = torch.tensor(1.0, dtype=torch.float32)
+
+    def set_timesteps(self, k):
+        self.k = k
+        ratio = self.n // k
+        self.timesteps = [i * ratio for i in reversed(range(k))]
+
+    def step(self, model_output, t, sample):
+        prev = t - self.n // self.k
+        a_t = self.abar[t]
+        a_prev = self.abar[prev] if prev >= 0 else self.final
+        b_t = 1 - a_t
+        x0 = model_output
+        if self.legacy:
+            eps = model_output  # 0.11.1: the raw network output sits where epsilon belongs
+        else:
+            eps = (sample - a_t.sqrt().to(sample.dtype) * x0) / b_t.sqrt().to(sample.dtype)
+        x0 = torch.clamp(x0, -1, 1)
+        var = ((1 - a_prev) / b_t) * (1 - a_t / a_prev)
+        std = 0.0 * var ** 0.5
+        direction = ((1 - a_prev - std ** 2) ** 0.5).to(sample.dtype) * eps
+        return a_prev.sqrt().to(sample.dtype) * x0 + direction
+
+    def add_noise(self, x0, noise, timesteps):
+        abar = self.abar.to(x0.dtype)[timesteps]
+        sa = (abar ** 0.5)[:, None, None]
+        sb = ((1 - abar) ** 0.5)[:, None, None]
+        return sa * x0 + sb * noise
+
+
+# ---------------------------------------------------------------- policies
+class Policy(nn.Module):
+    """policy: "dp3", "foresight" (with injection early / mid / none) or "lowdim"."""
+
+    def __init__(self, cfg):
+        super().__init__()
+        self.cfg = cfg
+        self.policy = cfg["policy"]
+        to, da = cfg["n_obs_steps"], cfg["action_dim"]
+        if self.policy == "lowdim":
+            g = to * cfg["state_dim"]
+            fdim = None
+        else:
+            self.obs_encoder = DP3Encoder(cfg["state_dim"], cfg["use_pc_color"], cfg["encoder_output_dim"],
+                                          cfg["state_mlp_size"])
+            fdim = self.obs_encoder.out_dim
+            g = to * fdim
+        injection = None
+        foresight_dim = None
+        if self.policy == "foresight":
+            foresight_dim = fdim
+            inj = cfg["foresight"]["injection"]
+            injection = None if inj == "none" else inj
+        self.model = ConditionalUnet1D(da, g, cfg["diffusion_step_embed_dim"], cfg["down_dims"], cfg["kernel_size"],
+                                       cfg["n_groups"], injection, foresight_dim)
+        self.normalizer = {}
+
+    def fit_normalizer(self, point_cloud, agent_pos, action):
+        self.normalizer = {"action": fit_limits(action), "agent_pos": fit_limits(agent_pos)}
+        if point_cloud is not None:
+            self.normalizer["point_cloud"] = fit_limits(point_cloud)
+
+    def normalizer_state_dict(self):
+        return {f"normalizer.params_dict.{k}.{m}": v for k, f in self.normalizer.items() for m, v in f.items()}
+
+    def frame_features(self, point_cloud, agent_pos, frames):
+        """Normalised per-frame features [B, frames, F] (lowdim: the normalised states)."""
+        b = agent_pos.shape[0]
+        st = normalize(self.normalizer["agent_pos"], agent_pos[:, :frames])
+        if self.policy == "lowdim":
+            return st
+        pc = normalize(self.normalizer["point_cloud"], point_cloud[:, :frames])
+        f = self.obs_encoder(pc.reshape(b * frames, *pc.shape[2:]), st.reshape(b * frames, -1))
+        return f.reshape(b, frames, -1)
+
+    def condition(self, point_cloud, agent_pos, with_future):
+        to = self.cfg["n_obs_steps"]
+        feats = self.frame_features(point_cloud, agent_pos, to + 1 if with_future else to)
+        g = feats[:, :to].reshape(feats.shape[0], -1)
+        g_hat = self.model.feature_predictor(g) if self.policy == "foresight" else None
+        future = feats[:, to] if with_future else None
+        return g, g_hat, future
+
+    def denoise(self, trajectory, timesteps, g, g_hat):
+        return self.model(trajectory, timesteps, g, g_hat if self.model.injection else None)
+
+    def predict_action(self, point_cloud, agent_pos, noise, legacy, steps=None):
+        with torch.no_grad():
+            g, g_hat, _ = self.condition(point_cloud, agent_pos, False)
+            sched = DDIM(self.cfg["noise_scheduler"]["num_train_timesteps"], legacy)
+            sched.set_timesteps(steps or self.cfg["num_inference_steps"])
+            x = noise.clone()
+            for t in sched.timesteps:
+                ts = torch.full((x.shape[0],), t, dtype=torch.int64)
+                out = self.denoise(x, ts, g, g_hat)
+                x = sched.step(out, t, x)
+            action_pred = unnormalize(self.normalizer["action"], x)
+            start = self.cfg["n_obs_steps"] - 1
+            return action_pred[:, start:start + self.cfg["n_action_steps"]], action_pred
+
+    def compute_loss(self, point_cloud, agent_pos, action, noise, timesteps, beta=0.1):
+        fore = self.policy == "foresight"
+        g, g_hat, future = self.condition(point_cloud, agent_pos, fore)
+        traj = normalize(self.normalizer["action"], action)
+        sched = DDIM(self.cfg["noise_scheduler"]["num_train_timesteps"])
+        noisy = sched.add_noise(traj, noise, timesteps)
+        pred = self.denoise(noisy, timesteps, g, g_hat)
+        l_diff = F.mse_loss(pred, traj)  # prediction_type sample: the target is the clean trajectory
+        if not fore:
+            return l_diff, torch.zeros((), dtype=l_diff.dtype), l_diff
+        l_cons = F.mse_loss(g_hat, future)  # the future feature is not detached (released code)
+        return l_diff, l_cons, l_diff + beta * l_cons

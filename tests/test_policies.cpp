@@ -1,0 +1,358 @@
+// Whole-policy parity with the independent PyTorch twin (tests/reference/torch_policies.py, golden files
+// from gen_policies.py): encoder features, U-Net outputs, predict_action (legacy and corrected DDIM),
+// compute_loss and every parameter gradient, for dp3 / foresight (early, mid, none) / lowdim in float
+// and double; plus strict loading of the full-size DP3 MetaWorld state dict and its error paths.
+#include <gtest/gtest.h>
+
+#include <algorithm>
+#include <cmath>
+#include <fstream>
+#include <iostream>
+#include <set>
+#include <string>
+#include <vector>
+
+#include <nlohmann/json.hpp>
+
+#include "forediff/io/safetensors.hpp"
+#include "forediff/models/diffusion_policy.hpp"
+#include "forediff/nn/state_dict.hpp"
+
+using namespace forediff;
+
+namespace {
+
+const char* const kDataPrefixes[] = {"normalizer.", "obs.", "batch.", "encode.", "unet.", "predict.", "loss.", "grad."};
+
+bool is_parameter_key(const std::string& k) {
+  for (const char* p : kDataPrefixes)
+    if (k.rfind(p, 0) == 0) return false;
+  return true;
+}
+
+std::string golden_path(const std::string& name) {
+  return std::string(FOREDIFF_GOLDEN_DIR) + "/policies_" + name + ".safetensors";
+}
+
+// max |a - e| / max(max |e|, floor): one relative figure per tensor.
+template <class T>
+double relative_error(const Tensor<T>& actual, const Tensor<T>& expected, double floor = 0) {
+  EXPECT_EQ(to_string(actual.shape()), to_string(expected.shape()));
+  if (actual.shape() != expected.shape()) return INFINITY;
+  const std::vector<T> a = actual.contiguous().to_vector(), e = expected.contiguous().to_vector();
+  double err = 0, scale = floor;
+  for (size_t i = 0; i < a.size(); ++i) {
+    if (!std::isfinite(static_cast<double>(a[i]))) return INFINITY;
+    err = std::max(err, std::abs(static_cast<double>(a[i]) - static_cast<double>(e[i])));
+    scale = std::max(scale, std::abs(static_cast<double>(e[i])));
+  }
+  return scale > 0 ? err / scale : err;
+}
+
+// Tolerances per precision: single evaluations, 10-step trajectories, gradients.
+template <class T>
+struct Tol;
+template <>
+struct Tol<double> {
+  static constexpr double single = 1e-9, trajectory = 1e-9, grad = 1e-9;
+  static constexpr const char* tag = "f64";
+};
+template <>
+struct Tol<float> {
+  static constexpr double single = 1e-5, trajectory = 1e-4, grad = 1e-4;
+  static constexpr const char* tag = "f32";
+};
+
+template <class T>
+class GoldenPolicy {
+ public:
+  explicit GoldenPolicy(const std::string& file) : file_(SafetensorsFile::read(file)) {
+    config_ = PolicyConfig::from_json(nlohmann::json::parse(file_.metadata().at("config")));
+  }
+  const PolicyConfig& config() const { return config_; }
+  Tensor<T> get(const std::string& name) const { return file_.get<T>(name); }
+  bool has(const std::string& name) const { return file_.contains(name); }
+  std::vector<int64_t> get_ints(const std::string& name) const { return file_.get<int64_t>(name).to_vector(); }
+  size_t count_prefix(const std::string& prefix) const {
+    size_t n = 0;
+    for (const auto& k : file_.names()) n += k.rfind(prefix, 0) == 0;
+    return n;
+  }
+
+  // A policy with the file's parameters (strict) and normaliser; legacy picks the DDIM direction term.
+  std::unique_ptr<DiffusionPolicy<T>> make_policy(bool legacy) const {
+    PolicyConfig c = config_;
+    c.noise_scheduler.legacy_sample_direction = legacy;
+    Generator gen(123);
+    auto p = std::make_unique<DiffusionPolicy<T>>(c, gen);
+    TensorSource<T> src;
+    for (const auto& n : file_.names())
+      if (is_parameter_key(n)) src.names.push_back(n);
+    src.shape = [this](const std::string& n) { return file_.shape(n); };
+    src.get = [this](const std::string& n) { return file_.get<T>(n); };
+    const LoadStateDictReport r = load_state_dict(*p, src, LoadOptions{});
+    EXPECT_TRUE(r.ok()) << r.summary();
+    std::map<std::string, Tensor<T>> norm;
+    for (const auto& n : file_.names())
+      if (n.rfind("normalizer.", 0) == 0) norm.emplace(n, file_.get<T>(n));
+    p->normalizer().load_state_dict(norm);
+    return p;
+  }
+
+  Observation<T> observation() const {
+    Observation<T> o;
+    if (has("obs.point_cloud")) o.point_cloud = get("obs.point_cloud");
+    o.agent_pos = get("obs.agent_pos");
+    return o;
+  }
+
+ private:
+  SafetensorsFile file_;
+  PolicyConfig config_;
+};
+
+void report(const std::string& what, double err, double tol) {
+  std::cout << "  " << what << ": rel err " << err << " (tol " << tol << ")\n";
+  EXPECT_LE(err, tol) << what;
+}
+
+template <class T>
+void check_case(const std::string& name) {
+  const std::string full = name + "_" + Tol<T>::tag;
+  SCOPED_TRACE(full);
+  std::cout << full << "\n";
+  GoldenPolicy<T> g(golden_path(full));
+  const PolicyConfig& cfg = g.config();
+  auto policy = g.make_policy(true);
+  const Observation<T> obs = g.observation();
+  const bool fore = cfg.uses_foresight();
+  const int64_t to = cfg.n_obs_steps;
+  const int64_t batch = obs.agent_pos.size(0);
+
+  // ---- encoder features
+  {
+    NoGradGuard ng;
+    const auto c = policy->encode(obs, cfg.uses_point_cloud());
+    report("global_cond", relative_error(c.global_cond.value(), g.get("encode.global_cond")), Tol<T>::single);
+    const Tensor<T> frames = g.get("encode.frame_features");  // [B, To+1, F]
+    if (cfg.uses_point_cloud()) {
+      report("future_feature",
+             relative_error(c.future_feature.value(), frames.select(1, to).contiguous()), Tol<T>::single);
+    }
+    if (fore) report("foresight G_hat", relative_error(c.foresight.value(), g.get("encode.foresight")), Tol<T>::single);
+  }
+  // ---- U-Net at fixed timesteps
+  {
+    NoGradGuard ng;
+    const auto c = policy->encode(obs, false);
+    const Variable<T> traj(g.get("unet.trajectory"));
+    for (int t : {0, 37, 99}) {
+      const Variable<T> out = policy->denoise(traj, Tensor<T>::full({batch}, static_cast<T>(t)), c);
+      report("unet t=" + std::to_string(t), relative_error(out.value(), g.get("unet.out_t" + std::to_string(t))),
+             Tol<T>::single);
+    }
+    const Tensor<T> mixed = g.get("unet.mixed_timesteps");
+    const Tensor<T> ext = fore && cfg.foresight.injection != "none" ? c.foresight.value() : Tensor<T>();
+    const Variable<T> out = policy->model->forward(traj, mixed, c.global_cond, ext.defined() ? Variable<T>(ext) : Variable<T>());
+    report("unet mixed timesteps (model->forward)", relative_error(out.value(), g.get("unet.out_mixed")), Tol<T>::single);
+  }
+  // ---- predict_action, 10 DDIM steps from given noise
+  const Tensor<T> noise = g.get("predict.noise");
+  for (bool legacy : {true, false}) {
+    auto p = legacy ? std::move(policy) : g.make_policy(false);
+    SampleOptions<T> so;
+    so.initial_noise = &noise;
+    const PolicyOutput<T> out = p->predict_action(obs, so);
+    const std::string tag = legacy ? "legacy" : "corrected";
+    report("predict_action " + tag + " action_pred",
+           relative_error(out.action_pred, g.get("predict." + tag + ".action_pred")), Tol<T>::trajectory);
+    report("predict_action " + tag + " action", relative_error(out.action, g.get("predict." + tag + ".action")),
+           Tol<T>::trajectory);
+    policy = std::move(p);
+  }
+  // ---- compute_loss and gradients
+  {
+    PolicyBatch<T> b;
+    b.obs = obs;
+    b.action = g.get("batch.action");
+    const Tensor<T> ln = g.get("loss.noise");
+    const std::vector<int64_t> ts = g.get_ints("loss.timesteps");
+    LossOptions<T> lo;
+    lo.noise = &ln;
+    lo.timesteps = &ts;
+    policy->zero_grad();
+    LossTerms<T> terms = policy->compute_loss(b, lo);
+    terms.loss.backward();
+    auto scalar_err = [](double a, double e) { return std::abs(a - e) / std::max(std::abs(e), 1e-30); };
+    report("L_diff", scalar_err(terms.diffusion_loss, g.get("loss.diffusion").data()[0]), Tol<T>::single);
+    if (fore) report("L_cons", scalar_err(terms.consistency_loss, g.get("loss.consistency").data()[0]), Tol<T>::single);
+    report("loss total", scalar_err(terms.loss.value().item(), g.get("loss.total").data()[0]), Tol<T>::single);
+    EXPECT_DOUBLE_EQ(terms.beta, fore ? 0.1 : 0.0);
+
+    double global = 0;
+    const auto params = policy->named_parameters();
+    for (const auto& [n, v] : params) {
+      const std::vector<T> e = g.get("grad." + n).to_vector();
+      for (T x : e) global = std::max(global, std::abs(static_cast<double>(x)));
+    }
+    ASSERT_GT(global, 0);
+    double worst = 0;
+    std::string worst_name;
+    size_t count = 0;
+    for (const auto& [n, v] : params) {
+      ASSERT_TRUE(v.grad().defined()) << n << " got no gradient";
+      // Gradients that vanish in exact arithmetic (biases right before a norm) are compared against a
+      // floor of 1e-3 of the largest gradient.
+      const double err = relative_error(v.grad(), g.get("grad." + n), 1e-3 * global);
+      EXPECT_LE(err, Tol<T>::grad) << "gradient of " << n;
+      if (err > worst) worst = err, worst_name = n;
+      ++count;
+    }
+    std::cout << "  gradients: " << count << " tensors, worst rel err " << worst << " (" << worst_name << ")\n";
+    EXPECT_EQ(count, g.count_prefix("grad."));
+  }
+}
+
+class PolicyParity : public ::testing::TestWithParam<std::string> {};
+
+TEST_P(PolicyParity, Double) { check_case<double>(GetParam()); }
+TEST_P(PolicyParity, Float) { check_case<float>(GetParam()); }
+
+INSTANTIATE_TEST_SUITE_P(Cases, PolicyParity,
+                         ::testing::Values("dp3", "dp3_color", "foresight_early", "foresight_mid", "foresight_none",
+                                           "lowdim"));
+
+// ---- loading errors name the key
+TEST(PolicyLoad, MissingKeyNamesIt) {
+  GoldenPolicy<double> g(golden_path("foresight_early_f64"));
+  Generator gen(1);
+  DiffusionPolicy<double> p(g.config(), gen);
+  StateDict<double> sd = p.state_dict();
+  const std::string key = "model.feature_predictor.model.2.weight";
+  ASSERT_EQ(sd.erase(key), 1u);
+  try {
+    load_state_dict(p, sd);
+    FAIL() << "no error for a missing key";
+  } catch (const Error& e) {
+    EXPECT_NE(std::string(e.what()).find(key), std::string::npos) << e.what();
+  }
+}
+
+TEST(PolicyLoad, ShapeMismatchNamesIt) {
+  GoldenPolicy<double> g(golden_path("dp3_f64"));
+  Generator gen(1);
+  DiffusionPolicy<double> p(g.config(), gen);
+  StateDict<double> sd = p.state_dict();
+  const std::string key = "model.up_modules.0.0.residual_conv.weight";
+  ASSERT_TRUE(sd.count(key));
+  sd[key] = Tensor<double>({64, 127, 1});
+  try {
+    load_state_dict(p, sd);
+    FAIL() << "no error for a shape mismatch";
+  } catch (const Error& e) {
+    const std::string msg = e.what();
+    EXPECT_NE(msg.find(key), std::string::npos) << msg;
+    EXPECT_NE(msg.find("127"), std::string::npos) << msg;
+  }
+}
+
+TEST(PolicyLoad, UnexpectedKeyNamesIt) {
+  GoldenPolicy<double> g(golden_path("dp3_f64"));
+  Generator gen(1);
+  DiffusionPolicy<double> p(g.config(), gen);
+  StateDict<double> sd = p.state_dict();
+  sd["model.pose_predictor.layers.0.weight"] = Tensor<double>({2, 2});
+  EXPECT_THROW(load_state_dict(p, sd), Error);
+  try {
+    load_state_dict(p, sd);
+  } catch (const Error& e) {
+    EXPECT_NE(std::string(e.what()).find("model.pose_predictor.layers.0.weight"), std::string::npos) << e.what();
+  }
+  // The release's unused modules load when ignored by prefix.
+  LoadOptions opt;
+  opt.ignore_prefixes = {"model.pose_predictor."};
+  const LoadStateDictReport r = load_state_dict(p, sd, opt);
+  EXPECT_TRUE(r.ok());
+  EXPECT_EQ(r.ignored.size(), 1u);
+}
+
+// ---- full-size DP3 MetaWorld: the published names and shapes load strictly into the default config
+TEST(PolicyLoad, FullSizeDp3MetaworldLoadsStrictly) {
+  std::ifstream f(std::string(FOREDIFF_SHARED_DIR) + "/reference/dp3_metaworld_state_dict_shapes.json");
+  ASSERT_TRUE(f) << "missing dp3_metaworld_state_dict_shapes.json";
+  const nlohmann::json shapes = nlohmann::json::parse(f);
+  ASSERT_GT(shapes.size(), 100u);
+
+  PolicyConfig cfg;  // defaults: dp3, MetaWorld sizes
+  ASSERT_EQ(cfg.policy, "dp3");
+  cfg.num_inference_steps = 2;
+  Generator gen(7);
+  DiffusionPolicy<float> policy(cfg, gen);
+
+  // The module's own names and shapes are exactly the published ones.
+  std::map<std::string, Shape> mine;
+  for (const auto& [n, v] : policy.named_parameters()) mine[n] = v.shape();
+  for (const auto& [n, b] : policy.named_buffers()) mine[n] = b->shape();
+  std::map<std::string, Shape> theirs;
+  for (auto it = shapes.begin(); it != shapes.end(); ++it) theirs[it.key()] = it.value().get<Shape>();
+  EXPECT_EQ(mine.size(), theirs.size());
+  for (const auto& [n, s] : theirs) {
+    auto m = mine.find(n);
+    if (m == mine.end()) {
+      ADD_FAILURE() << "module lacks " << n;
+      continue;
+    }
+    EXPECT_EQ(to_string(m->second), to_string(s)) << n;
+  }
+
+  // Random weights made on demand, by name and shape, from the JSON.
+  TensorSource<float> src;
+  for (const auto& [n, s] : theirs) src.names.push_back(n);
+  src.shape = [&theirs](const std::string& n) { return theirs.at(n); };
+  Generator wgen(11);
+  std::map<std::string, float> first_value;
+  src.get = [&](const std::string& n) {
+    const Shape& s = theirs.at(n);
+    const float bound = s.size() >= 2 ? 1.0f / std::sqrt(static_cast<float>(shape_numel(s) / s[0])) : 0.1f;
+    Tensor<float> t = Tensor<float>::rand(s, wgen, -bound, bound);
+    if (n.find("block.1.weight") != std::string::npos || n.find("mlp.1.weight") != std::string::npos)
+      t = Tensor<float>::rand(s, wgen, 0.8f, 1.2f);
+    first_value[n] = t.data()[0];
+    return t;
+  };
+  const LoadStateDictReport r = load_state_dict(policy, src, LoadOptions{});
+  EXPECT_TRUE(r.ok()) << r.summary();
+  EXPECT_EQ(first_value.size(), theirs.size());
+  for (const auto& [n, v] : policy.named_parameters()) EXPECT_EQ(v.value().data()[0], first_value.at(n)) << n;
+
+  // A normaliser for MetaWorld sizes, then one observation.
+  std::map<std::string, Tensor<float>> norm;
+  auto add_field = [&norm](const std::string& name, int64_t c, float lo, float hi) {
+    const std::string base = "normalizer.params_dict." + name + ".";
+    norm[base + "scale"] = Tensor<float>::full({c}, 2.0f / (hi - lo));
+    norm[base + "offset"] = Tensor<float>::full({c}, -1.0f - 2.0f / (hi - lo) * lo);
+    norm[base + "input_stats.min"] = Tensor<float>::full({c}, lo);
+    norm[base + "input_stats.max"] = Tensor<float>::full({c}, hi);
+    norm[base + "input_stats.mean"] = Tensor<float>::full({c}, 0.5f * (lo + hi));
+    norm[base + "input_stats.std"] = Tensor<float>::full({c}, 0.3f * (hi - lo));
+  };
+  add_field("action", cfg.action_dim, -1.0f, 1.0f);
+  add_field("agent_pos", cfg.state_dim, -2.0f, 2.0f);
+  add_field("point_cloud", 6, -1.0f, 1.0f);
+  policy.normalizer().load_state_dict(norm, "normalizer.", {"action", "agent_pos", "point_cloud"});
+
+  Generator ogen(3);
+  Observation<float> obs;
+  obs.point_cloud = Tensor<float>::rand({1, cfg.n_obs_steps, 512, 6}, ogen, -1.0f, 1.0f);
+  obs.agent_pos = Tensor<float>::rand({1, cfg.n_obs_steps, cfg.state_dim}, ogen, -2.0f, 2.0f);
+  SampleOptions<float> so;
+  so.generator = &ogen;
+  const PolicyOutput<float> out = policy.predict_action(obs, so);
+  EXPECT_EQ(to_string(out.action.shape()), to_string(Shape{1, cfg.n_action_steps, cfg.action_dim}));
+  EXPECT_EQ(to_string(out.action_pred.shape()), to_string(Shape{1, cfg.horizon, cfg.action_dim}));
+  for (float v : out.action_pred.to_vector()) EXPECT_TRUE(std::isfinite(v));
+  // With clip_sample the normalised trajectory stays in [-1, 1], so actions stay in the fitted limits.
+  for (float v : out.action.to_vector()) EXPECT_LE(std::abs(v), 1.0f + 1e-5f);
+}
+
+}  // namespace
