@@ -1,0 +1,70 @@
+// The Gym-like environment interface of forediff: reset(seed) -> observation, step(action) ->
+// observation, reward, done, info. Implement Env to plug in an environment of your own and register it
+// by name with register_env (envs/registry.hpp).
+#pragma once
+
+#include <cstdint>
+#include <functional>
+#include <memory>
+#include <optional>
+#include <string>
+#include <vector>
+
+#include "forediff/core/tensor.hpp"
+
+namespace forediff {
+
+// One observation. point_cloud: [num_points, 6] float (xyz metres in the world frame, rgb 0..255), or
+// undefined when the environment was made with num_points = 0 or cloud rendering is switched off.
+// state: [state_dim] float; for the built-in tasks DP3's MetaWorld agent_pos (9 values).
+struct EnvObservation {
+  Tensor<float> point_cloud;
+  Tensor<float> state;
+};
+
+struct EnvInfo {
+  bool success = false;  // the task's success rule holds in the state after this step
+  int64_t step = 0;      // steps taken since reset
+};
+
+struct EnvStep {
+  EnvObservation observation;
+  double reward = 0;  // built-in tasks: 1 when the success rule holds, else 0
+  bool done = false;  // success, or the episode reached max_episode_steps
+  EnvInfo info;
+};
+
+// Options every registered factory receives. num_points 0: no clouds (state-only, fastest).
+struct EnvOptions {
+  int64_t num_points = 512;
+  double noise_std = 0.0;  // Gaussian noise on cloud xyz, metres
+};
+
+// An environment. Deterministic: the same seed and actions give the same observations and rewards.
+class Env {
+ public:
+  virtual ~Env() = default;
+  virtual std::string name() const = 0;
+  virtual EnvObservation reset(uint64_t seed) = 0;
+  // action has action_dim() values; the built-in tasks clip each to [-1, 1].
+  virtual EnvStep step(const std::vector<float>& action) = 0;
+  virtual int64_t action_dim() const = 0;
+  virtual int64_t state_dim() const = 0;
+  virtual int64_t num_points() const = 0;
+  virtual int64_t max_episode_steps() const = 0;
+  // The scripted expert's action for the current state, where the environment has one.
+  virtual std::optional<std::vector<float>> expert_action() { return std::nullopt; }
+  // Switches point-cloud rendering of the following observations off (cheap steps) or back on.
+  // Clouds depend only on the seed, the step index and the scene, not on which steps rendered.
+  virtual void set_render_cloud(bool) {}
+};
+
+using EnvFactory = std::function<std::unique_ptr<Env>(const EnvOptions&)>;
+
+struct EnvEntry {
+  EnvFactory factory;
+  std::string tier;         // "easy", "medium", "hard" or anything a user chooses
+  std::string description;  // one line
+};
+
+}  // namespace forediff
