@@ -248,6 +248,9 @@ TEST(Gradcheck, Conv1d) {
   }
   auto f = [](const Inputs& v) { return conv1d(v[0], v[1], v[2], 2, 1, 1, 1); };
   expect_gradcheck(f, {transposed_leaf({2, 4, 9}, 4), leaf({3, 4, 3}, 5), leaf({3}, 6)}, "non-contiguous input");
+  // Only the input, or only the weight, needs a gradient (the closure keeps just what that one reads).
+  expect_gradcheck(f, {leaf({2, 4, 9}, 9), VarD(randn({3, 4, 3}, 10)), VarD()}, "input only");
+  expect_gradcheck(f, {VarD(randn({2, 4, 9}, 11)), leaf({3, 4, 3}, 12), leaf({3}, 13)}, "weight and bias only");
   // A non-contiguous weight (stored [Cout, K, Cin]).
   VarD w(randn({3, 3, 4}, 7).transpose(1, 2), true);
   expect_gradcheck(f, {leaf({2, 4, 9}, 8), w, VarD()}, "non-contiguous weight");
@@ -275,6 +278,8 @@ TEST(Gradcheck, ConvTranspose1d) {
   }
   auto f = [](const Inputs& v) { return conv_transpose1d(v[0], v[1], v[2], 2, 1); };
   expect_gradcheck(f, {transposed_leaf({2, 4, 5}, 4), leaf({4, 3, 4}, 5), leaf({3}, 6)}, "non-contiguous input");
+  expect_gradcheck(f, {leaf({2, 4, 5}, 7), VarD(randn({4, 3, 4}, 8)), VarD()}, "input only");
+  expect_gradcheck(f, {VarD(randn({2, 4, 5}, 9)), leaf({4, 3, 4}, 10), VarD()}, "weight only");
 }
 
 TEST(Gradcheck, GroupNorm) {
