@@ -1,0 +1,238 @@
+// The training configuration of CHECKPOINT.md ("Training configuration"): one JSON object with
+// `policy` (the policy configuration), `training` and `data`. Every absent key takes DP3's default;
+// an unknown key or a value of the wrong type is a forediff::Error naming the key.
+#pragma once
+
+#include <cmath>
+#include <optional>
+#include <string>
+
+#include <nlohmann/json.hpp>
+
+#include "forediff/core/error.hpp"
+#include "forediff/models/policy_config.hpp"
+#include "forediff/optim/ema.hpp"
+#include "forediff/optim/lr_schedule.hpp"
+
+namespace forediff {
+
+struct TrainingOptions {
+  uint64_t seed = 0;
+  int64_t batch_size = 128;
+  int64_t num_epochs = 3000;
+  std::optional<int64_t> max_steps;  // caps the optimiser steps (and the schedule's length)
+  double lr = 1e-4;
+  double beta1 = 0.95, beta2 = 0.999;
+  double eps = 1e-8;
+  double weight_decay = 1e-6;
+  std::string lr_scheduler = "cosine";
+  int64_t lr_warmup_steps = 500;
+  std::optional<double> grad_clip_norm;
+  bool ema_enabled = true;
+  EmaOptions ema;
+  double val_ratio = 0.02;
+  std::optional<int64_t> max_train_episodes;
+  int64_t checkpoint_every_epochs = 200;
+  // Extensions beyond DP3's yaml names:
+  int64_t val_every_epochs = 1;    // DP3's training.val_every
+  int64_t log_every_steps = 100;   // plain progress lines when stdout is not a terminal
+};
+
+struct DataOptions {
+  // Points per cloud after farthest point sampling. Absent: 512, or the dataset's own size when it has
+  // fewer. JSON null: the dataset's own size (no reduction).
+  std::optional<int64_t> num_points = 512;
+  std::string point_cloud_key = "point_cloud";
+  std::string state_key = "state";
+  std::string action_key = "action";
+};
+
+struct TrainConfig {
+  PolicyConfig policy;
+  bool action_dim_given = false, state_dim_given = false;  // otherwise taken from the dataset
+  TrainingOptions training;
+  DataOptions data;
+
+  static TrainConfig from_json(const nlohmann::json& j) {
+    FOREDIFF_CHECK(j.is_object(), "training config: expected a JSON object, got ", j.type_name());
+    TrainConfig c;
+    for (auto it = j.begin(); it != j.end(); ++it) {
+      const std::string& k = it.key();
+      const nlohmann::json& v = it.value();
+      if (k == "policy") {
+        FOREDIFF_CHECK(v.is_object(), "training config: policy: expected a JSON object, got ", v.type_name());
+        c.action_dim_given = v.contains("action_dim");
+        c.state_dim_given = v.contains("state_dim");
+        try {
+          c.policy = PolicyConfig::from_json(v);
+        } catch (const Error& e) {
+          fail("training config: policy: ", e.what());
+        }
+      } else if (k == "training") {
+        parse_training(v, c.training);
+      } else if (k == "data") {
+        parse_data(v, c.data);
+      } else {
+        fail("training config: ", k, ": unknown key (known: policy, training, data)");
+      }
+    }
+    return c;
+  }
+
+  nlohmann::json to_json() const {
+    const TrainingOptions& t = training;
+    nlohmann::json tj{{"seed", t.seed},
+                      {"batch_size", t.batch_size},
+                      {"num_epochs", t.num_epochs},
+                      {"max_steps", t.max_steps ? nlohmann::json(*t.max_steps) : nlohmann::json()},
+                      {"lr", t.lr},
+                      {"betas", {t.beta1, t.beta2}},
+                      {"eps", t.eps},
+                      {"weight_decay", t.weight_decay},
+                      {"lr_scheduler", t.lr_scheduler},
+                      {"lr_warmup_steps", t.lr_warmup_steps},
+                      {"grad_clip_norm", t.grad_clip_norm ? nlohmann::json(*t.grad_clip_norm) : nlohmann::json()},
+                      {"ema",
+                       {{"enabled", t.ema_enabled},
+                        {"power", t.ema.power},
+                        {"inv_gamma", t.ema.inv_gamma},
+                        {"min_value", t.ema.min_value},
+                        {"max_value", t.ema.max_value},
+                        {"update_after_step", t.ema.update_after_step}}},
+                      {"val_ratio", t.val_ratio},
+                      {"max_train_episodes",
+                       t.max_train_episodes ? nlohmann::json(*t.max_train_episodes) : nlohmann::json()},
+                      {"checkpoint_every_epochs", t.checkpoint_every_epochs},
+                      {"val_every_epochs", t.val_every_epochs},
+                      {"log_every_steps", t.log_every_steps}};
+    nlohmann::json dj{{"num_points", data.num_points ? nlohmann::json(*data.num_points) : nlohmann::json()},
+                      {"point_cloud_key", data.point_cloud_key},
+                      {"state_key", data.state_key},
+                      {"action_key", data.action_key}};
+    return {{"policy", policy.to_json()}, {"training", tj}, {"data", dj}};
+  }
+
+ private:
+  static int64_t get_int(const nlohmann::json& v, const std::string& key, int64_t min_value) {
+    FOREDIFF_CHECK(v.is_number_integer(), "training config: ", key, ": expected an integer, got ", v.type_name(), " ",
+                   v.dump());
+    const int64_t x = v.get<int64_t>();
+    FOREDIFF_CHECK(x >= min_value, "training config: ", key, ": must be >= ", min_value, ", got ", x);
+    return x;
+  }
+  static double get_number(const nlohmann::json& v, const std::string& key) {
+    FOREDIFF_CHECK(v.is_number(), "training config: ", key, ": expected a number, got ", v.type_name(), " ", v.dump());
+    const double x = v.get<double>();
+    FOREDIFF_CHECK(std::isfinite(x), "training config: ", key, ": must be finite, got ", v.dump());
+    return x;
+  }
+  static double get_nonneg(const nlohmann::json& v, const std::string& key) {
+    const double x = get_number(v, key);
+    FOREDIFF_CHECK(x >= 0, "training config: ", key, ": must be >= 0, got ", x);
+    return x;
+  }
+  static bool get_bool(const nlohmann::json& v, const std::string& key) {
+    FOREDIFF_CHECK(v.is_boolean(), "training config: ", key, ": expected true or false, got ", v.type_name(), " ",
+                   v.dump());
+    return v.get<bool>();
+  }
+  static std::string get_string(const nlohmann::json& v, const std::string& key) {
+    FOREDIFF_CHECK(v.is_string(), "training config: ", key, ": expected a string, got ", v.type_name(), " ",
+                   v.dump());
+    return v.get<std::string>();
+  }
+  static void check_object(const nlohmann::json& v, const std::string& key) {
+    FOREDIFF_CHECK(v.is_object(), "training config: ", key, ": expected a JSON object, got ", v.type_name());
+  }
+
+  static void parse_training(const nlohmann::json& j, TrainingOptions& t) {
+    check_object(j, "training");
+    for (auto it = j.begin(); it != j.end(); ++it) {
+      const std::string k = "training." + it.key();
+      const nlohmann::json& v = it.value();
+      const std::string& n = it.key();
+      if (n == "seed") t.seed = static_cast<uint64_t>(get_int(v, k, 0));
+      else if (n == "batch_size") t.batch_size = get_int(v, k, 1);
+      else if (n == "num_epochs") t.num_epochs = get_int(v, k, 0);
+      else if (n == "max_steps") t.max_steps = v.is_null() ? std::nullopt : std::optional<int64_t>(get_int(v, k, 0));
+      else if (n == "lr") t.lr = get_nonneg(v, k);
+      else if (n == "betas") {
+        FOREDIFF_CHECK(v.is_array() && v.size() == 2, "training config: ", k, ": expected [beta1, beta2], got ",
+                       v.dump());
+        t.beta1 = get_number(v[0], k + "[0]");
+        t.beta2 = get_number(v[1], k + "[1]");
+        FOREDIFF_CHECK(t.beta1 >= 0 && t.beta1 < 1 && t.beta2 >= 0 && t.beta2 < 1, "training config: ", k,
+                       ": each beta must be in [0, 1), got ", v.dump());
+      } else if (n == "eps") t.eps = get_nonneg(v, k);
+      else if (n == "weight_decay") t.weight_decay = get_nonneg(v, k);
+      else if (n == "lr_scheduler") {
+        t.lr_scheduler = get_string(v, k);
+        try {
+          parse_lr_schedule(t.lr_scheduler);
+        } catch (const Error&) {
+          fail("training config: ", k, ": unknown schedule \"", t.lr_scheduler,
+               "\" (expected \"constant\", \"linear\" or \"cosine\")");
+        }
+      } else if (n == "lr_warmup_steps") t.lr_warmup_steps = get_int(v, k, 0);
+      else if (n == "grad_clip_norm") {
+        if (v.is_null()) t.grad_clip_norm.reset();
+        else {
+          t.grad_clip_norm = get_number(v, k);
+          FOREDIFF_CHECK(*t.grad_clip_norm > 0, "training config: ", k, ": must be > 0, got ", *t.grad_clip_norm);
+        }
+      } else if (n == "ema") parse_ema(v, t);
+      else if (n == "val_ratio") {
+        t.val_ratio = get_nonneg(v, k);
+        FOREDIFF_CHECK(t.val_ratio < 1, "training config: ", k, ": must be in [0, 1), got ", t.val_ratio);
+      } else if (n == "max_train_episodes")
+        t.max_train_episodes = v.is_null() ? std::nullopt : std::optional<int64_t>(get_int(v, k, 1));
+      else if (n == "checkpoint_every_epochs") t.checkpoint_every_epochs = get_int(v, k, 1);
+      else if (n == "val_every_epochs") t.val_every_epochs = get_int(v, k, 1);
+      else if (n == "log_every_steps") t.log_every_steps = get_int(v, k, 1);
+      else
+        fail("training config: ", k,
+             ": unknown key (known: seed, batch_size, num_epochs, max_steps, lr, betas, eps, weight_decay, "
+             "lr_scheduler, lr_warmup_steps, grad_clip_norm, ema, val_ratio, max_train_episodes, "
+             "checkpoint_every_epochs, val_every_epochs, log_every_steps)");
+    }
+  }
+
+  static void parse_ema(const nlohmann::json& j, TrainingOptions& t) {
+    check_object(j, "training.ema");
+    for (auto it = j.begin(); it != j.end(); ++it) {
+      const std::string k = "training.ema." + it.key();
+      const std::string& n = it.key();
+      const nlohmann::json& v = it.value();
+      if (n == "enabled") t.ema_enabled = get_bool(v, k);
+      else if (n == "power") t.ema.power = get_nonneg(v, k);
+      else if (n == "inv_gamma") {
+        t.ema.inv_gamma = get_number(v, k);
+        FOREDIFF_CHECK(t.ema.inv_gamma > 0, "training config: ", k, ": must be > 0, got ", t.ema.inv_gamma);
+      } else if (n == "min_value") t.ema.min_value = get_number(v, k);
+      else if (n == "max_value") t.ema.max_value = get_number(v, k);
+      else if (n == "update_after_step") t.ema.update_after_step = get_int(v, k, 0);
+      else
+        fail("training config: ", k,
+             ": unknown key (known: enabled, power, inv_gamma, min_value, max_value, update_after_step)");
+    }
+    FOREDIFF_CHECK(t.ema.min_value >= 0 && t.ema.min_value <= t.ema.max_value && t.ema.max_value <= 1,
+                   "training config: training.ema: need 0 <= min_value <= max_value <= 1, got ", t.ema.min_value,
+                   " and ", t.ema.max_value);
+  }
+
+  static void parse_data(const nlohmann::json& j, DataOptions& d) {
+    check_object(j, "data");
+    for (auto it = j.begin(); it != j.end(); ++it) {
+      const std::string k = "data." + it.key();
+      const std::string& n = it.key();
+      const nlohmann::json& v = it.value();
+      if (n == "num_points") d.num_points = v.is_null() ? std::nullopt : std::optional<int64_t>(get_int(v, k, 1));
+      else if (n == "point_cloud_key") d.point_cloud_key = get_string(v, k);
+      else if (n == "state_key") d.state_key = get_string(v, k);
+      else if (n == "action_key") d.action_key = get_string(v, k);
+      else fail("training config: ", k, ": unknown key (known: num_points, point_cloud_key, state_key, action_key)");
+    }
+  }
+};
+
+}  // namespace forediff

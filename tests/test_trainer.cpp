@@ -1,0 +1,274 @@
+// The trainer: configuration parsing and errors, bit-identical resume after SIGINT, the NaN stop, and
+// small DP3 / ForeDiffusion policies learning a synthetic zarr dataset (actions a smooth function of
+// the state) well enough to beat the mean action on held-out episodes by far.
+#include <gtest/gtest.h>
+
+#include <cmath>
+#include <csignal>
+#include <cstring>
+#include <filesystem>
+#include <fstream>
+#include <random>
+
+#include "forediff/io/zarr.hpp"
+#include "forediff/models/checkpoint.hpp"
+#include "forediff/train/trainer.hpp"
+
+using namespace forediff;
+namespace fs = std::filesystem;
+
+namespace {
+
+std::string temp_dir(const std::string& name) {
+  const fs::path p = fs::temp_directory_path() / ("forediff_test_trainer_" + std::to_string(::getpid())) / name;
+  fs::remove_all(p);
+  fs::create_directories(p.parent_path());
+  return p.string();
+}
+
+// Episodes of a point moving on a circle: state [cos, sin, height], action a fixed smooth function of
+// the state, and a cloud of 48 points (xyz + rgb) around the state's position.
+std::string write_dataset(const std::string& name, int episodes = 6, int length = 40) {
+  const std::string dir = temp_dir(name);
+  const int64_t t_all = int64_t(episodes) * length, n = 48;
+  Tensor<float> state({t_all, 3}), action({t_all, 2}), cloud({t_all, n, 6});
+  std::vector<int64_t> ends;
+  std::mt19937 rng(7);
+  std::uniform_real_distribution<float> u(-0.15f, 0.15f);
+  std::vector<float> offsets(n * 3);
+  for (auto& o : offsets) o = u(rng);
+  int64_t f = 0;
+  for (int e = 0; e < episodes; ++e) {
+    const double phase = 1.1 * e, h = 0.4 * e / episodes;
+    for (int t = 0; t < length; ++t, ++f) {
+      const double a = 0.12 * t + phase;
+      float* s = state.data() + f * 3;
+      s[0] = float(std::cos(a)), s[1] = float(std::sin(a)), s[2] = float(h);
+      action.data()[f * 2] = float(0.8 * s[0] + s[2]);
+      action.data()[f * 2 + 1] = float(-0.6 * s[1] + 0.3 * s[0] * s[0]);
+      for (int64_t p = 0; p < n; ++p) {
+        float* q = cloud.data() + (f * n + p) * 6;
+        for (int c = 0; c < 3; ++c) q[c] = s[c] + offsets[p * 3 + c];
+        for (int c = 3; c < 6; ++c) q[c] = float(40 * c + p);
+      }
+    }
+    ends.push_back(f);
+  }
+  ZarrGroup root = ZarrGroup::create(dir);
+  ZarrGroup data = root.create_group("data"), meta = root.create_group("meta");
+  data.create_array("state", state);
+  data.create_array("action", action);
+  data.create_array("point_cloud", cloud);
+  meta.create_array("episode_ends", Tensor<int64_t>::from_vector({episodes}, ends));
+  return dir;
+}
+
+nlohmann::json small_config(const std::string& policy, int64_t max_steps) {
+  nlohmann::json p{{"policy", policy},     {"horizon", 8},         {"n_obs_steps", 2},
+                   {"n_action_steps", 4},  {"encoder_output_dim", 32}, {"state_mlp_size", {32}},
+                   {"down_dims", {16, 32, 64}}, {"kernel_size", 3}, {"n_groups", 4},
+                   {"diffusion_step_embed_dim", 16}};
+  return {{"policy", p},
+          {"training",
+           {{"seed", 3}, {"batch_size", 32}, {"num_epochs", 1000}, {"max_steps", max_steps}, {"lr", 2e-3},
+            {"lr_warmup_steps", 10}, {"val_ratio", 0.2}, {"checkpoint_every_epochs", 1000}, {"val_every_epochs", 25},
+            {"grad_clip_norm", 10.0}}},
+          {"data", {{"num_points", 32}}}};
+}
+
+std::vector<nlohmann::json> read_log(const std::string& path) {
+  std::ifstream in(path);
+  std::vector<nlohmann::json> out;
+  std::string line;
+  while (std::getline(in, line)) out.push_back(nlohmann::json::parse(line));
+  return out;
+}
+
+TEST(TrainConfig, EmptyObjectTakesDp3Defaults) {
+  const TrainConfig c = TrainConfig::from_json(nlohmann::json::object());
+  EXPECT_EQ(c.training.batch_size, 128);
+  EXPECT_EQ(c.training.num_epochs, 3000);
+  EXPECT_EQ(c.training.lr, 1e-4);
+  EXPECT_EQ(c.training.beta1, 0.95);
+  EXPECT_EQ(c.training.beta2, 0.999);
+  EXPECT_EQ(c.training.weight_decay, 1e-6);
+  EXPECT_EQ(c.training.lr_scheduler, "cosine");
+  EXPECT_EQ(c.training.lr_warmup_steps, 500);
+  EXPECT_TRUE(c.training.ema_enabled);
+  EXPECT_EQ(c.training.ema.power, 0.75);
+  EXPECT_EQ(c.training.ema.max_value, 0.9999);
+  EXPECT_EQ(c.training.val_ratio, 0.02);
+  EXPECT_EQ(c.training.checkpoint_every_epochs, 200);
+  EXPECT_FALSE(c.training.max_steps);
+  EXPECT_FALSE(c.training.grad_clip_norm);
+  EXPECT_EQ(*c.data.num_points, 512);
+  EXPECT_EQ(c.data.point_cloud_key, "point_cloud");
+  EXPECT_EQ(c.policy.down_dims, (std::vector<int64_t>{512, 1024, 2048}));
+  // to_json round-trips.
+  const TrainConfig d = TrainConfig::from_json(small_config("foresight", 7));
+  EXPECT_EQ(TrainConfig::from_json(d.to_json()).to_json(), d.to_json());
+}
+
+TEST(TrainConfig, ErrorsNameTheKey) {
+  auto message = [](const nlohmann::json& j) -> std::string {
+    try {
+      TrainConfig::from_json(j);
+    } catch (const Error& e) {
+      return e.what();
+    }
+    return "no error";
+  };
+  EXPECT_NE(message({{"trainig", nlohmann::json::object()}}).find("trainig"), std::string::npos);
+  EXPECT_NE(message({{"training", {{"lr", "fast"}}}}).find("training.lr"), std::string::npos);
+  EXPECT_NE(message({{"training", {{"batch_size", 0}}}}).find("training.batch_size"), std::string::npos);
+  EXPECT_NE(message({{"training", {{"betas", {0.9}}}}}).find("training.betas"), std::string::npos);
+  EXPECT_NE(message({{"training", {{"lr_scheduler", "step"}}}}).find("training.lr_scheduler"), std::string::npos);
+  EXPECT_NE(message({{"training", {{"ema", {{"decay", 0.9}}}}}}).find("training.ema.decay"), std::string::npos);
+  EXPECT_NE(message({{"training", {{"ema", {{"enabled", 1}}}}}}).find("training.ema.enabled"), std::string::npos);
+  EXPECT_NE(message({{"data", {{"num_points", -3}}}}).find("data.num_points"), std::string::npos);
+  EXPECT_NE(message({{"data", {{"colour", true}}}}).find("data.colour"), std::string::npos);
+  EXPECT_NE(message({{"policy", {{"down_dim", {1}}}}}).find("down_dim"), std::string::npos);
+  EXPECT_NE(message(nlohmann::json::array()).find("JSON object"), std::string::npos);
+}
+
+TEST(Trainer, PreparesDatasetWithSplitAndFarthestPointSampling) {
+  const std::string data = write_dataset("prep");
+  TrainConfig cfg = TrainConfig::from_json(small_config("dp3", 1));
+  const PreparedDataset d = prepare_dataset(data, cfg);
+  EXPECT_EQ(cfg.policy.state_dim, 3);  // taken from the dataset
+  EXPECT_EQ(cfg.policy.action_dim, 2);
+  EXPECT_EQ(d.buffer["point_cloud"].shape(), (Shape{240, 32, 6}));
+  EXPECT_EQ(d.n_val_episodes, 1);
+  // Windows per episode: L - horizon + pad_before + pad_after + 1 = 40 - 8 + 1 + 3 + 1.
+  EXPECT_EQ(d.train_windows.size(), 5u * 37u);
+  EXPECT_EQ(d.val_windows.size(), 37u);
+  cfg.policy.state_dim = 4;
+  cfg.state_dim_given = true;
+  EXPECT_THROW(prepare_dataset(data, cfg), Error);
+}
+
+// N steps straight == N/2 steps, SIGINT, resume, N/2 steps: every tensor of the resume state bitwise.
+TEST(Trainer, ResumeAfterSigintIsBitIdentical) {
+  const std::string data = write_dataset("resume_data", 4, 24);
+  nlohmann::json j = small_config("foresight", 14);
+  j["training"]["batch_size"] = 16;
+  j["training"]["val_ratio"] = 0.25;
+  j["training"]["checkpoint_every_epochs"] = 2;
+  TrainerOptions quiet;
+  quiet.progress = ProgressMode::kNone;
+  const std::string a = temp_dir("run_a"), b = temp_dir("run_b");
+  Trainer straight(TrainConfig::from_json(j), data, a, quiet);
+  const TrainResult ra = straight.run();
+  EXPECT_EQ(ra.steps, 14);
+  EXPECT_FALSE(ra.interrupted);
+
+  install_train_sigint_handler();
+  g_train_interrupted = 0;
+  TrainerOptions stop = quiet;
+  stop.before_step = [](int64_t step, DiffusionPolicy<float>&) {
+    if (step == 6) std::raise(SIGINT);
+  };
+  const TrainResult rb1 = Trainer(TrainConfig::from_json(j), data, b, stop).run();
+  EXPECT_TRUE(rb1.interrupted);
+  EXPECT_EQ(rb1.steps, 7);  // the step running when the signal came finishes, then the state is saved
+  g_train_interrupted = 0;
+  std::signal(SIGINT, SIG_DFL);
+  const TrainResult rb2 = Trainer(TrainConfig::from_json(j), data, b, quiet).run(/*resume=*/true);
+  EXPECT_EQ(rb2.steps, 14);
+
+  for (const char* file : {"/resume.safetensors", "/checkpoint.safetensors"}) {
+    const SafetensorsFile fa = SafetensorsFile::read(a + file), fb = SafetensorsFile::read(b + file);
+    ASSERT_EQ(fa.names(), fb.names()) << file;
+    for (const auto& n : fa.names()) {
+      ASSERT_EQ(fa.entry(n).end - fa.entry(n).begin, fb.entry(n).end - fb.entry(n).begin) << n;
+      EXPECT_EQ(0, std::memcmp(fa.raw_data(n), fb.raw_data(n), fa.entry(n).end - fa.entry(n).begin))
+          << file << ": tensor " << n << " differs";
+    }
+  }
+  const auto la = read_log(a + "/log.jsonl"), lb = read_log(b + "/log.jsonl");
+  ASSERT_EQ(la.size(), lb.size());
+  for (size_t i = 0; i < la.size(); ++i) EXPECT_EQ(la[i], lb[i]) << "log line " << i;
+  // The checkpoint is the EMA policy and loads as an inference checkpoint.
+  const LoadedPolicy<float> loaded = load_policy_checkpoint<float>(a + "/checkpoint.safetensors");
+  EXPECT_EQ(loaded.policy->config().policy, "foresight");
+  EXPECT_THROW(Trainer(TrainConfig::from_json(j), data, temp_dir("run_c"), quiet).run(true), Error);
+}
+
+TEST(Trainer, NonFiniteLossStopsAndKeepsLastGoodCheckpoint) {
+  const std::string data = write_dataset("nan_data", 4, 24);
+  nlohmann::json j = small_config("dp3", 40);
+  j["training"]["batch_size"] = 32;  // 3 training episodes x 21 windows: 2 steps per epoch
+  j["training"]["val_ratio"] = 0.25;
+  j["training"]["checkpoint_every_epochs"] = 1;
+  TrainerOptions o;
+  o.progress = ProgressMode::kNone;
+  o.before_step = [](int64_t step, DiffusionPolicy<float>& p) {
+    if (step == 5) p.named_parameters().back().second.value().fill_(std::nanf(""));
+  };
+  const std::string run = temp_dir("nan_run");
+  std::string msg;
+  try {
+    Trainer(TrainConfig::from_json(j), data, run, o).run();
+  } catch (const Error& e) {
+    msg = e.what();
+  }
+  EXPECT_NE(msg.find("at step 5"), std::string::npos) << msg;
+  EXPECT_NE(msg.find("step 4"), std::string::npos) << msg;  // the last checkpoint
+  const SafetensorsFile f = SafetensorsFile::read(run + "/checkpoint.safetensors");
+  EXPECT_EQ(f.metadata().at("train_step"), "4");
+  for (const auto& [n, t] : load_policy_checkpoint<float>(f).policy->state_dict())
+    for (int64_t k = 0; k < t.numel(); ++k) ASSERT_TRUE(std::isfinite(t.contiguous().data()[k])) << n;
+}
+
+// Trains a small policy and checks the loss falls and held-out actions beat the mean action by far.
+void train_and_check(const std::string& policy, const std::string& tag) {
+  const std::string data = write_dataset(tag + "_data");
+  TrainerOptions o;
+  o.progress = ProgressMode::kNone;
+  Trainer trainer(TrainConfig::from_json(small_config(policy, 300)), data, temp_dir(tag + "_run"), o);
+  const TrainResult r = trainer.run();
+  ASSERT_EQ(r.steps, 300);
+  const auto log = read_log(trainer.log_path());
+  double first = 0, last = 0;
+  int nf = 0, nl = 0;
+  for (const auto& l : log) {
+    if (!l.contains("loss")) continue;
+    const int64_t s = l["step"];
+    if (s < 5) first += l["loss"].get<double>(), ++nf;
+    if (s >= 280) last += l["loss"].get<double>(), ++nl;
+    EXPECT_TRUE(l.contains("diffusion_loss") && l.contains("consistency_loss") && l.contains("beta") &&
+                l.contains("lr"));
+  }
+  first /= nf, last /= nl;
+  EXPECT_LT(last, 0.25 * first) << policy << ": loss " << first << " -> " << last;
+  ASSERT_TRUE(r.val_loss);
+
+  // Held-out episode: the EMA policy's whole predicted trajectory against the truth.
+  const PreparedDataset& d = trainer.dataset();
+  const PolicyConfig& pc = trainer.config().policy;
+  std::vector<int64_t> idx;
+  for (size_t i = 0; i < d.val_windows.size(); ++i) idx.push_back(int64_t(i));
+  const PolicyBatch<float> batch = gather_batch(d, pc, d.val_windows, idx.data(), int64_t(idx.size()));
+  Generator gen(11);
+  SampleOptions<float> so;
+  so.generator = &gen;
+  const PolicyOutput<float> out = trainer.ema_policy().predict_action(batch.obs, so);
+  const Tensor<float>& all = d.buffer["action"];
+  std::vector<double> mean(2, 0.0);
+  for (int64_t f = 0; f < all.size(0); ++f)
+    for (int c = 0; c < 2; ++c) mean[c] += all.data()[f * 2 + c] / double(all.size(0));
+  double err = 0, base = 0;
+  const Tensor<float> pred = out.action_pred.contiguous();
+  for (int64_t k = 0; k < pred.numel(); ++k) {
+    const double truth = batch.action.data()[k];
+    err += std::pow(pred.data()[k] - truth, 2);
+    base += std::pow(mean[k % 2] - truth, 2);
+  }
+  EXPECT_LT(err, 0.1 * base) << policy << ": held-out MSE " << err / pred.numel() << " vs mean action "
+                             << base / pred.numel();
+}
+
+TEST(Trainer, SmallDp3LearnsSyntheticTask) { train_and_check("dp3", "dp3"); }
+TEST(Trainer, SmallForeDiffusionLearnsSyntheticTask) { train_and_check("foresight", "fd"); }
+
+}  // namespace
