@@ -1,0 +1,332 @@
+// The inference plan against the zoo policy's ordinary forward: float32 equal up to rounding, bfloat16
+// within a stated tolerance, bitwise identical for 1 and 2 threads, no heap allocation inside predict
+// after construction, kernels against their reference twins, and error paths.
+#include <gtest/gtest.h>
+
+#include <atomic>
+#include <cmath>
+#include <cstdlib>
+#include <new>
+
+#include "forediff/forediff.hpp"
+#include "forediff/infer/plan.hpp"
+
+// Counting global operator new / delete for this test binary (GCC flags free() in a replaced delete).
+#if defined(__GNUC__) && !defined(__clang__)
+#pragma GCC diagnostic ignored "-Wmismatched-new-delete"
+#endif
+namespace {
+std::atomic<long long> g_allocations{0};
+}
+void* operator new(std::size_t n) {
+  ++g_allocations;
+  if (void* p = std::malloc(n ? n : 1)) return p;
+  throw std::bad_alloc();
+}
+void* operator new[](std::size_t n) {
+  ++g_allocations;
+  if (void* p = std::malloc(n ? n : 1)) return p;
+  throw std::bad_alloc();
+}
+void* operator new(std::size_t n, std::align_val_t a) {
+  ++g_allocations;
+  const std::size_t al = static_cast<std::size_t>(a);
+  if (void* p = std::aligned_alloc(al, (n + al - 1) / al * al)) return p;
+  throw std::bad_alloc();
+}
+void operator delete(void* p) noexcept { std::free(p); }
+void operator delete[](void* p) noexcept { std::free(p); }
+void operator delete(void* p, std::size_t) noexcept { std::free(p); }
+void operator delete[](void* p, std::size_t) noexcept { std::free(p); }
+void operator delete(void* p, std::align_val_t) noexcept { std::free(p); }
+void operator delete(void* p, std::size_t, std::align_val_t) noexcept { std::free(p); }
+
+namespace forediff {
+namespace {
+
+using infer::InferencePlan;
+using infer::PlanOptions;
+using infer::WeightType;
+
+PolicyConfig small_config(const std::string& policy, const std::string& injection = "early") {
+  PolicyConfig c;
+  c.policy = policy;
+  c.down_dims = {32, 64, 128};
+  c.diffusion_step_embed_dim = 16;
+  c.encoder_output_dim = 24;
+  c.state_mlp_size = {16, 20};
+  c.state_dim = 5;
+  c.action_dim = 3;
+  c.foresight.injection = injection;
+  return c;
+}
+
+struct Fixture {
+  std::unique_ptr<DiffusionPolicy<float>> policy;
+  Observation<float> obs;
+  Tensor<float> noise;
+};
+
+Fixture make(const PolicyConfig& cfg, int64_t batch, int64_t points, uint64_t seed = 7) {
+  Fixture f;
+  Generator gen(seed);
+  f.policy = std::make_unique<DiffusionPolicy<float>>(cfg, gen);
+  const int64_t ch = cfg.use_pc_color ? 6 : 3;
+  f.policy->normalizer().fit("action", Tensor<float>::randn({50, cfg.action_dim}, gen, 0.2f, 2.0f));
+  f.policy->normalizer().fit("agent_pos", Tensor<float>::randn({50, cfg.state_dim}, gen, -0.5f, 1.5f));
+  f.policy->normalizer().fit("point_cloud", Tensor<float>::rand({200, ch}, gen, -1.0f, 1.0f));
+  f.obs.agent_pos = Tensor<float>::randn({batch, cfg.n_obs_steps, cfg.state_dim}, gen);
+  if (cfg.uses_point_cloud()) f.obs.point_cloud = Tensor<float>::rand({batch, cfg.n_obs_steps, points, ch}, gen, -1.0f, 1.0f);
+  f.noise = Tensor<float>::randn({batch, cfg.horizon, cfg.action_dim}, gen);
+  return f;
+}
+
+double max_abs_diff(const Tensor<float>& a, const Tensor<float>& b) {
+  EXPECT_EQ(a.shape(), b.shape());
+  double m = 0;
+  for (int64_t i = 0; i < a.numel(); ++i) m = std::max(m, std::fabs(double(a.data()[i]) - b.data()[i]));
+  return m;
+}
+double max_abs(const Tensor<float>& a) {
+  double m = 0;
+  for (int64_t i = 0; i < a.numel(); ++i) m = std::max(m, std::fabs(double(a.data()[i])));
+  return m;
+}
+
+PolicyOutput<float> zoo(const Fixture& f) {
+  SampleOptions<float> so;
+  so.initial_noise = &f.noise;
+  return f.policy->predict_action(f.obs, so);
+}
+PolicyOutput<float> planned(const Fixture& f, PlanOptions o) {
+  InferencePlan plan(*f.policy, o);
+  SampleOptions<float> so;
+  so.initial_noise = &f.noise;
+  const auto& out = plan.predict(f.obs, so);
+  return PolicyOutput<float>{out.action.clone(), out.action_pred.clone()};
+}
+
+// float32: rounding only (the planned path sums in another order and splits the FiLM Linear).
+constexpr double kF32Tol = 1e-4;
+// bfloat16 weights (8 significant bits): per-weight relative error 2^-9, a few 1e-3 on actions in [-2, 2].
+constexpr double kBf16Tol = 5e-2;
+
+void check_policy(const PolicyConfig& cfg, int64_t batch) {
+  const int64_t N = 24;
+  const Fixture f = make(cfg, batch, N);
+  const PolicyOutput<float> ref = zoo(f);
+  PlanOptions o;
+  o.batch = batch, o.num_points = N, o.threads = 1;
+  const PolicyOutput<float> p1 = planned(f, o);
+  const double scale = std::max(1.0, max_abs(ref.action_pred));
+  EXPECT_LE(max_abs_diff(p1.action_pred, ref.action_pred) / scale, kF32Tol);
+  EXPECT_LE(max_abs_diff(p1.action, ref.action) / scale, kF32Tol);
+  o.threads = 2;
+  const PolicyOutput<float> p2 = planned(f, o);
+  EXPECT_EQ(p1.action_pred.to_vector(), p2.action_pred.to_vector()) << "1 and 2 threads differ";
+  o.reference = true;
+  const PolicyOutput<float> pr = planned(f, o);
+  EXPECT_LE(max_abs_diff(pr.action_pred, ref.action_pred) / scale, kF32Tol);
+  o.reference = false;
+  o.weights = WeightType::kBFloat16;
+  const PolicyOutput<float> pb = planned(f, o);
+  const double bf = max_abs_diff(pb.action_pred, ref.action_pred) / scale;
+  std::cout << "  " << cfg.policy << " batch " << batch << ": f32 err "
+            << max_abs_diff(p1.action_pred, ref.action_pred) << ", bf16 err " << bf << " (scale " << scale << ")\n";
+  EXPECT_LE(bf, kBf16Tol);
+  EXPECT_GT(bf, 0.0) << "bf16 weights should change the result";
+  o.threads = 1;
+  const PolicyOutput<float> pb1 = planned(f, o);
+  EXPECT_EQ(pb1.action_pred.to_vector(), pb.action_pred.to_vector()) << "bf16: 1 and 2 threads differ";
+}
+
+TEST(InferPlan, Dp3MatchesZooPolicy) { check_policy(small_config("dp3"), 1); }
+TEST(InferPlan, Dp3BatchedMatchesZooPolicy) { check_policy(small_config("dp3"), 3); }
+TEST(InferPlan, ForesightEarlyMatchesZooPolicy) { check_policy(small_config("foresight", "early"), 2); }
+TEST(InferPlan, ForesightMidMatchesZooPolicy) { check_policy(small_config("foresight", "mid"), 1); }
+TEST(InferPlan, ForesightNoInjectionMatchesZooPolicy) { check_policy(small_config("foresight", "none"), 1); }
+TEST(InferPlan, LowdimMatchesZooPolicy) { check_policy(small_config("lowdim"), 2); }
+
+TEST(InferPlan, VariantsMatchZooPolicy) {
+  PolicyConfig c = small_config("dp3");
+  c.use_pc_color = true;
+  c.cond_predict_scale = false;
+  c.down_dims = {24, 48};
+  c.kernel_size = 3;
+  c.horizon = 8;
+  c.n_action_steps = 4;
+  c.noise_scheduler.prediction_type = PredictionType::Epsilon;
+  c.noise_scheduler.eta = 0.5;
+  const Fixture f = make(c, 2, 40);
+  Generator g1(99), g2(99);
+  SampleOptions<float> so;
+  so.generator = &g1;  // initial noise and the eta noise both from the generator
+  const PolicyOutput<float> ref = f.policy->predict_action(f.obs, so);
+  PlanOptions o;
+  o.batch = 2, o.num_points = 40, o.threads = 2;
+  InferencePlan plan(*f.policy, o);
+  so.generator = &g2;
+  const auto& out = plan.predict(f.obs, so);
+  EXPECT_LE(max_abs_diff(out.action_pred, ref.action_pred) / std::max(1.0, max_abs(ref.action_pred)), kF32Tol);
+}
+
+TEST(InferPlan, OneBlockUnet) {
+  PolicyConfig c = small_config("dp3");
+  c.down_dims = {40};
+  const Fixture f = make(c, 1, 16);
+  const PolicyOutput<float> ref = zoo(f);
+  PlanOptions o;
+  o.num_points = 16;
+  EXPECT_LE(max_abs_diff(planned(f, o).action_pred, ref.action_pred) / std::max(1.0, max_abs(ref.action_pred)), kF32Tol);
+}
+
+TEST(InferPlan, NoHeapAllocationInsidePredict) {
+  const Fixture f = make(small_config("foresight"), 2, 32);
+  PlanOptions o;
+  o.batch = 2, o.num_points = 32, o.threads = 2;
+  InferencePlan plan(*f.policy, o);
+  SampleOptions<float> so;
+  so.initial_noise = &f.noise;
+  plan.predict(f.obs, so);  // warm-up (starts the thread team)
+  const long long before = g_allocations.load();
+  for (int i = 0; i < 3; ++i) plan.predict(f.obs, so);
+  plan.denoise_once(3);
+  EXPECT_EQ(g_allocations.load() - before, 0);
+  // The counter works: the ordinary path allocates.
+  const long long b2 = g_allocations.load();
+  (void)zoo(f);
+  EXPECT_GT(g_allocations.load() - b2, 0);
+}
+
+TEST(InferPlan, PredictIsRepeatable) {
+  const Fixture f = make(small_config("dp3"), 1, 32);
+  PlanOptions o;
+  o.num_points = 32;
+  InferencePlan plan(*f.policy, o);
+  SampleOptions<float> so;
+  so.initial_noise = &f.noise;
+  const auto a = plan.predict(f.obs, so).action_pred.to_vector();
+  plan.denoise_once(0);  // disturbs the trajectory; predict must restart from the noise
+  EXPECT_EQ(plan.predict(f.obs, so).action_pred.to_vector(), a);
+}
+
+TEST(InferPlan, ReportsSizes) {
+  const Fixture f = make(small_config("dp3"), 1, 32);
+  PlanOptions o;
+  o.num_points = 32;
+  InferencePlan p32(*f.policy, o);
+  o.weights = WeightType::kBFloat16;
+  InferencePlan p16(*f.policy, o);
+  EXPECT_GT(p32.unet_weight_bytes(), 0);
+  EXPECT_DOUBLE_EQ(p32.unet_weight_bytes(), 2 * p16.unet_weight_bytes());
+  EXPECT_DOUBLE_EQ(p32.unet_flops(), p16.unet_flops());
+  EXPECT_GT(p32.action_flops(), 10 * p32.unet_flops());
+}
+
+TEST(InferPlan, Errors) {
+  const Fixture f = make(small_config("dp3"), 2, 32);
+  PlanOptions o;
+  o.batch = 2;
+  EXPECT_THROW(InferencePlan(*f.policy, o), Error);  // num_points missing
+  o.num_points = 31;
+  InferencePlan plan(*f.policy, o);
+  SampleOptions<float> so;
+  so.initial_noise = &f.noise;
+  EXPECT_THROW(plan.predict(f.obs, so), Error);  // 32 points, plan for 31
+  o.num_points = 32;
+  o.batch = 1;
+  InferencePlan p1(*f.policy, o);
+  EXPECT_THROW(p1.predict(f.obs, so), Error);  // batch 2 for a batch-1 plan
+  o.batch = 2;
+  InferencePlan p2(*f.policy, o);
+  EXPECT_THROW(p2.predict(f.obs, SampleOptions<float>{}), Error);  // neither noise nor generator
+  EXPECT_THROW(p2.denoise_once(10), Error);
+  PolicyConfig c = small_config("dp3");
+  c.noise_scheduler.type = SchedulerType::DDPM;
+  const Fixture g = make(c, 1, 8);
+  o.batch = 1, o.num_points = 8;
+  EXPECT_THROW(InferencePlan(*g.policy, o), Error);
+}
+
+// ---- kernels against their twins ----
+TEST(InferKernels, GemmMatchesReference) {
+  Generator gen(3);
+  for (auto wt : {WeightType::kFloat32, WeightType::kBFloat16})
+    for (int64_t rows : {1, 5, 13})
+      for (int64_t ncols : {1, 4, 7, 13}) {
+        const int64_t depth = 48;
+        const Tensor<float> w = Tensor<float>::randn({rows, depth}, gen);
+        const Tensor<float> x = Tensor<float>::randn({ncols, depth}, gen);
+        infer::PackedWeights pw;
+        pw.pack(rows, depth, wt, [&](int64_t r, int64_t j) { return w.data()[r * depth + j]; });
+        for (int64_t r = 0; r < rows; ++r) pw.bias[static_cast<size_t>(r)] = 0.1f * static_cast<float>(r);
+        std::vector<float> out(static_cast<size_t>(ncols * rows)), ref(out.size());
+        infer::GemmTask t, tr;
+        t.w = tr.w = &pw;
+        t.col_tile = 5;
+        for (int64_t c = 0; c < ncols; ++c) {
+          t.in.push_back(x.data() + c * depth);
+          tr.in.push_back(x.data() + c * depth);
+          t.out.push_back(out.data() + c * rows);
+          tr.out.push_back(ref.data() + c * rows);
+        }
+        infer::gemm_rows(t, 0, rows);
+        infer::gemm_reference(tr);
+        for (size_t i = 0; i < out.size(); ++i) EXPECT_NEAR(out[i], ref[i], 1e-4) << i;
+        // Split over "threads": bitwise the same.
+        std::vector<float> whole = out;
+        for (int n : {2, 3})
+          for (int tid = 0; tid < n; ++tid) {
+            int64_t r0, r1;
+            infer::split_rows(rows, tid, n, &r0, &r1);
+            infer::gemm_rows(t, r0, r1);
+          }
+        EXPECT_EQ(out, whole);
+      }
+}
+
+TEST(InferKernels, Bf16RoundingAndMish) {
+  EXPECT_EQ(infer::float_to_bf16(1.0f), 0x3f80);
+  EXPECT_EQ(infer::bf16_to_float(infer::float_to_bf16(1.00390625f)), 1.0f);   // tie to even
+  EXPECT_EQ(infer::bf16_to_float(infer::float_to_bf16(1.01171875f)), 1.015625f);  // tie to even (up)
+  EXPECT_TRUE(std::isnan(infer::bf16_to_float(infer::float_to_bf16(std::nanf("")))));
+  for (float x = -30.0f; x < 30.0f; x += 0.37f)
+    EXPECT_NEAR(infer::mish(x), infer::mish_reference(x), 1e-6 * std::max(1.0f, std::fabs(x))) << x;
+}
+
+TEST(InferKernels, GroupNormFusedMatchesReference) {
+  Generator gen(5);
+  const int64_t L = 6, C = 16, ld = 16;
+  const Tensor<float> src = Tensor<float>::randn({L, ld}, gen, 0.5f, 2.0f);
+  const Tensor<float> res = Tensor<float>::randn({L, ld}, gen);
+  const Tensor<float> film = Tensor<float>::randn({2 * C}, gen);
+  const Tensor<float> gb = Tensor<float>::randn({2 * C}, gen);
+  std::vector<float> a(L * ld), b(L * ld);
+  for (int64_t g = 0; g < 4; ++g) {
+    infer::GroupNormJob j{src.data(), ld, L, g * 4, 4, gb.data(), gb.data() + C, 1e-5, film.data(), film.data() + C,
+                          res.data(), ld, a.data(), ld, b.data(), ld};
+    infer::group_norm_mish(j);
+    std::vector<float> r(L * ld);
+    j.dst = r.data(), j.dst2 = nullptr;
+    infer::group_norm_mish<true>(j);
+    for (int64_t l = 0; l < L; ++l)
+      for (int64_t c = g * 4; c < g * 4 + 4; ++c) {
+        EXPECT_NEAR(a[l * ld + c], r[l * ld + c], 1e-5);
+        EXPECT_EQ(a[l * ld + c], b[l * ld + c]);
+        // Plain formula.
+        double m = 0, v = 0;
+        for (int64_t ll = 0; ll < L; ++ll)
+          for (int64_t cc = g * 4; cc < g * 4 + 4; ++cc) m += src.data()[ll * ld + cc];
+        m /= L * 4;
+        for (int64_t ll = 0; ll < L; ++ll)
+          for (int64_t cc = g * 4; cc < g * 4 + 4; ++cc) v += std::pow(src.data()[ll * ld + cc] - m, 2);
+        v /= L * 4;
+        const double n = (src.data()[l * ld + c] - m) / std::sqrt(v + 1e-5) * gb.data()[c] + gb.data()[C + c];
+        const double want = film.data()[c] * infer::mish_reference(float(n)) + film.data()[C + c] + res.data()[l * ld + c];
+        EXPECT_NEAR(a[l * ld + c], want, 1e-4);
+      }
+  }
+}
+
+}  // namespace
+}  // namespace forediff
