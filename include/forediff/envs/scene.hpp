@@ -179,8 +179,8 @@ class Scene {
     return false;
   }
 
-  // Finger opening. Closing on an object that lies between the fingers stops at its width, centres it
-  // between them and grasps it; opening releases whatever is held.
+  // Finger opening. Closing on an object whose centre lies between the fingers slides it to the middle,
+  // stops at its width and grasps it; opening releases whatever is held.
   void update_fingers(double g) {
     using G = GripperSpec;
     const double target = G::kMaxWidth * (1 - g) / 2;
@@ -198,19 +198,26 @@ class Scene {
       const Vec3& t = gripper.tcp;
       for (size_t i = 0; i < objects.size(); ++i) {
         const Solid& s = objects[i].solid;
-        const double hy = s.half_y();
-        const bool between = std::abs(s.center.y - t.y) + hy <= gripper.width / 2 + 1e-6 &&
+        const double hy = s.half_y(), off = s.center.y - t.y;
+        const bool between = std::abs(off) < gripper.width / 2 &&
                              std::abs(s.center.x - t.x) < G::kFingerHalfX + s.half_x() &&
                              std::min(s.zmax(), t.z + G::kFingerHalfZ) - std::max(s.zmin(), t.z - G::kFingerHalfZ) > 0.005;
-        if (between && w <= 2 * hy) {
-          Solid centred = s;
-          centred.center.y = t.y;
-          if (hits_static(centred) || hits_object(centred, int(i), -1)) continue;
-          objects[i].solid = centred;
-          objects[i].vz = 0;
+        if (!between || std::abs(off) + hy <= w / 2) continue;
+        // The nearer finger reaches the object and slides it toward the middle; at the object's width
+        // both fingers touch and it is held.
+        Solid pushed = s;
+        const double room = std::max(0.0, w / 2 - hy);
+        pushed.center.y = t.y + std::clamp(off, -room, room);
+        if (hits_static(pushed) || hits_object(pushed, int(i), -1)) {
+          w = gripper.width;  // jammed: the fingers stay where they are
+          break;
+        }
+        objects[i].solid = pushed;
+        if (w <= 2 * hy) {
           w = 2 * hy;
+          objects[i].vz = 0;
           gripper.held = int(i);
-          gripper.hold_offset = centred.center - t;
+          gripper.hold_offset = pushed.center - t;
           break;
         }
       }

@@ -1,0 +1,116 @@
+// forediff-eval: closed-loop evaluation of a policy checkpoint on a built-in (or registered) task, as
+// DP3's MultiStepWrapper runs it (n_obs_steps observations stacked, n_action_steps executed per call),
+// all episodes batched into one predict_action call per round. Prints one JSON line; any problem: one
+// line on stderr, exit status 2.
+#include <algorithm>
+#include <cstdio>
+#include <string>
+#include <vector>
+
+#include <nlohmann/json.hpp>
+
+#include "cli_args.hpp"
+#include "forediff/envs/rollout.hpp"
+#include "forediff/models/checkpoint.hpp"
+
+namespace {
+
+const char* kUsage =
+    "usage: forediff-eval --checkpoint POLICY.safetensors --task T --episodes N --seed S [--threads N]\n"
+    "                     [--points P] [--noise STD]\n"
+    "Episode i resets with seed S + i. Clouds have the number of points the checkpoint's metadata names\n"
+    "(num_points, or data.num_points of an embedded training config), else --points (default 512).\n";
+
+double median(std::vector<double> v) {
+  if (v.empty()) return 0;
+  std::sort(v.begin(), v.end());
+  const size_t n = v.size();
+  return n % 2 ? v[n / 2] : 0.5 * (v[n / 2 - 1] + v[n / 2]);
+}
+
+// The cloud size the policy was trained with, where the checkpoint records it.
+long long checkpoint_num_points(const forediff::SafetensorsFile& f) {
+  const auto& meta = f.metadata();
+  auto as_int = [](const nlohmann::json& v) -> long long { return v.is_number_integer() ? v.get<long long>() : 0; };
+  if (auto it = meta.find("num_points"); it != meta.end()) {
+    const auto j = nlohmann::json::parse(it->second, nullptr, false);
+    if (as_int(j) > 0) return as_int(j);
+  }
+  for (const auto& [key, value] : meta) {
+    const auto j = nlohmann::json::parse(value, nullptr, false);
+    if (j.is_object() && j.contains("data") && j["data"].is_object() && j["data"].contains("num_points") &&
+        as_int(j["data"]["num_points"]) > 0)
+      return as_int(j["data"]["num_points"]);
+  }
+  return 0;
+}
+
+int run(int argc, char** argv) {
+  forediff::cli::Args args(argc, argv, {"checkpoint", "task", "episodes", "seed", "threads", "points", "noise"}, {});
+  if (args.help()) {
+    std::fputs(kUsage, stdout);
+    return 0;
+  }
+  const std::string checkpoint = args.required("checkpoint"), task = args.required("task");
+  const long long episodes = args.get_int("episodes", 20, 1);
+  const long long seed = args.get_int("seed", 0, 0);
+  const long long threads = args.get_int("threads", 0, 1);
+  double noise = 0;
+  if (args.has("noise")) {
+    const std::string v = args.get("noise", "0");
+    char* end = nullptr;
+    noise = std::strtod(v.c_str(), &end);
+    FOREDIFF_CHECK(!v.empty() && end && *end == '\0' && noise >= 0 && noise < 1,
+                   "option --noise expects a number in [0, 1), got '", v, "'");
+  }
+  if (threads > 0) forediff::set_num_threads(int(threads));
+  forediff::env_entry(task);
+
+  const auto file = forediff::SafetensorsFile::read(checkpoint);
+  auto loaded = forediff::load_policy_checkpoint<float>(file);
+  const auto& policy = *loaded.policy;
+  const auto& cfg = policy.config();
+  forediff::EvalOptions o;
+  o.episodes = episodes;
+  o.seed = uint64_t(seed);
+  o.noise_std = noise;
+  const long long from_file = checkpoint_num_points(file);
+  o.num_points = from_file > 0 ? from_file : args.get_int("points", 512, 1);
+  o.cloud_channels = cfg.use_pc_color ? 6 : 3;
+  const std::string pc_scale = "normalizer.params_dict.point_cloud.scale";
+  if (cfg.uses_point_cloud() && file.contains(pc_scale)) {
+    const auto shape = file.shape(pc_scale);
+    FOREDIFF_CHECK(!shape.empty() && (shape.back() == 3 || shape.back() == 6), checkpoint, ": '", pc_scale,
+                   "' has shape ", forediff::to_string(shape), ", expected [3] or [6]");
+    o.cloud_channels = shape.back();
+  }
+  const forediff::EvalResult r = forediff::evaluate_policy(policy, task, o);
+  const nlohmann::json j{{"task", task},
+                         {"policy", cfg.policy},
+                         {"success_rate", r.success_rate},
+                         {"mean_episode_length", r.mean_episode_length},
+                         {"episodes", r.episodes},
+                         {"successes", int64_t(std::count(r.successes.begin(), r.successes.end(), 1))},
+                         {"seed", seed},
+                         {"num_points", o.num_points},
+                         {"n_obs_steps", cfg.n_obs_steps},
+                         {"n_action_steps", cfg.n_action_steps},
+                         {"predict_calls", int64_t(r.predict_ms.size())},
+                         {"ms_per_predict_median", median(r.predict_ms)},
+                         {"threads", forediff::get_num_threads()}};
+  std::printf("%s\n", j.dump().c_str());
+  return 0;
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  try {
+    return run(argc, argv);
+  } catch (const std::exception& e) {
+    std::string msg = e.what();
+    std::replace(msg.begin(), msg.end(), '\n', ' ');
+    std::fprintf(stderr, "forediff-eval: error: %s\n", msg.c_str());
+    return 2;
+  }
+}

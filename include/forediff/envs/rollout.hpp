@@ -1,0 +1,241 @@
+// Rollouts on registered environments: expert demonstrations written in DP3's zarr layout, and
+// closed-loop evaluation of a diffusion policy with DP3's MultiStepWrapper protocol (n_obs_steps frames
+// stacked, the first repeated at reset; n_action_steps executed per call), batched across episodes.
+#pragma once
+
+#include <algorithm>
+#include <chrono>
+#include <cstdint>
+#include <exception>
+#include <filesystem>
+#include <string>
+#include <vector>
+
+#include <nlohmann/json.hpp>
+
+#include "forediff/core/error.hpp"
+#include "forediff/core/tensor.hpp"
+#include "forediff/core/threading.hpp"
+#include "forediff/envs/registry.hpp"
+#include "forediff/io/zarr.hpp"
+#include "forediff/models/diffusion_policy.hpp"
+
+namespace forediff {
+
+// Expert demonstrations, frames of all kept episodes concatenated (DP3's replay buffer layout).
+struct DemoSet {
+  int64_t num_points = 0, state_dim = 0, action_dim = 0;
+  std::vector<float> point_cloud;     // [frames, num_points, 6]
+  std::vector<float> state;           // [frames, state_dim]
+  std::vector<float> action;          // [frames, action_dim]
+  std::vector<int64_t> episode_ends;  // cumulative frame count at the end of each episode
+  std::vector<uint64_t> seeds;        // reset seed of each kept episode
+  int64_t attempts = 0;               // episodes run, kept or not
+  int64_t frames() const { return episode_ends.empty() ? 0 : episode_ends.back(); }
+};
+
+// Runs the task's expert from reset seeds seed, seed + 1, ... and keeps the first `episodes` episodes in
+// which it succeeds (frames up to and including the step that first satisfied the success rule). Each
+// frame holds the observation the action was chosen from, as DP3's demo script records. Gives up after
+// 10 * episodes + 10 attempts.
+inline DemoSet collect_demonstrations(const std::string& task, int64_t episodes, int64_t num_points, uint64_t seed,
+                                      double noise_std = 0.0) {
+  FOREDIFF_CHECK(episodes >= 1 && num_points >= 1, "collect_demonstrations: episodes ", episodes, " and points ",
+                 num_points, " must be >= 1");
+  EnvOptions opt;
+  opt.num_points = num_points;
+  opt.noise_std = noise_std;
+  auto env = make_env(task, opt);
+  DemoSet d;
+  d.num_points = num_points;
+  d.state_dim = env->state_dim();
+  d.action_dim = env->action_dim();
+  const int64_t max_attempts = 10 * episodes + 10;
+  while (int64_t(d.episode_ends.size()) < episodes) {
+    FOREDIFF_CHECK(d.attempts < max_attempts, "collect_demonstrations: the expert of '", task, "' succeeded in only ",
+                   d.episode_ends.size(), " of ", d.attempts, " episodes");
+    const uint64_t s = seed + uint64_t(d.attempts++);
+    EnvObservation obs = env->reset(s);
+    std::vector<float> pc, st, ac;
+    bool ok = false;
+    for (int64_t t = 0; t < env->max_episode_steps(); ++t) {
+      auto a = env->expert_action();
+      FOREDIFF_CHECK(a.has_value(), "collect_demonstrations: task '", task, "' has no scripted expert");
+      FOREDIFF_CHECK(obs.point_cloud.defined() && obs.point_cloud.numel() == num_points * 6,
+                     "collect_demonstrations: task '", task, "' returned a cloud of shape ",
+                     to_string(obs.point_cloud.defined() ? obs.point_cloud.shape() : Shape{}), ", expected [",
+                     num_points, ", 6]");
+      const float* p = obs.point_cloud.contiguous().data();
+      pc.insert(pc.end(), p, p + num_points * 6);
+      const Tensor<float> sc = obs.state.contiguous();
+      st.insert(st.end(), sc.data(), sc.data() + d.state_dim);
+      ac.insert(ac.end(), a->begin(), a->end());
+      EnvStep r = env->step(*a);
+      obs = r.observation;
+      if (r.info.success) {
+        ok = true;
+        break;
+      }
+      if (r.done) break;
+    }
+    if (!ok) continue;
+    d.point_cloud.insert(d.point_cloud.end(), pc.begin(), pc.end());
+    d.state.insert(d.state.end(), st.begin(), st.end());
+    d.action.insert(d.action.end(), ac.begin(), ac.end());
+    d.episode_ends.push_back(d.frames() + int64_t(ac.size()) / d.action_dim);
+    d.seeds.push_back(s);
+  }
+  return d;
+}
+
+// Writes the demonstrations as DP3's zarr v2 store: data/point_cloud float32 (T, N, 6), data/state
+// float32 (T, Ds), data/action float32 (T, Da), meta/episode_ends int64 (E,), Blosc zstd level 3 with
+// byte shuffle, chunks of 100 frames. Built in a sibling temporary folder and renamed into place; an
+// existing zarr group at `path` is replaced, any other existing path is refused.
+inline void write_dp3_zarr(const std::string& path, const DemoSet& d, const nlohmann::json& attrs = nullptr) {
+  namespace fs = std::filesystem;
+  const int64_t T = d.frames();
+  FOREDIFF_CHECK(T > 0, "write_dp3_zarr: no frames to write");
+  FOREDIFF_CHECK(int64_t(d.point_cloud.size()) == T * d.num_points * 6 && int64_t(d.state.size()) == T * d.state_dim &&
+                     int64_t(d.action.size()) == T * d.action_dim,
+                 "write_dp3_zarr: array sizes do not match ", T, " frames");
+  std::error_code ec;
+  const fs::path target(path);
+  const bool exists = fs::exists(target, ec);
+  FOREDIFF_CHECK(!exists || fs::is_regular_file(target / ".zgroup", ec), "write_dp3_zarr: '", path,
+                 "' exists and is not a zarr group; refusing to overwrite it");
+  const fs::path tmp = target.string() + ".tmp-" + std::to_string(std::chrono::steady_clock::now().time_since_epoch().count());
+  try {
+    ZarrGroup root = ZarrGroup::create(tmp.string());
+    ZarrGroup data = root.create_group("data"), meta = root.create_group("meta");
+    ZarrWriteOptions opt;  // Blosc zstd 3, byte shuffle, 100 frames per chunk
+    data.create_array("point_cloud", Tensor<float>::from_vector({T, d.num_points, 6}, d.point_cloud), opt);
+    data.create_array("state", Tensor<float>::from_vector({T, d.state_dim}, d.state), opt);
+    data.create_array("action", Tensor<float>::from_vector({T, d.action_dim}, d.action), opt);
+    meta.create_array("episode_ends",
+                      Tensor<int64_t>::from_vector({int64_t(d.episode_ends.size())}, d.episode_ends), opt);
+    if (!attrs.is_null()) root.set_attrs(attrs);
+    if (exists) fs::remove_all(target);
+    fs::rename(tmp, target);
+  } catch (...) {
+    fs::remove_all(tmp, ec);
+    throw;
+  }
+}
+
+struct EvalOptions {
+  int64_t episodes = 20;
+  uint64_t seed = 0;             // episode i resets with seed + i; the policy's noise comes from seed too
+  int64_t num_points = 512;      // cloud size the policy expects
+  int64_t cloud_channels = 3;    // 3 (xyz) or 6 (xyz + rgb), as the policy's normaliser was fitted
+  double noise_std = 0.0;
+};
+
+struct EvalResult {
+  double success_rate = 0;
+  double mean_episode_length = 0;
+  int64_t episodes = 0;
+  std::vector<int> successes;             // per episode, 1 when the success rule held at some step
+  std::vector<int64_t> lengths;           // per episode, steps run (until success or the time limit)
+  std::vector<double> predict_ms;         // wall time of each predict_action call
+  std::vector<int64_t> predict_batch;     // batch size of each call
+};
+
+// Closed-loop evaluation: all episodes run together, one predict_action call per round with a batch of
+// the episodes still running. An episode ends at its first success or at max_episode_steps.
+template <class T>
+EvalResult evaluate_policy(const DiffusionPolicy<T>& policy, const std::string& task, const EvalOptions& o) {
+  const PolicyConfig& cfg = policy.config();
+  FOREDIFF_CHECK(o.episodes >= 1, "evaluate_policy: episodes must be >= 1, got ", o.episodes);
+  FOREDIFF_CHECK(o.cloud_channels == 3 || o.cloud_channels == 6, "evaluate_policy: cloud_channels must be 3 or 6, got ",
+                 o.cloud_channels);
+  const bool clouds = cfg.uses_point_cloud();
+  EnvOptions eo;
+  eo.num_points = clouds ? o.num_points : 0;
+  eo.noise_std = o.noise_std;
+  const int64_t E = o.episodes, To = cfg.n_obs_steps, Ta = cfg.n_action_steps, P = o.num_points,
+                C = o.cloud_channels;
+  std::vector<std::unique_ptr<Env>> envs;
+  for (int64_t i = 0; i < E; ++i) envs.push_back(make_env(task, eo));
+  const int64_t Ds = envs[0]->state_dim(), Da = envs[0]->action_dim();
+  FOREDIFF_CHECK(Ds == cfg.state_dim && Da == cfg.action_dim, "evaluate_policy: task '", task, "' has state ", Ds,
+                 " and action ", Da, " dimensions, the policy ", cfg.state_dim, " and ", cfg.action_dim);
+  // Per episode, the last To observations, oldest first.
+  std::vector<std::vector<EnvObservation>> hist(static_cast<size_t>(E));
+  EvalResult res;
+  res.episodes = E;
+  res.successes.assign(size_t(E), 0);
+  res.lengths.assign(size_t(E), 0);
+  std::vector<char> done(size_t(E), 0);
+  for (int64_t i = 0; i < E; ++i) hist[i].assign(size_t(To), envs[i]->reset(o.seed + uint64_t(i)));
+  Generator gen(o.seed);
+  for (;;) {
+    std::vector<int64_t> run;
+    for (int64_t i = 0; i < E; ++i)
+      if (!done[i]) run.push_back(i);
+    if (run.empty()) break;
+    const int64_t B = int64_t(run.size());
+    Observation<T> obs;
+    obs.agent_pos = Tensor<T>({B, To, Ds});
+    if (clouds) obs.point_cloud = Tensor<T>({B, To, P, C});
+    for (int64_t b = 0; b < B; ++b)
+      for (int64_t t = 0; t < To; ++t) {
+        const EnvObservation& ob = hist[run[b]][t];
+        const Tensor<float> s = ob.state.contiguous();
+        for (int64_t k = 0; k < Ds; ++k) obs.agent_pos.data()[(b * To + t) * Ds + k] = T(s.data()[k]);
+        if (!clouds) continue;
+        FOREDIFF_CHECK(ob.point_cloud.defined() && ob.point_cloud.dim() == 2 && ob.point_cloud.size(0) == P &&
+                           ob.point_cloud.size(1) >= C,
+                       "evaluate_policy: task '", task, "' gave a cloud of shape ",
+                       to_string(ob.point_cloud.defined() ? ob.point_cloud.shape() : Shape{}), ", expected [", P,
+                       ", >= ", C, "]");
+        const Tensor<float> pc = ob.point_cloud.contiguous();
+        const int64_t src_c = pc.size(1);
+        T* dst = obs.point_cloud.data() + (b * To + t) * P * C;
+        for (int64_t n = 0; n < P; ++n)
+          for (int64_t c = 0; c < C; ++c) dst[n * C + c] = T(pc.data()[n * src_c + c]);
+      }
+    SampleOptions<T> so;
+    so.generator = &gen;
+    const auto t0 = std::chrono::steady_clock::now();
+    const PolicyOutput<T> out = policy.predict_action(obs, so);
+    res.predict_ms.push_back(std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count());
+    res.predict_batch.push_back(B);
+    const Tensor<T> act = out.action.contiguous();
+    std::vector<std::exception_ptr> errors(static_cast<size_t>(B));
+    // Episodes are independent: step them in parallel (results do not depend on the thread count).
+    parallel_for_chunks(B, 1, [&](int64_t lo, int64_t hi) {
+      for (int64_t b = lo; b < hi; ++b) {
+        const int64_t i = run[b];
+        try {
+          for (int64_t k = 0; k < Ta && !done[i]; ++k) {
+            // Only the last To observations of the chunk are read by the next call.
+            envs[i]->set_render_cloud(clouds && k >= Ta - To);
+            std::vector<float> a(static_cast<size_t>(Da));
+            for (int64_t j = 0; j < Da; ++j) a[j] = float(act.data()[(b * Ta + k) * Da + j]);
+            EnvStep r = envs[i]->step(a);
+            res.lengths[i] = r.info.step;
+            if (r.info.success) res.successes[i] = 1;
+            if (r.done || r.info.step >= envs[i]->max_episode_steps()) done[i] = 1;
+            hist[i].erase(hist[i].begin());
+            hist[i].push_back(std::move(r.observation));
+          }
+        } catch (...) {
+          errors[b] = std::current_exception();
+        }
+      }
+    });
+    for (auto& e : errors)
+      if (e) std::rethrow_exception(e);
+  }
+  double s = 0, l = 0;
+  for (int64_t i = 0; i < E; ++i) {
+    s += res.successes[i];
+    l += double(res.lengths[i]);
+  }
+  res.success_rate = s / double(E);
+  res.mean_episode_length = l / double(E);
+  return res;
+}
+
+}  // namespace forediff
