@@ -15,6 +15,7 @@
 #include <nlohmann/json.hpp>
 
 #include "forediff/io/safetensors.hpp"
+#include "forediff/models/checkpoint.hpp"
 #include "forediff/models/diffusion_policy.hpp"
 #include "forediff/models/policy_config.hpp"
 #include "forediff/nn/safetensors_source.hpp"
@@ -62,6 +63,7 @@ std::string make_fake(const std::string& name, const std::string& extra_args) {
 int export_checkpoint(const std::string& ckpt, const std::string& out, const std::string& extra_args,
                       std::string* log) {
   const std::string log_path = out + ".log";
+  fs::remove(out);  // a file from an earlier run must not pass for this one's
   const int rc =
       run_python("'" + kSource + "/tools/export_pytorch_checkpoint.py' '" + ckpt + "' '" + out + "' " + extra_args,
                  log_path);
@@ -148,6 +150,14 @@ void check_export(const Case& c, bool use_ema) {
     if (it == have.end()) continue;
     EXPECT_EQ(it->second.shape(), t.shape()) << n;
     EXPECT_EQ(it->second.to_vector(), t.to_vector()) << n;
+  }
+  // The library's own loader reads the exported file the same way.
+  const LoadedPolicy<float> loaded = load_policy_checkpoint<float>(out);
+  EXPECT_TRUE(loaded.report.ok()) << loaded.report.summary();
+  for (const auto& [n, t] : loaded.policy->full_state_dict()) {
+    auto it = want.find(n);
+    ASSERT_NE(it, want.end()) << n;
+    EXPECT_EQ(t.to_vector(), it->second.to_vector()) << n;
   }
 }
 
