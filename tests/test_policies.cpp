@@ -22,7 +22,8 @@ using namespace forediff;
 
 namespace {
 
-const char* const kDataPrefixes[] = {"normalizer.", "obs.", "batch.", "encode.", "unet.", "predict.", "loss.", "grad."};
+const char* const kDataPrefixes[] = {"normalizer.", "obs.",     "batch.", "encode.",
+                                     "unet.",       "predict.", "loss.",  "grad."};
 
 bool is_parameter_key(const std::string& k) {
   for (const char* p : kDataPrefixes)
@@ -72,7 +73,16 @@ class GoldenPolicy {
   const PolicyConfig& config() const { return config_; }
   Tensor<T> get(const std::string& name) const { return file_.get<T>(name); }
   bool has(const std::string& name) const { return file_.contains(name); }
-  std::vector<int64_t> get_ints(const std::string& name) const { return file_.get<int64_t>(name).to_vector(); }
+  std::vector<int64_t> get_ints(const std::string& name) const {
+    return file_.get<int64_t>(name).to_vector();
+  }
+  // Names a checkpoint of this policy holds: parameters and the normaliser.
+  std::set<std::string> checkpoint_names() const {
+    std::set<std::string> out;
+    for (const auto& k : file_.names())
+      if (is_parameter_key(k) || k.rfind("normalizer.", 0) == 0) out.insert(k);
+    return out;
+  }
   size_t count_prefix(const std::string& prefix) const {
     size_t n = 0;
     for (const auto& k : file_.names()) n += k.rfind(prefix, 0) == 0;
@@ -129,6 +139,15 @@ void check_case(const std::string& name) {
   const int64_t to = cfg.n_obs_steps;
   const int64_t batch = obs.agent_pos.size(0);
 
+  // The C++ policy writes back exactly the PyTorch names, with the loaded values.
+  {
+    std::set<std::string> mine;
+    const StateDict<T> sd = policy->full_state_dict();
+    for (const auto& [k, v] : sd) mine.insert(k);
+    EXPECT_EQ(mine, g.checkpoint_names());
+    for (const auto& [k, v] : sd) EXPECT_EQ(relative_error(v, g.get(k)), 0.0) << k;
+  }
+
   // ---- encoder features
   {
     NoGradGuard ng;
@@ -136,10 +155,12 @@ void check_case(const std::string& name) {
     report("global_cond", relative_error(c.global_cond.value(), g.get("encode.global_cond")), Tol<T>::single);
     const Tensor<T> frames = g.get("encode.frame_features");  // [B, To+1, F]
     if (cfg.uses_point_cloud()) {
-      report("future_feature",
-             relative_error(c.future_feature.value(), frames.select(1, to).contiguous()), Tol<T>::single);
+      report("future_feature", relative_error(c.future_feature.value(), frames.select(1, to).contiguous()),
+             Tol<T>::single);
     }
-    if (fore) report("foresight G_hat", relative_error(c.foresight.value(), g.get("encode.foresight")), Tol<T>::single);
+    if (fore)
+      report("foresight G_hat", relative_error(c.foresight.value(), g.get("encode.foresight")),
+             Tol<T>::single);
   }
   // ---- U-Net at fixed timesteps
   {
@@ -148,13 +169,15 @@ void check_case(const std::string& name) {
     const Variable<T> traj(g.get("unet.trajectory"));
     for (int t : {0, 37, 99}) {
       const Variable<T> out = policy->denoise(traj, Tensor<T>::full({batch}, static_cast<T>(t)), c);
-      report("unet t=" + std::to_string(t), relative_error(out.value(), g.get("unet.out_t" + std::to_string(t))),
-             Tol<T>::single);
+      report("unet t=" + std::to_string(t),
+             relative_error(out.value(), g.get("unet.out_t" + std::to_string(t))), Tol<T>::single);
     }
     const Tensor<T> mixed = g.get("unet.mixed_timesteps");
     const Tensor<T> ext = fore && cfg.foresight.injection != "none" ? c.foresight.value() : Tensor<T>();
-    const Variable<T> out = policy->model->forward(traj, mixed, c.global_cond, ext.defined() ? Variable<T>(ext) : Variable<T>());
-    report("unet mixed timesteps (model->forward)", relative_error(out.value(), g.get("unet.out_mixed")), Tol<T>::single);
+    const Variable<T> out =
+        policy->model->forward(traj, mixed, c.global_cond, ext.defined() ? Variable<T>(ext) : Variable<T>());
+    report("unet mixed timesteps (model->forward)", relative_error(out.value(), g.get("unet.out_mixed")),
+           Tol<T>::single);
   }
   // ---- predict_action, 10 DDIM steps from given noise
   const Tensor<T> noise = g.get("predict.noise");
@@ -166,8 +189,8 @@ void check_case(const std::string& name) {
     const std::string tag = legacy ? "legacy" : "corrected";
     report("predict_action " + tag + " action_pred",
            relative_error(out.action_pred, g.get("predict." + tag + ".action_pred")), Tol<T>::trajectory);
-    report("predict_action " + tag + " action", relative_error(out.action, g.get("predict." + tag + ".action")),
-           Tol<T>::trajectory);
+    report("predict_action " + tag + " action",
+           relative_error(out.action, g.get("predict." + tag + ".action")), Tol<T>::trajectory);
     policy = std::move(p);
   }
   // ---- compute_loss and gradients
@@ -185,8 +208,11 @@ void check_case(const std::string& name) {
     terms.loss.backward();
     auto scalar_err = [](double a, double e) { return std::abs(a - e) / std::max(std::abs(e), 1e-30); };
     report("L_diff", scalar_err(terms.diffusion_loss, g.get("loss.diffusion").data()[0]), Tol<T>::single);
-    if (fore) report("L_cons", scalar_err(terms.consistency_loss, g.get("loss.consistency").data()[0]), Tol<T>::single);
-    report("loss total", scalar_err(terms.loss.value().item(), g.get("loss.total").data()[0]), Tol<T>::single);
+    if (fore)
+      report("L_cons", scalar_err(terms.consistency_loss, g.get("loss.consistency").data()[0]),
+             Tol<T>::single);
+    report("loss total", scalar_err(terms.loss.value().item(), g.get("loss.total").data()[0]),
+           Tol<T>::single);
     EXPECT_DOUBLE_EQ(terms.beta, fore ? 0.1 : 0.0);
 
     double global = 0;
@@ -208,7 +234,8 @@ void check_case(const std::string& name) {
       if (err > worst) worst = err, worst_name = n;
       ++count;
     }
-    std::cout << "  gradients: " << count << " tensors, worst rel err " << worst << " (" << worst_name << ")\n";
+    std::cout << "  gradients: " << count << " tensors, worst rel err " << worst << " (" << worst_name
+              << ")\n";
     EXPECT_EQ(count, g.count_prefix("grad."));
   }
 }
@@ -219,8 +246,8 @@ TEST_P(PolicyParity, Double) { check_case<double>(GetParam()); }
 TEST_P(PolicyParity, Float) { check_case<float>(GetParam()); }
 
 INSTANTIATE_TEST_SUITE_P(Cases, PolicyParity,
-                         ::testing::Values("dp3", "dp3_color", "foresight_early", "foresight_mid", "foresight_none",
-                                           "lowdim"));
+                         ::testing::Values("dp3", "dp3_color", "foresight_early", "foresight_mid",
+                                           "foresight_none", "lowdim"));
 
 // ---- loading errors name the key
 TEST(PolicyLoad, MissingKeyNamesIt) {
@@ -266,7 +293,8 @@ TEST(PolicyLoad, UnexpectedKeyNamesIt) {
   try {
     load_state_dict(p, sd);
   } catch (const Error& e) {
-    EXPECT_NE(std::string(e.what()).find("model.pose_predictor.layers.0.weight"), std::string::npos) << e.what();
+    EXPECT_NE(std::string(e.what()).find("model.pose_predictor.layers.0.weight"), std::string::npos)
+        << e.what();
   }
   // The release's unused modules load when ignored by prefix.
   LoadOptions opt;
