@@ -76,6 +76,12 @@ nlohmann::json small_config(const std::string& policy, int64_t max_steps) {
           {"data", {{"num_points", 32}}}};
 }
 
+// One thread: results do not depend on the thread count, and on a loaded 2-core machine OpenMP's
+// barriers cost more than they give at these model sizes.
+struct SingleThread : ::testing::Test {
+  ThreadCountGuard guard{1};
+};
+
 std::vector<nlohmann::json> read_log(const std::string& path) {
   std::ifstream in(path);
   std::vector<nlohmann::json> out;
@@ -148,7 +154,7 @@ TEST(Trainer, PreparesDatasetWithSplitAndFarthestPointSampling) {
 }
 
 // N steps straight == N/2 steps, SIGINT, resume, N/2 steps: every tensor of the resume state bitwise.
-TEST(Trainer, ResumeAfterSigintIsBitIdentical) {
+TEST_F(SingleThread, ResumeAfterSigintIsBitIdentical) {
   const std::string data = write_dataset("resume_data", 4, 24);
   nlohmann::json j = small_config("foresight", 14);
   j["training"]["batch_size"] = 16;
@@ -194,7 +200,7 @@ TEST(Trainer, ResumeAfterSigintIsBitIdentical) {
   EXPECT_THROW(Trainer(TrainConfig::from_json(j), data, temp_dir("run_c"), quiet).run(true), Error);
 }
 
-TEST(Trainer, NonFiniteLossStopsAndKeepsLastGoodCheckpoint) {
+TEST_F(SingleThread, NonFiniteLossStopsAndKeepsLastGoodCheckpoint) {
   const std::string data = write_dataset("nan_data", 4, 24);
   nlohmann::json j = small_config("dp3", 40);
   j["training"]["batch_size"] = 32;  // 3 training episodes x 21 windows: 2 steps per epoch
@@ -268,7 +274,7 @@ void train_and_check(const std::string& policy, const std::string& tag) {
                              << base / pred.numel();
 }
 
-TEST(Trainer, SmallDp3LearnsSyntheticTask) { train_and_check("dp3", "dp3"); }
-TEST(Trainer, SmallForeDiffusionLearnsSyntheticTask) { train_and_check("foresight", "fd"); }
+TEST_F(SingleThread, SmallDp3LearnsSyntheticTask) { train_and_check("dp3", "dp3"); }
+TEST_F(SingleThread, SmallForeDiffusionLearnsSyntheticTask) { train_and_check("foresight", "fd"); }
 
 }  // namespace
