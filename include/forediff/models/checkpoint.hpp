@@ -23,6 +23,11 @@ inline const std::vector<std::string>& unused_release_prefixes() {
   static const std::vector<std::string> p{"model.decs.", "model.pose_predictor."};
   return p;
 }
+// DP3's ModuleAttrMixin registers an empty `_dummy_variable` parameter (a device marker) in modules.
+inline const std::vector<std::string>& unused_release_suffixes() {
+  static const std::vector<std::string> s{"_dummy_variable"};
+  return s;
+}
 
 // Reads and validates the `config` metadata of a policy file.
 inline PolicyConfig read_policy_config(const SafetensorsFile& file) {
@@ -66,6 +71,7 @@ LoadedPolicy<T> load_policy_checkpoint(const SafetensorsFile& file) {
   src.get = [&file](const std::string& n) { return file.get<T>(n); };
   LoadOptions opt;
   opt.ignore_prefixes = unused_release_prefixes();
+  opt.ignore_suffixes = unused_release_suffixes();
   try {
     out.report = load_state_dict(*out.policy, src, opt);
   } catch (const Error& e) {

@@ -110,9 +110,16 @@ class Module {
   void eval() { train(false); }
   bool is_training() const { return training_; }
 
-  // Copies every parameter and buffer value from a module of the same structure (names and shapes
-  // must match exactly). Used by clone() and by EMA.
+  // Copies every parameter and buffer value, and every submodule's training mode, from a module of the
+  // same structure (names and shapes must match exactly). Used by clone() and by EMA.
   void copy_state_from(const Module& other) {
+    std::vector<Module*> mine_modules;
+    std::vector<const Module*> their_modules;
+    visit_mutable([&](const std::string&, Module& m) { mine_modules.push_back(&m); }, "");
+    other.visit([&](const std::string&, const Module& m) { their_modules.push_back(&m); }, "");
+    FOREDIFF_CHECK(mine_modules.size() == their_modules.size(), type_name(), ": copy_state_from: ",
+                   mine_modules.size(), " vs ", their_modules.size(), " modules");
+    for (size_t i = 0; i < mine_modules.size(); ++i) mine_modules[i]->training_ = their_modules[i]->training_;
     const auto mine = named_parameters();
     const auto theirs = other.named_parameters();
     FOREDIFF_CHECK(mine.size() == theirs.size(), type_name(), ": copy_state_from: ", mine.size(), " vs ",

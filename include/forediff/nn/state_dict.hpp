@@ -56,6 +56,7 @@ struct LoadOptions {
   bool strict = true;
   std::string prefix;                        // source names are prefix + module name
   std::vector<std::string> ignore_prefixes;  // source keys under these are reported as ignored
+  std::vector<std::string> ignore_suffixes;  // and source keys ending with these
 };
 
 // Copies every matching tensor into the module (in place). With strict, any missing, unexpected or
@@ -94,6 +95,8 @@ LoadStateDictReport load_state_dict(Module<T>& module, const TensorSource<T>& sr
     if (!opt.prefix.empty() && n.compare(0, opt.prefix.size(), opt.prefix) != 0) continue;  // other component
     bool ignored = false;
     for (const auto& p : opt.ignore_prefixes) ignored = ignored || n.compare(0, p.size(), p) == 0;
+    for (const auto& p : opt.ignore_suffixes)
+      ignored = ignored || (n.size() >= p.size() && n.compare(n.size() - p.size(), p.size(), p) == 0);
     (ignored ? report.ignored : report.unexpected).push_back(n);
   }
   if (opt.strict && !report.ok()) fail(module.type_name(), ": load_state_dict failed: ", report.summary());
