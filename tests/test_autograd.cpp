@@ -26,7 +26,8 @@ using TD = Tensor<double>;
 namespace {
 
 const fd::SafetensorsFile& golden() {
-  static const fd::SafetensorsFile f = fd::SafetensorsFile::read(std::string(FOREDIFF_GOLDEN_DIR) + "/ops.safetensors");
+  static const fd::SafetensorsFile f =
+      fd::SafetensorsFile::read(std::string(FOREDIFF_GOLDEN_DIR) + "/ops.safetensors");
   return f;
 }
 TD G(const std::string& name) { return golden().get<double>(name); }
@@ -36,17 +37,20 @@ void expect_error(const std::function<void()>& fn, const std::vector<std::string
     fn();
   } catch (const fd::Error& e) {
     const std::string what = e.what();
-    for (const auto& p : parts) EXPECT_NE(what.find(p), std::string::npos) << "message '" << what << "' lacks '" << p << "'";
+    for (const auto& p : parts)
+      EXPECT_NE(what.find(p), std::string::npos) << "message '" << what << "' lacks '" << p << "'";
     return;
   }
-  ADD_FAILURE() << "no forediff::Error thrown (expected one mentioning '" << (parts.empty() ? "" : parts[0]) << "')";
+  ADD_FAILURE() << "no forediff::Error thrown (expected one mentioning '" << (parts.empty() ? "" : parts[0])
+                << "')";
 }
 
 void expect_tensor_near(const TD& got, const TD& want, double tol, const std::string& what) {
   ASSERT_TRUE(got.defined()) << what;
   ASSERT_EQ(got.shape(), want.shape()) << what;
   const auto g = got.to_vector(), w = want.to_vector();
-  for (size_t i = 0; i < g.size(); ++i) EXPECT_NEAR(g[i], w[i], tol * (1 + std::abs(w[i]))) << what << " element " << i;
+  for (size_t i = 0; i < g.size(); ++i)
+    EXPECT_NEAR(g[i], w[i], tol * (1 + std::abs(w[i]))) << what << " element " << i;
 }
 
 // Random leaf of the given shape; values (offset + scale * N(0,1)), kept at least `min_abs` from zero
@@ -91,7 +95,8 @@ TEST(Gradcheck, BinaryOpsWithBroadcasting) {
   check("mul", [](const Vs& v) { return fd::mul(v[0], v[1]); }, {a, b});
   check("div", [](const Vs& v) { return fd::div(v[0], v[1]); }, {a, b});
   check("operators", [](const Vs& v) { return (v[0] + v[1]) * v[0] / v[1] - v[1]; }, {a, b});
-  check("pow", [](const Vs& v) { return fd::pow(v[0], v[1]); }, {positive_leaf({3, 1, 4}, 3), leaf({2, 1}, 4)});
+  check("pow", [](const Vs& v) { return fd::pow(v[0], v[1]); },
+        {positive_leaf({3, 1, 4}, 3), leaf({2, 1}, 4)});
   check("pow scalar", [](const Vs& v) { return fd::pow(v[0], 2.5); }, {positive_leaf({3, 4}, 5)});
   check("pow scalar 3 of negatives", [](const Vs& v) { return fd::pow(v[0], 3.0); }, {leaf({5}, 6)});
   check("add_scalar", [](const Vs& v) { return fd::add_scalar(v[0], 2.0); }, {a});
@@ -112,18 +117,28 @@ TEST(Gradcheck, BinaryOpsOnNonContiguousInputs) {
   check("mul nc", [](const Vs& v) { return fd::mul(v[0], v[1]); }, {t, s});
   check("div nc", [](const Vs& v) { return fd::div(v[0], v[1]); }, {t, s});
   check("pow nc", [](const Vs& v) { return fd::pow(v[0], v[1]); }, {s, t});
-  check("sub nc expanded", [](const Vs& v) { return fd::sub(v[0], fd::expand(v[1], {3, 4})); }, {t, leaf({1, 4}, 9)});
+  check("sub nc expanded",
+        [](const Vs& v) {
+          return fd::sub(v[0], fd::expand(v[1], {3, 4}));
+        },
+        {t, leaf({1, 4}, 9)});
 }
 
 TEST(Gradcheck, UnaryOps) {
   using F = V (*)(const V&);
   const std::vector<std::pair<std::string, F>> anywhere = {
-      {"neg", [](const V& x) { return fd::neg(x); }},         {"exp", [](const V& x) { return fd::exp(x); }},
-      {"sin", [](const V& x) { return fd::sin(x); }},         {"cos", [](const V& x) { return fd::cos(x); }},
-      {"tanh", [](const V& x) { return fd::tanh(x); }},       {"sigmoid", [](const V& x) { return fd::sigmoid(x); }},
-      {"relu", [](const V& x) { return fd::relu(x); }},       {"softplus", [](const V& x) { return fd::softplus(x); }},
-      {"mish", [](const V& x) { return fd::mish(x); }},       {"silu", [](const V& x) { return fd::silu(x); }},
-      {"abs", [](const V& x) { return fd::abs(x); }},         {"square", [](const V& x) { return fd::square(x); }},
+      {"neg", [](const V& x) { return fd::neg(x); }},
+      {"exp", [](const V& x) { return fd::exp(x); }},
+      {"sin", [](const V& x) { return fd::sin(x); }},
+      {"cos", [](const V& x) { return fd::cos(x); }},
+      {"tanh", [](const V& x) { return fd::tanh(x); }},
+      {"sigmoid", [](const V& x) { return fd::sigmoid(x); }},
+      {"relu", [](const V& x) { return fd::relu(x); }},
+      {"softplus", [](const V& x) { return fd::softplus(x); }},
+      {"mish", [](const V& x) { return fd::mish(x); }},
+      {"silu", [](const V& x) { return fd::silu(x); }},
+      {"abs", [](const V& x) { return fd::abs(x); }},
+      {"square", [](const V& x) { return fd::square(x); }},
       {"unary minus", [](const V& x) { return -x; }},
   };
   const std::vector<std::pair<std::string, F>> positive = {
@@ -142,7 +157,8 @@ TEST(Gradcheck, UnaryOps) {
     check(name, fn, {x});
     check(name + " transposed", fn, {t});
     check(name + " sliced", fn, {s});
-    if (name == "softplus" || name == "mish" || name == "silu" || name == "sigmoid") check(name + " wide", fn, {wide});
+    if (name == "softplus" || name == "mish" || name == "silu" || name == "sigmoid")
+      check(name + " wide", fn, {wide});
   }
   for (const auto& [name, f] : positive) {
     const auto fn = [f = f](const Vs& v) { return f(v[0]); };
@@ -155,9 +171,11 @@ TEST(Gradcheck, ClampAndWhere) {
   // Values away from the clamp edges (the finite difference would straddle them).
   const V x(TD::from_vector({2, 4}, {-1.2, -0.3, 0.1, 0.45, 0.8, -0.7, 0.2, 2.0}), true);
   check("clamp", [](const Vs& v) { return fd::clamp(v[0], -0.5, 0.5); }, {x});
-  check("clamp transposed", [](const Vs& v) { return fd::clamp(v[0], -0.5, 0.5); }, {transposed_leaf(2, 3, 21)});
+  check("clamp transposed", [](const Vs& v) { return fd::clamp(v[0], -0.5, 0.5); },
+        {transposed_leaf(2, 3, 21)});
   const TD cond = G("where.cond");  // [3, 1, 4]
-  check("where broadcast", [cond](const Vs& v) { return fd::where(cond, v[0], v[1]); }, {leaf({2, 1}, 22), leaf({4}, 23)});
+  check("where broadcast", [cond](const Vs& v) { return fd::where(cond, v[0], v[1]); },
+        {leaf({2, 1}, 22), leaf({4}, 23)});
   check("where nc", [cond](const Vs& v) { return fd::where(cond.select(1, 0), v[0], v[1]); },
         {transposed_leaf(3, 4, 24), leaf({3, 4}, 25)});
 }
@@ -174,8 +192,10 @@ TEST(Gradcheck, Reductions) {
                                 (in.value().is_contiguous() ? "" : " permuted");
         check("sum " + tag, [dims, keep](const Vs& v) { return fd::sum(v[0], dims, keep); }, {in});
         check("mean " + tag, [dims, keep](const Vs& v) { return fd::mean(v[0], dims, keep); }, {in});
-        check("var unbiased " + tag, [dims, keep](const Vs& v) { return fd::var(v[0], dims, true, keep); }, {in});
-        check("var biased " + tag, [dims, keep](const Vs& v) { return fd::var(v[0], dims, false, keep); }, {in});
+        check("var unbiased " + tag, [dims, keep](const Vs& v) { return fd::var(v[0], dims, true, keep); },
+              {in});
+        check("var biased " + tag, [dims, keep](const Vs& v) { return fd::var(v[0], dims, false, keep); },
+              {in});
       }
     }
     for (int64_t dim : {0, 1, -1}) {
@@ -188,12 +208,16 @@ TEST(Gradcheck, Reductions) {
 }
 
 TEST(Gradcheck, Matmul) {
-  check("matmul batch x 2d", [](const Vs& v) { return fd::matmul(v[0], v[1]); }, {leaf({2, 3, 4}, 41), leaf({4, 5}, 42)});
-  check("matmul broadcast", [](const Vs& v) { return fd::matmul(v[0], v[1]); }, {leaf({2, 1, 3, 4}, 43), leaf({3, 4, 2}, 44)});
+  check("matmul batch x 2d", [](const Vs& v) { return fd::matmul(v[0], v[1]); },
+        {leaf({2, 3, 4}, 41), leaf({4, 5}, 42)});
+  check("matmul broadcast", [](const Vs& v) { return fd::matmul(v[0], v[1]); },
+        {leaf({2, 1, 3, 4}, 43), leaf({3, 4, 2}, 44)});
   check("matmul transposed views", [](const Vs& v) { return fd::matmul(v[0], v[1]); },
         {transposed_leaf(3, 4, 45), transposed_leaf(4, 5, 46)});
-  check("matmul sliced", [](const Vs& v) { return fd::matmul(v[0], v[1]); }, {sliced_leaf(3, 4, 47), leaf({4, 2}, 48)});
-  check("matmul wide", [](const Vs& v) { return fd::matmul(v[0], v[1]); }, {leaf({2, 3}, 49), leaf({3, 300}, 50)});
+  check("matmul sliced", [](const Vs& v) { return fd::matmul(v[0], v[1]); },
+        {sliced_leaf(3, 4, 47), leaf({4, 2}, 48)});
+  check("matmul wide", [](const Vs& v) { return fd::matmul(v[0], v[1]); },
+        {leaf({2, 3}, 49), leaf({3, 300}, 50)});
   check("matmul of unsqueezed vector", [](const Vs& v) { return fd::matmul(fd::unsqueeze(v[0], 0), v[1]); },
         {leaf({4}, 51), leaf({4, 3}, 52)});
 }
@@ -202,15 +226,21 @@ TEST(Gradcheck, JoiningAndIndexing) {
   const V a = leaf({2, 3}, 61), b = leaf({2, 5}, 62), t = transposed_leaf(2, 3, 63);
   check("concat dim 1", [](const Vs& v) { return fd::concat<double>({v[0], v[1], v[0]}, 1); }, {a, b});
   check("concat dim 0 nc", [](const Vs& v) { return fd::concat<double>({v[0], v[1]}, 0); }, {a, t});
-  check("concat with a constant", [](const Vs& v) { return fd::concat<double>({v[0], v[1]}, -1); }, {a, V(b.value())});
+  check("concat with a constant",
+        [](const Vs& v) {
+          return fd::concat<double>({v[0], v[1]}, -1);
+        },
+        {a, V(b.value())});
   check("stack", [](const Vs& v) { return fd::stack<double>({v[0], v[1]}, 1); }, {a, t});
   check("stack last", [](const Vs& v) { return fd::stack<double>({v[0], v[1], v[0]}, -1); }, {a, t});
   const Tensor<int64_t> rows = Tensor<int64_t>::from_vector({4}, {2, 0, 2, 2});  // repeats accumulate
   check("index_select", [rows](const Vs& v) { return fd::index_select(v[0], 0, rows); }, {leaf({3, 4}, 64)});
-  check("index_select nc", [rows](const Vs& v) { return fd::index_select(v[0], 1, rows); }, {transposed_leaf(2, 3, 65)});
+  check("index_select nc", [rows](const Vs& v) { return fd::index_select(v[0], 1, rows); },
+        {transposed_leaf(2, 3, 65)});
   const Tensor<int64_t> gi = Tensor<int64_t>::from_vector({3, 3}, {0, 0, 3, 1, 2, 1, 3, 3, 3});
   check("gather", [gi](const Vs& v) { return fd::gather(v[0], 1, gi); }, {leaf({3, 4}, 66)});
-  check("gather nc", [gi](const Vs& v) { return fd::gather(v[0], 1, gi.narrow(1, 0, 2)); }, {transposed_leaf(3, 4, 67)});
+  check("gather nc", [gi](const Vs& v) { return fd::gather(v[0], 1, gi.narrow(1, 0, 2)); },
+        {transposed_leaf(3, 4, 67)});
   const Tensor<int64_t> g0 = Tensor<int64_t>::from_vector({2, 4}, {2, 0, 1, 1, 2, 2, 0, 1});
   check("gather dim 0", [g0](const Vs& v) { return fd::gather(v[0], 0, g0); }, {leaf({3, 4}, 68)});
 }
@@ -230,11 +260,15 @@ TEST(Gradcheck, Views) {
     check("unsqueeze" + tag, [](const Vs& v) { return fd::unsqueeze(v[0], 1); }, {in});
     check("squeeze" + tag, [](const Vs& v) { return fd::squeeze(fd::narrow(v[0], 1, 1, 1), 1); }, {in});
     check("contiguous" + tag, [](const Vs& v) { return fd::contiguous(v[0]); }, {in});
-    check("chain" + tag, [](const Vs& v) { return fd::mul(fd::transpose(v[0], 0, 1), fd::transpose(v[0], 0, 1)); }, {in});
+    check("chain" + tag,
+          [](const Vs& v) { return fd::mul(fd::transpose(v[0], 0, 1), fd::transpose(v[0], 0, 1)); }, {in});
   }
   check("expand", [](const Vs& v) { return fd::expand(v[0], {2, 3, 4}); }, {leaf({3, 1}, 73)});
   check("expand new dims", [](const Vs& v) { return fd::expand(v[0], {5, -1, 2}); }, {leaf({3, 1}, 74)});
-  check("expand then reduce", [](const Vs& v) { return fd::sum(fd::mul(fd::expand(v[0], {4, 3}), v[1]), {0}); },
+  check("expand then reduce",
+        [](const Vs& v) {
+          return fd::sum(fd::mul(fd::expand(v[0], {4, 3}), v[1]), {0});
+        },
         {leaf({1, 3}, 75), leaf({4, 3}, 76)});
 }
 
@@ -242,8 +276,9 @@ TEST(Gradcheck, CatchesAWrongGradient) {
   // A deliberately wrong backward (factor 2 missing) must be reported: the check can fail.
   auto wrong_square = [](const Vs& v) {
     const TD x = v[0].value();
-    return V::from_op(fd::mul(x, x), {v[0]}, [x](const TD& g, fd::GradientSink<double>& s) { s.add(0, fd::mul(g, x)); },
-                      "wrong_square");
+    return V::from_op(
+        fd::mul(x, x), {v[0]}, [x](const TD& g, fd::GradientSink<double>& s) { s.add(0, fd::mul(g, x)); },
+        "wrong_square");
   };
   const fd::GradcheckResult r = fd::gradcheck(wrong_square, {leaf({4}, 81)});
   EXPECT_FALSE(r.ok);
@@ -251,8 +286,9 @@ TEST(Gradcheck, CatchesAWrongGradient) {
   // A backward that overwrites instead of accumulating is caught by the pre-filled gradients.
   auto overwrite = [](const Vs& v) {
     auto node = v[0].node();
-    return V::from_op(v[0].value().clone(), {v[0]}, [node](const TD& g, fd::GradientSink<double>&) { node->grad = g.clone(); },
-                      "overwrite");
+    return V::from_op(
+        v[0].value().clone(), {v[0]},
+        [node](const TD& g, fd::GradientSink<double>&) { node->grad = g.clone(); }, "overwrite");
   };
   EXPECT_FALSE(fd::gradcheck(overwrite, {leaf({4}, 82)}).ok);
 }
@@ -281,16 +317,19 @@ TEST(AutogradTorch, NonSmoothPointsFollowPyTorch) {
   const TD gc = grad_of([](const V& v) { return fd::clamp(v, -0.5, 0.5); }, G("ag.clamp_x"));
   expect_tensor_near(gc, G("ag.clamp"), 0, "clamp");
   EXPECT_EQ(gc.to_vector(), (std::vector<double>{0, 1, 1, 1, 0, 1}));
-  expect_tensor_near(grad_of([](const V& v) { return fd::softplus(v); }, G("ag.softplus_x")), G("ag.softplus"), 1e-14,
-                     "softplus");
-  expect_tensor_near(grad_of([](const V& v) { return fd::mish(v); }, G("ag.softplus_x")), G("ag.mish"), 1e-14, "mish");
+  expect_tensor_near(grad_of([](const V& v) { return fd::softplus(v); }, G("ag.softplus_x")),
+                     G("ag.softplus"), 1e-14, "softplus");
+  expect_tensor_near(grad_of([](const V& v) { return fd::mish(v); }, G("ag.softplus_x")), G("ag.mish"), 1e-14,
+                     "mish");
   // max / min along a dim with ties: the whole gradient goes to the first index.
   const TD xm = G("ag.max_x");
   const TD g1 = grad_of([](const V& v) { return fd::max(v, 1).values; }, xm);
   expect_tensor_near(g1, G("ag.max_d1"), 0, "max dim 1");
   EXPECT_EQ(g1.to_vector(), (std::vector<double>{0, 1, 0, 0, 1, 0, 0, 0, 1, 0, 0, 0}));
-  expect_tensor_near(grad_of([](const V& v) { return fd::max(v, 0).values; }, xm), G("ag.max_d0"), 0, "max dim 0");
-  expect_tensor_near(grad_of([](const V& v) { return fd::min(v, 1).values; }, xm), G("ag.min_d1"), 0, "min dim 1");
+  expect_tensor_near(grad_of([](const V& v) { return fd::max(v, 0).values; }, xm), G("ag.max_d0"), 0,
+                     "max dim 0");
+  expect_tensor_near(grad_of([](const V& v) { return fd::min(v, 1).values; }, xm), G("ag.min_d1"), 0,
+                     "min dim 1");
   expect_tensor_near(grad_of([](const V& v) { return fd::max(v, 1, true).values; }, xm), G("ag.max_d1"), 0,
                      "max dim 1 keepdim");
 }
@@ -392,8 +431,11 @@ TEST(Autograd, NoGradGuardRecordsNothingAndIsThreadLocal) {
       V z(TD::from_vector({2}, {1.0, 2.0}), true);
       V w = fd::sum(fd::mul(z, z));
       other_records = w.requires_grad() && !w.node()->inputs.empty();
-      w.backward();
-      other_grad = z.grad().to_vector();
+      try {  // an exception must not escape the thread (it would terminate the test program)
+        w.backward();
+        other_grad = z.grad().to_vector();
+      } catch (const fd::Error&) {
+      }
     });
     worker.join();
     EXPECT_TRUE(other_enabled);

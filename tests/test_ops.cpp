@@ -27,7 +27,8 @@ using fd::Tensor;
 namespace {
 
 const fd::SafetensorsFile& golden() {
-  static const fd::SafetensorsFile f = fd::SafetensorsFile::read(std::string(FOREDIFF_GOLDEN_DIR) + "/ops.safetensors");
+  static const fd::SafetensorsFile f =
+      fd::SafetensorsFile::read(std::string(FOREDIFF_GOLDEN_DIR) + "/ops.safetensors");
   return f;
 }
 
@@ -36,10 +37,12 @@ void expect_error(const std::function<void()>& fn, const std::vector<std::string
     fn();
   } catch (const fd::Error& e) {
     const std::string what = e.what();
-    for (const auto& p : parts) EXPECT_NE(what.find(p), std::string::npos) << "message '" << what << "' lacks '" << p << "'";
+    for (const auto& p : parts)
+      EXPECT_NE(what.find(p), std::string::npos) << "message '" << what << "' lacks '" << p << "'";
     return;
   }
-  ADD_FAILURE() << "no forediff::Error thrown (expected one mentioning '" << (parts.empty() ? "" : parts[0]) << "')";
+  ADD_FAILURE() << "no forediff::Error thrown (expected one mentioning '" << (parts.empty() ? "" : parts[0])
+                << "')";
 }
 
 // The golden writer stores 0-d arrays as [1]; their names are listed in the "zero_dim" metadata.
@@ -220,8 +223,8 @@ TYPED_TEST(OpsTyped, InPlaceAddBroadcastsIntoStridedDestination) {
 
 namespace {
 const std::vector<std::pair<std::string, std::vector<int64_t>>> kDimSets = {
-    {"all", {}}, {"d0", {0}}, {"d1", {1}}, {"d2", {2}}, {"dm1", {-1}}, {"d0_2", {0, 2}}, {"d1_2", {1, 2}},
-    {"d012", {0, 1, 2}}};
+    {"all", {}},   {"d0", {0}},      {"d1", {1}},      {"d2", {2}},
+    {"dm1", {-1}}, {"d0_2", {0, 2}}, {"d1_2", {1, 2}}, {"d012", {0, 1, 2}}};
 }
 
 TYPED_TEST(OpsTyped, SumMeanVarOverAnyDims) {
@@ -286,12 +289,13 @@ TYPED_TEST(OpsTyped, SumToUndoesBroadcasting) {
 namespace {
 // The obvious triple loop, the slow twin of gemm.
 template <class T>
-void naive_gemm(bool ta, bool tb, int64_t M, int64_t N, int64_t K, T alpha, const T* A, int64_t lda, const T* B,
-                int64_t ldb, T beta, T* C, int64_t ldc) {
+void naive_gemm(bool ta, bool tb, int64_t M, int64_t N, int64_t K, T alpha, const T* A, int64_t lda,
+                const T* B, int64_t ldb, T beta, T* C, int64_t ldc) {
   for (int64_t i = 0; i < M; ++i)
     for (int64_t j = 0; j < N; ++j) {
       double s = 0;
-      for (int64_t k = 0; k < K; ++k) s += double(ta ? A[k * lda + i] : A[i * lda + k]) * double(tb ? B[j * ldb + k] : B[k * ldb + j]);
+      for (int64_t k = 0; k < K; ++k)
+        s += double(ta ? A[k * lda + i] : A[i * lda + k]) * double(tb ? B[j * ldb + k] : B[k * ldb + j]);
       C[i * ldc + j] = static_cast<T>(alpha * s + (beta == T(0) ? 0.0 : double(beta) * C[i * ldc + j]));
     }
 }
@@ -335,7 +339,8 @@ TYPED_TEST(OpsTyped, MatmulAgainstTorch) {
   auto check = [](const std::string& name, const Tensor<T>& a, const Tensor<T>& b) {
     expect_golden(fd::matmul(a, b), "mat." + name + ".out", 10 * tolerance<T>());
   };
-  for (const char* name : {"batch_2d", "bcast", "wide", "vec_mat", "mat_vec", "vec_vec", "bmat_vec", "vec_bmat"})
+  for (const char* name :
+       {"batch_2d", "bcast", "wide", "vec_mat", "mat_vec", "vec_vec", "bmat_vec", "vec_bmat"})
     check(name, G<T>(std::string("mat.") + name + ".a"), G<T>(std::string("mat.") + name + ".b"));
   // Transposed views (no copy needed), a batched transposed view and a column slice.
   check("trans_wide", G<T>("mat.trans_wide.a").transpose(0, 1), G<T>("mat.trans_wide.b").transpose(0, 1));
@@ -366,7 +371,8 @@ TYPED_TEST(OpsTyped, ConcatStackAgainstTorch) {
   expect_golden(fd::concat<T>({p0, p2, p0}, 0), "cat.d0", 0.0);
   expect_golden(fd::concat<T>({p0, G<T>("cat.p3_base").transpose(0, 1)}, 0), "cat.nc", 0.0);
   const Tensor<T> s0 = G<T>("stack.s0"), s1 = G<T>("stack.s1"), s2 = G<T>("stack.s2");
-  for (int d = 0; d < 3; ++d) expect_golden(fd::stack<T>({s0, s1, s2}, d), "stack.d" + std::to_string(d), 0.0);
+  for (int d = 0; d < 3; ++d)
+    expect_golden(fd::stack<T>({s0, s1, s2}, d), "stack.d" + std::to_string(d), 0.0);
   expect_golden(fd::stack<T>({s0, s1, s2}, -1), "stack.d2", 0.0);
 }
 
@@ -445,8 +451,10 @@ TEST(OpsThreading, ResultsAreBitwiseIdenticalForOneAndTwoThreads) {
   const auto one = run(1);
   const auto two = run(2);
   ASSERT_EQ(one.first.size(), two.first.size());
-  for (size_t i = 0; i < one.first.size(); ++i) EXPECT_TRUE(bitwise_equal(one.first[i], two.first[i])) << "float result " << i;
-  for (size_t i = 0; i < one.second.size(); ++i) EXPECT_TRUE(bitwise_equal(one.second[i], two.second[i])) << "double result " << i;
+  for (size_t i = 0; i < one.first.size(); ++i)
+    EXPECT_TRUE(bitwise_equal(one.first[i], two.first[i])) << "float result " << i;
+  for (size_t i = 0; i < one.second.size(); ++i)
+    EXPECT_TRUE(bitwise_equal(one.second[i], two.second[i])) << "double result " << i;
   // The float sum of 200k values (accumulated in double) is close to a plain double sum.
   double ref = 0;
   for (float v : big.to_vector()) ref += v;
@@ -462,15 +470,24 @@ TEST(OpsErrors, ShapeMismatchesNameTheOpAndShapes) {
   expect_error([&] { fd::mul(a, v); }, {"mul", "[3, 4]", "[5]"});
   expect_error([&] { fd::where(a, a, b); }, {"where", "[3, 4]", "[2, 4]"});
   expect_error([&] { fd::matmul(a, a); }, {"matmul", "[3, 4]", "inner"});
-  expect_error([&] { fd::matmul(Tensor<float>({2, 3, 4}), Tensor<float>({3, 4, 5})); }, {"matmul", "[2]", "[3]"});
+  expect_error(
+      [&] {
+        fd::matmul(Tensor<float>({2, 3, 4}), Tensor<float>({3, 4, 5}));
+      },
+      {"matmul", "[2]", "[3]"});
   expect_error([&] { fd::matmul(v, a); }, {"matmul", "[5]", "[3, 4]"});
   expect_error([&] { fd::matmul(Tensor<float>::scalar(1.f), a); }, {"matmul", "[]"});
   expect_error([&] { fd::concat<float>({a, Tensor<float>({3, 5})}, 0); }, {"concat", "[3, 5]", "[3, 4]"});
   expect_error([&] { fd::concat<float>({a, Tensor<float>({3})}, 0); }, {"concat", "[3]", "[3, 4]"});
   expect_error([&] { fd::concat<float>({}, 0); }, {"concat"});
   expect_error([&] { fd::stack<float>({a, b}, 0); }, {"stack", "[2, 4]", "[3, 4]"});
-  expect_error([&] { fd::index_select(a, 0, Tensor<int64_t>::from_vector({2}, {1, 3})); }, {"index_select", "3", "[3, 4]"});
-  expect_error([&] { fd::index_select(a, 1, Tensor<int64_t>::from_vector({1}, {-1})); }, {"index_select", "-1", "[3, 4]"});
+  expect_error(
+      [&] {
+        fd::index_select(a, 0, Tensor<int64_t>::from_vector({2}, {1, 3}));
+      },
+      {"index_select", "3", "[3, 4]"});
+  expect_error([&] { fd::index_select(a, 1, Tensor<int64_t>::from_vector({1}, {-1})); },
+               {"index_select", "-1", "[3, 4]"});
   expect_error([&] { fd::index_select(a, 0, Tensor<int64_t>({1, 1})); }, {"index_select", "[1, 1]"});
   expect_error([&] { fd::gather(a, 1, Tensor<int64_t>::full({3, 2}, 4)); }, {"gather", "4", "[3, 4]"});
   expect_error([&] { fd::gather(a, 1, Tensor<int64_t>({3})); }, {"gather", "[3]", "[3, 4]"});

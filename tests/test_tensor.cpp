@@ -21,7 +21,8 @@ using fd::Tensor;
 namespace {
 
 const fd::SafetensorsFile& golden() {
-  static const fd::SafetensorsFile f = fd::SafetensorsFile::read(std::string(FOREDIFF_GOLDEN_DIR) + "/ops.safetensors");
+  static const fd::SafetensorsFile f =
+      fd::SafetensorsFile::read(std::string(FOREDIFF_GOLDEN_DIR) + "/ops.safetensors");
   return f;
 }
 
@@ -31,10 +32,12 @@ void expect_error(const std::function<void()>& fn, const std::vector<std::string
     fn();
   } catch (const fd::Error& e) {
     const std::string what = e.what();
-    for (const auto& p : parts) EXPECT_NE(what.find(p), std::string::npos) << "message '" << what << "' lacks '" << p << "'";
+    for (const auto& p : parts)
+      EXPECT_NE(what.find(p), std::string::npos) << "message '" << what << "' lacks '" << p << "'";
     return;
   }
-  ADD_FAILURE() << "no forediff::Error thrown (expected one mentioning '" << (parts.empty() ? "" : parts[0]) << "')";
+  ADD_FAILURE() << "no forediff::Error thrown (expected one mentioning '" << (parts.empty() ? "" : parts[0])
+                << "')";
 }
 
 bool aligned64(const void* p) { return reinterpret_cast<std::uintptr_t>(p) % 64 == 0; }
@@ -307,9 +310,12 @@ TEST(Generator, MatchesIndependentTranscriptionForSeveralSeeds) {
     for (uint64_t want : golden_u64(p + ".u64")) EXPECT_EQ(g.next_u64(), want) << "seed " << seed;
   }
   fd::Generator gd(42), gf(42), gi(42), gn(7);
-  for (double want : golden().get<double>("rng.s42.uniform_double").to_vector()) EXPECT_EQ(gd.uniform_double(), want);
-  for (float want : golden().get<float>("rng.s42.uniform_float").to_vector()) EXPECT_EQ(gf.uniform_float(), want);
-  for (int64_t want : golden().get<int64_t>("rng.s42.randint_m3_7").to_vector()) EXPECT_EQ(gi.randint(-3, 7), want);
+  for (double want : golden().get<double>("rng.s42.uniform_double").to_vector())
+    EXPECT_EQ(gd.uniform_double(), want);
+  for (float want : golden().get<float>("rng.s42.uniform_float").to_vector())
+    EXPECT_EQ(gf.uniform_float(), want);
+  for (int64_t want : golden().get<int64_t>("rng.s42.randint_m3_7").to_vector())
+    EXPECT_EQ(gi.randint(-3, 7), want);
   // Box-Muller through libm: allow a few ulps.
   for (double want : golden().get<double>("rng.s7.normal").to_vector()) EXPECT_NEAR(gn.normal(), want, 1e-14);
 }
