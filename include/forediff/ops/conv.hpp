@@ -5,6 +5,7 @@
 
 #include <algorithm>
 #include <cstring>
+#include <memory>
 #include <vector>
 
 #include "forediff/core/tensor.hpp"
@@ -27,6 +28,12 @@ namespace detail {
 // Column buffers hold at most about this many elements; the batch block size follows from it (and
 // from the shapes only, never from the thread count).
 inline constexpr int64_t kConvColumnBudget = int64_t(1) << 22;
+
+// An uninitialised work buffer (every element is written before it is read).
+template <class T>
+std::unique_ptr<T[]> scratch(int64_t n) {
+  return std::unique_ptr<T[]>(new T[static_cast<size_t>(std::max<int64_t>(1, n))]);
+}
 
 inline int64_t conv_batch_block(int64_t batch, int64_t per_batch) {
   return std::max<int64_t>(1, std::min<int64_t>(batch, kConvColumnBudget / std::max<int64_t>(1, per_batch)));
@@ -205,14 +212,14 @@ Tensor<T> conv1d(const Tensor<T>& x, const Tensor<T>& W, const Tensor<T>& b = Te
   if (B == 0 || Cout == 0 || Lout == 0) return out;
   const detail::ConvGeometry geo{L, Lout, K, o.stride, o.padding, o.dilation};
   const int64_t nbmax = detail::conv_batch_block(B, Cin * K * Lout);
-  std::vector<T> col(static_cast<size_t>(Cin * K * nbmax * Lout)), res(static_cast<size_t>(Cout * nbmax * Lout));
+  const auto col = detail::scratch<T>(Cin * K * nbmax * Lout), res = detail::scratch<T>(Cout * nbmax * Lout);
   for (int64_t b0 = 0; b0 < B; b0 += nbmax) {
     const int64_t nb = std::min(nbmax, B - b0), N = nb * Lout;
-    detail::im2col(xc.data(), Cin, 0, Cin, b0, nb, geo, col.data());
+    detail::im2col(xc.data(), Cin, 0, Cin, b0, nb, geo, col.get());
     for (int64_t g = 0; g < G; ++g)
       detail::gemm_tiled<T>(false, false, Og, N, Cg * K, T(1), Wc.data() + g * Og * Cg * K, Cg * K,
-                            col.data() + g * Cg * K * N, N, T(0), res.data() + g * Og * N, N);
-    detail::columns_to_batch(res.data(), Cout, Lout, b0, nb, bc.defined() ? bc.data() : nullptr, out.data());
+                            col.get() + g * Cg * K * N, N, T(0), res.get() + g * Og * N, N);
+    detail::columns_to_batch(res.get(), Cout, Lout, b0, nb, bc.defined() ? bc.data() : nullptr, out.data());
   }
   return out;
 }
@@ -234,24 +241,24 @@ void conv1d_backward(const Tensor<T>& g, const Tensor<T>& x, const Tensor<T>& W,
   if (dW) *dW = Tensor<T>(W_shape);
   const detail::ConvGeometry geo{L, Lout, K, o.stride, o.padding, o.dilation};
   const int64_t nbmax = detail::conv_batch_block(B, Cin * K * Lout);
-  std::vector<T> col(static_cast<size_t>(Cin * K * nbmax * Lout)), gcol(static_cast<size_t>(Cout * nbmax * Lout));
+  const auto col = detail::scratch<T>(Cin * K * nbmax * Lout), gcol = detail::scratch<T>(Cout * nbmax * Lout);
   for (int64_t b0 = 0; b0 < B; b0 += nbmax) {
     const int64_t nb = std::min(nbmax, B - b0), N = nb * Lout;
-    detail::batch_to_columns(gc.data(), Cout, Lout, b0, nb, gcol.data());
+    detail::batch_to_columns(gc.data(), Cout, Lout, b0, nb, gcol.get());
     if (dW) {
       // dW_g += G_g [Og, N] col_g^T; batch blocks are added in order (beta = 1 after the first).
-      detail::im2col(xc.data(), Cin, 0, Cin, b0, nb, geo, col.data());
+      detail::im2col(xc.data(), Cin, 0, Cin, b0, nb, geo, col.get());
       for (int64_t g = 0; g < G; ++g)
-        detail::gemm_tiled<T>(false, true, Og, Cg * K, N, T(1), gcol.data() + g * Og * N, N,
-                              col.data() + g * Cg * K * N, N, b0 == 0 ? T(0) : T(1), dW->data() + g * Og * Cg * K,
+        detail::gemm_tiled<T>(false, true, Og, Cg * K, N, T(1), gcol.get() + g * Og * N, N,
+                              col.get() + g * Cg * K * N, N, b0 == 0 ? T(0) : T(1), dW->data() + g * Og * Cg * K,
                               Cg * K);
     }
     if (dx) {
       // dcol_g = W_g^T G_g, scattered back onto the input positions.
       for (int64_t g = 0; g < G; ++g)
         detail::gemm_tiled<T>(true, false, Cg * K, N, Og, T(1), Wc.data() + g * Og * Cg * K, Cg * K,
-                              gcol.data() + g * Og * N, N, T(0), col.data() + g * Cg * K * N, N);
-      detail::col2im(col.data(), Cin, 0, Cin, b0, nb, geo, dx->data());
+                              gcol.get() + g * Og * N, N, T(0), col.get() + g * Cg * K * N, N);
+      detail::col2im(col.get(), Cin, 0, Cin, b0, nb, geo, dx->data());
     }
   }
 }
@@ -299,15 +306,15 @@ Tensor<T> conv_transpose1d(const Tensor<T>& x, const Tensor<T>& W, const Tensor<
   // The conv that this op transposes reads `out` (length Lout) and produces L columns.
   const detail::ConvGeometry geo{Lout, L, K, o.stride, o.padding, o.dilation};
   const int64_t nbmax = detail::conv_batch_block(B, std::max(Cout * K, Cin) * L);
-  std::vector<T> xcol(static_cast<size_t>(Cin * nbmax * L)), col(static_cast<size_t>(Cout * K * nbmax * L));
+  const auto xcol = detail::scratch<T>(Cin * nbmax * L), col = detail::scratch<T>(Cout * K * nbmax * L);
   for (int64_t b0 = 0; b0 < B; b0 += nbmax) {
     const int64_t nb = std::min(nbmax, B - b0), N = nb * L;
-    detail::batch_to_columns(xc.data(), Cin, L, b0, nb, xcol.data());
+    detail::batch_to_columns(xc.data(), Cin, L, b0, nb, xcol.get());
     // col_g [Og*K, N] = W_g^T, with W_g stored [Cg, Og*K].
     for (int64_t g = 0; g < G; ++g)
       detail::gemm_tiled<T>(true, false, Og * K, N, Cg, T(1), Wc.data() + g * Cg * Og * K, Og * K,
-                            xcol.data() + g * Cg * N, N, T(0), col.data() + g * Og * K * N, N);
-    detail::col2im(col.data(), Cout, 0, Cout, b0, nb, geo, out.data());
+                            xcol.get() + g * Cg * N, N, T(0), col.get() + g * Og * K * N, N);
+    detail::col2im(col.get(), Cout, 0, Cout, b0, nb, geo, out.data());
   }
   if (b.defined()) {
     const Tensor<T> bc = b.contiguous();
@@ -341,22 +348,22 @@ void conv_transpose1d_backward(const Tensor<T>& g, const Tensor<T>& x, const Ten
   if (dW) *dW = Tensor<T>(W_shape);
   const detail::ConvGeometry geo{Lout, L, K, o.stride, o.padding, o.dilation};
   const int64_t nbmax = detail::conv_batch_block(B, std::max(Cout * K, Cin) * L);
-  std::vector<T> xcol(static_cast<size_t>(Cin * nbmax * L)), col(static_cast<size_t>(Cout * K * nbmax * L));
+  const auto xcol = detail::scratch<T>(Cin * nbmax * L), col = detail::scratch<T>(Cout * K * nbmax * L);
   for (int64_t b0 = 0; b0 < B; b0 += nbmax) {
     const int64_t nb = std::min(nbmax, B - b0), N = nb * L;
-    detail::im2col(gc.data(), Cout, 0, Cout, b0, nb, geo, col.data());
+    detail::im2col(gc.data(), Cout, 0, Cout, b0, nb, geo, col.get());
     if (dx) {
       // dx_g [Cg, N] = W_g [Cg, Og*K] col_g.
       for (int64_t g = 0; g < G; ++g)
         detail::gemm_tiled<T>(false, false, Cg, N, Og * K, T(1), Wc.data() + g * Cg * Og * K, Og * K,
-                              col.data() + g * Og * K * N, N, T(0), xcol.data() + g * Cg * N, N);
-      detail::columns_to_batch<T>(xcol.data(), Cin, L, b0, nb, nullptr, dx->data());
+                              col.get() + g * Og * K * N, N, T(0), xcol.get() + g * Cg * N, N);
+      detail::columns_to_batch<T>(xcol.get(), Cin, L, b0, nb, nullptr, dx->data());
     }
     if (dW) {
-      detail::batch_to_columns(xc.data(), Cin, L, b0, nb, xcol.data());
+      detail::batch_to_columns(xc.data(), Cin, L, b0, nb, xcol.get());
       for (int64_t g = 0; g < G; ++g)
-        detail::gemm_tiled<T>(false, true, Cg, Og * K, N, T(1), xcol.data() + g * Cg * N, N,
-                              col.data() + g * Og * K * N, N, b0 == 0 ? T(0) : T(1), dW->data() + g * Cg * Og * K,
+        detail::gemm_tiled<T>(false, true, Cg, Og * K, N, T(1), xcol.get() + g * Cg * N, N,
+                              col.get() + g * Og * K * N, N, b0 == 0 ? T(0) : T(1), dW->data() + g * Cg * Og * K,
                               Og * K);
     }
   }
