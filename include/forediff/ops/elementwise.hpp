@@ -110,7 +110,7 @@ FOREDIFF_UNARY_OP(sin, std::sin(x))
 FOREDIFF_UNARY_OP(cos, std::cos(x))
 FOREDIFF_UNARY_OP(tanh, std::tanh(x))
 FOREDIFF_UNARY_OP(sigmoid, scalar::sigmoid(x))
-FOREDIFF_UNARY_OP(relu, x > T(0) ? x : T(0))
+FOREDIFF_UNARY_OP(relu, x <= T(0) ? T(0) : x)  // NaN passes through, as in PyTorch
 FOREDIFF_UNARY_OP(softplus, scalar::softplus(x))
 FOREDIFF_UNARY_OP(mish, scalar::mish(x))
 FOREDIFF_UNARY_OP(silu, scalar::silu(x))
