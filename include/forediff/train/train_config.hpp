@@ -33,6 +33,9 @@ struct TrainingOptions {
   double val_ratio = 0.02;
   std::optional<int64_t> max_train_episodes;
   int64_t checkpoint_every_epochs = 200;
+  // Also keep every periodic checkpoint as checkpoint_epoch_<E>.safetensors (for periodic evaluation,
+  // SPEC.md section 7).
+  bool keep_epoch_checkpoints = false;
   // Extensions beyond DP3's yaml names:
   int64_t val_every_epochs = 1;    // DP3's training.val_every
   int64_t log_every_steps = 100;   // plain progress lines when stdout is not a terminal
@@ -103,6 +106,7 @@ struct TrainConfig {
                       {"max_train_episodes",
                        t.max_train_episodes ? nlohmann::json(*t.max_train_episodes) : nlohmann::json()},
                       {"checkpoint_every_epochs", t.checkpoint_every_epochs},
+                      {"keep_epoch_checkpoints", t.keep_epoch_checkpoints},
                       {"val_every_epochs", t.val_every_epochs},
                       {"log_every_steps", t.log_every_steps}};
     nlohmann::json dj{{"num_points", data.num_points ? nlohmann::json(*data.num_points) : nlohmann::json()},
@@ -187,13 +191,14 @@ struct TrainConfig {
       } else if (n == "max_train_episodes")
         t.max_train_episodes = v.is_null() ? std::nullopt : std::optional<int64_t>(get_int(v, k, 1));
       else if (n == "checkpoint_every_epochs") t.checkpoint_every_epochs = get_int(v, k, 1);
+      else if (n == "keep_epoch_checkpoints") t.keep_epoch_checkpoints = get_bool(v, k);
       else if (n == "val_every_epochs") t.val_every_epochs = get_int(v, k, 1);
       else if (n == "log_every_steps") t.log_every_steps = get_int(v, k, 1);
       else
         fail("training config: ", k,
              ": unknown key (known: seed, batch_size, num_epochs, max_steps, lr, betas, eps, weight_decay, "
              "lr_scheduler, lr_warmup_steps, grad_clip_norm, ema, val_ratio, max_train_episodes, "
-             "checkpoint_every_epochs, val_every_epochs, log_every_steps)");
+             "checkpoint_every_epochs, keep_epoch_checkpoints, val_every_epochs, log_every_steps)");
     }
   }
 

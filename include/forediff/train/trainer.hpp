@@ -361,8 +361,12 @@ class Trainer {
     w.write(resume_path(), {{"format", kResumeFormat},
                             {"policy_config", cfg_.policy.to_json().dump()},
                             {"train_config", cfg_.to_json().dump()}});
-    save_policy_checkpoint(checkpoint_path(), ema_policy(),
-                           {{"train_step", std::to_string(step_)}, {"train_epoch", std::to_string(epoch_)}});
+    const std::map<std::string, std::string> provenance{{"train_step", std::to_string(step_)},
+                                                        {"train_epoch", std::to_string(epoch_)}};
+    save_policy_checkpoint(checkpoint_path(), ema_policy(), provenance);
+    if (cfg_.training.keep_epoch_checkpoints)
+      save_policy_checkpoint(run_dir_ + "/checkpoint_epoch_" + std::to_string(epoch_) + ".safetensors", ema_policy(),
+                             provenance);
     last_saved_step_ = step_;
   }
 
