@@ -15,7 +15,8 @@ namespace {
 
 const char* kUsage =
     "usage: forediff-demos --task T --episodes N --points P --out DATA.zarr [--seed S] [--noise STD]\n"
-    "Runs the task's scripted expert from reset seeds S, S+1, ... (default 0) and keeps the first N episodes\n"
+    "Runs the task's scripted expert from reset seeds S, S+1, ... (default 0) and keeps the first N "
+    "episodes\n"
     "it solves, with P-point clouds (xyz + rgb). --noise adds Gaussian noise (metres) to cloud xyz.\n"
     "Tasks: reach push pick-place pick-place-shelf push-wall stack peg-insert.\n";
 
@@ -34,25 +35,25 @@ int run(int argc, char** argv) {
     const std::string v = args.get("noise", "0");
     char* end = nullptr;
     noise = std::strtod(v.c_str(), &end);
-    FOREDIFF_CHECK(!v.empty() && end && *end == '\0' && noise >= 0 && noise < 1, "option --noise expects a number in [0, 1), got '",
-                   v, "'");
+    FOREDIFF_CHECK(!v.empty() && end && *end == '\0' && noise >= 0 && noise < 1,
+                   "option --noise expects a number in [0, 1), got '", v, "'");
   }
   forediff::env_entry(task);  // unknown task names fail before any work
   const auto t0 = std::chrono::steady_clock::now();
   const forediff::DemoSet d = forediff::collect_demonstrations(task, episodes, points, uint64_t(seed), noise);
   forediff::write_dp3_zarr(out, d,
-                           nlohmann::json{{"task", task}, {"seed", seed}, {"num_points", points}, {"noise_std", noise},
+                           nlohmann::json{{"task", task},
+                                          {"seed", seed},
+                                          {"num_points", points},
+                                          {"noise_std", noise},
                                           {"generator", "forediff-demos"}});
   const double seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
-  const nlohmann::json j{{"task", task},
-                         {"episodes", int64_t(d.episode_ends.size())},
-                         {"attempts", d.attempts},
-                         {"expert_success_rate", double(d.episode_ends.size()) / double(d.attempts)},
-                         {"frames", d.frames()},
-                         {"mean_episode_length", double(d.frames()) / double(d.episode_ends.size())},
-                         {"points", points},
-                         {"out", out},
-                         {"seconds", seconds}};
+  const nlohmann::json j{
+      {"task", task},           {"episodes", int64_t(d.episode_ends.size())},
+      {"attempts", d.attempts}, {"expert_success_rate", double(d.episode_ends.size()) / double(d.attempts)},
+      {"frames", d.frames()},   {"mean_episode_length", double(d.frames()) / double(d.episode_ends.size())},
+      {"points", points},       {"out", out},
+      {"seconds", seconds}};
   std::printf("%s\n", j.dump().c_str());
   return 0;
 }

@@ -31,7 +31,9 @@ double median(std::vector<double> v) {
 // The cloud size the policy was trained with, where the checkpoint records it.
 long long checkpoint_num_points(const forediff::SafetensorsFile& f) {
   const auto& meta = f.metadata();
-  auto as_int = [](const nlohmann::json& v) -> long long { return v.is_number_integer() ? v.get<long long>() : 0; };
+  auto as_int = [](const nlohmann::json& v) -> long long {
+    return v.is_number_integer() ? v.get<long long>() : 0;
+  };
   if (auto it = meta.find("num_points"); it != meta.end()) {
     const auto j = nlohmann::json::parse(it->second, nullptr, false);
     if (as_int(j) > 0) return as_int(j);
@@ -46,7 +48,8 @@ long long checkpoint_num_points(const forediff::SafetensorsFile& f) {
 }
 
 int run(int argc, char** argv) {
-  forediff::cli::Args args(argc, argv, {"checkpoint", "task", "episodes", "seed", "threads", "points", "noise"}, {});
+  forediff::cli::Args args(argc, argv,
+                           {"checkpoint", "task", "episodes", "seed", "threads", "points", "noise"}, {});
   if (args.help()) {
     std::fputs(kUsage, stdout);
     return 0;

@@ -22,11 +22,12 @@ using namespace forediff::envs;
 
 namespace {
 
-const std::vector<std::string> kTasks{"reach", "push", "pick-place", "pick-place-shelf", "push-wall", "stack",
-                                      "peg-insert"};
+const std::vector<std::string> kTasks{"reach",     "push",  "pick-place", "pick-place-shelf",
+                                      "push-wall", "stack", "peg-insert"};
 
 fs::path temp_dir(const std::string& name) {
-  const fs::path p = fs::temp_directory_path() / ("forediff_test_envs_" + name + "_" + std::to_string(::getpid()));
+  const fs::path p =
+      fs::temp_directory_path() / ("forediff_test_envs_" + name + "_" + std::to_string(::getpid()));
   fs::remove_all(p);
   fs::create_directories(p);
   return p;
@@ -106,7 +107,8 @@ TEST(Envs, RegistryListsTheSuiteAndRejectsUnknownNames) {
 }
 
 TEST(Envs, UserEnvironmentsCanBeRegistered) {
-  register_env("test-reach-copy", [](const EnvOptions& o) { return std::make_unique<ReachTask>(o); }, "easy");
+  register_env(
+      "test-reach-copy", [](const EnvOptions& o) { return std::make_unique<ReachTask>(o); }, "easy");
   auto env = make_env("test-reach-copy");
   EXPECT_EQ(env->name(), "reach");
   EXPECT_EQ(env->reset(3).state.numel(), 9);
@@ -121,7 +123,8 @@ TEST(Envs, SameSeedGivesIdenticalTrajectories) {
     EnvObservation oa = a->reset(11), ob = b->reset(11);
     ASSERT_EQ(oa.point_cloud.to_vector(), ob.point_cloud.to_vector()) << task;
     auto c = make_env(task, o);
-    EXPECT_NE(c->reset(12).state.to_vector(), oa.state.to_vector()) << task << ": seeds 11 and 12 start alike";
+    EXPECT_NE(c->reset(12).state.to_vector(), oa.state.to_vector())
+        << task << ": seeds 11 and 12 start alike";
     for (int t = 0; t < 40; ++t) {
       const auto act = *a->expert_action();
       ASSERT_EQ(act, *b->expert_action());
@@ -132,7 +135,8 @@ TEST(Envs, SameSeedGivesIdenticalTrajectories) {
       ASSERT_EQ(ra.reward, rb.reward);
       ASSERT_EQ(ra.done, rb.done);
       if (rb.observation.point_cloud.defined()) {
-        ASSERT_EQ(ra.observation.point_cloud.to_vector(), rb.observation.point_cloud.to_vector()) << task << " " << t;
+        ASSERT_EQ(ra.observation.point_cloud.to_vector(), rb.observation.point_cloud.to_vector())
+            << task << " " << t;
       }
       if (ra.done) break;
     }
@@ -361,7 +365,8 @@ TEST(Envs, DemonstrationsRoundTripThroughDp3Zarr) {
   env->reset(d.seeds[0]);
   bool ok = false;
   for (int64_t t = 0; t < d.episode_ends[0]; ++t)
-    ok = env->step({d.action[t * 4], d.action[t * 4 + 1], d.action[t * 4 + 2], d.action[t * 4 + 3]}).info.success;
+    ok = env->step({d.action[t * 4], d.action[t * 4 + 1], d.action[t * 4 + 2], d.action[t * 4 + 3]})
+             .info.success;
   EXPECT_TRUE(ok);
   // A folder that is not a zarr group is refused.
   fs::create_directories(dir / "other");
@@ -373,18 +378,17 @@ TEST(Envs, DemonstrationsRoundTripThroughDp3Zarr) {
   if (fs::exists(tool)) {
     int status = 0;
     const std::string out_path = (dir / "tool.zarr").string();
-    const std::string out = run_command(tool.string() + " --task stack --episodes 2 --points 64 --seed 4 --out " +
-                                            out_path + " 2>&1",
-                                        status);
+    const std::string out = run_command(
+        tool.string() + " --task stack --episodes 2 --points 64 --seed 4 --out " + out_path + " 2>&1",
+        status);
     ASSERT_EQ(status, 0) << out;
     const auto j = nlohmann::json::parse(out);
     EXPECT_EQ(j["episodes"], 2);
     const ZarrGroup tg = ZarrGroup::open(out_path);
     EXPECT_EQ(tg.array("meta/episode_ends").read<int64_t>().to_vector().back(), j["frames"].get<int64_t>());
     EXPECT_EQ(tg.array("data/point_cloud").shape()[1], 64);
-    const std::string err = run_command(tool.string() + " --task nope --episodes 1 --points 8 --out " + out_path +
-                                            "_x 2>&1",
-                                        status);
+    const std::string err = run_command(
+        tool.string() + " --task nope --episodes 1 --points 8 --out " + out_path + "_x 2>&1", status);
     EXPECT_EQ(status, 2);
     EXPECT_NE(err.find("unknown task"), std::string::npos) << err;
   } else {
@@ -412,14 +416,16 @@ TEST(Envs, ClosedLoopEvaluationOfATinyRandomPolicy) {
   const DemoSet d = collect_demonstrations("reach", 1, 32, 0);
   const int64_t T = d.frames();
   std::vector<float> xyz;
-  for (int64_t i = 0; i < T * 32; ++i) xyz.insert(xyz.end(), d.point_cloud.begin() + i * 6, d.point_cloud.begin() + i * 6 + 3);
+  for (int64_t i = 0; i < T * 32; ++i)
+    xyz.insert(xyz.end(), d.point_cloud.begin() + i * 6, d.point_cloud.begin() + i * 6 + 3);
   policy.normalizer().fit("action", Tensor<float>::from_vector({T, 4}, d.action));
   policy.normalizer().fit("agent_pos", Tensor<float>::from_vector({T, 9}, d.state));
   policy.normalizer().fit("point_cloud", Tensor<float>::from_vector({T * 32, 3}, xyz));
   policy.eval();
 
-  register_env("test-reach-short",
-               [](const EnvOptions& eo) { return std::make_unique<ShortEpisodes>(make_env("reach", eo), 24); });
+  register_env("test-reach-short", [](const EnvOptions& eo) {
+    return std::make_unique<ShortEpisodes>(make_env("reach", eo), 24);
+  });
   EvalOptions o;
   o.episodes = 3;
   o.seed = 5;
@@ -446,8 +452,9 @@ TEST(Envs, ClosedLoopEvaluationOfATinyRandomPolicy) {
   const fs::path tool = tool_path("forediff-eval");
   if (fs::exists(tool)) {
     int status = 0;
-    const std::string out =
-        run_command(tool.string() + " --checkpoint " + ckpt + " --task reach --episodes 1 --seed 1 --threads 1 2>&1", status);
+    const std::string out = run_command(
+        tool.string() + " --checkpoint " + ckpt + " --task reach --episodes 1 --seed 1 --threads 1 2>&1",
+        status);
     ASSERT_EQ(status, 0) << out;
     const auto j = nlohmann::json::parse(out);
     EXPECT_EQ(j["episodes"], 1);
@@ -455,7 +462,8 @@ TEST(Envs, ClosedLoopEvaluationOfATinyRandomPolicy) {
     EXPECT_TRUE(j["success_rate"].is_number());
     EXPECT_TRUE(j["mean_episode_length"].is_number());
     EXPECT_GT(j["ms_per_predict_median"].get<double>(), 0.0);
-    const std::string err = run_command(tool.string() + " --checkpoint " + ckpt + " --task nope --episodes 1 2>&1", status);
+    const std::string err =
+        run_command(tool.string() + " --checkpoint " + ckpt + " --task nope --episodes 1 2>&1", status);
     EXPECT_EQ(status, 2) << err;
   } else {
     std::fprintf(stderr, "note: %s not built; its command-line check was skipped\n", tool.c_str());

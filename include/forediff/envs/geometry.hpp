@@ -81,10 +81,14 @@ inline Contact circle_vs_rect(const Solid& rect, double cx, double cy, double r)
   const double m = std::min({to_lx, to_hx, to_ly, to_hy});
   c.hit = true;
   c.depth_xy = m + r;
-  if (m == to_hx) c.nx = 1;
-  else if (m == to_lx) c.nx = -1;
-  else if (m == to_hy) c.ny = 1;
-  else c.ny = -1;
+  if (m == to_hx)
+    c.nx = 1;
+  else if (m == to_lx)
+    c.nx = -1;
+  else if (m == to_hy)
+    c.ny = 1;
+  else
+    c.ny = -1;
   return c;
 }
 
@@ -164,8 +168,7 @@ inline bool segment_hits(const Solid& s, const Vec3& p0, const Vec3& p1, double 
 
 // Total surface area, and a point drawn uniformly on the surface with its outward normal.
 inline double surface_area(const Solid& s) {
-  if (s.kind == SolidKind::kBox)
-    return 8 * (s.half.x * s.half.y + s.half.x * s.half.z + s.half.y * s.half.z);
+  if (s.kind == SolidKind::kBox) return 8 * (s.half.x * s.half.y + s.half.x * s.half.z + s.half.y * s.half.z);
   const double r = s.half.x;
   return 2 * M_PI * r * r + 2 * M_PI * r * 2 * s.half.z;
 }

@@ -54,8 +54,8 @@ inline const EnvEntry& env_entry(const std::string& name) {
 }
 
 inline std::unique_ptr<Env> make_env(const std::string& name, const EnvOptions& options = {}) {
-  FOREDIFF_CHECK(options.num_points >= 0 && options.noise_std >= 0, "make_env: num_points ", options.num_points,
-                 " and noise_std ", options.noise_std, " must be >= 0");
+  FOREDIFF_CHECK(options.num_points >= 0 && options.noise_std >= 0, "make_env: num_points ",
+                 options.num_points, " and noise_std ", options.noise_std, " must be >= 0");
   return env_entry(name).factory(options);
 }
 

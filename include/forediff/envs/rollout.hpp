@@ -38,10 +38,10 @@ struct DemoSet {
 // which it succeeds (frames up to and including the step that first satisfied the success rule). Each
 // frame holds the observation the action was chosen from, as DP3's demo script records. Gives up after
 // 10 * episodes + 10 attempts.
-inline DemoSet collect_demonstrations(const std::string& task, int64_t episodes, int64_t num_points, uint64_t seed,
-                                      double noise_std = 0.0) {
-  FOREDIFF_CHECK(episodes >= 1 && num_points >= 1, "collect_demonstrations: episodes ", episodes, " and points ",
-                 num_points, " must be >= 1");
+inline DemoSet collect_demonstrations(const std::string& task, int64_t episodes, int64_t num_points,
+                                      uint64_t seed, double noise_std = 0.0) {
+  FOREDIFF_CHECK(episodes >= 1 && num_points >= 1, "collect_demonstrations: episodes ", episodes,
+                 " and points ", num_points, " must be >= 1");
   EnvOptions opt;
   opt.num_points = num_points;
   opt.noise_std = noise_std;
@@ -52,8 +52,8 @@ inline DemoSet collect_demonstrations(const std::string& task, int64_t episodes,
   d.action_dim = env->action_dim();
   const int64_t max_attempts = 10 * episodes + 10;
   while (int64_t(d.episode_ends.size()) < episodes) {
-    FOREDIFF_CHECK(d.attempts < max_attempts, "collect_demonstrations: the expert of '", task, "' succeeded in only ",
-                   d.episode_ends.size(), " of ", d.attempts, " episodes");
+    FOREDIFF_CHECK(d.attempts < max_attempts, "collect_demonstrations: the expert of '", task,
+                   "' succeeded in only ", d.episode_ends.size(), " of ", d.attempts, " episodes");
     const uint64_t s = seed + uint64_t(d.attempts++);
     EnvObservation obs = env->reset(s);
     std::vector<float> pc, st, ac;
@@ -96,7 +96,8 @@ inline void write_dp3_zarr(const std::string& path, const DemoSet& d, const nloh
   namespace fs = std::filesystem;
   const int64_t T = d.frames();
   FOREDIFF_CHECK(T > 0, "write_dp3_zarr: no frames to write");
-  FOREDIFF_CHECK(int64_t(d.point_cloud.size()) == T * d.num_points * 6 && int64_t(d.state.size()) == T * d.state_dim &&
+  FOREDIFF_CHECK(int64_t(d.point_cloud.size()) == T * d.num_points * 6 &&
+                     int64_t(d.state.size()) == T * d.state_dim &&
                      int64_t(d.action.size()) == T * d.action_dim,
                  "write_dp3_zarr: array sizes do not match ", T, " frames");
   std::error_code ec;
@@ -104,7 +105,8 @@ inline void write_dp3_zarr(const std::string& path, const DemoSet& d, const nloh
   const bool exists = fs::exists(target, ec);
   FOREDIFF_CHECK(!exists || fs::is_regular_file(target / ".zgroup", ec), "write_dp3_zarr: '", path,
                  "' exists and is not a zarr group; refusing to overwrite it");
-  const fs::path tmp = target.string() + ".tmp-" + std::to_string(std::chrono::steady_clock::now().time_since_epoch().count());
+  const fs::path tmp =
+      target.string() + ".tmp-" + std::to_string(std::chrono::steady_clock::now().time_since_epoch().count());
   try {
     ZarrGroup root = ZarrGroup::create(tmp.string());
     ZarrGroup data = root.create_group("data"), meta = root.create_group("meta");
@@ -125,9 +127,9 @@ inline void write_dp3_zarr(const std::string& path, const DemoSet& d, const nloh
 
 struct EvalOptions {
   int64_t episodes = 20;
-  uint64_t seed = 0;             // episode i resets with seed + i; the policy's noise comes from seed too
-  int64_t num_points = 512;      // cloud size the policy expects
-  int64_t cloud_channels = 3;    // 3 (xyz) or 6 (xyz + rgb), as the policy's normaliser was fitted
+  uint64_t seed = 0;           // episode i resets with seed + i; the policy's noise comes from seed too
+  int64_t num_points = 512;    // cloud size the policy expects
+  int64_t cloud_channels = 3;  // 3 (xyz) or 6 (xyz + rgb), as the policy's normaliser was fitted
   double noise_std = 0.0;
 };
 
@@ -135,10 +137,10 @@ struct EvalResult {
   double success_rate = 0;
   double mean_episode_length = 0;
   int64_t episodes = 0;
-  std::vector<int> successes;             // per episode, 1 when the success rule held at some step
-  std::vector<int64_t> lengths;           // per episode, steps run (until success or the time limit)
-  std::vector<double> predict_ms;         // wall time of each predict_action call
-  std::vector<int64_t> predict_batch;     // batch size of each call
+  std::vector<int> successes;          // per episode, 1 when the success rule held at some step
+  std::vector<int64_t> lengths;        // per episode, steps run (until success or the time limit)
+  std::vector<double> predict_ms;      // wall time of each predict_action call
+  std::vector<int64_t> predict_batch;  // batch size of each call
 };
 
 // Closed-loop evaluation: all episodes run together, one predict_action call per round with a batch of
@@ -147,8 +149,8 @@ template <class T>
 EvalResult evaluate_policy(const DiffusionPolicy<T>& policy, const std::string& task, const EvalOptions& o) {
   const PolicyConfig& cfg = policy.config();
   FOREDIFF_CHECK(o.episodes >= 1, "evaluate_policy: episodes must be >= 1, got ", o.episodes);
-  FOREDIFF_CHECK(o.cloud_channels == 3 || o.cloud_channels == 6, "evaluate_policy: cloud_channels must be 3 or 6, got ",
-                 o.cloud_channels);
+  FOREDIFF_CHECK(o.cloud_channels == 3 || o.cloud_channels == 6,
+                 "evaluate_policy: cloud_channels must be 3 or 6, got ", o.cloud_channels);
   const bool clouds = cfg.uses_point_cloud();
   EnvOptions eo;
   eo.num_points = clouds ? o.num_points : 0;
@@ -158,8 +160,8 @@ EvalResult evaluate_policy(const DiffusionPolicy<T>& policy, const std::string& 
   std::vector<std::unique_ptr<Env>> envs;
   for (int64_t i = 0; i < E; ++i) envs.push_back(make_env(task, eo));
   const int64_t Ds = envs[0]->state_dim(), Da = envs[0]->action_dim();
-  FOREDIFF_CHECK(Ds == cfg.state_dim && Da == cfg.action_dim, "evaluate_policy: task '", task, "' has state ", Ds,
-                 " and action ", Da, " dimensions, the policy ", cfg.state_dim, " and ", cfg.action_dim);
+  FOREDIFF_CHECK(Ds == cfg.state_dim && Da == cfg.action_dim, "evaluate_policy: task '", task, "' has state ",
+                 Ds, " and action ", Da, " dimensions, the policy ", cfg.state_dim, " and ", cfg.action_dim);
   // Per episode, the last To observations, oldest first.
   std::vector<std::vector<EnvObservation>> hist(static_cast<size_t>(E));
   EvalResult res;
@@ -187,8 +189,8 @@ EvalResult evaluate_policy(const DiffusionPolicy<T>& policy, const std::string& 
         FOREDIFF_CHECK(ob.point_cloud.defined() && ob.point_cloud.dim() == 2 && ob.point_cloud.size(0) == P &&
                            ob.point_cloud.size(1) >= C,
                        "evaluate_policy: task '", task, "' gave a cloud of shape ",
-                       to_string(ob.point_cloud.defined() ? ob.point_cloud.shape() : Shape{}), ", expected [", P,
-                       ", >= ", C, "]");
+                       to_string(ob.point_cloud.defined() ? ob.point_cloud.shape() : Shape{}), ", expected [",
+                       P, ", >= ", C, "]");
         const Tensor<float> pc = ob.point_cloud.contiguous();
         const int64_t src_c = pc.size(1);
         T* dst = obs.point_cloud.data() + (b * To + t) * P * C;
@@ -199,7 +201,8 @@ EvalResult evaluate_policy(const DiffusionPolicy<T>& policy, const std::string& 
     so.generator = &gen;
     const auto t0 = std::chrono::steady_clock::now();
     const PolicyOutput<T> out = policy.predict_action(obs, so);
-    res.predict_ms.push_back(std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count());
+    res.predict_ms.push_back(
+        std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count());
     res.predict_batch.push_back(B);
     const Tensor<T> act = out.action.contiguous();
     std::vector<std::exception_ptr> errors(static_cast<size_t>(B));

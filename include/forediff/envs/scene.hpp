@@ -73,7 +73,8 @@ class Scene {
     using G = GripperSpec;
     const double off = width / 2 + G::kFingerHalfY;
     const double palm_half_y = G::kMaxWidth / 2 + 2 * G::kFingerHalfY;
-    return {Solid::box(tcp + Vec3(0, 0, G::kFingerHalfZ + G::kPalmHalfZ), Vec3(G::kPalmHalfX, palm_half_y, G::kPalmHalfZ)),
+    return {Solid::box(tcp + Vec3(0, 0, G::kFingerHalfZ + G::kPalmHalfZ),
+                       Vec3(G::kPalmHalfX, palm_half_y, G::kPalmHalfZ)),
             Solid::box(tcp + Vec3(0, off, 0), Vec3(G::kFingerHalfX, G::kFingerHalfY, G::kFingerHalfZ)),
             Solid::box(tcp + Vec3(0, -off, 0), Vec3(G::kFingerHalfX, G::kFingerHalfY, G::kFingerHalfZ))};
   }
@@ -82,8 +83,8 @@ class Scene {
   std::array<float, 9> state() const {
     const double off = gripper.width / 2 + GripperSpec::kFingerHalfY;
     const Vec3& t = gripper.tcp;
-    return {float(t.x), float(t.y), float(t.z), float(t.x), float(t.y + off), float(t.z),
-            float(t.x), float(t.y - off), float(t.z)};
+    return {float(t.x), float(t.y), float(t.z),       float(t.x), float(t.y + off),
+            float(t.z), float(t.x), float(t.y - off), float(t.z)};
   }
 
   bool is_held(int i) const { return gripper.held == i; }
@@ -144,7 +145,8 @@ class Scene {
     int64_t kept = 0;
     for (int64_t r = 0; r < raw; ++r) {
       const double u = gen.uniform_double() * total;
-      const size_t k = std::min(size_t(std::upper_bound(cum.begin(), cum.end(), u) - cum.begin()), solids.size() - 1);
+      const size_t k =
+          std::min(size_t(std::upper_bound(cum.begin(), cum.end(), u) - cum.begin()), solids.size() - 1);
       Vec3 p, n;
       sample_surface(solids[k].first, gen, p, n);
       const Vec3 to_cam = camera - p;
@@ -199,9 +201,9 @@ class Scene {
       for (size_t i = 0; i < objects.size(); ++i) {
         const Solid& s = objects[i].solid;
         const double hy = s.half_y(), off = s.center.y - t.y;
-        const bool between = std::abs(off) < gripper.width / 2 &&
-                             std::abs(s.center.x - t.x) < G::kFingerHalfX + s.half_x() &&
-                             std::min(s.zmax(), t.z + G::kFingerHalfZ) - std::max(s.zmin(), t.z - G::kFingerHalfZ) > 0.005;
+        const bool between =
+            std::abs(off) < gripper.width / 2 && std::abs(s.center.x - t.x) < G::kFingerHalfX + s.half_x() &&
+            std::min(s.zmax(), t.z + G::kFingerHalfZ) - std::max(s.zmin(), t.z - G::kFingerHalfZ) > 0.005;
         if (!between || std::abs(off) + hy <= w / 2) continue;
         // The nearer finger reaches the object and slides it toward the middle; at the object's width
         // both fingers touch and it is held.

@@ -39,7 +39,8 @@ class SimTask : public Env {
     phase_ = 0;
     scene_ = Scene{};
     Generator gen(seed * 0x9E3779B97F4A7C15ull + 0x5851F42D4C957F2Dull);
-    scene_.gripper.tcp = Vec3(uniform(gen, -0.05, 0.05), uniform(gen, -0.22, -0.18), uniform(gen, 0.12, 0.18));
+    scene_.gripper.tcp =
+        Vec3(uniform(gen, -0.05, 0.05), uniform(gen, -0.22, -0.18), uniform(gen, 0.12, 0.18));
     build(gen);
     return observe();
   }
@@ -217,8 +218,8 @@ class PushTask : public SimTask {
 
  protected:
   void build(Generator& gen) override {
-    scene_.objects.push_back(
-        Object{Solid::box(Vec3(uniform(gen, -0.12, 0.12), uniform(gen, -0.12, -0.04), 0.02), Vec3(0.02, 0.02, 0.02))});
+    scene_.objects.push_back(Object{Solid::box(
+        Vec3(uniform(gen, -0.12, 0.12), uniform(gen, -0.12, -0.04), 0.02), Vec3(0.02, 0.02, 0.02))});
     goal_ = Vec3(uniform(gen, -0.15, 0.15), uniform(gen, 0.05, 0.18), 0);
     scene_.markers.push_back(flat_marker(goal_.x, goal_.y, 0));
   }
@@ -236,14 +237,15 @@ class PickPlaceTask : public SimTask {
   explicit PickPlaceTask(const EnvOptions& o) : SimTask("pick-place", 150, o) {}
   bool success() const override {
     const Solid& b = obj(0);
-    return std::hypot(b.center.x - goal_.x, b.center.y - goal_.y) < 0.03 && scene_.resting(0) && b.zmin() < 1e-3;
+    return std::hypot(b.center.x - goal_.x, b.center.y - goal_.y) < 0.03 && scene_.resting(0) &&
+           b.zmin() < 1e-3;
   }
   Vec3 goal() const { return goal_; }
 
  protected:
   void build(Generator& gen) override {
-    scene_.objects.push_back(
-        Object{Solid::box(Vec3(uniform(gen, -0.12, 0.12), uniform(gen, -0.12, -0.02), 0.02), Vec3(0.02, 0.02, 0.02))});
+    scene_.objects.push_back(Object{Solid::box(
+        Vec3(uniform(gen, -0.12, 0.12), uniform(gen, -0.12, -0.02), 0.02), Vec3(0.02, 0.02, 0.02))});
     goal_ = Vec3(uniform(gen, -0.15, 0.15), uniform(gen, 0.06, 0.2), 0);
     scene_.markers.push_back(flat_marker(goal_.x, goal_.y, 0));
   }
@@ -272,12 +274,13 @@ class PickPlaceShelfTask : public SimTask {
   void build(Generator& gen) override {
     const double sx = uniform(gen, -0.1, 0.1), sy = 0.2;
     const Rgb wood{170, 120, 70};
-    scene_.statics.push_back(StaticBody{Solid::box(Vec3(sx, sy, kShelfTop - 0.01), Vec3(0.1, 0.06, 0.01)), wood});
+    scene_.statics.push_back(
+        StaticBody{Solid::box(Vec3(sx, sy, kShelfTop - 0.01), Vec3(0.1, 0.06, 0.01)), wood});
     for (double side : {-1.0, 1.0})
       scene_.statics.push_back(
           StaticBody{Solid::box(Vec3(sx + side * 0.09, sy, 0.05), Vec3(0.01, 0.05, 0.05)), Rgb{140, 95, 55}});
-    scene_.objects.push_back(
-        Object{Solid::box(Vec3(uniform(gen, -0.12, 0.12), uniform(gen, -0.12, -0.04), 0.02), Vec3(0.02, 0.02, 0.02))});
+    scene_.objects.push_back(Object{Solid::box(
+        Vec3(uniform(gen, -0.12, 0.12), uniform(gen, -0.12, -0.04), 0.02), Vec3(0.02, 0.02, 0.02))});
     goal_ = Vec3(sx + uniform(gen, -0.05, 0.05), sy + uniform(gen, -0.02, 0.02), kShelfTop);
     scene_.markers.push_back(flat_marker(goal_.x, goal_.y, kShelfTop));
   }
@@ -303,9 +306,10 @@ class PushWallTask : public SimTask {
  protected:
   void build(Generator& gen) override {
     const double wx = uniform(gen, -0.05, 0.05);
-    scene_.statics.push_back(StaticBody{Solid::box(Vec3(wx, 0, 0.03), Vec3(0.07, 0.01, 0.03)), Rgb{150, 150, 160}});
-    scene_.objects.push_back(
-        Object{Solid::box(Vec3(wx + uniform(gen, -0.03, 0.03), uniform(gen, -0.16, -0.1), 0.02), Vec3(0.02, 0.02, 0.02))});
+    scene_.statics.push_back(
+        StaticBody{Solid::box(Vec3(wx, 0, 0.03), Vec3(0.07, 0.01, 0.03)), Rgb{150, 150, 160}});
+    scene_.objects.push_back(Object{Solid::box(
+        Vec3(wx + uniform(gen, -0.03, 0.03), uniform(gen, -0.16, -0.1), 0.02), Vec3(0.02, 0.02, 0.02))});
     goal_ = Vec3(wx + uniform(gen, -0.03, 0.03), uniform(gen, 0.1, 0.16), 0);
     scene_.markers.push_back(flat_marker(goal_.x, goal_.y, 0));
     const double ex = wx <= 0 ? wx + 0.1 : wx - 0.1;  // past the wall's end with room for the block
@@ -338,11 +342,12 @@ class StackTask : public SimTask {
 
  protected:
   void build(Generator& gen) override {
+    scene_.objects.push_back(Object{Solid::box(
+        Vec3(uniform(gen, -0.12, 0.12), uniform(gen, -0.12, -0.04), 0.02), Vec3(0.02, 0.02, 0.02))});
     scene_.objects.push_back(
-        Object{Solid::box(Vec3(uniform(gen, -0.12, 0.12), uniform(gen, -0.12, -0.04), 0.02), Vec3(0.02, 0.02, 0.02))});
-    scene_.objects.push_back(Object{
-        Solid::box(Vec3(uniform(gen, -0.15, 0.15), uniform(gen, 0.05, 0.18), 0.025), Vec3(0.025, 0.025, 0.025)),
-        Rgb{40, 80, 220}});
+        Object{Solid::box(Vec3(uniform(gen, -0.15, 0.15), uniform(gen, 0.05, 0.18), 0.025),
+                          Vec3(0.025, 0.025, 0.025)),
+               Rgb{40, 80, 220}});
   }
   std::array<double, 4> expert() override {
     const Solid& b = obj(1);
@@ -375,9 +380,9 @@ class PegInsertTask : public SimTask {
       scene_.statics.push_back(
           StaticBody{Solid::box(Vec3(hole_.x, hole_.y + s * mid, hz), Vec3(kInner, side, hz)), grey});
     }
-    scene_.objects.push_back(
-        Object{Solid::cylinder(Vec3(uniform(gen, -0.12, 0.12), uniform(gen, -0.12, -0.04), 0.04), 0.015, 0.04),
-               Rgb{240, 150, 30}});
+    scene_.objects.push_back(Object{
+        Solid::cylinder(Vec3(uniform(gen, -0.12, 0.12), uniform(gen, -0.12, -0.04), 0.04), 0.015, 0.04),
+        Rgb{240, 150, 30}});
   }
   std::array<double, 4> expert() override {
     if (auto a = pick_and_place(0, 0, Vec3(hole_.x, hole_.y, 0.041), 0.14, 0.02)) return *a;
@@ -397,13 +402,14 @@ EnvEntry builtin_entry(std::string tier, std::string description) {
 // The built-in suite for the registry (envs/registry.hpp), in difficulty order.
 inline std::vector<std::pair<std::string, EnvEntry>> builtin_env_entries() {
   using detail::builtin_entry;
-  return {{"reach", builtin_entry<ReachTask>("easy", "move the gripper to a goal point in the air")},
-          {"push", builtin_entry<PushTask>("easy", "push a block onto a goal disc")},
-          {"pick-place", builtin_entry<PickPlaceTask>("medium", "pick a block and place it on a goal disc")},
-          {"pick-place-shelf", builtin_entry<PickPlaceShelfTask>("hard", "pick a block and place it on a shelf")},
-          {"push-wall", builtin_entry<PushWallTask>("hard", "push a block around a wall onto a goal")},
-          {"stack", builtin_entry<StackTask>("hard", "stack a block on another block")},
-          {"peg-insert", builtin_entry<PegInsertTask>("hard", "pick a peg and insert it into a hole")}};
+  return {
+      {"reach", builtin_entry<ReachTask>("easy", "move the gripper to a goal point in the air")},
+      {"push", builtin_entry<PushTask>("easy", "push a block onto a goal disc")},
+      {"pick-place", builtin_entry<PickPlaceTask>("medium", "pick a block and place it on a goal disc")},
+      {"pick-place-shelf", builtin_entry<PickPlaceShelfTask>("hard", "pick a block and place it on a shelf")},
+      {"push-wall", builtin_entry<PushWallTask>("hard", "push a block around a wall onto a goal")},
+      {"stack", builtin_entry<StackTask>("hard", "stack a block on another block")},
+      {"peg-insert", builtin_entry<PegInsertTask>("hard", "pick a peg and insert it into a hole")}};
 }
 
 }  // namespace forediff::envs
