@@ -59,6 +59,9 @@ if(FOREDIFF_NATIVE)
   target_compile_options(forediff_build_flags INTERFACE -march=native)
 endif()
 
+# Optional MetaWorld component (forediff::metaworld) when MuJoCo and EGL are found.
+include(cmake/metaworld.cmake)
+
 # ---- install and package config ----
 install(DIRECTORY include/ DESTINATION ${CMAKE_INSTALL_INCLUDEDIR})
 install(TARGETS forediff EXPORT forediffTargets)

@@ -42,6 +42,6 @@ if(FOREDIFF_WITH_METAWORLD)
     cmake_language(DEFER DIRECTORY ${CMAKE_SOURCE_DIR} CALL _forediff_metaworld_link_consumers)
   else()
     message(STATUS "forediff: MetaWorld tasks disabled (needs libmujoco-dev and libegl-dev; "
-                   "see scripts/install_metaworld_deps.sh)")
+                   "see scripts/install_deps.sh)")
   endif()
 endif()

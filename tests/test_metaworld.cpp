@@ -327,7 +327,7 @@ TEST(MetaWorldBatch, ParallelMatchesSequential) {
 
 TEST(MetaWorld, Skipped) {
   GTEST_SKIP() << "forediff was configured without MuJoCo/EGL (forediff::metaworld not built); "
-                  "run scripts/install_metaworld_deps.sh and re-run cmake";
+                  "run scripts/install_deps.sh and re-run cmake";
 }
 
 #endif

@@ -67,7 +67,7 @@ inline EGLDisplay egl_display() {
   });
   FOREDIFF_CHECK(dpy != EGL_NO_DISPLAY, "metaworld render: no EGL display (tried the device, Mesa surfaceless "
                  "and default platforms); install libegl1 libegl-mesa0 libgl1-mesa-dri "
-                 "(scripts/install_metaworld_deps.sh)");
+                 "(scripts/install_deps.sh)");
   return dpy;
 }
 
