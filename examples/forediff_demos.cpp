@@ -9,19 +9,22 @@
 #include <nlohmann/json.hpp>
 
 #include "cli_args.hpp"
+#include "task_setup.hpp"
 #include "forediff/envs/rollout.hpp"
 
 namespace {
 
 const char* kUsage =
     "usage: forediff-demos --task T --episodes N --points P --out DATA.zarr [--seed S] [--noise STD]\n"
+    "                      [--assets METAWORLD_ASSETS_DIR]\n"
     "Runs the task's scripted expert from reset seeds S, S+1, ... (default 0) and keeps the first N "
     "episodes\n"
     "it solves, with P-point clouds (xyz + rgb). --noise adds Gaussian noise (metres) to cloud xyz.\n"
-    "Tasks: reach push pick-place pick-place-shelf push-wall stack peg-insert.\n";
+    "Tasks: reach push pick-place pick-place-shelf push-wall stack peg-insert, and metaworld/<name> (MetaWorld\n"
+    "on MuJoCo; scenes from --assets or $FOREDIFF_METAWORLD_ASSETS, the metaworld/envs/assets_v2 folder).\n";
 
 int run(int argc, char** argv) {
-  forediff::cli::Args args(argc, argv, {"task", "episodes", "points", "out", "seed", "noise"}, {});
+  forediff::cli::Args args(argc, argv, {"task", "episodes", "points", "out", "seed", "noise", "assets"}, {});
   if (args.help()) {
     std::fputs(kUsage, stdout);
     return 0;
@@ -38,7 +41,7 @@ int run(int argc, char** argv) {
     FOREDIFF_CHECK(!v.empty() && end && *end == '\0' && noise >= 0 && noise < 1,
                    "option --noise expects a number in [0, 1), got '", v, "'");
   }
-  forediff::env_entry(task);  // unknown task names fail before any work
+  forediff::cli::prepare_task(task, args.get("assets", ""));  // unknown task names fail before any work
   const auto t0 = std::chrono::steady_clock::now();
   const forediff::DemoSet d = forediff::collect_demonstrations(task, episodes, points, uint64_t(seed), noise);
   forediff::write_dp3_zarr(out, d,

@@ -10,6 +10,7 @@
 #include <nlohmann/json.hpp>
 
 #include "cli_args.hpp"
+#include "task_setup.hpp"
 #include "forediff/envs/rollout.hpp"
 #include "forediff/models/checkpoint.hpp"
 
@@ -17,7 +18,7 @@ namespace {
 
 const char* kUsage =
     "usage: forediff-eval --checkpoint POLICY.safetensors --task T --episodes N --seed S [--threads N]\n"
-    "                     [--points P] [--noise STD]\n"
+    "                     [--points P] [--noise STD] [--assets METAWORLD_ASSETS_DIR]\n"
     "Episode i resets with seed S + i. Clouds have the number of points the checkpoint's metadata names\n"
     "(num_points, or data.num_points of an embedded training config), else --points (default 512).\n";
 
@@ -49,7 +50,7 @@ long long checkpoint_num_points(const forediff::SafetensorsFile& f) {
 
 int run(int argc, char** argv) {
   forediff::cli::Args args(argc, argv,
-                           {"checkpoint", "task", "episodes", "seed", "threads", "points", "noise"}, {});
+                           {"checkpoint", "task", "episodes", "seed", "threads", "points", "noise", "assets"}, {});
   if (args.help()) {
     std::fputs(kUsage, stdout);
     return 0;
@@ -67,7 +68,7 @@ int run(int argc, char** argv) {
                    "option --noise expects a number in [0, 1), got '", v, "'");
   }
   if (threads > 0) forediff::set_num_threads(int(threads));
-  forediff::env_entry(task);
+  forediff::cli::prepare_task(task, args.get("assets", ""));
 
   const auto file = forediff::SafetensorsFile::read(checkpoint);
   auto loaded = forediff::load_policy_checkpoint<float>(file);

@@ -57,6 +57,14 @@ class Env {
   // Switches point-cloud rendering of the following observations off (cheap steps) or back on.
   // Clouds depend only on the seed, the step index and the scene, not on which steps rendered.
   virtual void set_render_cloud(bool) {}
+
+  // How demonstrations of this environment are recorded. The built-in tasks stop at the first success;
+  // DP3's MetaWorld script runs every episode to its end and keeps those successful on at least 5 steps.
+  struct DemoRule {
+    bool stop_at_first_success = true;
+    int64_t min_success_steps = 1;
+  };
+  virtual DemoRule demo_rule() const { return {}; }
 };
 
 using EnvFactory = std::function<std::unique_ptr<Env>(const EnvOptions&)>;

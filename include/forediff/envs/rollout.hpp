@@ -35,9 +35,10 @@ struct DemoSet {
 };
 
 // Runs the task's expert from reset seeds seed, seed + 1, ... and keeps the first `episodes` episodes in
-// which it succeeds (frames up to and including the step that first satisfied the success rule). Each
-// frame holds the observation the action was chosen from, as DP3's demo script records. Gives up after
-// 10 * episodes + 10 attempts.
+// which it succeeds, by the environment's DemoRule: by default the frames up to and including the step
+// that first satisfied the success rule; for MetaWorld whole episodes with at least 5 successful steps.
+// Each frame holds the observation the action was chosen from, as DP3's demo script records. Gives up
+// after 10 * episodes + 10 attempts.
 inline DemoSet collect_demonstrations(const std::string& task, int64_t episodes, int64_t num_points,
                                       uint64_t seed, double noise_std = 0.0) {
   FOREDIFF_CHECK(episodes >= 1 && num_points >= 1, "collect_demonstrations: episodes ", episodes,
@@ -57,7 +58,8 @@ inline DemoSet collect_demonstrations(const std::string& task, int64_t episodes,
     const uint64_t s = seed + uint64_t(d.attempts++);
     EnvObservation obs = env->reset(s);
     std::vector<float> pc, st, ac;
-    bool ok = false;
+    const Env::DemoRule rule = env->demo_rule();
+    int64_t success_steps = 0;
     for (int64_t t = 0; t < env->max_episode_steps(); ++t) {
       auto a = env->expert_action();
       FOREDIFF_CHECK(a.has_value(), "collect_demonstrations: task '", task, "' has no scripted expert");
@@ -73,12 +75,12 @@ inline DemoSet collect_demonstrations(const std::string& task, int64_t episodes,
       EnvStep r = env->step(*a);
       obs = r.observation;
       if (r.info.success) {
-        ok = true;
-        break;
+        ++success_steps;
+        if (rule.stop_at_first_success) break;
       }
       if (r.done) break;
     }
-    if (!ok) continue;
+    if (success_steps < rule.min_success_steps) continue;
     d.point_cloud.insert(d.point_cloud.end(), pc.begin(), pc.end());
     d.state.insert(d.state.end(), st.begin(), st.end());
     d.action.insert(d.action.end(), ac.begin(), ac.end());

@@ -361,8 +361,10 @@ class Trainer {
     w.write(resume_path(), {{"format", kResumeFormat},
                             {"policy_config", cfg_.policy.to_json().dump()},
                             {"train_config", cfg_.to_json().dump()}});
-    const std::map<std::string, std::string> provenance{{"train_step", std::to_string(step_)},
-                                                        {"train_epoch", std::to_string(epoch_)}};
+    std::map<std::string, std::string> provenance{{"train_step", std::to_string(step_)},
+                                                  {"train_epoch", std::to_string(epoch_)}};
+    // The cloud size the policy was trained on, so evaluation tools can match it.
+    if (data_.buffer.has("point_cloud")) provenance["num_points"] = std::to_string(data_.buffer["point_cloud"].size(1));
     save_policy_checkpoint(checkpoint_path(), ema_policy(), provenance);
     if (cfg_.training.keep_epoch_checkpoints)
       save_policy_checkpoint(run_dir_ + "/checkpoint_epoch_" + std::to_string(epoch_) + ".safetensors", ema_policy(),

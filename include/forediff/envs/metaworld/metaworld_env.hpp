@@ -45,6 +45,8 @@ class MetaWorldEnv : public Env {
   int64_t num_points() const override { return opt_.num_points; }
   int64_t max_episode_steps() const override { return opt_.episode_length; }
   void set_render_cloud(bool on) override { render_ = on; }
+  // DP3's gen_demonstration_metaworld.py: run all 200 steps, keep episodes successful on >= 5 steps.
+  DemoRule demo_rule() const override { return {false, 5}; }
 
   EnvObservation reset(uint64_t seed) override {
     seed_ = seed;
