@@ -12,16 +12,19 @@
 
 #include "cli_args.hpp"
 #include "forediff/forediff.hpp"
+#include "forediff/infer/plan.hpp"
 #include "forediff/models/checkpoint.hpp"
 
 namespace {
 
 const char* kUsage =
     "usage: forediff-infer --checkpoint POLICY.safetensors --obs OBS.safetensors --out ACTIONS.safetensors\n"
-    "                      [--threads N] [--benchmark R] [--seed S]\n"
+    "                      [--threads N] [--benchmark R] [--seed S] [--weights zoo|f32|bf16]\n"
     "Runs the policy on the observations (point_cloud [B, n_obs_steps, N, C], agent_pos [B, n_obs_steps, D],\n"
     "optional noise [B, horizon, action_dim]) and writes action and action_pred. Without noise the initial\n"
-    "sample is drawn from --seed (default 0). --benchmark R times R further calls and prints JSON.\n";
+    "sample is drawn from --seed (default 0). --benchmark R times R further calls and prints JSON.\n"
+    "--weights f32|bf16 runs the planned inference path (prepacked float32 / bfloat16 weights, DDIM only);\n"
+    "zoo (default) the ordinary module forward.\n";
 
 using forediff::Tensor;
 
@@ -49,7 +52,7 @@ double median(std::vector<double> v) {
 }
 
 int run(int argc, char** argv) {
-  forediff::cli::Args args(argc, argv, {"checkpoint", "obs", "out", "threads", "benchmark", "seed"}, {});
+  forediff::cli::Args args(argc, argv, {"checkpoint", "obs", "out", "threads", "benchmark", "seed", "weights"}, {});
   if (args.help()) {
     std::fputs(kUsage, stdout);
     return 0;
@@ -84,11 +87,22 @@ int run(int argc, char** argv) {
                    forediff::to_string(noise.shape()), " must be [", batch, ", ", cfg.horizon, ", ", cfg.action_dim, "]");
 
   forediff::Generator gen(static_cast<uint64_t>(seed));
+  const std::string weights = args.has("weights") ? args.required("weights") : std::string("zoo");
+  FOREDIFF_CHECK(weights == "zoo" || weights == "f32" || weights == "bf16", "--weights: expected zoo, f32 or bf16, got '",
+                 weights, "'");
+  std::unique_ptr<forediff::infer::InferencePlan> plan;
+  if (weights != "zoo") {
+    forediff::infer::PlanOptions po;
+    po.batch = batch;
+    po.num_points = cfg.uses_point_cloud() ? obs.point_cloud.size(2) : 0;
+    po.weights = weights == "bf16" ? forediff::infer::WeightType::kBFloat16 : forediff::infer::WeightType::kFloat32;
+    plan = std::make_unique<forediff::infer::InferencePlan>(policy, po);
+  }
   auto predict = [&]() {
     forediff::SampleOptions<float> so;
     if (noise.defined()) so.initial_noise = &noise;
     so.generator = &gen;
-    return policy.predict_action(obs, so);
+    return plan ? plan->predict(obs, so) : policy.predict_action(obs, so);
   };
   const auto result = predict();
   forediff::SafetensorsWriter writer;

@@ -50,6 +50,8 @@ class InferencePlan {
 
   const PlanOptions& options() const { return opt_; }
   int threads() const { return threads_; }
+  // Results do not depend on the thread count, so a plan may change it between calls.
+  void set_threads(int n) { threads_ = opt_.reference ? 1 : std::max(1, n); }
   // Weight bytes streamed by one U-Net evaluation, and its multiply-add FLOPs (2 per MAC).
   double unet_weight_bytes() const { return unet_bytes_; }
   double unet_flops() const { return unet_flops_; }

@@ -1,0 +1,192 @@
+// Latency of the planned inference path (infer/plan.hpp): one U-Net evaluation and one full
+// predict_action (encoder + 10 DDIM steps), full DP3 MetaWorld size and a small size, batch 1 and 8,
+// 1 and 2 threads, float32 and bfloat16 weights. Before the timings a bandwidth probe streams a 1 GiB
+// buffer; every timing also reports its ratio to the bandwidth floor of its weight bytes.
+// Counters: ms, weight_GBps (weight bytes / time), GFLOPs, floor_ratio (time / (bytes / probe bandwidth)).
+// Also: --zoo adds the ordinary Variable-path predict_action for comparison (slow at full size).
+#include <benchmark/benchmark.h>
+
+#include <algorithm>
+#include <chrono>
+#include <cstdio>
+#include <cstring>
+#include <map>
+#include <memory>
+#include <tuple>
+#include <vector>
+
+#include "forediff/forediff.hpp"
+#include "forediff/infer/plan.hpp"
+
+namespace {
+
+using forediff::DiffusionPolicy;
+using forediff::Generator;
+using forediff::PolicyConfig;
+using forediff::Tensor;
+using forediff::infer::InferencePlan;
+using forediff::infer::PlanOptions;
+using forediff::infer::WeightType;
+
+constexpr int64_t kPoints = 512;
+double g_bandwidth = 0;  // bytes / s, from the probe
+
+// Streaming read of a buffer far larger than the last-level cache, split over the given threads.
+double probe_bandwidth(int threads, size_t bytes = size_t(1) << 30, int passes = 5) {
+  const size_t n = bytes / sizeof(float);
+  forediff::infer::AlignedBuffer<float> buf(n);
+  for (size_t i = 0; i < n; i += 1024) buf.data()[i] = 1.0f;
+  std::vector<double> rates;
+  volatile float sink = 0;
+  for (int p = 0; p < passes; ++p) {
+    const auto t0 = std::chrono::steady_clock::now();
+    float total = 0;
+#pragma omp parallel num_threads(threads) reduction(+ : total)
+    {
+#ifdef _OPENMP
+      const int tid = omp_get_thread_num(), nt = omp_get_num_threads();
+#else
+      const int tid = 0, nt = 1;
+#endif
+      const size_t b = n * tid / nt, e = n * (tid + 1) / nt;
+      float acc[16] = {0};
+      const float* d = buf.data();
+      for (size_t i = b; i + 16 <= e; i += 16)
+        for (int k = 0; k < 16; ++k) acc[k] += d[i + k];
+      for (int k = 0; k < 16; ++k) total += acc[k];
+    }
+    sink = sink + total;
+    rates.push_back(static_cast<double>(bytes) /
+                    std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count());
+  }
+  std::sort(rates.begin(), rates.end());
+  return rates[rates.size() / 2];
+}
+
+PolicyConfig config_for(bool full) {
+  PolicyConfig c;  // DP3 MetaWorld defaults: down_dims 512/1024/2048, horizon 16, 10 DDIM steps
+  if (!full) c.down_dims = {64, 128, 256};
+  return c;
+}
+
+struct Model {
+  std::unique_ptr<DiffusionPolicy<float>> policy;
+  std::map<std::pair<int64_t, int>, std::unique_ptr<InferencePlan>> plans;  // (batch, weight type)
+  std::map<int64_t, forediff::Observation<float>> obs;
+  std::map<int64_t, Tensor<float>> noise;
+};
+
+Model& model(bool full) {
+  static std::map<bool, Model> models;
+  Model& m = models[full];
+  if (!m.policy) {
+    const PolicyConfig cfg = config_for(full);
+    Generator gen(1);
+    m.policy = std::make_unique<DiffusionPolicy<float>>(cfg, gen);  // random weights, no files
+    m.policy->normalizer().fit("action", Tensor<float>::randn({64, cfg.action_dim}, gen));
+    m.policy->normalizer().fit("agent_pos", Tensor<float>::randn({64, cfg.state_dim}, gen));
+    m.policy->normalizer().fit("point_cloud", Tensor<float>::rand({1024, 3}, gen, -1.0f, 1.0f));
+  }
+  return m;
+}
+
+InferencePlan& plan(Model& m, int64_t batch, WeightType wt) {
+  auto& p = m.plans[{batch, static_cast<int>(wt)}];
+  if (!p) {
+    PlanOptions o;
+    o.batch = batch, o.num_points = kPoints, o.weights = wt;
+    p = std::make_unique<InferencePlan>(*m.policy, o);
+    const PolicyConfig& cfg = m.policy->config();
+    Generator gen(2 + static_cast<uint64_t>(batch));
+    m.obs[batch].agent_pos = Tensor<float>::randn({batch, cfg.n_obs_steps, cfg.state_dim}, gen);
+    m.obs[batch].point_cloud = Tensor<float>::rand({batch, cfg.n_obs_steps, kPoints, 3}, gen, -1.0f, 1.0f);
+    m.noise[batch] = Tensor<float>::randn({batch, cfg.horizon, cfg.action_dim}, gen);
+  }
+  return *p;
+}
+
+// Times are wall-clock; the counters are derived from the elapsed time in the fixture below.
+void run(benchmark::State& state, bool full, bool whole_action, int64_t batch, int threads, WeightType wt) {
+  Model& m = model(full);
+  InferencePlan& p = plan(m, batch, wt);
+  p.set_threads(threads);
+  forediff::SampleOptions<float> so;
+  so.initial_noise = &m.noise[batch];
+  p.predict(m.obs[batch], so);  // warm-up; sets the conditions denoise_once uses
+  double seconds = 0;
+  int64_t iters = 0;
+  for (auto _ : state) {
+    const auto t0 = std::chrono::steady_clock::now();
+    if (whole_action) p.predict(m.obs[batch], so);
+    else p.denoise_once(0);
+    seconds += std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+    ++iters;
+  }
+  const double bytes = whole_action ? p.action_weight_bytes() : p.unet_weight_bytes();
+  const double flops = whole_action ? p.action_flops() : p.unet_flops();
+  const double t = seconds / static_cast<double>(std::max<int64_t>(iters, 1));
+  state.counters["ms"] = 1e3 * t;
+  state.counters["weight_GBps"] = bytes / t * 1e-9;
+  state.counters["GFLOPs"] = flops / t * 1e-9;
+  state.counters["weight_MB"] = bytes * 1e-6;
+  state.counters["floor_ms"] = 1e3 * bytes / g_bandwidth;
+  state.counters["floor_ratio"] = t / (bytes / g_bandwidth);
+  state.counters["bw_probe_GBps"] = g_bandwidth * 1e-9;
+}
+
+void run_zoo(benchmark::State& state, bool full, int64_t batch, int threads) {
+  Model& m = model(full);
+  (void)plan(m, batch, WeightType::kFloat32);  // inputs
+  forediff::ThreadCountGuard guard(threads);
+  forediff::SampleOptions<float> so;
+  so.initial_noise = &m.noise[batch];
+  double seconds = 0;
+  int64_t iters = 0;
+  for (auto _ : state) {
+    const auto t0 = std::chrono::steady_clock::now();
+    benchmark::DoNotOptimize(m.policy->predict_action(m.obs[batch], so));
+    seconds += std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+    ++iters;
+  }
+  state.counters["ms"] = 1e3 * seconds / static_cast<double>(std::max<int64_t>(iters, 1));
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  bool zoo = false;
+  std::vector<char*> args;
+  for (int i = 0; i < argc; ++i) {
+    if (std::strcmp(argv[i], "--zoo") == 0) zoo = true;
+    else args.push_back(argv[i]);
+  }
+  int n = static_cast<int>(args.size());
+  benchmark::Initialize(&n, args.data());
+  g_bandwidth = probe_bandwidth(2);
+  const double bw1 = probe_bandwidth(1, size_t(1) << 30, 3);
+  std::printf("bandwidth probe (1 GiB streaming read): %.1f GB/s with 2 threads, %.1f GB/s with 1; kernels %s\n",
+              g_bandwidth * 1e-9, bw1 * 1e-9, forediff::infer::kernel_isa());
+  for (bool full : {false, true})
+    for (bool whole : {false, true})
+      for (int64_t batch : {1, 8})
+        for (int threads : {1, 2})
+          for (WeightType wt : {WeightType::kFloat32, WeightType::kBFloat16}) {
+            const std::string name = std::string(full ? "full" : "small") + "/" + (whole ? "predict_action" : "unet") +
+                                     "/b" + std::to_string(batch) + "/t" + std::to_string(threads) + "/" +
+                                     forediff::infer::weight_type_name(wt);
+            benchmark::RegisterBenchmark(name.c_str(), [=](benchmark::State& s) { run(s, full, whole, batch, threads, wt); })
+                ->Unit(benchmark::kMillisecond)
+                ->UseRealTime()
+                ->MinTime(full ? 1.0 : 0.3);
+          }
+  if (zoo)
+    for (bool full : {false, true})
+      benchmark::RegisterBenchmark((std::string(full ? "full" : "small") + "/zoo_predict_action/b1/t2").c_str(),
+                                   [=](benchmark::State& s) { run_zoo(s, full, 1, 2); })
+          ->Unit(benchmark::kMillisecond)
+          ->UseRealTime()
+          ->Iterations(full ? 1 : 3);
+  benchmark::RunSpecifiedBenchmarks();
+  benchmark::Shutdown();
+  return 0;
+}
