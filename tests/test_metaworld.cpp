@@ -199,10 +199,7 @@ TEST_P(MetaWorldExpert, SuccessRateAtLeast90Percent) {
   const int episodes = 10;
   int kept = 0;
   for (int e = 0; e < episodes; ++e) kept += expert_episode(*env, static_cast<uint64_t>(e)) >= 5 ? 1 : 0;
-  // shelf-place is a known gap (docs/metaworld.md): its expert keeps ~70% here, not the 100% a
-  // feasibility check saw; it is gated at 60% so a further regression still fails.
-  const int need = GetParam() == "shelf-place" ? 6 : 9;
-  EXPECT_GE(kept, need) << GetParam() << ": expert kept " << kept << " / " << episodes;
+  EXPECT_GE(kept, 9) << GetParam() << ": expert kept " << kept << " / " << episodes;
 }
 
 INSTANTIATE_TEST_SUITE_P(AllTasks, MetaWorldExpert, ::testing::ValuesIn(mw::task_names()),

@@ -385,12 +385,15 @@ class ShelfPlace : public ObjGoalTask {
 
  protected:
   void reset_task() override {
+    // adjust_initObjPos: the block keeps the height its body has after the hand reset; the draw's
+    // z (v[2]) is never used.
+    const double z0 = scene_.xpos(obj_)[2];
     const auto v = rand_vec_apart(0.1);
     const Vec3 shelf{v[3], v[4], v[5] - 0.3};
     scene_.set_body_pos(shelf_, shelf);
     const mjtNum* sp = scene_.model()->site_pos + 3 * goal_site_;
     target_pos_ = Vec3{sp[0], sp[1], sp[2]} + shelf;
-    set_obj_xyz("obj", {v[0], v[1], v[2]});
+    set_obj_xyz("obj", {v[0], v[1], z0});
   }
   bool success(const detail::O& o) const override { return norm3(obs_obj(o) - obs_goal(o)) <= 0.07; }
   detail::A policy(const detail::O& o) const override {
@@ -401,7 +404,11 @@ class ShelfPlace : public ObjGoalTask {
     else if (std::abs(hand[0] - goal[0]) > 0.02) to = {goal[0], hand[1], 0.3};
     else if (hand[2] < 0.3) to = hand + Vec3{0, 0, 0.3};
     else to = hand + Vec3{0, 0.05, 0};
-    const double g = (norm_xy(hand, b) > 0.04 || std::abs(hand[2] - b[2]) > 0.15) ? -1.0 : 0.7;
+    // _grab_effort measures from the raw block position, not the offset grasp point b. Measured from b
+    // the fingers close earlier (1.5 cm higher), the block sits lower between the pads, creeps out of
+    // them on the way to the shelf and the regrasp stage then drives it into the shelf's front edge.
+    const Vec3 block = obs_obj(o);
+    const double g = (norm_xy(hand, block) > 0.04 || std::abs(hand[2] - block[2]) > 0.15) ? -1.0 : 0.7;
     return move(hand, to, 25, g);
   }
 
