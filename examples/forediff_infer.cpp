@@ -23,8 +23,8 @@ const char* kUsage =
     "Runs the policy on the observations (point_cloud [B, n_obs_steps, N, C], agent_pos [B, n_obs_steps, D],\n"
     "optional noise [B, horizon, action_dim]) and writes action and action_pred. Without noise the initial\n"
     "sample is drawn from --seed (default 0). --benchmark R times R further calls and prints JSON.\n"
-    "--weights f32|bf16 runs the planned inference path (prepacked float32 / bfloat16 weights, DDIM only);\n"
-    "zoo (default) the ordinary module forward.\n";
+    "--weights f32 (default for DDIM policies) or bf16 runs the planned inference path (prepacked float32 /\n"
+    "bfloat16 weights); zoo runs the ordinary module forward (the default for DDPM policies).\n";
 
 using forediff::Tensor;
 
@@ -63,6 +63,10 @@ int run(int argc, char** argv) {
   const long long repeats = args.get_int("benchmark", 0, 1);
   const long long seed = args.get_int("seed", 0, 0);
   if (threads > 0) forediff::set_num_threads(static_cast<int>(threads));
+  if (args.has("weights")) {
+    const std::string w = args.get("weights", "");
+    FOREDIFF_CHECK(w == "zoo" || w == "f32" || w == "bf16", "--weights: expected zoo, f32 or bf16, got '", w, "'");
+  }
 
   auto loaded = forediff::load_policy_checkpoint<float>(checkpoint);
   const auto& policy = *loaded.policy;
@@ -87,9 +91,8 @@ int run(int argc, char** argv) {
                    forediff::to_string(noise.shape()), " must be [", batch, ", ", cfg.horizon, ", ", cfg.action_dim, "]");
 
   forediff::Generator gen(static_cast<uint64_t>(seed));
-  const std::string weights = args.has("weights") ? args.required("weights") : std::string("zoo");
-  FOREDIFF_CHECK(weights == "zoo" || weights == "f32" || weights == "bf16", "--weights: expected zoo, f32 or bf16, got '",
-                 weights, "'");
+  const bool ddim = cfg.noise_scheduler.type == forediff::SchedulerType::DDIM;
+  const std::string weights = args.get("weights", ddim ? "f32" : "zoo");
   std::unique_ptr<forediff::infer::InferencePlan> plan;
   if (weights != "zoo") {
     forediff::infer::PlanOptions po;
@@ -123,6 +126,7 @@ int run(int argc, char** argv) {
                      {"ms_per_action_min", mn},
                      {"ms_per_step_median", med / steps},
                      {"ms_per_step_min", mn / steps},
+                     {"weights", weights},
                      {"batch", batch},
                      {"denoising_steps", cfg.num_inference_steps},
                      {"threads", forediff::get_num_threads()},

@@ -3,6 +3,7 @@
 // contract (one line, exit status 2, no output file).
 #include <gtest/gtest.h>
 
+#include <algorithm>
 #include <cmath>
 #include <cstdio>
 #include <filesystem>
@@ -10,6 +11,8 @@
 #include <limits>
 #include <sstream>
 #include <string>
+#include <utility>
+#include <vector>
 
 #include <nlohmann/json.hpp>
 
@@ -83,20 +86,32 @@ class InferCli : public ::testing::Test {
 
 TEST_F(InferCli, WritesTheActionsPredictActionGives) {
   write_obs("obs.safetensors", point_cloud_, agent_pos_, noise_);
-  const auto r = run_tool(args("obs.safetensors", "act.safetensors"));
-  ASSERT_EQ(r.status, 0) << r.output;
-  const auto file = SafetensorsFile::read(path("act.safetensors"));
-  const Tensor<float> action = file.get<float>("action"), pred = file.get<float>("action_pred");
-  EXPECT_EQ(action.shape(), Shape({2, 8, 4}));
-  EXPECT_EQ(pred.shape(), Shape({2, 16, 4}));
-  // The tool loads the checkpoint (F32) and runs the same computation: identical results.
   SampleOptions<float> so;
   so.initial_noise = &noise_;
   const auto expected = policy_->predict_action({point_cloud_, agent_pos_}, so);
-  const auto a = pred.to_vector(), b = expected.action_pred.to_vector();
-  ASSERT_EQ(a.size(), b.size());
-  for (size_t i = 0; i < a.size(); ++i) EXPECT_EQ(a[i], b[i]) << i;
-  EXPECT_EQ(action.to_vector(), expected.action.to_vector());
+  // zoo: the same module forward on the same F32 weights, bit for bit; f32 (the default): the planned
+  // path, equal up to float rounding; bf16: reduced-precision weights (docs/performance.md).
+  for (const auto& [weights, tolerance] : std::vector<std::pair<std::string, double>>{
+           {"zoo", 0.0}, {"", 1e-4}, {"f32", 1e-4}, {"bf16", 5e-2}}) {
+    SCOPED_TRACE("weights '" + weights + "'");
+    const std::string extra = weights.empty() ? "" : " --weights " + weights;
+    const auto r = run_tool(args("obs.safetensors", "act.safetensors") + extra);
+    ASSERT_EQ(r.status, 0) << r.output;
+    const auto file = SafetensorsFile::read(path("act.safetensors"));
+    const Tensor<float> action = file.get<float>("action"), pred = file.get<float>("action_pred");
+    EXPECT_EQ(action.shape(), Shape({2, 8, 4}));
+    EXPECT_EQ(pred.shape(), Shape({2, 16, 4}));
+    const auto a = pred.to_vector(), b = expected.action_pred.to_vector();
+    ASSERT_EQ(a.size(), b.size());
+    double scale = 0, worst = 0;
+    for (size_t i = 0; i < a.size(); ++i) {
+      scale = std::max(scale, std::abs(double(b[i])));
+      worst = std::max(worst, std::abs(double(a[i]) - double(b[i])));
+    }
+    EXPECT_LE(worst, tolerance * scale) << "max difference " << worst << " at action scale " << scale;
+    // The executed steps are the slice n_obs_steps-1 .. of the trajectory.
+    EXPECT_EQ(action.to_vector(), pred.narrow(1, 1, 8).contiguous().to_vector());
+  }
 }
 
 TEST_F(InferCli, BenchmarkPrintsOneJsonLine) {
@@ -108,6 +123,7 @@ TEST_F(InferCli, BenchmarkPrintsOneJsonLine) {
   EXPECT_LE(j.at("ms_per_action_min").get<double>(), j.at("ms_per_action_median").get<double>());
   EXPECT_GT(j.at("ms_per_step_median").get<double>(), 0.0);
   EXPECT_EQ(j.at("denoising_steps").get<int>(), 4);
+  EXPECT_EQ(j.at("weights").get<std::string>(), "f32");
 }
 
 TEST_F(InferCli, WithoutNoiseTheSeedDecides) {
@@ -160,6 +176,9 @@ TEST_F(InferCli, UsageErrors) {
   const auto r = run_tool("--checkpoint x --bogus 1");
   EXPECT_EQ(r.status, 2);
   EXPECT_NE(r.output.find("unknown option --bogus"), std::string::npos) << r.output;
+  const auto w = run_tool(args("x", "y") + " --weights int4");
+  EXPECT_EQ(w.status, 2);
+  EXPECT_NE(w.output.find("--weights"), std::string::npos) << w.output;
   const auto m = run_tool("--obs x --out y");
   EXPECT_EQ(m.status, 2);
   EXPECT_NE(m.output.find("--checkpoint"), std::string::npos) << m.output;
