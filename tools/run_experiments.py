@@ -1,0 +1,418 @@
+#!/usr/bin/python3
+"""The paper's evaluation protocol in miniature (SPEC.md section 7) on the built-in task suite.
+
+For every (task, variant, number of demonstrations, seed): generate expert demonstrations (once per
+task and demo count), train with a checkpoint kept every --eval-every epochs, evaluate each kept EMA
+checkpoint with --eval-episodes closed-loop episodes, then the final policy with --final-episodes
+episodes on different reset seeds. Per run: the mean of the top-5 periodic success rates (top-k when
+there are fewer periods) and the plain final rate; per (task, variant, demos): mean and std over seeds.
+
+Standard library only. Resumable: every finished step leaves a JSON file under --out and is skipped
+on the next invocation; a run interrupted in training resumes from its resume state.
+
+    tools/run_experiments.py --budget quick --tasks push --variants dp3,fd-early --seeds 0,1,2 \
+        --tools /work/build-exp/examples --out /tmp/exp
+"""
+import argparse
+import concurrent.futures
+import copy
+import csv
+import glob
+import json
+import math
+import os
+import re
+import subprocess
+import sys
+import threading
+import time
+
+TIERS = {"reach": "easy", "push": "easy", "pick-place": "medium", "pick-place-shelf": "hard",
+         "push-wall": "hard", "stack": "hard", "peg-insert": "hard"}
+
+# Policy variants: the overrides applied to the base configuration's "policy" object. The beta
+# ablation is run on the released layout (early injection); "fd-early" is its fixed-beta member.
+VARIANTS = {
+    "dp3": {"policy": "dp3"},
+    "fd-early": {"policy": "foresight", "foresight": {"injection": "early", "beta_schedule": "fixed"}},
+    "fd-mid": {"policy": "foresight", "foresight": {"injection": "mid", "beta_schedule": "fixed"}},
+    "fd-none": {"policy": "foresight", "foresight": {"injection": "none", "beta_schedule": "fixed"}},
+    "fd-dynamic": {"policy": "foresight", "foresight": {"injection": "early", "beta_schedule": "dynamic"}},
+    "fd-nobeta": {"policy": "foresight", "foresight": {"injection": "early", "beta_schedule": "none"}},
+}
+VARIANT_LABELS = {
+    "dp3": "DP3", "fd-early": "ForeDiff early", "fd-mid": "ForeDiff mid", "fd-none": "ForeDiff inj. none",
+    "fd-dynamic": "ForeDiff beta dynamic", "fd-nobeta": "ForeDiff beta none (no L_cons)",
+}
+
+# --budget presets; any flag given on the command line wins over its preset value.
+BUDGETS = {
+    # A few minutes per run on one core: small U-Net, 128 points, a few hundred optimiser steps.
+    "quick": {"config": "quick.json", "epochs": 40, "eval_every": 5, "eval_episodes": 20,
+              "final_episodes": 100, "demos": "10", "topk": 5},
+    # The paper's protocol: DP3's network and schedule, 3000 epochs, evaluation every 200 epochs.
+    "full": {"config": "full.json", "epochs": 3000, "eval_every": 200, "eval_episodes": 20,
+             "final_episodes": 100, "demos": "10", "topk": 5},
+}
+
+# Reset seeds: demonstrations use 0, 1, ...; periodic evaluation and the final evaluation use their
+# own ranges so that the final rate is measured on episodes the checkpoint choice never saw.
+PERIODIC_EVAL_SEED = 100000
+FINAL_EVAL_SEED = 200000
+
+_print_lock = threading.Lock()
+
+
+def log(msg):
+    with _print_lock:
+        print(time.strftime("%H:%M:%S"), msg, flush=True)
+
+
+def read_json(path):
+    with open(path) as f:
+        return json.load(f)
+
+
+def write_json(path, obj):
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=1, sort_keys=True)
+        f.write("\n")
+    os.replace(tmp, path)
+
+
+def write_csv(path, header, rows):
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    tmp = path + ".tmp"
+    with open(tmp, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(header)
+        for r in rows:
+            w.writerow([r.get(h, "") for h in header])
+    os.replace(tmp, path)
+
+
+def deep_merge(base, over):
+    out = copy.deepcopy(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = deep_merge(out[k], v)
+        else:
+            out[k] = copy.deepcopy(v)
+    return out
+
+
+def mean(xs):
+    return sum(xs) / len(xs) if xs else float("nan")
+
+
+def std(xs):
+    """Population standard deviation (numpy's default, ddof=0), as the papers' tables use."""
+    if not xs:
+        return float("nan")
+    m = mean(xs)
+    return math.sqrt(sum((x - m) ** 2 for x in xs) / len(xs))
+
+
+def topk_mean(rates, k):
+    best = sorted(rates, reverse=True)[:k]
+    return mean(best)
+
+
+class Runner:
+    def __init__(self, a):
+        self.a = a
+        self.base = read_json(a.config)
+        self.env = dict(os.environ, OMP_NUM_THREADS=str(a.threads))
+        self.demo_locks = {}
+        self.demo_lock_guard = threading.Lock()
+
+    def tool(self, name):
+        return os.path.join(self.a.tools, name)
+
+    def cmd(self, argv, log_path=None, timeout=None):
+        full = (["nice", "-n", str(self.a.nice)] if self.a.nice else []) + argv
+        if log_path:
+            with open(log_path, "a") as lf:
+                lf.write("$ " + " ".join(full) + "\n")
+                lf.flush()
+                p = subprocess.run(full, stdout=lf, stderr=subprocess.STDOUT, env=self.env, timeout=timeout)
+            if p.returncode != 0:
+                raise RuntimeError(f"{argv[0]} failed (exit {p.returncode}); see {log_path}")
+            return ""
+        p = subprocess.run(full, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=self.env,
+                           universal_newlines=True, timeout=timeout)
+        if p.returncode != 0:
+            raise RuntimeError(f"{' '.join(argv)} failed (exit {p.returncode}): {p.stderr.strip()}")
+        return p.stdout
+
+    # ---- demonstrations ----
+    def demos_path(self, task, n):
+        return os.path.join(self.a.out, "data", f"{task}_n{n}_p{self.num_points()}.zarr")
+
+    def num_points(self):
+        return int(self.base.get("data", {}).get("num_points", 512))
+
+    def ensure_demos(self, task, n):
+        key = (task, n)
+        with self.demo_lock_guard:
+            lock = self.demo_locks.setdefault(key, threading.Lock())
+        with lock:
+            path = self.demos_path(task, n)
+            done = path + ".json"
+            if os.path.exists(done) and os.path.isdir(path):
+                return path
+            os.makedirs(os.path.dirname(path), exist_ok=True)
+            log(f"demos  {task} x{n}")
+            out = self.cmd([self.tool("forediff-demos"), "--task", task, "--episodes", str(n), "--points",
+                            str(self.num_points()), "--out", path, "--seed", "0"])
+            write_json(done, json.loads(out.strip().splitlines()[-1]))
+            return path
+
+    # ---- one run ----
+    def run_dir(self, task, variant, n, seed):
+        return os.path.join(self.a.out, "runs", task, f"demos{n}", variant, f"seed{seed}")
+
+    def train_config(self, variant, seed):
+        cfg = deep_merge(self.base, {"policy": VARIANTS[variant]})
+        t = cfg.setdefault("training", {})
+        t.update({"seed": seed, "num_epochs": self.a.epochs, "checkpoint_every_epochs": self.a.eval_every,
+                  "keep_epoch_checkpoints": True, "val_every_epochs": self.a.eval_every})
+        if self.a.max_steps:
+            t["max_steps"] = self.a.max_steps
+        if cfg["policy"].get("foresight", {}).get("beta_schedule") == "dynamic":
+            # The paper ramps beta over the first third of training (1000 of 3000 epochs).
+            cfg["policy"]["foresight"].setdefault("ramp_epochs", max(1, round(self.a.epochs / 3)))
+        return cfg
+
+    def train(self, task, variant, n, seed, data):
+        d = self.run_dir(task, variant, n, seed)
+        done = os.path.join(d, "train_done.json")
+        if os.path.exists(done):
+            return read_json(done)
+        os.makedirs(d, exist_ok=True)
+        cfg_path = os.path.join(d, "train.json")
+        write_json(cfg_path, self.train_config(variant, seed))
+        argv = [self.tool("forediff-train"), "--config", cfg_path, "--data", data, "--out", d,
+                "--threads", str(self.a.threads)]
+        resumed = os.path.exists(os.path.join(d, "resume.safetensors"))
+        if resumed:
+            argv.append("--resume")
+        log(f"train  {task} demos={n} {variant} seed={seed}{' (resume)' if resumed else ''}")
+        t0 = time.time()
+        self.cmd(argv, log_path=os.path.join(d, "train.out"))
+        seconds = time.time() - t0
+        with open(os.path.join(d, "train.out")) as f:
+            m = re.findall(r"finished: (\d+) steps, (\d+) epochs", f.read())
+        steps, epochs = (int(m[-1][0]), int(m[-1][1])) if m else (-1, -1)
+        info = {"train_seconds": round(seconds, 1), "steps": steps, "epochs": epochs, "resumed": resumed}
+        write_json(done, info)
+        log(f"trained {task} demos={n} {variant} seed={seed}: {steps} steps in {seconds:.0f} s")
+        return info
+
+    def evaluate(self, ckpt, task, episodes, seed, out_json):
+        if os.path.exists(out_json):
+            return read_json(out_json)
+        out = self.cmd([self.tool("forediff-eval"), "--checkpoint", ckpt, "--task", task, "--episodes",
+                        str(episodes), "--seed", str(seed), "--threads", str(self.a.threads)])
+        res = json.loads(out.strip().splitlines()[-1])
+        write_json(out_json, res)
+        return res
+
+    def run_one(self, task, variant, n, seed):
+        data = self.ensure_demos(task, n)
+        info = self.train(task, variant, n, seed, data)
+        d = self.run_dir(task, variant, n, seed)
+        ev = os.path.join(d, "evals")
+        os.makedirs(ev, exist_ok=True)
+        ckpts = []
+        for p in glob.glob(os.path.join(d, "checkpoint_epoch_*.safetensors")):
+            m = re.search(r"checkpoint_epoch_(\d+)\.safetensors$", p)
+            if m:
+                ckpts.append((int(m.group(1)), p))
+        t0 = time.time()
+        periods = []
+        for epoch, p in sorted(ckpts):
+            r = self.evaluate(p, task, self.a.eval_episodes, PERIODIC_EVAL_SEED, os.path.join(ev, f"epoch_{epoch}.json"))
+            periods.append((epoch, r))
+        final = self.evaluate(os.path.join(d, "checkpoint.safetensors"), task, self.a.final_episodes,
+                              FINAL_EVAL_SEED, os.path.join(ev, "final.json"))
+        if time.time() - t0 > 1:
+            log(f"evaluated {task} demos={n} {variant} seed={seed}: final {final['success_rate']:.2f} "
+                f"({time.time() - t0:.0f} s)")
+        return info, periods, final
+
+
+def finished_runs(out):
+    """Every run under OUT/runs, whichever invocation started it: (task, variant, demos, seed)."""
+    found = []
+    for d in glob.glob(os.path.join(out, "runs", "*", "demos*", "*", "seed*")):
+        rest, seed = os.path.split(d)
+        rest, variant = os.path.split(rest)
+        rest, demos = os.path.split(rest)
+        task = os.path.basename(rest)
+        if variant in VARIANTS and re.fullmatch(r"demos\d+", demos) and re.fullmatch(r"seed\d+", seed):
+            found.append((task, variant, int(demos[5:]), int(seed[4:])))
+    order = list(VARIANTS)
+    found.sort(key=lambda c: (list(TIERS).index(c[0]) if c[0] in TIERS else 99, c[0], c[2], order.index(c[1]), c[3]))
+    return found
+
+
+def collect(a, runner, combos):
+    """Reads the files of every finished run under --out (this invocation's and earlier ones') into CSV
+    rows: periods, runs, summary."""
+    period_rows, run_rows = [], []
+    for task, variant, n, seed in finished_runs(a.out):
+        d = runner.run_dir(task, variant, n, seed)
+        done = os.path.join(d, "train_done.json")
+        final_p = os.path.join(d, "evals", "final.json")
+        if not (os.path.exists(done) and os.path.exists(final_p)):
+            continue
+        info, final = read_json(done), read_json(final_p)
+        rates = []
+        for p in glob.glob(os.path.join(d, "evals", "epoch_*.json")):
+            epoch = int(re.search(r"epoch_(\d+)\.json$", p).group(1))
+            r = read_json(p)
+            rates.append((epoch, r))
+        rates.sort(key=lambda x: x[0])
+        for epoch, r in rates:
+            period_rows.append({"task": task, "tier": TIERS.get(task, ""), "variant": variant, "demos": n,
+                                "seed": seed, "epoch": epoch, "success_rate": r["success_rate"],
+                                "mean_episode_length": round(r["mean_episode_length"], 2),
+                                "episodes": r["episodes"], "ms_per_predict_median":
+                                round(r.get("ms_per_predict_median", float("nan")), 2)})
+        srs = [r["success_rate"] for _, r in rates]
+        k = min(a.topk, len(srs))
+        run_rows.append({"task": task, "tier": TIERS.get(task, ""), "variant": variant, "demos": n, "seed": seed,
+                         "periods": len(srs), "topk": k, "topk_success": round(topk_mean(srs, k), 4) if k else "",
+                         "best_epoch": max(rates, key=lambda x: (x[1]["success_rate"], -x[0]))[0] if rates else "",
+                         "final_success": final["success_rate"], "final_episodes": final["episodes"],
+                         "final_mean_episode_length": round(final["mean_episode_length"], 2),
+                         "ms_per_predict_median": round(final.get("ms_per_predict_median", float("nan")), 2),
+                         "steps": info["steps"], "epochs": info["epochs"], "train_seconds": info["train_seconds"]})
+    summary = []
+    groups = {}
+    for r in run_rows:
+        groups.setdefault((r["task"], r["variant"], r["demos"]), []).append(r)
+    for (task, variant, n), rs in groups.items():
+        top = [r["topk_success"] for r in rs if r["topk_success"] != ""]
+        fin = [r["final_success"] for r in rs]
+        summary.append({"task": task, "tier": TIERS.get(task, ""), "variant": variant, "demos": n, "seeds": len(rs),
+                        "topk": min(r["topk"] for r in rs), "topk_mean": round(mean(top), 4),
+                        "topk_std": round(std(top), 4), "final_mean": round(mean(fin), 4),
+                        "final_std": round(std(fin), 4), "final_episodes": rs[0]["final_episodes"],
+                        "train_seconds_mean": round(mean([r["train_seconds"] for r in rs]), 1),
+                        "steps": rs[0]["steps"]})
+    return period_rows, run_rows, summary
+
+
+def print_table(summary):
+    if not summary:
+        print("no finished runs yet")
+        return
+    hdr = f"{'task':18} {'variant':12} {'demos':>5} {'seeds':>5} {'top-k (mean +- std)':>22} " \
+          f"{'final (mean +- std)':>22} {'train s':>8}"
+    print(hdr)
+    print("-" * len(hdr))
+    for s in summary:
+        print(f"{s['task']:18} {s['variant']:12} {s['demos']:>5} {s['seeds']:>5} "
+              f"{100 * s['topk_mean']:>13.1f} +- {100 * s['topk_std']:4.1f}% "
+              f"{100 * s['final_mean']:>13.1f} +- {100 * s['final_std']:4.1f}% {s['train_seconds_mean']:>8.0f}")
+
+
+PERIOD_HEADER = ["task", "tier", "variant", "demos", "seed", "epoch", "success_rate", "mean_episode_length",
+                 "episodes", "ms_per_predict_median"]
+RUN_HEADER = ["task", "tier", "variant", "demos", "seed", "periods", "topk", "topk_success", "best_epoch",
+              "final_success", "final_episodes", "final_mean_episode_length", "ms_per_predict_median", "steps",
+              "epochs", "train_seconds"]
+SUMMARY_HEADER = ["task", "tier", "variant", "demos", "seeds", "topk", "topk_mean", "topk_std", "final_mean",
+                  "final_std", "final_episodes", "train_seconds_mean", "steps"]
+
+
+def main():
+    here = os.path.dirname(os.path.abspath(__file__))
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--budget", choices=sorted(BUDGETS), default="quick", help="preset for the flags below")
+    ap.add_argument("--tasks", default="push", help="comma-separated task names (docs/tasks.md)")
+    ap.add_argument("--variants", default="dp3,fd-early,fd-mid",
+                    help="comma-separated, from: " + ", ".join(VARIANTS))
+    ap.add_argument("--demos", help="comma-separated numbers of demonstrations (default 10)")
+    ap.add_argument("--seeds", default="0,1,2", help="comma-separated training seeds")
+    ap.add_argument("--epochs", type=int)
+    ap.add_argument("--max-steps", type=int, help="cap on optimiser steps per run (training.max_steps)")
+    ap.add_argument("--eval-every", type=int, help="epochs between kept checkpoints / evaluations")
+    ap.add_argument("--eval-episodes", type=int, help="episodes per periodic evaluation (protocol: 20)")
+    ap.add_argument("--final-episodes", type=int, help="episodes for the plain rate of the final policy")
+    ap.add_argument("--topk", type=int, help="the protocol's k (5)")
+    ap.add_argument("--config", help="base training configuration (default examples/configs/experiments/<budget>.json)")
+    ap.add_argument("--tools", default=os.environ.get("FOREDIFF_TOOLS", "build/examples"),
+                    help="folder with forediff-demos, forediff-train, forediff-eval")
+    ap.add_argument("--out", default="experiments_out", help="work folder: data, runs, per-step JSON")
+    ap.add_argument("--results", help="folder for the CSVs (default OUT/results)")
+    ap.add_argument("--plots", help="also write the SVG charts into this folder (tools/plot_results.py)")
+    ap.add_argument("--jobs", type=int, default=2, help="runs in parallel")
+    ap.add_argument("--threads", type=int, default=1, help="threads per run (OMP_NUM_THREADS, --threads)")
+    ap.add_argument("--nice", type=int, default=10, help="nice level of the child processes (0: none)")
+    ap.add_argument("--dry-run", action="store_true", help="print the runs and exit")
+    a = ap.parse_args()
+
+    b = BUDGETS[a.budget]
+    for k in ("epochs", "eval_every", "eval_episodes", "final_episodes", "demos", "topk"):
+        if getattr(a, k) is None:
+            setattr(a, k, b[k])
+    if a.config is None:
+        a.config = os.path.join(here, "..", "examples", "configs", "experiments", b["config"])
+    a.results = a.results or os.path.join(a.out, "results")
+    tasks = [t for t in a.tasks.split(",") if t]
+    variants = [v for v in a.variants.split(",") if v]
+    for v in variants:
+        if v not in VARIANTS:
+            ap.error(f"--variants: unknown variant '{v}' (known: {', '.join(VARIANTS)})")
+    demos = [int(x) for x in str(a.demos).split(",") if x]
+    seeds = [int(x) for x in a.seeds.split(",") if x]
+    for t in ("forediff-demos", "forediff-train", "forediff-eval"):
+        if not os.access(os.path.join(a.tools, t), os.X_OK):
+            ap.error(f"--tools: no executable {t} in '{a.tools}'")
+    os.makedirs(a.out, exist_ok=True)
+
+    # Seeds outermost, so that an interrupted study has complete seeds for every variant first.
+    combos = [(t, v, n, s) for s in seeds for n in demos for t in tasks for v in variants]
+    print(f"{len(combos)} runs: tasks {tasks}, variants {variants}, demos {demos}, seeds {seeds}; "
+          f"{a.epochs} epochs, evaluation every {a.eval_every} with {a.eval_episodes} episodes, final "
+          f"{a.final_episodes} episodes; config {os.path.relpath(a.config)}; {a.jobs} jobs x {a.threads} threads",
+          flush=True)
+    if a.dry_run:
+        for c in combos:
+            print("  ", *c)
+        return 0
+
+    runner = Runner(a)
+    failures = []
+    t0 = time.time()
+    with concurrent.futures.ThreadPoolExecutor(max_workers=max(1, a.jobs)) as pool:
+        futs = {pool.submit(runner.run_one, *c): c for c in combos}
+        for f in concurrent.futures.as_completed(futs):
+            try:
+                f.result()
+            except Exception as e:  # one failing run must not stop the others
+                failures.append((futs[f], str(e)))
+                log(f"FAILED {futs[f]}: {e}")
+    periods, runs, summary = collect(a, runner, combos)
+    write_csv(os.path.join(a.results, "experiments_periods.csv"), PERIOD_HEADER, periods)
+    write_csv(os.path.join(a.results, "experiments_runs.csv"), RUN_HEADER, runs)
+    write_csv(os.path.join(a.results, "experiments_summary.csv"), SUMMARY_HEADER, summary)
+    print(f"\n{len(runs)} finished runs under {a.out} ({len(combos)} selected) ({time.time() - t0:.0f} s this invocation); "
+          f"CSVs in {a.results}\n")
+    print_table(summary)
+    if a.plots:
+        sys.path.insert(0, here)
+        import plot_results
+        plot_results.plot_all(a.results, a.plots)
+        print(f"charts in {a.plots}")
+    for c, e in failures:
+        print("failed:", *c, "--", e, file=sys.stderr)
+    return 1 if failures else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
