@@ -44,3 +44,4 @@ foreach(src ${FOREDIFF_TEST_SOURCES})
 endforeach()
 
 add_subdirectory(downstream)
+add_subdirectory(no_openmp)
