@@ -125,13 +125,22 @@ FOREDIFF_UNARY_VARIABLE(sin, std::cos(x))
 FOREDIFF_UNARY_VARIABLE(cos, -std::sin(x))
 FOREDIFF_UNARY_VARIABLE(tanh, T(1) - y * y)
 FOREDIFF_UNARY_VARIABLE(sigmoid, y * (T(1) - y))
-FOREDIFF_UNARY_VARIABLE(relu, x > T(0) ? T(1) : T(0))
 FOREDIFF_UNARY_VARIABLE(softplus, x > T(20) ? T(1) : scalar::sigmoid(x))
 FOREDIFF_UNARY_VARIABLE(mish, scalar::mish_grad(x))
 FOREDIFF_UNARY_VARIABLE(silu, scalar::silu_grad(x))
 FOREDIFF_UNARY_VARIABLE(abs, x > T(0) ? T(1) : (x < T(0) ? T(-1) : T(0)))
 FOREDIFF_UNARY_VARIABLE(square, T(2) * x)
 #undef FOREDIFF_UNARY_VARIABLE
+
+// relu keeps only its output for the backward (y > 0 exactly where x > 0, NaN included), so the input
+// can be freed once the forward has moved on; on large activations that halves what relu holds.
+template <class T>
+Variable<T> relu(const Variable<T>& a) {
+  Tensor<T> y = relu(a.value());
+  return Variable<T>::from_op(y, {a}, [y](const Tensor<T>& g, GradientSink<T>& s) {
+    s.add(0, binary_map(g, y, [](T gi, T yi) { return yi > T(0) ? gi : T(0); }, "relu"));
+  }, "relu");
+}
 
 template <class T> Variable<T> operator-(const Variable<T>& a) { return neg(a); }
 

@@ -33,9 +33,9 @@ Variable<T> linear(const Variable<T>& x, const Variable<T>& W, const Variable<T>
   return Variable<T>::from_op(out, {x, W, b}, [xv, Wv](const Tensor<T>& g, GradientSink<T>& s) {
     Tensor<T> dx, dW, db;
     linear_backward(g, xv, Wv, s.needs(0) ? &dx : nullptr, s.needs(1) ? &dW : nullptr, s.needs(2) ? &db : nullptr);
-    if (s.needs(0)) s.add(0, dx);
-    if (s.needs(1)) s.add(1, dW);
-    if (s.needs(2)) s.add(2, db);
+    if (s.needs(0)) s.add(0, std::move(dx));
+    if (s.needs(1)) s.add(1, std::move(dW));
+    if (s.needs(2)) s.add(2, std::move(db));
   }, "linear");
 }
 
@@ -55,9 +55,9 @@ Variable<T> conv1d(const Variable<T>& x, const Variable<T>& W, const Variable<T>
     Tensor<T> dx, dW, db;
     conv1d_backward(g, xv, Wv, x_shape, W_shape, o, s.needs(0) ? &dx : nullptr, s.needs(1) ? &dW : nullptr,
                     s.needs(2) ? &db : nullptr);
-    if (s.needs(0)) s.add(0, dx);
-    if (s.needs(1)) s.add(1, dW);
-    if (s.needs(2)) s.add(2, db);
+    if (s.needs(0)) s.add(0, std::move(dx));
+    if (s.needs(1)) s.add(1, std::move(dW));
+    if (s.needs(2)) s.add(2, std::move(db));
   }, "conv1d");
 }
 
@@ -79,9 +79,9 @@ Variable<T> conv_transpose1d(const Variable<T>& x, const Variable<T>& W, const V
     Tensor<T> dx, dW, db;
     conv_transpose1d_backward(g, xv, Wv, x_shape, W_shape, o, s.needs(0) ? &dx : nullptr, s.needs(1) ? &dW : nullptr,
                               s.needs(2) ? &db : nullptr);
-    if (s.needs(0)) s.add(0, dx);
-    if (s.needs(1)) s.add(1, dW);
-    if (s.needs(2)) s.add(2, db);
+    if (s.needs(0)) s.add(0, std::move(dx));
+    if (s.needs(1)) s.add(1, std::move(dW));
+    if (s.needs(2)) s.add(2, std::move(db));
   }, "conv_transpose1d");
 }
 
@@ -96,9 +96,9 @@ Variable<T> group_norm(const Variable<T>& x, int64_t groups, const Variable<T>& 
     Tensor<T> dx, dw, db;
     group_norm_backward(g, xv, groups, wv, stats, s.needs(0) ? &dx : nullptr, s.needs(1) ? &dw : nullptr,
                         s.needs(2) ? &db : nullptr);
-    if (s.needs(0)) s.add(0, dx);
-    if (s.needs(1)) s.add(1, dw);
-    if (s.needs(2)) s.add(2, db);
+    if (s.needs(0)) s.add(0, std::move(dx));
+    if (s.needs(1)) s.add(1, std::move(dw));
+    if (s.needs(2)) s.add(2, std::move(db));
   }, "group_norm");
 }
 
@@ -114,9 +114,9 @@ Variable<T> layer_norm(const Variable<T>& x, const Shape& normalized_shape, cons
     Tensor<T> dx, dw, db;
     layer_norm_backward(g, xv, normalized_shape, wv, stats, s.needs(0) ? &dx : nullptr, s.needs(1) ? &dw : nullptr,
                         s.needs(2) ? &db : nullptr);
-    if (s.needs(0)) s.add(0, dx);
-    if (s.needs(1)) s.add(1, dw);
-    if (s.needs(2)) s.add(2, db);
+    if (s.needs(0)) s.add(0, std::move(dx));
+    if (s.needs(1)) s.add(1, std::move(dw));
+    if (s.needs(2)) s.add(2, std::move(db));
   }, "layer_norm");
 }
 

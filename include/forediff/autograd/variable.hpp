@@ -9,6 +9,7 @@
 #include <memory>
 #include <string>
 #include <unordered_set>
+#include <utility>
 #include <vector>
 
 #include "forediff/core/tensor.hpp"
@@ -51,8 +52,11 @@ class GradientSink {
  public:
   explicit GradientSink(VariableNode<T>& node) : node_(node) {}
   bool needs(size_t input) const;
-  // Adds g (any shape broadcastable to the input's) to input's gradient.
+  // Adds g (any shape broadcastable to the input's) to input's gradient. Passing a gradient the closure
+  // no longer needs as an rvalue (a temporary, or std::move of a local) lets the first gradient of an
+  // input be taken over without a copy.
   void add(size_t input, const Tensor<T>& g);
+  void add(size_t input, Tensor<T>&& g);
 
  private:
   VariableNode<T>& node_;
@@ -74,9 +78,9 @@ struct VariableNode {
   bool is_leaf() const { return !is_result; }
 
   // The one place where broadcast gradients are reduced to this variable's shape.
-  void accumulate_grad(const Tensor<T>& g) {
+  void accumulate_grad(Tensor<T> g) {
     if (!requires_grad) return;
-    Tensor<T> reduced = sum_to(g, value.shape());
+    Tensor<T> reduced = g.shape() == value.shape() ? std::move(g) : sum_to(g, value.shape());
     if (!grad.defined()) {
       // Take ownership when nobody else holds the buffer; otherwise copy so that later in-place
       // accumulation cannot alias someone else's data.
@@ -98,6 +102,11 @@ bool GradientSink<T>::needs(size_t input) const {
 template <class T>
 void GradientSink<T>::add(size_t input, const Tensor<T>& g) {
   if (needs(input)) node_.inputs[input]->accumulate_grad(g);
+}
+
+template <class T>
+void GradientSink<T>::add(size_t input, Tensor<T>&& g) {
+  if (needs(input)) node_.inputs[input]->accumulate_grad(std::move(g));
 }
 
 template <class T>
@@ -198,7 +207,7 @@ void Variable<T>::backward(const Tensor<T>& cotangent, bool retain_graph) const 
   }
   // The root is not a leaf's gradient: clear what an earlier retained pass may have left.
   if (!node_->is_leaf()) node_->grad = Tensor<T>();
-  node_->accumulate_grad(seed);
+  node_->accumulate_grad(std::move(seed));
   for (auto it = order.rbegin(); it != order.rend(); ++it) {
     VariableNode<T>* n = it->get();
     if (n->is_leaf()) continue;  // a leaf root: its grad is the seed

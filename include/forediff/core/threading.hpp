@@ -3,6 +3,7 @@
 #pragma once
 
 #include <algorithm>
+#include <cstdint>
 
 #ifdef _OPENMP
 #include <omp.h>
@@ -46,20 +47,31 @@ class ThreadCountGuard {
   int previous_;
 };
 
+// Below this much estimated work (scalar operations, see parallel_for_chunks' `work`) a parallel region
+// costs more than it saves: waking threads takes microseconds, and on a loaded machine a woken thread
+// may wait a scheduler tick, which made small kernels with 2 threads many times slower than with 1.
+inline constexpr double kMinParallelWork = 1 << 18;
+
 // Runs body(begin, end) over [0, n) split into chunks of `chunk` items, in parallel. The split depends
 // only on n and chunk, never on the thread count, so a per-chunk computation is reproducible.
+// `work` estimates the total cost (about one unit per scalar operation); when it is given (>= 0) and
+// below kMinParallelWork the chunks run serially, in order, on the calling thread. That changes which
+// thread runs a chunk, never the chunks, so results stay identical.
 template <class F>
-void parallel_for_chunks(int64_t n, int64_t chunk, F&& body) {
+void parallel_for_chunks(int64_t n, int64_t chunk, F&& body, double work = -1) {
   if (n <= 0) return;
   chunk = std::max<int64_t>(1, chunk);
   const int64_t nchunks = (n + chunk - 1) / chunk;
 #ifdef _OPENMP
   const int threads = static_cast<int>(std::min<int64_t>(get_num_threads(), nchunks));
-  if (threads > 1 && !omp_in_parallel()) {
+  const bool small = work >= 0 && work < kMinParallelWork;
+  if (threads > 1 && !small && !omp_in_parallel()) {
 #pragma omp parallel for num_threads(threads) schedule(static)
     for (int64_t c = 0; c < nchunks; ++c) body(c * chunk, std::min(n, (c + 1) * chunk));
     return;
   }
+#else
+  (void)work;
 #endif
   for (int64_t c = 0; c < nchunks; ++c) body(c * chunk, std::min(n, (c + 1) * chunk));
 }

@@ -77,7 +77,7 @@ void im2col(const T* src, int64_t Ctot, int64_t c0, int64_t C, int64_t b0, int64
         std::fill(dst + t_hi, dst + g.cols, T(0));
       }
     }
-  });
+  }, static_cast<double>(nb * C * g.K) * static_cast<double>(g.cols));
 }
 
 // The adjoint of im2col: dst[b0 + j, c0 + c, position(t, k)] += col[(c * K + k), j * cols + t].
@@ -101,7 +101,7 @@ void col2im(const T* col, int64_t Ctot, int64_t c0, int64_t C, int64_t b0, int64
         }
       }
     }
-  });
+  }, static_cast<double>(nb * C * g.K) * static_cast<double>(g.cols));
 }
 
 // Copies rows [b0, b0+nb) of a contiguous [B, C, L] tensor into a [C, nb * L] matrix (channels as
@@ -112,7 +112,7 @@ void batch_to_columns(const T* src, int64_t C, int64_t L, int64_t b0, int64_t nb
     for (int64_t c = c0; c < c1; ++c)
       for (int64_t j = 0; j < nb; ++j)
         std::memcpy(dst + c * nb * L + j * L, src + ((b0 + j) * C + c) * L, static_cast<size_t>(L) * sizeof(T));
-  });
+  }, static_cast<double>(nb) * static_cast<double>(C) * static_cast<double>(L));
 }
 // dst[b0 + j, c, :] = src[c, j * L ...] (+ bias[c] when given).
 template <class T>
@@ -129,7 +129,7 @@ void columns_to_batch(const T* src, int64_t C, int64_t L, int64_t b0, int64_t nb
         std::memcpy(d, s, static_cast<size_t>(L) * sizeof(T));
       }
     }
-  });
+  }, static_cast<double>(nb) * static_cast<double>(C) * static_cast<double>(L));
 }
 
 // Bias gradient of a [B, C, L] cotangent: db[c] = sum over b, t, in (b, t) order, double for float.
@@ -149,7 +149,7 @@ Tensor<T> conv_bias_grad(const Tensor<T>& g) {
       }
       out[c] = static_cast<T>(s);
     }
-  });
+  }, static_cast<double>(B) * static_cast<double>(C) * static_cast<double>(L));
   return db;
 }
 
@@ -325,7 +325,7 @@ Tensor<T> conv_transpose1d(const Tensor<T>& x, const Tensor<T>& W, const Tensor<
         const T bv = bp[i % Cout];
         for (int64_t t = 0; t < Lout; ++t) y[i * Lout + t] += bv;
       }
-    });
+    }, static_cast<double>(B) * static_cast<double>(Cout) * static_cast<double>(Lout));
   }
   return out;
 }

@@ -23,7 +23,7 @@ Tensor<T> unary_map(const Tensor<T>& a, F f) {
     const T* x = a.data();
     parallel_for_chunks(a.numel(), detail::kElementwiseChunk, [&](int64_t b, int64_t e) {
       for (int64_t i = b; i < e; ++i) o[i] = f(x[i]);
-    });
+    }, 4.0 * static_cast<double>(a.numel()));
   } else {
     const T* x = a.data();
     const Shape& os = out.strides();
@@ -44,14 +44,14 @@ Tensor<T> binary_map(const Tensor<T>& a, const Tensor<T>& b, F f, const char* op
   if (a.shape() == shape && b.shape() == shape && a.is_contiguous() && b.is_contiguous()) {
     parallel_for_chunks(out.numel(), detail::kElementwiseChunk, [&](int64_t s, int64_t e) {
       for (int64_t i = s; i < e; ++i) o[i] = f(x[i], y[i]);
-    });
+    }, 4.0 * static_cast<double>(out.numel()));
     return out;
   }
   if (b.numel() == 1 && a.shape() == shape && a.is_contiguous()) {
     const T yv = y[0];
     parallel_for_chunks(out.numel(), detail::kElementwiseChunk, [&](int64_t s, int64_t e) {
       for (int64_t i = s; i < e; ++i) o[i] = f(x[i], yv);
-    });
+    }, 4.0 * static_cast<double>(out.numel()));
     return out;
   }
   const Tensor<T> ae = a.expand(shape), be = b.expand(shape);
@@ -66,8 +66,16 @@ template <class T, class F>
 Tensor<T> ternary_map(const Tensor<T>& a, const Tensor<T>& b, const Tensor<T>& c, F f, const char* op) {
   const Shape shape = broadcast_shapes(broadcast_shapes(a.shape(), b.shape(), op), c.shape(), op);
   Tensor<T> out(shape);
-  const Tensor<T> ae = a.expand(shape), be = b.expand(shape), ce = c.expand(shape);
   T* o = out.data();
+  if (a.shape() == shape && b.shape() == shape && c.shape() == shape && a.is_contiguous() &&
+      b.is_contiguous() && c.is_contiguous()) {
+    const T *x = a.data(), *y = b.data(), *z = c.data();
+    parallel_for_chunks(out.numel(), detail::kElementwiseChunk, [&](int64_t s, int64_t e) {
+      for (int64_t i = s; i < e; ++i) o[i] = f(x[i], y[i], z[i]);
+    }, 4.0 * static_cast<double>(out.numel()));
+    return out;
+  }
+  const Tensor<T> ae = a.expand(shape), be = b.expand(shape), ce = c.expand(shape);
   const T *x = ae.data(), *y = be.data(), *z = ce.data();
   const Shape& os = out.strides();
   detail::for_each_strided<4>(shape, {&os, &ae.strides(), &be.strides(), &ce.strides()},
@@ -82,12 +90,20 @@ namespace scalar {
 template <class T> T sigmoid(T x) { return x >= T(0) ? T(1) / (T(1) + std::exp(-x)) : std::exp(x) / (T(1) + std::exp(x)); }
 // PyTorch's softplus with beta 1 and threshold 20: linear above the threshold.
 template <class T> T softplus(T x) { return x > T(20) ? x : std::log1p(std::exp(x)); }
-template <class T> T mish(T x) { return x * std::tanh(softplus(x)); }
+// mish(x) = x tanh(softplus(x)). With n = e^x and w = n (n + 2) = (1 + n)^2 - 1, tanh(log1p(n)) =
+// w / (w + 2): one exp instead of exp, log1p and tanh (no cancellation: every term is positive). Above
+// softplus' threshold 20, tanh(x) rounds to 1 and mish(x) = x, as in PyTorch.
+template <class T> T mish(T x) {
+  if (x > T(20)) return x;
+  const T n = std::exp(x), w = n * (n + T(2));
+  return x * (w / (w + T(2)));
+}
+// d/dx = tanh(sp) + x (1 - tanh(sp)^2) sigmoid(x), where 1 - tanh^2 = 4 (w + 1) / (w + 2)^2 and
+// sigmoid(x) = n / (1 + n).
 template <class T> T mish_grad(T x) {
-  const T sp = softplus(x);
-  const T th = std::tanh(sp);
-  const T dsp = x > T(20) ? T(1) : sigmoid(x);
-  return th + x * (T(1) - th * th) * dsp;
+  if (x > T(20)) return T(1);
+  const T n = std::exp(x), w = n * (n + T(2)), d = w + T(2);
+  return w / d + x * (T(4) * (w + T(1)) / (d * d)) * (n / (T(1) + n));
 }
 template <class T> T silu(T x) { return x * sigmoid(x); }
 template <class T> T silu_grad(T x) {
@@ -144,7 +160,7 @@ void add_(Tensor<T>& a, const Tensor<T>& b) {
   if (a.is_contiguous() && be.is_contiguous()) {
     parallel_for_chunks(a.numel(), detail::kElementwiseChunk, [&](int64_t s, int64_t e) {
       for (int64_t i = s; i < e; ++i) o[i] += y[i];
-    });
+    }, 2.0 * static_cast<double>(a.numel()));
     return;
   }
   detail::for_each_strided<2>(a.shape(), {&a.strides(), &be.strides()},

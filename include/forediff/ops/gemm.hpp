@@ -54,7 +54,8 @@ void gemm(bool trans_a, bool trans_b, int64_t M, int64_t N, int64_t K, T alpha, 
     else with_b(Eigen::Map<const ColMat, 0, Outer>(A, M, K, Outer(lda)));
   };
   if (parallel) {
-    parallel_for_chunks(N, detail::kGemmColumnChunk, run);
+    parallel_for_chunks(N, detail::kGemmColumnChunk, run,
+                        2.0 * static_cast<double>(M) * static_cast<double>(N) * static_cast<double>(K));
   } else {
     for (int64_t n0 = 0; n0 < N; n0 += detail::kGemmColumnChunk) run(n0, std::min(N, n0 + detail::kGemmColumnChunk));
   }
@@ -122,7 +123,7 @@ Tensor<T> matmul(const Tensor<T>& a_in, const Tensor<T>& b_in) {
   if (parallel_batches) {
     parallel_for_chunks(nbatch, 1, [&](int64_t s, int64_t e) {
       for (int64_t bi = s; bi < e; ++bi) one(bi);
-    });
+    }, 2.0 * static_cast<double>(nbatch * n) * static_cast<double>(m) * static_cast<double>(k));
   } else {
     one(0);
   }

@@ -40,22 +40,34 @@ void gemm_tiled(bool trans_a, bool trans_b, int64_t M, int64_t N, int64_t K, T a
       const T* b = trans_b ? B + n0 * ldb : B + n0;
       gemm<T>(trans_a, trans_b, m, n, K, alpha, a, lda, b, ldb, beta, C + m0 * ldc + n0, ldc, /*parallel=*/false);
     }
-  });
+  }, 2.0 * static_cast<double>(M) * static_cast<double>(N) * static_cast<double>(K));
 }
 
-// out[j] (+)= sum over rows r of g[r * ld + j], for r in [0, rows), accumulated in double for float in
-// row order; columns are split in fixed chunks. Used for bias gradients.
+// out[j] (+)= sum over rows r of g[r * ld + j], for r in [0, rows), accumulated in double for float:
+// fixed blocks of rows (sized from cols only) each sum in row order, then the block sums are added in
+// order, so the many-row, few-column case (bias gradients of per-point layers) runs in parallel too.
 template <class T>
 void column_sums(const T* g, int64_t rows, int64_t cols, int64_t ld, T* out, bool accumulate) {
   using A = accumulate_t<T>;
-  parallel_for_chunks(cols, 256, [&](int64_t j0, int64_t j1) {
-    std::vector<A> acc(static_cast<size_t>(j1 - j0), A(0));
-    for (int64_t r = 0; r < rows; ++r) {
-      const T* row = g + r * ld;
-      for (int64_t j = j0; j < j1; ++j) acc[j - j0] += static_cast<A>(row[j]);
+  if (cols <= 0) return;
+  const int64_t rb = std::max<int64_t>(1, 65536 / cols);
+  const int64_t nblocks = std::max<int64_t>(1, (rows + rb - 1) / rb);
+  std::vector<A> partial(static_cast<size_t>(nblocks * cols), A(0));
+  parallel_for_chunks(nblocks, 1, [&](int64_t b0, int64_t b1) {
+    for (int64_t blk = b0; blk < b1; ++blk) {
+      A* acc = partial.data() + blk * cols;
+      const int64_t r_end = std::min(rows, (blk + 1) * rb);
+      for (int64_t r = blk * rb; r < r_end; ++r) {
+        const T* row = g + r * ld;
+        for (int64_t j = 0; j < cols; ++j) acc[j] += static_cast<A>(row[j]);
+      }
     }
-    for (int64_t j = j0; j < j1; ++j) out[j] = static_cast<T>((accumulate ? static_cast<A>(out[j]) : A(0)) + acc[j - j0]);
-  });
+  }, static_cast<double>(rows) * static_cast<double>(cols));
+  for (int64_t j = 0; j < cols; ++j) {
+    A s = 0;
+    for (int64_t blk = 0; blk < nblocks; ++blk) s += partial[static_cast<size_t>(blk * cols + j)];
+    out[j] = static_cast<T>((accumulate ? static_cast<A>(out[j]) : A(0)) + s);
+  }
 }
 
 }  // namespace detail
@@ -91,7 +103,7 @@ Tensor<T> linear(const Tensor<T>& x, const Tensor<T>& W, const Tensor<T>& b = Te
     const T* bp = bc.data();
     parallel_for_chunks(rows, 256, [&](int64_t r0, int64_t r1) {
       for (int64_t r = r0; r < r1; ++r) std::copy(bp, bp + outf, y + r * outf);
-    });
+    }, static_cast<double>(rows) * static_cast<double>(outf));
   }
   detail::gemm_tiled<T>(false, true, rows, outf, in, T(1), xc.data(), in, Wc.data(), in, b.defined() ? T(1) : T(0),
                         y, outf);

@@ -1,6 +1,7 @@
 // Normalisation kernels on plain tensors: group_norm and layer_norm (torch.nn.functional semantics,
 // biased variance) with their backward passes. Statistics are computed two-pass, in double for float,
-// one group / row per task in a fixed order, so results do not depend on the thread count.
+// one group / row per task in a fixed order (8 interleaved lanes per sum), so results do not depend on the
+// thread count.
 #pragma once
 
 #include <cmath>
@@ -22,17 +23,28 @@ struct NormStats {
 
 namespace detail {
 
+// Sums f(i) for i in [0, n) in 8 interleaved lanes (lane i % 8), the lanes then added pairwise in a
+// fixed order: a sequential sum is one long dependency chain, the lanes vectorise. The order depends on
+// n only, never on the thread count.
+template <class A, class F>
+A lane_sum(int64_t n, F f) {
+  A acc[8] = {A(0), A(0), A(0), A(0), A(0), A(0), A(0), A(0)};
+  int64_t i = 0;
+  for (; i + 8 <= n; i += 8)
+    for (int l = 0; l < 8; ++l) acc[l] += f(i + l);
+  for (int l = 0; i < n; ++i, ++l) acc[l] += f(i);
+  return ((acc[0] + acc[1]) + (acc[2] + acc[3])) + ((acc[4] + acc[5]) + (acc[6] + acc[7]));
+}
+
 // Mean and 1/sqrt(biased var + eps) of n contiguous values, two-pass, accumulated in A.
 template <class T, class A = accumulate_t<T>>
 void row_moments(const T* x, int64_t n, double eps, A* mean, A* rstd) {
-  A s = 0;
-  for (int64_t i = 0; i < n; ++i) s += static_cast<A>(x[i]);
+  const A s = lane_sum<A>(n, [x](int64_t i) { return static_cast<A>(x[i]); });
   const A m = n > 0 ? s / static_cast<A>(n) : A(0);
-  A v = 0;
-  for (int64_t i = 0; i < n; ++i) {
+  A v = lane_sum<A>(n, [x, m](int64_t i) {
     const A d = static_cast<A>(x[i]) - m;
-    v += d * d;
-  }
+    return d * d;
+  });
   v = n > 0 ? v / static_cast<A>(n) : A(0);
   *mean = m;
   *rstd = A(1) / std::sqrt(v + static_cast<A>(eps));
@@ -94,7 +106,7 @@ Tensor<T> group_norm(const Tensor<T>& x, int64_t groups, const Tensor<T>& weight
         for (int64_t s = 0; s < S; ++s) ys[s] = xs[s] * scale + shift;
       }
     }
-  });
+  }, 6.0 * static_cast<double>(x.numel()));
   if (stats) *stats = {mean, rstd};
   return out;
 }
@@ -152,7 +164,7 @@ void group_norm_backward(const Tensor<T>& g, const Tensor<T>& x, int64_t groups,
           ds[s] = static_cast<T>(a * static_cast<A>(gs[s]) + k1 * (static_cast<A>(xs[s]) - m) + k0);
       }
     }
-  });
+  }, 6.0 * static_cast<double>(x.numel()));
   if (dweight) *dweight = Tensor<T>({C});
   if (dbias) *dbias = Tensor<T>({C});
   if (!dweight && !dbias) return;
@@ -167,7 +179,7 @@ void group_norm_backward(const Tensor<T>& g, const Tensor<T>& x, int64_t groups,
       if (dweight) dweight->data()[c] = static_cast<T>(w);
       if (dbias) dbias->data()[c] = static_cast<T>(bsum);
     }
-  });
+  }, static_cast<double>(B) * static_cast<double>(C));
 }
 
 // Checks layer_norm's operands: the trailing dims of x equal normalized_shape; weight/bias have that
@@ -231,7 +243,7 @@ Tensor<T> layer_norm(const Tensor<T>& x, const Shape& normalized_shape, const Te
         ys[j] = v;
       }
     }
-  });
+  }, 6.0 * static_cast<double>(x.numel()));
   if (stats) *stats = {mean, rstd};
   return out;
 }
@@ -257,21 +269,45 @@ void layer_norm_backward(const Tensor<T>& g, const Tensor<T>& x, const Shape& no
   const T* wp = wc.defined() ? wc.data() : nullptr;
   const A* mp = stats.mean.data();
   const A* rp = stats.rstd.data();
-  if (dx) {
-    *dx = Tensor<T>(x.shape());
-    T* dxp = dx->data();
-    parallel_for_chunks(R, std::max<int64_t>(1, 4096 / std::max<int64_t>(1, N)), [&](int64_t r0, int64_t r1) {
-      for (int64_t r = r0; r < r1; ++r) {
+  // One pass over fixed blocks of rows: each block writes its rows of dx and its own partial sums for
+  // dweight / dbias, which are then added block by block in order. Blocks depend on N only, so the
+  // result does not depend on the thread count.
+  const int64_t rb = std::max<int64_t>(1, 65536 / std::max<int64_t>(1, N));
+  const int64_t nblocks = (R + rb - 1) / rb;
+  const bool want_affine = dweight || dbias;
+  std::vector<A> pw(want_affine ? static_cast<size_t>(nblocks * N) : 0, A(0));
+  std::vector<A> pb(want_affine ? static_cast<size_t>(nblocks * N) : 0, A(0));
+  if (dx) *dx = Tensor<T>(x.shape());
+  T* dxp = dx ? dx->data() : nullptr;
+  const A inv_n = A(1) / static_cast<A>(std::max<int64_t>(1, N));
+  parallel_for_chunks(nblocks, 1, [&](int64_t b0, int64_t b1) {
+    for (int64_t blk = b0; blk < b1; ++blk) {
+      A* w = want_affine ? pw.data() + blk * N : nullptr;
+      A* bs = want_affine ? pb.data() + blk * N : nullptr;
+      const int64_t r_end = std::min(R, (blk + 1) * rb);
+      for (int64_t r = blk * rb; r < r_end; ++r) {
         const T* xs = xp + r * N;
         const T* gs = gp + r * N;
         const A m = mp[r], rs = rp[r];
-        A sum1 = 0, sum2 = 0;  // sum of dxhat, and of dxhat * xhat / rstd
-        for (int64_t j = 0; j < N; ++j) {
-          const A dh = static_cast<A>(gs[j]) * (wp ? static_cast<A>(wp[j]) : A(1));
-          sum1 += dh;
-          sum2 += dh * (static_cast<A>(xs[j]) - m);
+        if (want_affine) {
+          for (int64_t j = 0; j < N; ++j) {
+            const A gv = static_cast<A>(gs[j]);
+            w[j] += gv * (static_cast<A>(xs[j]) - m) * rs;
+            bs[j] += gv;
+          }
         }
-        const A inv_n = A(1) / static_cast<A>(N);
+        if (!dxp) continue;
+        // sum of dxhat, and of dxhat * xhat / rstd
+        const A sum1 = wp ? detail::lane_sum<A>(N, [gs, wp](int64_t j) {
+          return static_cast<A>(gs[j]) * static_cast<A>(wp[j]);
+        })
+                          : detail::lane_sum<A>(N, [gs](int64_t j) { return static_cast<A>(gs[j]); });
+        const A sum2 = wp ? detail::lane_sum<A>(N, [gs, wp, xs, m](int64_t j) {
+          return static_cast<A>(gs[j]) * static_cast<A>(wp[j]) * (static_cast<A>(xs[j]) - m);
+        })
+                          : detail::lane_sum<A>(N, [gs, xs, m](int64_t j) {
+          return static_cast<A>(gs[j]) * (static_cast<A>(xs[j]) - m);
+        });
         const A k1 = -rs * rs * rs * sum2 * inv_n, k0 = -rs * sum1 * inv_n;
         T* ds = dxp + r * N;
         for (int64_t j = 0; j < N; ++j) {
@@ -279,29 +315,20 @@ void layer_norm_backward(const Tensor<T>& g, const Tensor<T>& x, const Shape& no
           ds[j] = static_cast<T>(rs * dh + k1 * (static_cast<A>(xs[j]) - m) + k0);
         }
       }
-    });
-  }
-  if (!dweight && !dbias) return;
+    }
+  }, 8.0 * static_cast<double>(R) * static_cast<double>(N));
+  if (!want_affine) return;
   if (dweight) *dweight = Tensor<T>(normalized_shape);
   if (dbias) *dbias = Tensor<T>(normalized_shape);
-  // Column blocks: each block sums over all rows in row order (contiguous inner loop).
-  parallel_for_chunks(N, 256, [&](int64_t j0, int64_t j1) {
-    std::vector<A> w(static_cast<size_t>(j1 - j0), A(0)), b(static_cast<size_t>(j1 - j0), A(0));
-    for (int64_t r = 0; r < R; ++r) {
-      const T* xs = xp + r * N;
-      const T* gs = gp + r * N;
-      const A m = mp[r], rs = rp[r];
-      for (int64_t j = j0; j < j1; ++j) {
-        const A gv = static_cast<A>(gs[j]);
-        w[j - j0] += gv * (static_cast<A>(xs[j]) - m) * rs;
-        b[j - j0] += gv;
-      }
+  for (int64_t j = 0; j < N; ++j) {
+    A w = 0, b = 0;
+    for (int64_t blk = 0; blk < nblocks; ++blk) {
+      w += pw[static_cast<size_t>(blk * N + j)];
+      b += pb[static_cast<size_t>(blk * N + j)];
     }
-    for (int64_t j = j0; j < j1; ++j) {
-      if (dweight) dweight->data()[j] = static_cast<T>(w[j - j0]);
-      if (dbias) dbias->data()[j] = static_cast<T>(b[j - j0]);
-    }
-  });
+    if (dweight) dweight->data()[j] = static_cast<T>(w);
+    if (dbias) dbias->data()[j] = static_cast<T>(b);
+  }
 }
 
 }  // namespace forediff

@@ -5,7 +5,9 @@
 #pragma once
 
 #include <algorithm>
+#include <cstdint>
 #include <limits>
+#include <type_traits>
 #include <utility>
 #include <vector>
 
@@ -77,7 +79,7 @@ accumulate_t<T> fixed_order_sum(const T* x, int64_t n, bool parallel) {
       partial[b] = s;
     }
   };
-  if (parallel) parallel_for_chunks(nblocks, 1, body); else body(0, nblocks);
+  if (parallel) parallel_for_chunks(nblocks, 1, body, static_cast<double>(n)); else body(0, nblocks);
   A s = 0;
   for (A p : partial) s += p;
   return s;
@@ -93,7 +95,7 @@ Tensor<R> reduce_rows(const Tensor<T>& rows, const Shape& out_shape, F row_fn) {
   parallel_for_chunks(outer, std::max<int64_t>(1, 16384 / std::max<int64_t>(1, inner)),
                       [&](int64_t b, int64_t e) {
                         for (int64_t r = b; r < e; ++r) o[r] = row_fn(x + r * inner, inner, outer == 1);
-                      });
+                      }, static_cast<double>(outer) * static_cast<double>(inner));
   return out;
 }
 
@@ -144,6 +146,55 @@ template <class T, class Better>
 ValuesIndices<T> arg_reduce(const Tensor<T>& a, int64_t dim, bool keepdim, const char* op, Better better) {
   dim = wrap_dim(dim, a.dim(), op);
   FOREDIFF_CHECK(a.size(dim) > 0, op, ": dimension ", dim, " of shape ", to_string(a.shape()), " is empty");
+  if (a.is_contiguous() && dim + 1 < a.dim()) {
+    // Contiguous [P, D, Q] with D the reduced dim: scan D in order with Q running bests side by side,
+    // without moving the dim last (a full copy of the input). Same rule per (p, q) as below.
+    const int64_t D = a.size(dim);
+    int64_t P = 1, Q = 1;
+    for (int64_t d = 0; d < dim; ++d) P *= a.size(d);
+    for (int64_t d = dim + 1; d < a.dim(); ++d) Q *= a.size(d);
+    Shape out_shape = a.shape();
+    if (keepdim) out_shape[static_cast<size_t>(dim)] = 1;
+    else out_shape.erase(out_shape.begin() + dim);
+    ValuesIndices<T> r{Tensor<T>(out_shape), Tensor<int64_t>(out_shape)};
+    const T* x = a.data();
+    T* vals = r.values.data();
+    int64_t* idx = r.indices.data();
+    // Indices are tracked as int32 while scanning when D allows (same width as float: the loop vectorises).
+    using I = std::conditional_t<sizeof(T) == 4, int32_t, int64_t>;
+    const bool narrow = D <= static_cast<int64_t>(std::numeric_limits<I>::max());
+    parallel_for_chunks(P, 1, [&](int64_t p0, int64_t p1) {
+      std::vector<I> bi_narrow(narrow ? static_cast<size_t>(Q) : 0);
+      for (int64_t p = p0; p < p1; ++p) {
+        T* bv = vals + p * Q;
+        int64_t* bi = idx + p * Q;
+        const T* base = x + p * D * Q;
+        std::copy(base, base + Q, bv);
+        std::fill(bi, bi + Q, int64_t(0));
+        auto scan = [&](auto* bidx) {
+          using J = std::remove_pointer_t<decltype(bidx)>;
+          for (int64_t i = 1; i < D; ++i) {
+            const T* row = base + i * Q;
+            const J ii = static_cast<J>(i);
+            for (int64_t q = 0; q < Q; ++q) {
+              const T v = row[q], b = bv[q];
+              const bool take = !(b != b) && ((v != v) || better(v, b));  // x != x: NaN, branch-free
+              bv[q] = take ? v : b;
+              bidx[q] = take ? ii : bidx[q];
+            }
+          }
+        };
+        if (narrow) {
+          std::fill(bi_narrow.begin(), bi_narrow.end(), I(0));
+          scan(bi_narrow.data());
+          for (int64_t q = 0; q < Q; ++q) bi[q] = static_cast<int64_t>(bi_narrow[static_cast<size_t>(q)]);
+        } else {
+          scan(bi);
+        }
+      }
+    }, static_cast<double>(a.numel()));
+    return r;
+  }
   auto [rows, out_shape] = reduction_layout(a, {dim}, keepdim);
   const int64_t outer = rows.size(0), inner = rows.size(1);
   ValuesIndices<T> r{Tensor<T>(out_shape), Tensor<int64_t>(out_shape)};
