@@ -11,6 +11,7 @@
 
 #include "cli_args.hpp"
 #include "task_setup.hpp"
+#include "forediff/infer/plan.hpp"
 #include "forediff/envs/rollout.hpp"
 #include "forediff/models/checkpoint.hpp"
 
@@ -18,9 +19,11 @@ namespace {
 
 const char* kUsage =
     "usage: forediff-eval --checkpoint POLICY.safetensors --task T --episodes N --seed S [--threads N]\n"
-    "                     [--points P] [--noise STD] [--assets METAWORLD_ASSETS_DIR]\n"
+    "                     [--points P] [--noise STD] [--assets METAWORLD_ASSETS_DIR] [--weights f32|bf16|zoo]\n"
     "Episode i resets with seed S + i. Clouds have the number of points the checkpoint's metadata names\n"
-    "(num_points, or data.num_points of an embedded training config), else --points (default 512).\n";
+    "(num_points, or data.num_points of an embedded training config), else --points (default 512).\n"
+    "All running episodes share one predict_action call; --weights f32 (default for DDIM) or bf16 runs the\n"
+    "planned inference path, zoo the ordinary module forward.\n";
 
 double median(std::vector<double> v) {
   if (v.empty()) return 0;
@@ -30,6 +33,18 @@ double median(std::vector<double> v) {
 }
 
 // The cloud size the policy was trained with, where the checkpoint records it.
+// Rows [0, B) of t followed by copies of row B-1, to `batch` rows (an undefined tensor stays undefined).
+forediff::Tensor<float> pad_batch(const forediff::Tensor<float>& t, int64_t batch) {
+  if (!t.defined()) return t;
+  forediff::Shape shape = t.shape();
+  const int64_t b = shape[0];
+  shape[0] = batch;
+  forediff::Tensor<float> out(shape);
+  out.narrow(0, 0, b).copy_(t);
+  for (int64_t i = b; i < batch; ++i) out.narrow(0, i, 1).copy_(t.narrow(0, b - 1, 1));
+  return out;
+}
+
 long long checkpoint_num_points(const forediff::SafetensorsFile& f) {
   const auto& meta = f.metadata();
   auto as_int = [](const nlohmann::json& v) -> long long {
@@ -50,7 +65,7 @@ long long checkpoint_num_points(const forediff::SafetensorsFile& f) {
 
 int run(int argc, char** argv) {
   forediff::cli::Args args(argc, argv,
-                           {"checkpoint", "task", "episodes", "seed", "threads", "points", "noise", "assets"}, {});
+                           {"checkpoint", "task", "episodes", "seed", "threads", "points", "noise", "assets", "weights"}, {});
   if (args.help()) {
     std::fputs(kUsage, stdout);
     return 0;
@@ -88,7 +103,30 @@ int run(int argc, char** argv) {
                    "' has shape ", forediff::to_string(shape), ", expected [3] or [6]");
     o.cloud_channels = shape.back();
   }
-  const forediff::EvalResult r = forediff::evaluate_policy(policy, task, o);
+  // The planned inference path, built once for the full batch of episodes; while episodes finish, the
+  // batch is padded with copies of the last running one (their actions are dropped).
+  const bool ddim = cfg.noise_scheduler.type == forediff::SchedulerType::DDIM;
+  const std::string weights = args.get("weights", ddim ? "f32" : "zoo");
+  FOREDIFF_CHECK(weights == "zoo" || weights == "f32" || weights == "bf16", "--weights: expected zoo, f32 or bf16, got '",
+                 weights, "'");
+  std::unique_ptr<forediff::infer::InferencePlan> plan;
+  forediff::ActionPredictor<float> predictor;
+  if (weights != "zoo") {
+    forediff::infer::PlanOptions po;
+    po.batch = episodes;
+    po.num_points = cfg.uses_point_cloud() ? o.num_points : 0;
+    po.weights = weights == "bf16" ? forediff::infer::WeightType::kBFloat16 : forediff::infer::WeightType::kFloat32;
+    plan = std::make_unique<forediff::infer::InferencePlan>(policy, po);
+    predictor = [&plan, episodes](const forediff::Observation<float>& obs, const forediff::SampleOptions<float>& so) {
+      const int64_t b = obs.agent_pos.size(0);
+      if (b == episodes) return plan->predict(obs, so);
+      const forediff::Observation<float> padded{pad_batch(obs.point_cloud, episodes), pad_batch(obs.agent_pos, episodes)};
+      const auto& full = plan->predict(padded, so);
+      return forediff::PolicyOutput<float>{full.action.narrow(0, 0, b).contiguous(),
+                                           full.action_pred.narrow(0, 0, b).contiguous()};
+    };
+  }
+  const forediff::EvalResult r = forediff::evaluate_policy(policy, task, o, predictor);
   const nlohmann::json j{{"task", task},
                          {"policy", cfg.policy},
                          {"success_rate", r.success_rate},
@@ -101,7 +139,8 @@ int run(int argc, char** argv) {
                          {"n_action_steps", cfg.n_action_steps},
                          {"predict_calls", int64_t(r.predict_ms.size())},
                          {"ms_per_predict_median", median(r.predict_ms)},
-                         {"threads", forediff::get_num_threads()}};
+                         {"threads", forediff::get_num_threads()},
+                         {"weights", weights}};
   std::printf("%s\n", j.dump().c_str());
   return 0;
 }

@@ -5,6 +5,7 @@
 
 #include <algorithm>
 #include <chrono>
+#include <functional>
 #include <cstdint>
 #include <exception>
 #include <filesystem>
@@ -147,8 +148,14 @@ struct EvalResult {
 
 // Closed-loop evaluation: all episodes run together, one predict_action call per round with a batch of
 // the episodes still running. An episode ends at its first success or at max_episode_steps.
+// What evaluation calls for actions: the policy's predict_action by default, or any other path that
+// takes the same raw observations (the planned inference path of infer/, for example).
 template <class T>
-EvalResult evaluate_policy(const DiffusionPolicy<T>& policy, const std::string& task, const EvalOptions& o) {
+using ActionPredictor = std::function<PolicyOutput<T>(const Observation<T>&, const SampleOptions<T>&)>;
+
+template <class T>
+EvalResult evaluate_policy(const DiffusionPolicy<T>& policy, const std::string& task, const EvalOptions& o,
+                           const ActionPredictor<T>& predictor = {}) {
   const PolicyConfig& cfg = policy.config();
   FOREDIFF_CHECK(o.episodes >= 1, "evaluate_policy: episodes must be >= 1, got ", o.episodes);
   FOREDIFF_CHECK(o.cloud_channels == 3 || o.cloud_channels == 6,
@@ -202,7 +209,7 @@ EvalResult evaluate_policy(const DiffusionPolicy<T>& policy, const std::string& 
     SampleOptions<T> so;
     so.generator = &gen;
     const auto t0 = std::chrono::steady_clock::now();
-    const PolicyOutput<T> out = policy.predict_action(obs, so);
+    const PolicyOutput<T> out = predictor ? predictor(obs, so) : policy.predict_action(obs, so);
     res.predict_ms.push_back(
         std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count());
     res.predict_batch.push_back(B);

@@ -1,0 +1,59 @@
+// forediff-demos on a MetaWorld task: the store it writes reads with python3-zarr exactly like DP3's
+// MetaWorld demonstrations (whole 200-step episodes, DP3's layout and compression). Skipped, with the
+// reason, where the tools lack the MetaWorld component or the scene files are absent.
+#include <gtest/gtest.h>
+
+#include <cstdio>
+#include <filesystem>
+#include <string>
+
+namespace fs = std::filesystem;
+
+namespace {
+
+struct CommandResult {
+  int status;
+  std::string output;
+};
+
+CommandResult run(const std::string& cmd) {
+  FILE* pipe = popen((cmd + " 2>&1").c_str(), "r");
+  std::string out;
+  char buf[4096];
+  while (size_t n = fread(buf, 1, sizeof buf, pipe)) out.append(buf, n);
+  const int raw = pclose(pipe);
+  return {WIFEXITED(raw) ? WEXITSTATUS(raw) : -1, out};
+}
+
+TEST(MetaWorldDemos, StoreReadsLikeDp3Demonstrations) {
+  const std::string assets = std::string(FOREDIFF_SHARED_DIR) + "/metaworld/assets_v2";
+  if (!fs::is_directory(assets)) GTEST_SKIP() << "MetaWorld scene files not found at " << assets;
+  const fs::path dir = fs::temp_directory_path() / ("forediff_cli_metaworld_" + std::to_string(::getpid()));
+  fs::create_directories(dir);
+  const std::string store = (dir / "reach.zarr").string();
+  const auto demos = run(std::string(FOREDIFF_TOOLS_DIR) + "/forediff-demos --task metaworld/reach --episodes 2 "
+                         "--points 128 --seed 0 --out " + store + " --assets " + assets);
+  if (demos.status == 2 && demos.output.find("needs the MetaWorld component") != std::string::npos) {
+    fs::remove_all(dir);
+    GTEST_SKIP() << "the tools were built without MuJoCo: " << demos.output;
+  }
+  ASSERT_EQ(demos.status, 0) << demos.output;
+  EXPECT_NE(demos.output.find("\"mean_episode_length\":200"), std::string::npos) << demos.output;
+  const auto check = run(std::string(FOREDIFF_PYTHON) + " " + FOREDIFF_SOURCE_DIR +
+                         "/tests/reference/check_dp3_demos.py " + store + " 2 128 200");
+  EXPECT_EQ(check.status, 0) << check.output;
+  fs::remove_all(dir);
+}
+
+TEST(MetaWorldDemos, UnknownTaskAndBadAssetsAreNamed) {
+  const std::string tool = std::string(FOREDIFF_TOOLS_DIR) + "/forediff-demos";
+  const auto unknown = run(tool + " --task metaworld/juggle --episodes 1 --out /tmp/x.zarr --assets /tmp");
+  EXPECT_EQ(unknown.status, 2) << unknown.output;
+  EXPECT_NE(unknown.output.find("juggle"), std::string::npos) << unknown.output;
+  const auto bad = run(tool + " --task metaworld/reach --episodes 1 --out /tmp/x.zarr --assets /nonexistent/assets");
+  EXPECT_EQ(bad.status, 2) << bad.output;
+  if (bad.output.find("needs the MetaWorld component") == std::string::npos)
+    EXPECT_NE(bad.output.find("/nonexistent/assets"), std::string::npos) << bad.output;
+}
+
+}  // namespace
