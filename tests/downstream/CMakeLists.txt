@@ -10,3 +10,12 @@ add_test(NAME downstream_find_package
     -DCONSUMER_BINARY=${consumer}
     -P ${CMAKE_CURRENT_SOURCE_DIR}/run_downstream.cmake)
 set_tests_properties(downstream_find_package PROPERTIES LABELS downstream)
+
+# The same consumer with forediff pulled in by add_subdirectory().
+add_test(NAME downstream_add_subdirectory
+  COMMAND ${CMAKE_COMMAND}
+    -DFOREDIFF_SOURCE_DIR=${PROJECT_SOURCE_DIR}
+    -DCONSUMER_SOURCE=${CMAKE_CURRENT_SOURCE_DIR}/subdirectory_project
+    -DCONSUMER_BINARY=${CMAKE_CURRENT_BINARY_DIR}/subdirectory_consumer
+    -P ${CMAKE_CURRENT_SOURCE_DIR}/run_subdirectory.cmake)
+set_tests_properties(downstream_add_subdirectory PROPERTIES LABELS downstream)
