@@ -52,8 +52,9 @@ TEST(MetaWorldDemos, UnknownTaskAndBadAssetsAreNamed) {
   EXPECT_NE(unknown.output.find("juggle"), std::string::npos) << unknown.output;
   const auto bad = run(tool + " --task metaworld/reach --episodes 1 --out /tmp/x.zarr --assets /nonexistent/assets");
   EXPECT_EQ(bad.status, 2) << bad.output;
-  if (bad.output.find("needs the MetaWorld component") == std::string::npos)
+  if (bad.output.find("needs the MetaWorld component") == std::string::npos) {
     EXPECT_NE(bad.output.find("/nonexistent/assets"), std::string::npos) << bad.output;
+  }
 }
 
 }  // namespace
