@@ -108,6 +108,16 @@ def order(items, ref):
     return sorted(items, key=lambda x: (ref.index(x) if x in ref else len(ref), x))
 
 
+def per_task(runs, key):
+    """'100' when every task has the same value of key, else '100 on push, 50 on pick-place-shelf'."""
+    vals = {}
+    for r in runs:
+        vals.setdefault(r["task"], r[key])
+    if len(set(vals.values())) <= 1:
+        return next(iter(vals.values()), "")
+    return ", ".join(f"{v} on {t}" for t, v in sorted(vals.items(), key=lambda x: TASK_ORDER.index(x[0]) if x[0] in TASK_ORDER else 99))
+
+
 def y_axis(svg, x0, y0, h, label, pct=True):
     """Success-rate axis 0..1 at x0, from y0 (top) over h pixels, with grid lines to the right."""
     for t in (0, 0.2, 0.4, 0.6, 0.8, 1.0):
@@ -136,20 +146,21 @@ def legend(svg, x, y, entries, cols=None, colw=250):
         svg.text(cx + 34, cy, label, 13)
 
 
-def plot_curves(periods, path):
+def plot_curves(periods, runs, path):
     tasks = order({r["task"] for r in periods}, TASK_ORDER)
     if not tasks:
         return False
-    pw, ph, ml, mt = 420, 280, 80, 95
-    width = ml + len(tasks) * (pw + 40) + 20
+    pw, ph, ml, mt = (420 if len(tasks) > 1 else 600), 280, 80, 95
+    width = max(ml + len(tasks) * (pw + 80) + 20, 820)
     variants_all = order({r["variant"] for r in periods}, VARIANT_ORDER)
-    legend_rows = math.ceil(len(variants_all) / 3)
+    cols = 3
+    legend_rows = math.ceil(len(variants_all) / cols) + 1
     svg = Svg(width, mt + ph + 70 + 22 * legend_rows)
     svg.text(20, 30, "Success rate during training (periodic evaluation of the EMA policy)", 18, weight="bold")
     svg.text(20, 52, "line: mean over seeds; band: min to max over seeds; "
              f"{periods[0]['episodes']} episodes per point", 13, color="#555")
     for ti, task in enumerate(tasks):
-        x0 = ml + ti * (pw + 40)
+        x0 = ml + ti * (pw + 80)
         rows = [r for r in periods if r["task"] == task]
         demos = max(int(r["demos"]) for r in rows)
         rows = [r for r in rows if int(r["demos"]) == demos]
@@ -165,7 +176,7 @@ def plot_curves(periods, path):
             svg.text(x, mt + ph + 20, int(t), 13, "middle", color="#444")
         svg.text(x0 + pw / 2, mt + ph + 42, "epoch", 14, "middle", color="#333")
         svg.text(x0 + pw / 2, mt - 8, f"{task} ({rows[0]['tier']}, {demos} demos)", 15, "middle", weight="bold")
-        for v in order({r["variant"] for r in rows}, VARIANT_ORDER):
+        for vi, v in enumerate(order({r["variant"] for r in rows}, VARIANT_ORDER)):
             by_epoch = {}
             for r in rows:
                 if r["variant"] == v:
@@ -178,7 +189,20 @@ def plot_curves(periods, path):
             svg.polyline([(px(e), py(mean(by_epoch[e]))) for e in es], COLORS.get(v, "#888"))
             for e in es:
                 svg.circle(px(e), py(mean(by_epoch[e])), 3.5, COLORS.get(v, "#888"))
-    legend(svg, ml, mt + ph + 72, [("line", COLORS.get(v, "#888"), LABELS.get(v, v)) for v in variants_all], cols=3)
+            fin = [float(r["final_success"]) for r in runs
+                   if r["task"] == task and r["variant"] == v and int(r["demos"]) == demos]
+            if fin:  # the plain many-episode rate of the final policy, a hollow diamond right of the last point
+                fx, fy = px(emax) + 12 + 10 * vi, py(mean(fin))
+                svg.polygon([(fx, fy - 7), (fx + 7, fy), (fx, fy + 7), (fx - 7, fy)], "#ffffff", 1.0)
+                svg.add(f'<polygon points="{fx:.1f},{fy - 7:.1f} {fx + 7:.1f},{fy:.1f} {fx:.1f},{fy + 7:.1f} '
+                        f'{fx - 7:.1f},{fy:.1f}" fill="none" stroke="{COLORS.get(v, "#888")}" stroke-width="2.5"/>')
+    ly = mt + ph + 72
+    legend(svg, ml, ly, [("line", COLORS.get(v, "#888"), LABELS.get(v, v)) for v in variants_all], cols=cols)
+    ly += 22 * math.ceil(len(variants_all) / cols)
+    svg.add(f'<polygon points="{ml + 13},{ly - 13} {ml + 20},{ly - 6} {ml + 13},{ly + 1} {ml + 6},{ly - 6}" '
+            'fill="none" stroke="#555" stroke-width="2.5"/>')
+    svg.text(ml + 34, ly, f"final policy, plain rate over other episodes ({per_task(runs, 'final_episodes')}; "
+             "mean over seeds)", 13)
     svg.write(path)
     return True
 
@@ -205,11 +229,12 @@ def plot_bars(runs, variants, path, title, subtitle):
         return False
     bw, gap_v, gap_t = 26, 14, 60
     group_w = len(present) * (2 * bw + gap_v) - gap_v
-    ml, mt, ph = 80, 80, 300
-    width = max(ml + len(tasks) * (group_w + gap_t) + 20, 640)
+    ml, mt, ph = 80, 115, 300
+    width = max(ml + len(tasks) * (group_w + gap_t) + 20, 760)
     svg = Svg(width, mt + ph + 70 + 22 * (math.ceil(len(present) / 2) + 1))
     svg.text(20, 30, title, 18, weight="bold")
-    svg.text(20, 52, subtitle, 13, color="#555")
+    for i, line in enumerate(subtitle.split("\n")):
+        svg.text(20, 52 + 18 * i, line, 13, color="#555")
     plot_w = len(tasks) * (group_w + gap_t)
     grid(svg, ml, mt, plot_w, ph)
     y_axis(svg, ml, mt, ph, "success rate")
@@ -252,7 +277,7 @@ def plot_bars(runs, variants, path, title, subtitle):
     ly = mt + ph + 72
     legend(svg, ml, ly, [("bar", COLORS.get(v, "#888"), LABELS.get(v, v)) for v in present], cols=2, colw=300)
     ly += 22 * math.ceil(len(present) / 2)
-    legend(svg, ml, ly, [("bar", "#777", "solid: top-5 periodic (protocol)"),
+    legend(svg, ml, ly, [("bar", "#777", "solid: top-k periodic (protocol)"),
                          ("bar-light", "#777", "light: final policy, plain rate")], cols=2, colw=300)
     svg.write(path)
     return True
@@ -301,13 +326,12 @@ def plot_all(results, out):
     periods = read_csv(os.path.join(results, "experiments_periods.csv"))
     runs = read_csv(os.path.join(results, "experiments_runs.csv"))
     written = []
-    k = runs[0]["topk"] if runs else 5
-    fin = runs[0]["final_episodes"] if runs else 100
-    sub = f"bars: mean over seeds; whiskers: std; dots: seeds; top-{k} of the periodic evaluations vs {fin} episodes"
+    sub = (f"bars: mean over seeds; whiskers: std; dots: seeds\nsolid: mean of the top-k periodic evaluations "
+           f"(k = {per_task(runs, 'topk')})\nlight: plain success rate of the final policy (episodes: {per_task(runs, 'final_episodes')})")
     jobs = [
-        ("experiments_curves.svg", lambda p: plot_curves(periods, p)),
+        ("experiments_curves.svg", lambda p: plot_curves(periods, runs, p)),
         ("experiments_protocol.svg", lambda p: plot_bars(runs, VARIANT_ORDER, p,
-                                                          "Top-5 protocol vs plain final success rate", sub)),
+                                                          "Top-k protocol (the papers' number) vs plain final success rate", sub)),
         ("experiments_injection.svg", lambda p: plot_bars(runs, ["dp3", "fd-none", "fd-early", "fd-mid"], p,
                                                            "Ablation: where G_hat is injected", sub)),
         ("experiments_beta.svg", lambda p: plot_bars(runs, ["fd-early", "fd-dynamic", "fd-nobeta"], p,
