@@ -126,6 +126,16 @@ class Runner:
         self.env = dict(os.environ, OMP_NUM_THREADS=str(a.threads))
         self.demo_locks = {}
         self.demo_lock_guard = threading.Lock()
+        self.stopped = False  # set when a tool was interrupted (Ctrl-C): start nothing new
+
+    def check_stop(self):
+        if self.stopped:
+            raise RuntimeError("interrupted")
+
+    def finished(self, argv, code):
+        # 130 / -SIGINT: the tool was interrupted (forediff-train has saved its resume state).
+        if code in (130, -2):
+            self.stopped = True
 
     def tool(self, name):
         return os.path.join(self.a.tools, name)
@@ -137,11 +147,13 @@ class Runner:
                 lf.write("$ " + " ".join(full) + "\n")
                 lf.flush()
                 p = subprocess.run(full, stdout=lf, stderr=subprocess.STDOUT, env=self.env, timeout=timeout)
+            self.finished(argv, p.returncode)
             if p.returncode != 0:
                 raise RuntimeError(f"{argv[0]} failed (exit {p.returncode}); see {log_path}")
             return ""
         p = subprocess.run(full, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=self.env,
                            universal_newlines=True, timeout=timeout)
+        self.finished(argv, p.returncode)
         if p.returncode != 0:
             raise RuntimeError(f"{' '.join(argv)} failed (exit {p.returncode}): {p.stderr.strip()}")
         return p.stdout
@@ -190,6 +202,7 @@ class Runner:
         done = os.path.join(d, "train_done.json")
         if os.path.exists(done):
             return read_json(done)
+        self.check_stop()
         os.makedirs(d, exist_ok=True)
         cfg_path = os.path.join(d, "train.json")
         write_json(cfg_path, self.train_config(variant, seed))
@@ -213,6 +226,7 @@ class Runner:
     def evaluate(self, ckpt, task, episodes, seed, out_json):
         if os.path.exists(out_json):
             return read_json(out_json)
+        self.check_stop()
         out = self.cmd([self.tool("forediff-eval"), "--checkpoint", ckpt, "--task", task, "--episodes",
                         str(episodes), "--seed", str(seed), "--threads", str(self.a.threads)])
         res = json.loads(out.strip().splitlines()[-1])
@@ -220,6 +234,7 @@ class Runner:
         return res
 
     def run_one(self, task, variant, n, seed):
+        self.check_stop()
         data = self.ensure_demos(task, n)
         info = self.train(task, variant, n, seed, data)
         d = self.run_dir(task, variant, n, seed)
@@ -389,14 +404,30 @@ def main():
     runner = Runner(a)
     failures = []
     t0 = time.time()
-    with concurrent.futures.ThreadPoolExecutor(max_workers=max(1, a.jobs)) as pool:
-        futs = {pool.submit(runner.run_one, *c): c for c in combos}
+    pool = concurrent.futures.ThreadPoolExecutor(max_workers=max(1, a.jobs))
+    futs = {pool.submit(runner.run_one, *c): c for c in combos}
+    try:
         for f in concurrent.futures.as_completed(futs):
             try:
                 f.result()
             except Exception as e:  # one failing run must not stop the others
+                if runner.stopped:
+                    continue
                 failures.append((futs[f], str(e)))
                 log(f"FAILED {futs[f]}: {e}")
+    except KeyboardInterrupt:
+        # The tools got the SIGINT too: forediff-train saves its resume state. Start nothing new.
+        for f in futs:
+            f.cancel()
+        try:
+            pool.shutdown(wait=True)
+        except KeyboardInterrupt:
+            pass
+        print("\ninterrupted; run the same command again to resume", file=sys.stderr)
+        return 130
+    pool.shutdown(wait=True)
+    if runner.stopped:
+        print("\ninterrupted; run the same command again to resume", file=sys.stderr)
     periods, runs, summary = collect(a, runner, combos)
     write_csv(os.path.join(a.results, "experiments_periods.csv"), PERIOD_HEADER, periods)
     write_csv(os.path.join(a.results, "experiments_runs.csv"), RUN_HEADER, runs)
@@ -411,7 +442,7 @@ def main():
         print(f"charts in {a.plots}")
     for c, e in failures:
         print("failed:", *c, "--", e, file=sys.stderr)
-    return 1 if failures else 0
+    return 130 if runner.stopped else 1 if failures else 0
 
 
 if __name__ == "__main__":
