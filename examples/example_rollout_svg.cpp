@@ -62,7 +62,7 @@ int run(int argc, char** argv) {
       const auto& cfg = policy->config();
       if (hist.empty()) hist.assign(size_t(cfg.n_obs_steps), obs);
       if (queue.empty()) {
-        const int64_t To = cfg.n_obs_steps, C = cfg.use_pc_color ? 6 : 3;
+        const int64_t To = cfg.n_obs_steps, C = policy->point_cloud_channels();
         forediff::Observation<float> o;
         o.agent_pos = forediff::Tensor<float>({1, To, 9});
         o.point_cloud = forediff::Tensor<float>({1, To, points, C});

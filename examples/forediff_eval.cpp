@@ -95,14 +95,9 @@ int run(int argc, char** argv) {
   o.noise_std = noise;
   const long long from_file = checkpoint_num_points(file);
   o.num_points = from_file > 0 ? from_file : args.get_int("points", 512, 1);
-  o.cloud_channels = cfg.use_pc_color ? 6 : 3;
-  const std::string pc_scale = "normalizer.params_dict.point_cloud.scale";
-  if (cfg.uses_point_cloud() && file.contains(pc_scale)) {
-    const auto shape = file.shape(pc_scale);
-    FOREDIFF_CHECK(!shape.empty() && (shape.back() == 3 || shape.back() == 6), checkpoint, ": '", pc_scale,
-                   "' has shape ", forediff::to_string(shape), ", expected [3] or [6]");
-    o.cloud_channels = shape.back();
-  }
+  o.cloud_channels = policy.point_cloud_channels();
+  FOREDIFF_CHECK(o.cloud_channels == 3 || o.cloud_channels == 6, checkpoint, ": the point-cloud normaliser has ",
+                 o.cloud_channels, " channels, expected 3 or 6");
   // The planned inference path, built once for the full batch of episodes; while episodes finish, the
   // batch is padded with copies of the last running one (their actions are dropped).
   const bool ddim = cfg.noise_scheduler.type == forediff::SchedulerType::DDIM;

@@ -105,6 +105,13 @@ class DiffusionPolicy : public Module<T> {
   const LinearNormalizer<T>& normalizer() const { return normalizer_; }
   const std::shared_ptr<FeaturePredictor<T>>& feature_predictor() const { return predictor_; }
 
+  // Channels of the point clouds the policy takes (3 or 6): those its normaliser was fitted on (DP3
+  // fits it on xyz + rgb even when only xyz feed the encoder), else the encoder's own.
+  int64_t point_cloud_channels() const {
+    if (normalizer_.has("point_cloud")) return normalizer_.field("point_cloud").channels();
+    return config_.use_pc_color ? 6 : 3;
+  }
+
   // Every tensor a checkpoint holds: parameters, buffers and the normaliser.
   StateDict<T> full_state_dict() const {
     StateDict<T> sd = this->state_dict();
