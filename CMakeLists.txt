@@ -58,7 +58,7 @@ target_compile_options(forediff_build_flags INTERFACE -Wall -Wextra -Wpedantic)
 if(FOREDIFF_NATIVE)
   target_compile_options(forediff_build_flags INTERFACE -march=native)
   # GCC 12's own AVX-512 intrinsic headers trip -Wmaybe-uninitialized (the _mm512_undefined_* idiom,
-  # GCC bug 105593, fixed in GCC 13), from Eigen's and forediff's kernels alike.
+  # GCC bug 105593, fixed in GCC 13) inside Eigen's GEMM; forediff's kernels silence it themselves.
   if(CMAKE_CXX_COMPILER_ID STREQUAL "GNU" AND CMAKE_CXX_COMPILER_VERSION VERSION_LESS 13)
     target_compile_options(forediff_build_flags INTERFACE -Wno-maybe-uninitialized)
   endif()

@@ -8,6 +8,7 @@
 
 #include <algorithm>
 #include <chrono>
+#include <cstdint>
 #include <cstdio>
 #include <cstring>
 #include <map>
@@ -31,12 +32,16 @@ using forediff::infer::WeightType;
 constexpr int64_t kPoints = 512;
 double g_bandwidth = 0;  // bytes / s, from the probe
 
-// Streaming read of a buffer far larger than the last-level cache, split over the given threads.
-double probe_bandwidth(int threads, size_t bytes = size_t(1) << 30, int passes = 5) {
+// Streaming read of a buffer far larger than the last-level cache, split over the given threads, with
+// the same software prefetch as the GEMM kernel. The bandwidth is the best of the passes: the floor is a
+// bound, and on a shared machine the slower passes measure the neighbours.
+double probe_bandwidth(int threads, size_t bytes = size_t(1) << 30, int passes = 7) {
+  constexpr size_t kBlock = 64;                // floats per step: 4 cache lines, 4 independent vectors
+  constexpr uintptr_t kPrefetchBytes = 2048;   // ahead of the read position
   const size_t n = bytes / sizeof(float);
   forediff::infer::AlignedBuffer<float> buf(n);
   for (size_t i = 0; i < n; i += 1024) buf.data()[i] = 1.0f;
-  std::vector<double> rates;
+  double best = 0;
   volatile float sink = 0;
   for (int p = 0; p < passes; ++p) {
     const auto t0 = std::chrono::steady_clock::now();
@@ -49,18 +54,19 @@ double probe_bandwidth(int threads, size_t bytes = size_t(1) << 30, int passes =
       const int tid = 0, nt = 1;
 #endif
       const size_t b = n * tid / nt, e = n * (tid + 1) / nt;
-      float acc[16] = {0};
+      float acc[kBlock] = {0};
       const float* d = buf.data();
-      for (size_t i = b; i + 16 <= e; i += 16)
-        for (int k = 0; k < 16; ++k) acc[k] += d[i + k];
-      for (int k = 0; k < 16; ++k) total += acc[k];
+      for (size_t i = b; i + kBlock <= e; i += kBlock) {
+        __builtin_prefetch(reinterpret_cast<const void*>(reinterpret_cast<uintptr_t>(d + i) + kPrefetchBytes), 0, 3);
+        for (size_t k = 0; k < kBlock; ++k) acc[k] += d[i + k];
+      }
+      for (size_t k = 0; k < kBlock; ++k) total += acc[k];
     }
     sink = sink + total;
-    rates.push_back(static_cast<double>(bytes) /
-                    std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count());
+    best = std::max(best, static_cast<double>(bytes) /
+                              std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count());
   }
-  std::sort(rates.begin(), rates.end());
-  return rates[rates.size() / 2];
+  return best;
 }
 
 PolicyConfig config_for(bool full) {
@@ -163,8 +169,8 @@ int main(int argc, char** argv) {
   int n = static_cast<int>(args.size());
   benchmark::Initialize(&n, args.data());
   g_bandwidth = probe_bandwidth(2);
-  const double bw1 = probe_bandwidth(1, size_t(1) << 30, 3);
-  std::printf("bandwidth probe (1 GiB streaming read): %.1f GB/s with 2 threads, %.1f GB/s with 1; kernels %s\n",
+  const double bw1 = probe_bandwidth(1, size_t(1) << 30, 5);
+  std::printf("bandwidth probe (1 GiB streaming read, best pass): %.1f GB/s with 2 threads, %.1f GB/s with 1; kernels %s\n",
               g_bandwidth * 1e-9, bw1 * 1e-9, forediff::infer::kernel_isa());
   for (bool full : {false, true})
     for (bool whole : {false, true})
@@ -188,5 +194,8 @@ int main(int argc, char** argv) {
           ->Iterations(full ? 1 : 3);
   benchmark::RunSpecifiedBenchmarks();
   benchmark::Shutdown();
+  // A shared machine's bandwidth drifts: the probe again, to show how far it moved during the run.
+  std::printf("bandwidth probe after the run: %.1f GB/s with 2 threads (floors above use %.1f)\n",
+              probe_bandwidth(2) * 1e-9, g_bandwidth * 1e-9);
   return 0;
 }

@@ -43,5 +43,36 @@ foreach(src ${FOREDIFF_TEST_SOURCES})
   endif()
 endforeach()
 
+# The inference kernels have AVX-512, AVX2+FMA and portable paths chosen at compile time. The ordinary
+# build tests the one its flags select (portable unless FOREDIFF_NATIVE); each SIMD path this CPU can
+# run is also tested through its own build of test_infer.
+if(NOT FOREDIFF_NATIVE AND CMAKE_CXX_COMPILER_ID MATCHES "GNU|Clang")
+  include(CheckCXXSourceRuns)
+  foreach(isa avx2 avx512)
+    if(isa STREQUAL "avx2")
+      set(isa_flags -mavx2 -mfma)
+      set(cpu_feature avx2)
+      set(isa_name "avx2+fma")
+    else()
+      set(isa_flags -mavx512f -mavx2 -mfma)  # Eigen requires FMA alongside AVX-512
+      set(cpu_feature avx512f)
+      set(isa_name "avx512f")
+    endif()
+    check_cxx_source_runs("int main() { __builtin_cpu_init(); return __builtin_cpu_supports(\"${cpu_feature}\") ? 0 : 1; }"
+                          FOREDIFF_CPU_RUNS_${isa})
+    if(FOREDIFF_CPU_RUNS_${isa})
+      forediff_add_test(test_infer_${isa} ${CMAKE_CURRENT_SOURCE_DIR}/test_infer.cpp)
+      target_compile_options(test_infer_${isa} PRIVATE ${isa_flags})
+      target_compile_definitions(test_infer_${isa} PRIVATE FOREDIFF_EXPECT_KERNEL_ISA="${isa_name}")
+      if(isa STREQUAL "avx512" AND CMAKE_CXX_COMPILER_ID STREQUAL "GNU" AND CMAKE_CXX_COMPILER_VERSION VERSION_LESS 13)
+        # Eigen's AVX-512 code under GCC 12 (bug 105593, see the top level)
+        target_compile_options(test_infer_${isa} PRIVATE -Wno-maybe-uninitialized -Wno-uninitialized)
+      endif()
+    else()
+      message(STATUS "forediff: test_infer_${isa} skipped (this CPU lacks ${cpu_feature})")
+    endif()
+  endforeach()
+endif()
+
 add_subdirectory(downstream)
 add_subdirectory(no_openmp)

@@ -249,6 +249,15 @@ TEST(InferPlan, Errors) {
 }
 
 // ---- kernels against their twins ----
+// The per-ISA builds (tests/CMakeLists.txt) name the path they mean to test.
+TEST(InferKernels, CompiledPath) {
+#ifdef FOREDIFF_EXPECT_KERNEL_ISA
+  EXPECT_STREQ(forediff::infer::kernel_isa(), FOREDIFF_EXPECT_KERNEL_ISA);
+#else
+  GTEST_SKIP() << "kernels: " << forediff::infer::kernel_isa();
+#endif
+}
+
 TEST(InferKernels, GemmMatchesReference) {
   Generator gen(3);
   for (auto wt : {WeightType::kFloat32, WeightType::kBFloat16})

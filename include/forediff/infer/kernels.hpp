@@ -137,6 +137,15 @@ struct GemmTask {
 
 namespace detail {
 
+// GCC 12's AVX-512 intrinsic headers build many intrinsics on an `_mm512_undefined_*()` operand that the
+// compiler then reports as (maybe) uninitialised once inlined (GCC bug 105593, fixed in GCC 13).
+#if defined(__AVX512F__) && defined(__GNUC__) && !defined(__clang__) && __GNUC__ < 13
+#define FOREDIFF_GCC12_AVX512_DIAGNOSTICS 1
+#pragma GCC diagnostic push
+#pragma GCC diagnostic ignored "-Wuninitialized"
+#pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
+#endif
+
 #if defined(__AVX512F__)
 constexpr int kMR = 4, kNR = 6;
 using vec = __m512;
@@ -147,7 +156,7 @@ inline vec vload(const uint16_t* p) {
       _mm512_slli_epi32(_mm512_cvtepu16_epi32(_mm256_loadu_si256(reinterpret_cast<const __m256i*>(p))), 16));
 }
 inline vec vfma(vec a, vec b, vec c) { return _mm512_fmadd_ps(a, b, c); }
-inline float vsum(vec v) {  // fixed order; avoids GCC 12's -Wmaybe-uninitialized in _mm512_reduce_add_ps
+inline float vsum(vec v) {  // fixed order
   const __m256 h = _mm256_add_ps(_mm512_castps512_ps256(v),
                                  _mm256_castpd_ps(_mm512_extractf64x4_pd(_mm512_castps_pd(v), 1)));
   __m128 s = _mm_add_ps(_mm256_castps256_ps128(h), _mm256_extractf128_ps(h, 1));
@@ -206,6 +215,22 @@ constexpr int kVL = 8;
 // MR weight rows against NR columns; each weight vector is loaded once and used for all NR columns.
 // The sum of one (row, column) depends only on that row and column, never on the blocking, so any split
 // of rows or columns over threads gives bitwise the same results.
+//
+// Each weight row is read once per GEMM, straight from memory, so its stream is prefetched
+// kPrefetchSteps vectors ahead: more requests in flight than the hardware prefetcher keeps (about 10 %
+// faster at full size, docs/performance.md). A prefetch is a hint and never faults.
+constexpr int64_t kPrefetchSteps = 16;
+template <class WT>
+inline void prefetch_ahead(const WT* p) {
+#if defined(__GNUC__) || defined(__clang__)
+  // Address arithmetic on integers: the target may lie past the end of the buffer.
+  const uintptr_t ahead = reinterpret_cast<uintptr_t>(p) + sizeof(WT) * kPrefetchSteps * kVL;
+  __builtin_prefetch(reinterpret_cast<const void*>(ahead), 0, 3);
+#else
+  (void)p;
+#endif
+}
+
 template <class WT, int MR, int NR>
 inline void micro(const WT* w, int64_t depth, const float* const* in, float* const* out, int64_t row,
                   const float* bias, bool relu) {
@@ -214,6 +239,7 @@ inline void micro(const WT* w, int64_t depth, const float* const* in, float* con
     for (int c = 0; c < NR; ++c) acc[r][c] = vzero();
   for (int64_t j = 0; j < depth; j += kVL) {
     vec wv[MR];
+    for (int r = 0; r < MR; ++r) prefetch_ahead(w + r * depth + j);
     for (int r = 0; r < MR; ++r) wv[r] = vload(w + r * depth + j);
     for (int c = 0; c < NR; ++c) {
       const vec xv = vload(in[c] + j);
@@ -269,6 +295,11 @@ inline void gemm_rows_impl(const GemmTask& t, const WT* w, int64_t r0, int64_t r
     }
   }
 }
+
+#if defined(FOREDIFF_GCC12_AVX512_DIAGNOSTICS)
+#pragma GCC diagnostic pop
+#undef FOREDIFF_GCC12_AVX512_DIAGNOSTICS
+#endif
 
 }  // namespace detail
 
