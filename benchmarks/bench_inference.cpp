@@ -3,7 +3,9 @@
 // 1 and 2 threads, float32 and bfloat16 weights. Before the timings a bandwidth probe streams a 1 GiB
 // buffer; every timing also reports its ratio to the bandwidth floor of its weight bytes.
 // Counters: ms, weight_GBps (weight bytes / time), GFLOPs, floor_ratio (time / (bytes / probe bandwidth)).
-// Also: --zoo adds the ordinary Variable-path predict_action for comparison (slow at full size).
+// Also: --zoo adds the ordinary Variable-path predict_action for comparison (slow at full size);
+// --checkpoint=FILE times the "full" benchmarks on a policy checkpoint's weights instead of random ones
+// (benchmarks/compare_pytorch_inference.py passes the checkpoint it times PyTorch on).
 #include <benchmark/benchmark.h>
 
 #include <algorithm>
@@ -13,6 +15,7 @@
 #include <cstring>
 #include <map>
 #include <memory>
+#include <string>
 #include <tuple>
 #include <vector>
 
@@ -30,7 +33,8 @@ using forediff::infer::PlanOptions;
 using forediff::infer::WeightType;
 
 constexpr int64_t kPoints = 512;
-double g_bandwidth = 0;  // bytes / s, from the probe
+double g_bandwidth = 0;      // bytes / s, from the probe
+std::string g_checkpoint;    // --checkpoint: the "full" model's weights (else random at DP3 MetaWorld size)
 
 // Streaming read of a buffer far larger than the last-level cache, split over the given threads, with
 // the same software prefetch as the GEMM kernel. The bandwidth is the best of the passes: the floor is a
@@ -76,7 +80,7 @@ PolicyConfig config_for(bool full) {
 }
 
 struct Model {
-  std::unique_ptr<DiffusionPolicy<float>> policy;
+  std::shared_ptr<DiffusionPolicy<float>> policy;
   std::map<std::pair<int64_t, int>, std::unique_ptr<InferencePlan>> plans;  // (batch, weight type)
   std::map<int64_t, forediff::Observation<float>> obs;
   std::map<int64_t, Tensor<float>> noise;
@@ -85,10 +89,12 @@ struct Model {
 Model& model(bool full) {
   static std::map<bool, Model> models;
   Model& m = models[full];
-  if (!m.policy) {
+  if (!m.policy && full && !g_checkpoint.empty()) {
+    m.policy = forediff::load_policy_checkpoint<float>(g_checkpoint).policy;
+  } else if (!m.policy) {
     const PolicyConfig cfg = config_for(full);
     Generator gen(1);
-    m.policy = std::make_unique<DiffusionPolicy<float>>(cfg, gen);  // random weights, no files
+    m.policy = std::make_shared<DiffusionPolicy<float>>(cfg, gen);  // random weights, no files
     m.policy->normalizer().fit("action", Tensor<float>::randn({64, cfg.action_dim}, gen));
     m.policy->normalizer().fit("agent_pos", Tensor<float>::randn({64, cfg.state_dim}, gen));
     m.policy->normalizer().fit("point_cloud", Tensor<float>::rand({1024, 3}, gen, -1.0f, 1.0f));
@@ -105,7 +111,8 @@ InferencePlan& plan(Model& m, int64_t batch, WeightType wt) {
     const PolicyConfig& cfg = m.policy->config();
     Generator gen(2 + static_cast<uint64_t>(batch));
     m.obs[batch].agent_pos = Tensor<float>::randn({batch, cfg.n_obs_steps, cfg.state_dim}, gen);
-    m.obs[batch].point_cloud = Tensor<float>::rand({batch, cfg.n_obs_steps, kPoints, 3}, gen, -1.0f, 1.0f);
+    m.obs[batch].point_cloud =
+        Tensor<float>::rand({batch, cfg.n_obs_steps, kPoints, m.policy->point_cloud_channels()}, gen, -1.0f, 1.0f);
     m.noise[batch] = Tensor<float>::randn({batch, cfg.horizon, cfg.action_dim}, gen);
   }
   return *p;
@@ -164,6 +171,7 @@ int main(int argc, char** argv) {
   std::vector<char*> args;
   for (int i = 0; i < argc; ++i) {
     if (std::strcmp(argv[i], "--zoo") == 0) zoo = true;
+    else if (std::strncmp(argv[i], "--checkpoint=", 13) == 0) g_checkpoint = argv[i] + 13;
     else args.push_back(argv[i]);
   }
   int n = static_cast<int>(args.size());
