@@ -261,8 +261,8 @@ TEST(InferKernels, CompiledPath) {
 TEST(InferKernels, GemmMatchesReference) {
   Generator gen(3);
   for (auto wt : {WeightType::kFloat32, WeightType::kBFloat16})
-    for (int64_t rows : {1, 5, 13})
-      for (int64_t ncols : {1, 4, 7, 13}) {
+    for (int64_t rows : {1, 5, 13, 40, 70})  // partial and whole row blocks, several per thread
+      for (int64_t ncols : {1, 4, 7, 13, 25}) {
         const int64_t depth = 48;
         const Tensor<float> w = Tensor<float>::randn({rows, depth}, gen);
         const Tensor<float> x = Tensor<float>::randn({ncols, depth}, gen);
