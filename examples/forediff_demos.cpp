@@ -1,5 +1,6 @@
 // forediff-demos: runs a built-in (or registered) task's scripted expert and writes the successful
-// episodes as a DP3 zarr dataset (data/point_cloud, data/state, data/action, meta/episode_ends).
+// episodes as a DP3 zarr dataset (data/point_cloud, data/state, data/action, meta/episode_ends; for
+// MetaWorld tasks also data/img, data/depth and data/full_state, as DP3's script writes them).
 // Prints one JSON line; any problem: one line on stderr, exit status 2.
 #include <algorithm>
 #include <chrono>
@@ -16,15 +17,18 @@ namespace {
 
 const char* kUsage =
     "usage: forediff-demos --task T --episodes N --points P --out DATA.zarr [--seed S] [--noise STD]\n"
-    "                      [--assets METAWORLD_ASSETS_DIR]\n"
+    "                      [--assets METAWORLD_ASSETS_DIR] [--no-frame-records]\n"
     "Runs the task's scripted expert from reset seeds S, S+1, ... (default 0) and keeps the first N "
     "episodes\n"
     "it solves, with P-point clouds (xyz + rgb). --noise adds Gaussian noise (metres) to cloud xyz.\n"
+    "MetaWorld stores also hold DP3's data/img (uint8 [T, 128, 128, 3]), data/depth and data/full_state\n"
+    "(39 values); --no-frame-records leaves them out (smaller stores; DP3's training reads none of them).\n"
     "Tasks: reach push pick-place pick-place-shelf push-wall stack peg-insert, and metaworld/<name> (MetaWorld\n"
     "on MuJoCo; scenes from --assets or $FOREDIFF_METAWORLD_ASSETS, the metaworld/envs/assets_v2 folder).\n";
 
 int run(int argc, char** argv) {
-  forediff::cli::Args args(argc, argv, {"task", "episodes", "points", "out", "seed", "noise", "assets"}, {});
+  forediff::cli::Args args(argc, argv, {"task", "episodes", "points", "out", "seed", "noise", "assets"},
+                           {"no-frame-records"});
   if (args.help()) {
     std::fputs(kUsage, stdout);
     return 0;
@@ -43,7 +47,8 @@ int run(int argc, char** argv) {
   }
   forediff::cli::prepare_task(task, args.get("assets", ""));  // unknown task names fail before any work
   const auto t0 = std::chrono::steady_clock::now();
-  const forediff::DemoSet d = forediff::collect_demonstrations(task, episodes, points, uint64_t(seed), noise);
+  const forediff::DemoSet d = forediff::collect_demonstrations(task, episodes, points, uint64_t(seed), noise,
+                                                                 !args.flag("no-frame-records"));
   forediff::write_dp3_zarr(out, d,
                            nlohmann::json{{"task", task},
                                           {"seed", seed},

@@ -40,7 +40,7 @@ TEST(MetaWorldDemos, StoreReadsLikeDp3Demonstrations) {
   ASSERT_EQ(demos.status, 0) << demos.output;
   EXPECT_NE(demos.output.find("\"mean_episode_length\":200"), std::string::npos) << demos.output;
   const auto check = run(std::string(FOREDIFF_PYTHON) + " " + FOREDIFF_SOURCE_DIR +
-                         "/tests/reference/check_dp3_demos.py " + store + " 2 128 200");
+                         "/tests/reference/check_dp3_demos.py " + store + " 2 128 200 --frame-records");
   EXPECT_EQ(check.status, 0) << check.output;
   fs::remove_all(dir);
 }

@@ -1,7 +1,9 @@
 #!/usr/bin/python3
 """Checks that a demonstration store reads with python3-zarr exactly like DP3's demonstrations:
-usage: check_dp3_demos.py STORE EPISODES POINTS EPISODE_LENGTH. Exits non-zero with a message on any
-difference (layout, dtypes, chunks, compressor, episode ends, finite values)."""
+usage: check_dp3_demos.py STORE EPISODES POINTS EPISODE_LENGTH [--frame-records]. Exits non-zero with a
+message on any difference (layout, dtypes, chunks, compressor, episode ends, finite values). With
+--frame-records the store must also hold DP3's data/img (uint8, 128x128x3), data/depth (float32, metres)
+and data/full_state (float32, 39 values)."""
 import sys
 
 import numpy as np
@@ -14,12 +16,16 @@ def fail(msg):
 
 
 store, episodes, points, length = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
+frame_records = "--frame-records" in sys.argv[5:]
 root = zarr.open(store, mode="r")
 # DP3's ReplayBuffer.copy_from_path reads the store this way.
 rb = zarr.group(zarr.MemoryStore())
 zarr.copy_store(source=root.store, dest=rb.store, if_exists="replace")
 expect = {"data/point_cloud": (np.float32, (points, 6)), "data/state": (np.float32, (9,)),
           "data/action": (np.float32, (4,)), "meta/episode_ends": (np.int64, ())}
+if frame_records:
+    expect.update({"data/img": (np.uint8, (128, 128, 3)), "data/depth": (np.float32, (128, 128)),
+                   "data/full_state": (np.float32, (39,))})
 frames = episodes * length
 for key, (dtype, tail) in expect.items():
     if key not in rb:
@@ -37,6 +43,16 @@ for key, (dtype, tail) in expect.items():
         fail(f"{key} compressor {c}, expected Blosc zstd level 3 with byte shuffle")
     if not np.all(np.isfinite(rb[key][:])):
         fail(f"{key} has non-finite values")
+if frame_records:
+    img, depth = rb["data/img"][:], rb["data/depth"][:]
+    if img.max() == img.min():
+        fail("data/img is uniform")
+    # Scene pixels lie within a few metres; background pixels read the far plane (zfar * extent).
+    if not (depth.min() > 0.05 and np.median(depth) < 5):
+        fail(f"data/depth implausible: min {depth.min()} m, median {np.median(depth)} m")
+    # The agent_pos is read off the full state: hand xyz = full_state[0:3].
+    if not np.allclose(rb["data/full_state"][:, :3], rb["data/state"][:, :3], atol=1e-5):
+        fail("data/full_state[:, :3] differs from the hand position in data/state")
 ends = rb["meta/episode_ends"][:]
 if list(ends) != [length * (i + 1) for i in range(episodes)]:
     fail(f"episode_ends {list(ends)}, expected every {length} frames")

@@ -22,6 +22,15 @@ struct EnvObservation {
   Tensor<float> state;
 };
 
+// What DP3's demonstration script records beside the cloud and agent_pos, for environments that have it:
+// the camera image and depth behind the current observation's cloud and the simulator's full state.
+struct FrameRecord {
+  int64_t height = 0, width = 0;
+  std::vector<uint8_t> image;    // height * width * 3 (rows as DP3 stores data/img)
+  std::vector<float> depth;      // height * width, metres (rows as DP3 stores data/depth)
+  std::vector<float> full_state; // MetaWorld: its 39-value observation
+};
+
 struct EnvInfo {
   bool success = false;  // the task's success rule holds in the state after this step
   int64_t step = 0;      // steps taken since reset
@@ -65,6 +74,9 @@ class Env {
     int64_t min_success_steps = 1;
   };
   virtual DemoRule demo_rule() const { return {}; }
+  // The record of the current observation (FrameRecord), where the environment keeps one; the built-in
+  // tasks do not.
+  virtual std::optional<FrameRecord> frame_record() const { return std::nullopt; }
 };
 
 using EnvFactory = std::function<std::unique_ptr<Env>(const EnvOptions&)>;

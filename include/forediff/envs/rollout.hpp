@@ -5,10 +5,11 @@
 
 #include <algorithm>
 #include <chrono>
-#include <functional>
 #include <cstdint>
+#include <functional>
 #include <exception>
 #include <filesystem>
+#include <optional>
 #include <string>
 #include <vector>
 
@@ -32,16 +33,47 @@ struct DemoSet {
   std::vector<int64_t> episode_ends;  // cumulative frame count at the end of each episode
   std::vector<uint64_t> seeds;        // reset seed of each kept episode
   int64_t attempts = 0;               // episodes run, kept or not
+  // Frame records (Env::frame_record), empty where the environment keeps none or recording was off.
+  int64_t image_height = 0, image_width = 0, full_state_dim = 0;
+  std::vector<uint8_t> img;           // [frames, image_height, image_width, 3]
+  std::vector<float> depth;           // [frames, image_height, image_width]
+  std::vector<float> full_state;      // [frames, full_state_dim]
   int64_t frames() const { return episode_ends.empty() ? 0 : episode_ends.back(); }
 };
+
+namespace detail {
+// Appends the environment's frame record of its current observation; the first record fixes the sizes
+// and every later one must match them.
+inline void record_frame(const Env& env, const std::string& task, DemoSet* d, std::vector<uint8_t>* img,
+                         std::vector<float>* depth, std::vector<float>* full) {
+  const std::optional<FrameRecord> r = env.frame_record();
+  if (!r) return;
+  const bool first = d->img.empty() && d->full_state.empty() && img->empty() && full->empty();
+  if (first) {
+    d->image_height = r->height, d->image_width = r->width;
+    d->full_state_dim = int64_t(r->full_state.size());
+  }
+  const int64_t pixels = d->image_height * d->image_width;
+  FOREDIFF_CHECK(r->height == d->image_height && r->width == d->image_width &&
+                     int64_t(r->image.size()) == pixels * 3 && int64_t(r->depth.size()) == pixels &&
+                     int64_t(r->full_state.size()) == d->full_state_dim,
+                 "collect_demonstrations: task '", task, "' gave a frame record of ", r->height, "x", r->width,
+                 " pixels and ", r->full_state.size(), " state values, expected ", d->image_height, "x",
+                 d->image_width, " and ", d->full_state_dim);
+  img->insert(img->end(), r->image.begin(), r->image.end());
+  depth->insert(depth->end(), r->depth.begin(), r->depth.end());
+  full->insert(full->end(), r->full_state.begin(), r->full_state.end());
+}
+}  // namespace detail
 
 // Runs the task's expert from reset seeds seed, seed + 1, ... and keeps the first `episodes` episodes in
 // which it succeeds, by the environment's DemoRule: by default the frames up to and including the step
 // that first satisfied the success rule; for MetaWorld whole episodes with at least 5 successful steps.
-// Each frame holds the observation the action was chosen from, as DP3's demo script records. Gives up
+// Each frame holds the observation the action was chosen from, as DP3's demo script records, and, with
+// record_frames, the environment's frame record of it (MetaWorld: image, depth, full state). Gives up
 // after 10 * episodes + 10 attempts.
 inline DemoSet collect_demonstrations(const std::string& task, int64_t episodes, int64_t num_points,
-                                      uint64_t seed, double noise_std = 0.0) {
+                                      uint64_t seed, double noise_std = 0.0, bool record_frames = true) {
   FOREDIFF_CHECK(episodes >= 1 && num_points >= 1, "collect_demonstrations: episodes ", episodes,
                  " and points ", num_points, " must be >= 1");
   EnvOptions opt;
@@ -58,7 +90,8 @@ inline DemoSet collect_demonstrations(const std::string& task, int64_t episodes,
                    "' succeeded in only ", d.episode_ends.size(), " of ", d.attempts, " episodes");
     const uint64_t s = seed + uint64_t(d.attempts++);
     EnvObservation obs = env->reset(s);
-    std::vector<float> pc, st, ac;
+    std::vector<float> pc, st, ac, dep, full;
+    std::vector<uint8_t> img;
     const Env::DemoRule rule = env->demo_rule();
     int64_t success_steps = 0;
     for (int64_t t = 0; t < env->max_episode_steps(); ++t) {
@@ -73,6 +106,7 @@ inline DemoSet collect_demonstrations(const std::string& task, int64_t episodes,
       const Tensor<float> sc = obs.state.contiguous();
       st.insert(st.end(), sc.data(), sc.data() + d.state_dim);
       ac.insert(ac.end(), a->begin(), a->end());
+      if (record_frames) detail::record_frame(*env, task, &d, &img, &dep, &full);
       EnvStep r = env->step(*a);
       obs = r.observation;
       if (r.info.success) {
@@ -85,6 +119,9 @@ inline DemoSet collect_demonstrations(const std::string& task, int64_t episodes,
     d.point_cloud.insert(d.point_cloud.end(), pc.begin(), pc.end());
     d.state.insert(d.state.end(), st.begin(), st.end());
     d.action.insert(d.action.end(), ac.begin(), ac.end());
+    d.img.insert(d.img.end(), img.begin(), img.end());
+    d.depth.insert(d.depth.end(), dep.begin(), dep.end());
+    d.full_state.insert(d.full_state.end(), full.begin(), full.end());
     d.episode_ends.push_back(d.frames() + int64_t(ac.size()) / d.action_dim);
     d.seeds.push_back(s);
   }
@@ -92,8 +129,9 @@ inline DemoSet collect_demonstrations(const std::string& task, int64_t episodes,
 }
 
 // Writes the demonstrations as DP3's zarr v2 store: data/point_cloud float32 (T, N, 6), data/state
-// float32 (T, Ds), data/action float32 (T, Da), meta/episode_ends int64 (E,), Blosc zstd level 3 with
-// byte shuffle, chunks of 100 frames. Built in a sibling temporary folder and renamed into place; an
+// float32 (T, Ds), data/action float32 (T, Da), meta/episode_ends int64 (E,), and where the set holds
+// frame records data/img uint8 (T, H, W, 3), data/depth float32 (T, H, W) and data/full_state float32
+// (T, D); Blosc zstd level 3 with byte shuffle, chunks of 100 frames. Built in a sibling temporary folder and renamed into place; an
 // existing zarr group at `path` is replaced, any other existing path is refused.
 inline void write_dp3_zarr(const std::string& path, const DemoSet& d, const nlohmann::json& attrs = nullptr) {
   namespace fs = std::filesystem;
@@ -103,6 +141,12 @@ inline void write_dp3_zarr(const std::string& path, const DemoSet& d, const nloh
                      int64_t(d.state.size()) == T * d.state_dim &&
                      int64_t(d.action.size()) == T * d.action_dim,
                  "write_dp3_zarr: array sizes do not match ", T, " frames");
+  const int64_t pixels = d.image_height * d.image_width;
+  FOREDIFF_CHECK(int64_t(d.img.size()) == (d.img.empty() ? 0 : T * pixels * 3) &&
+                     int64_t(d.depth.size()) == (d.img.empty() ? 0 : T * pixels) &&
+                     int64_t(d.full_state.size()) == (d.full_state.empty() ? 0 : T * d.full_state_dim),
+                 "write_dp3_zarr: frame records do not match ", T, " frames of ", d.image_height, "x",
+                 d.image_width, " pixels and ", d.full_state_dim, " state values");
   std::error_code ec;
   const fs::path target(path);
   const bool exists = fs::exists(target, ec);
@@ -117,6 +161,12 @@ inline void write_dp3_zarr(const std::string& path, const DemoSet& d, const nloh
     data.create_array("point_cloud", Tensor<float>::from_vector({T, d.num_points, 6}, d.point_cloud), opt);
     data.create_array("state", Tensor<float>::from_vector({T, d.state_dim}, d.state), opt);
     data.create_array("action", Tensor<float>::from_vector({T, d.action_dim}, d.action), opt);
+    if (!d.img.empty()) {
+      data.create_array("img", Tensor<uint8_t>::from_vector({T, d.image_height, d.image_width, 3}, d.img), opt);
+      data.create_array("depth", Tensor<float>::from_vector({T, d.image_height, d.image_width}, d.depth), opt);
+    }
+    if (!d.full_state.empty())
+      data.create_array("full_state", Tensor<float>::from_vector({T, d.full_state_dim}, d.full_state), opt);
     meta.create_array("episode_ends",
                       Tensor<int64_t>::from_vector({int64_t(d.episode_ends.size())}, d.episode_ends), opt);
     if (!attrs.is_null()) root.set_attrs(attrs);

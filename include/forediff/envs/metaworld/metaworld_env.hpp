@@ -4,8 +4,10 @@
 // environments stepped in parallel (one MuJoCo model, data and renderer per environment).
 #pragma once
 
+#include <algorithm>
 #include <array>
 #include <memory>
+#include <optional>
 #include <string>
 #include <vector>
 
@@ -86,6 +88,26 @@ class MetaWorldEnv : public Env {
   Renderer* renderer() { return renderer_.get(); }
   // The last rendered frame (rows top-down as DP3's flipped image); empty before the first render.
   const Frame& last_frame() const { return frame_; }
+
+  // DP3's data/img, data/depth and data/full_state for the current observation. DP3 stores the colour
+  // image as mujoco-py returns it (OpenGL's bottom-up rows) and the depth flipped (top-down); both come
+  // from the cloud's own render (DP3 renders the colour image a second time, with MuJoCo's shadows and
+  // reflections on: its pixels can differ slightly, its depth cannot). Without clouds: full_state only.
+  std::optional<FrameRecord> frame_record() const override {
+    FrameRecord r;
+    const std::array<double, 39> fs = sim_->last_obs();
+    r.full_state.assign(fs.begin(), fs.end());
+    if (!frame_.depth.empty() && render_) {
+      r.height = frame_.height, r.width = frame_.width;
+      r.depth = frame_.depth;
+      r.image.resize(frame_.rgb.size());
+      const size_t row = static_cast<size_t>(frame_.width) * 3;
+      for (int64_t i = 0; i < frame_.height; ++i)
+        std::copy_n(frame_.rgb.begin() + static_cast<std::ptrdiff_t>(static_cast<size_t>(frame_.height - 1 - i) * row),
+                    row, r.image.begin() + static_cast<std::ptrdiff_t>(static_cast<size_t>(i) * row));
+    }
+    return r;
+  }
 
  private:
   EnvObservation observe() {
