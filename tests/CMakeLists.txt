@@ -16,7 +16,13 @@ function(forediff_add_test name)
     FOREDIFF_PYTHON="${FOREDIFF_PYTHON}"
     FOREDIFF_TOOLS_DIR="${PROJECT_BINARY_DIR}/examples")
   target_include_directories(${name} PRIVATE ${CMAKE_CURRENT_SOURCE_DIR})
-  gtest_discover_tests(${name} DISCOVERY_MODE PRE_TEST PROPERTIES FIXTURES_REQUIRED golden LABELS ${name})
+  # Builds of one source for several instruction sets prefix their test names (avx2.InferPlan.X ...).
+  set(prefix "")
+  if(name MATCHES "^test_infer_(.+)$")
+    set(prefix "${CMAKE_MATCH_1}.")
+  endif()
+  gtest_discover_tests(${name} DISCOVERY_MODE PRE_TEST TEST_PREFIX "${prefix}"
+                       PROPERTIES FIXTURES_REQUIRED golden LABELS ${name})
 endfunction()
 
 # Writes every golden file before any test needs one.
