@@ -162,7 +162,7 @@ def plot_curves(periods, runs, path):
     for ti, task in enumerate(tasks):
         x0 = ml + ti * (pw + 80)
         rows = [r for r in periods if r["task"] == task]
-        demos = max(int(r["demos"]) for r in rows)
+        demos = main_demos(rows)
         rows = [r for r in rows if int(r["demos"]) == demos]
         emax = max(int(r["epoch"]) for r in rows)
         grid(svg, x0, mt, pw, ph)
@@ -207,14 +207,23 @@ def plot_curves(periods, runs, path):
     return True
 
 
+def main_demos(rows):
+    """The demonstration count most variants of these rows ran with (ties: the larger count): a
+    demonstration ablation adds counts that only a few variants ran."""
+    counts = {}
+    for r in rows:
+        counts.setdefault(int(r["demos"]), set()).add(r["variant"])
+    return max(counts, key=lambda d: (len(counts[d]), d))
+
+
 def run_groups(runs, variants, demos=None):
-    """{(task, variant): [run rows]} for the largest demo count of each task (or the given one)."""
+    """{(task, variant): [run rows]} for each task's main demonstration count (or the given one)."""
     out = {}
     for task in order({r["task"] for r in runs}, TASK_ORDER):
         rows = [r for r in runs if r["task"] == task and r["variant"] in variants]
         if not rows:
             continue
-        d = demos if demos is not None else max(int(r["demos"]) for r in rows)
+        d = demos if demos is not None else main_demos(rows)
         for r in rows:
             if int(r["demos"]) == d:
                 out.setdefault((task, r["variant"]), []).append(r)
@@ -290,7 +299,8 @@ def plot_demos(runs, path):
         return False
     pw, ph, ml, mt = 380, 260, 80, 95
     variants_all = order({r["variant"] for r in runs}, VARIANT_ORDER)
-    svg = Svg(ml + len(panels) * (pw + 40) + 20, mt + ph + 70 + 22 * math.ceil(len(variants_all) / 3))
+    svg = Svg(max(ml + len(panels) * (pw + 40) + 20, ml + 3 * 250 + 20),  # room for a 3-column legend
+              mt + ph + 70 + 22 * math.ceil(len(variants_all) / 3))
     svg.text(20, 30, "Final success rate vs number of demonstrations", 18, weight="bold")
     svg.text(20, 52, "mean over seeds, whiskers = std; plain rate of the final policy", 13, color="#555")
     for pi, task in enumerate(panels):
