@@ -6,8 +6,11 @@ set(FOREDIFF_GOLDEN_DIR ${CMAKE_CURRENT_BINARY_DIR}/golden)
 set(FOREDIFF_SHARED_DIR ${PROJECT_SOURCE_DIR}/../shared CACHE PATH "The shared/ folder with reference files")
 
 # One executable per layer; each test becomes its own CTest entry.
+# forediff_add_test(name source... [TEST_PREFIX p]): TEST_PREFIX names the tests p<Suite>.<Test>, for
+# several builds of one source (the per-ISA builds of test_infer below).
 function(forediff_add_test name)
-  add_executable(${name} ${ARGN})
+  cmake_parse_arguments(arg "" "TEST_PREFIX" "" ${ARGN})
+  add_executable(${name} ${arg_UNPARSED_ARGUMENTS})
   target_link_libraries(${name} PRIVATE forediff::forediff forediff_build_flags GTest::gtest GTest::gtest_main)
   target_compile_definitions(${name} PRIVATE
     FOREDIFF_GOLDEN_DIR="${FOREDIFF_GOLDEN_DIR}"
@@ -16,12 +19,7 @@ function(forediff_add_test name)
     FOREDIFF_PYTHON="${FOREDIFF_PYTHON}"
     FOREDIFF_TOOLS_DIR="${PROJECT_BINARY_DIR}/examples")
   target_include_directories(${name} PRIVATE ${CMAKE_CURRENT_SOURCE_DIR})
-  # Builds of one source for several instruction sets prefix their test names (avx2.InferPlan.X ...).
-  set(prefix "")
-  if(name MATCHES "^test_infer_(.+)$")
-    set(prefix "${CMAKE_MATCH_1}.")
-  endif()
-  gtest_discover_tests(${name} DISCOVERY_MODE PRE_TEST TEST_PREFIX "${prefix}"
+  gtest_discover_tests(${name} DISCOVERY_MODE PRE_TEST TEST_PREFIX "${arg_TEST_PREFIX}"
                        PROPERTIES FIXTURES_REQUIRED golden LABELS ${name})
 endfunction()
 
@@ -67,7 +65,7 @@ if(NOT FOREDIFF_NATIVE AND CMAKE_CXX_COMPILER_ID MATCHES "GNU|Clang")
     check_cxx_source_runs("int main() { __builtin_cpu_init(); return __builtin_cpu_supports(\"${cpu_feature}\") ? 0 : 1; }"
                           FOREDIFF_CPU_RUNS_${isa})
     if(FOREDIFF_CPU_RUNS_${isa})
-      forediff_add_test(test_infer_${isa} ${CMAKE_CURRENT_SOURCE_DIR}/test_infer.cpp)
+      forediff_add_test(test_infer_${isa} ${CMAKE_CURRENT_SOURCE_DIR}/test_infer.cpp TEST_PREFIX "${isa}.")
       target_compile_options(test_infer_${isa} PRIVATE ${isa_flags})
       target_compile_definitions(test_infer_${isa} PRIVATE FOREDIFF_EXPECT_KERNEL_ISA="${isa_name}")
       if(isa STREQUAL "avx512" AND CMAKE_CXX_COMPILER_ID STREQUAL "GNU" AND CMAKE_CXX_COMPILER_VERSION VERSION_LESS 13)
