@@ -262,36 +262,44 @@ TEST(InferKernels, GemmMatchesReference) {
   Generator gen(3);
   for (auto wt : {WeightType::kFloat32, WeightType::kBFloat16})
     for (int64_t rows : {1, 5, 13, 40, 70})  // partial and whole row blocks, several per thread
-      for (int64_t ncols : {1, 4, 7, 13, 25}) {
-        const int64_t depth = 48;
-        const Tensor<float> w = Tensor<float>::randn({rows, depth}, gen);
-        const Tensor<float> x = Tensor<float>::randn({ncols, depth}, gen);
-        infer::PackedWeights pw;
-        pw.pack(rows, depth, wt, [&](int64_t r, int64_t j) { return w.data()[r * depth + j]; });
-        for (int64_t r = 0; r < rows; ++r) pw.bias[static_cast<size_t>(r)] = 0.1f * static_cast<float>(r);
-        std::vector<float> out(static_cast<size_t>(ncols * rows)), ref(out.size());
-        infer::GemmTask t, tr;
-        t.w = tr.w = &pw;
-        t.col_tile = 5;
-        for (int64_t c = 0; c < ncols; ++c) {
-          t.in.push_back(x.data() + c * depth);
-          tr.in.push_back(x.data() + c * depth);
-          t.out.push_back(out.data() + c * rows);
-          tr.out.push_back(ref.data() + c * rows);
-        }
-        infer::gemm_rows(t, 0, rows);
-        infer::gemm_reference(tr);
-        for (size_t i = 0; i < out.size(); ++i) EXPECT_NEAR(out[i], ref[i], 1e-4) << i;
-        // Split over "threads": bitwise the same.
-        std::vector<float> whole = out;
-        for (int n : {2, 3})
-          for (int tid = 0; tid < n; ++tid) {
-            int64_t r0, r1;
-            infer::split_rows(rows, tid, n, &r0, &r1);
-            infer::gemm_rows(t, r0, r1);
+      for (int64_t ncols : {1, 4, 7, 8, 13, 16, 25})  // each sweep shape, narrower and wider
+        for (int64_t depth : {16, 48, 96}) {  // bf16: a lone in-order tail, whole chunks + tail, whole chunks
+          const Tensor<float> w = Tensor<float>::randn({rows, depth}, gen);
+          const Tensor<float> x = Tensor<float>::randn({ncols, depth}, gen);
+          infer::PackedWeights pw;
+          pw.pack(rows, depth, wt, [&](int64_t r, int64_t j) { return w.data()[r * depth + j]; });
+          for (int64_t r = 0; r < rows; ++r) pw.bias[static_cast<size_t>(r)] = 0.1f * static_cast<float>(r);
+          // The packed layout reads back every value (rounded to bf16 where stored so).
+          for (int64_t r = 0; r < rows; ++r)
+            for (int64_t j = 0; j < depth; ++j) {
+              const float v = w.data()[r * depth + j];
+              ASSERT_EQ(pw.at(r, j),
+                        wt == WeightType::kFloat32 ? v : infer::bf16_to_float(infer::float_to_bf16(v)))
+                  << r << ", " << j << " of depth " << depth;
+            }
+          std::vector<float> out(static_cast<size_t>(ncols * rows)), ref(out.size());
+          infer::GemmTask t, tr;
+          t.w = tr.w = &pw;
+          t.col_tile = depth == 48 ? 5 : 0;  // tiles of 5 columns, or all columns at once
+          for (int64_t c = 0; c < ncols; ++c) {
+            t.in.push_back(x.data() + c * depth);
+            tr.in.push_back(x.data() + c * depth);
+            t.out.push_back(out.data() + c * rows);
+            tr.out.push_back(ref.data() + c * rows);
           }
-        EXPECT_EQ(out, whole);
-      }
+          infer::gemm_rows(t, 0, rows);
+          infer::gemm_reference(tr);
+          for (size_t i = 0; i < out.size(); ++i) EXPECT_NEAR(out[i], ref[i], 1e-4) << i;
+          // Split over "threads": bitwise the same.
+          std::vector<float> whole = out;
+          for (int n : {2, 3})
+            for (int tid = 0; tid < n; ++tid) {
+              int64_t r0, r1;
+              infer::split_rows(t, tid, n, &r0, &r1);
+              infer::gemm_rows(t, r0, r1);
+            }
+          EXPECT_EQ(out, whole);
+        }
 }
 
 TEST(InferKernels, Bf16RoundingAndMish) {

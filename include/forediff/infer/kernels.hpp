@@ -9,7 +9,12 @@
 #include <cstdint>
 #include <cstring>
 #include <new>
+#include <type_traits>
 #include <vector>
+
+#if defined(__linux__)
+#include <sys/mman.h>
+#endif
 
 #if defined(__AVX512F__) || defined(__AVX2__)
 #include <immintrin.h>
@@ -51,24 +56,36 @@ inline float bf16_to_float(uint16_t h) {
   return f;
 }
 
-// A 64-byte aligned, zero-filled, fixed-size buffer (the plan's arena and packed weights).
+// A zero-filled, fixed-size buffer (the plan's arena and packed weights), 64-byte aligned. Buffers of
+// kHugePageBytes or more start on a huge-page boundary and ask Linux for transparent huge pages (a hint
+// the kernel may ignore): the weights are streamed once per step, and through 4 KiB pages that is a TLB
+// miss every 4 KiB, dear under a hypervisor's nested paging (8-10 % of a full-size U-Net evaluation,
+// docs/performance.md).
+constexpr size_t kHugePageBytes = size_t(2) << 20;
 template <class T>
 class AlignedBuffer {
  public:
   AlignedBuffer() = default;
   explicit AlignedBuffer(size_t n) : n_(n) {
     if (n == 0) return;
-    p_ = static_cast<T*>(::operator new(n * sizeof(T), std::align_val_t(64)));
-    std::memset(static_cast<void*>(p_), 0, n * sizeof(T));
+    const size_t bytes = n * sizeof(T);
+    align_ = bytes >= kHugePageBytes ? kHugePageBytes : 64;
+    p_ = static_cast<T*>(::operator new(bytes, std::align_val_t(align_)));
+#if defined(__linux__) && defined(MADV_HUGEPAGE)
+    if (align_ == kHugePageBytes) (void)madvise(static_cast<void*>(p_), bytes, MADV_HUGEPAGE);
+#endif
+    std::memset(static_cast<void*>(p_), 0, bytes);
   }
   ~AlignedBuffer() { release(); }
   AlignedBuffer(const AlignedBuffer&) = delete;
   AlignedBuffer& operator=(const AlignedBuffer&) = delete;
-  AlignedBuffer(AlignedBuffer&& o) noexcept : p_(o.p_), n_(o.n_) { o.p_ = nullptr, o.n_ = 0; }
+  AlignedBuffer(AlignedBuffer&& o) noexcept : p_(o.p_), n_(o.n_), align_(o.align_) {
+    o.p_ = nullptr, o.n_ = 0;
+  }
   AlignedBuffer& operator=(AlignedBuffer&& o) noexcept {
     if (this != &o) {
       release();
-      p_ = o.p_, n_ = o.n_;
+      p_ = o.p_, n_ = o.n_, align_ = o.align_;
       o.p_ = nullptr, o.n_ = 0;
     }
     return *this;
@@ -79,16 +96,37 @@ class AlignedBuffer {
 
  private:
   void release() {
-    if (p_) ::operator delete(static_cast<void*>(p_), std::align_val_t(64));
+    if (p_) ::operator delete(static_cast<void*>(p_), std::align_val_t(align_));
     p_ = nullptr;
   }
   T* p_ = nullptr;
   size_t n_ = 0;
+  size_t align_ = 64;
 };
 
 // Reduction lengths are padded to this many floats so the vector loops need no tail.
 constexpr int64_t kDepthAlign = 16;
 inline int64_t round_up(int64_t v, int64_t m) { return (v + m - 1) / m * m; }
+
+namespace detail {
+// Floats per vector register of the compiled path.
+#if defined(__AVX512F__)
+constexpr int kVL = 16;
+#else
+constexpr int kVL = 8;
+#endif
+}  // namespace detail
+
+// bfloat16 rows are stored in chunks of 2 * kVL values: 32-bit lane k of a chunk holds value k in its
+// low half and value kVL + k in its high half, so one full-width load yields both float vectors with one
+// shift and one mask (not two half-width loads and two widenings). A last, shorter chunk (depth % (2 kVL)
+// == kVL, possible on AVX-512 only) is stored in order. Returns the storage index of value j of a row.
+constexpr int64_t kBf16Chunk = 2 * detail::kVL;
+inline int64_t bf16_storage_index(int64_t depth, int64_t j) {
+  const int64_t base = j / kBf16Chunk * kBf16Chunk, k = j - base;
+  if (base + kBf16Chunk > depth) return j;  // the in-order tail
+  return base + (k < detail::kVL ? 2 * k : 2 * (k - detail::kVL) + 1);
+}
 
 // Weight rows of one GEMM: rows x depth (depth a multiple of kDepthAlign, zero-padded), in float32 or
 // bfloat16, plus a float bias per row.
@@ -113,15 +151,15 @@ struct PackedWeights {
     } else {
       b16 = AlignedBuffer<uint16_t>(static_cast<size_t>(r * d));
       for (int64_t i = 0; i < r; ++i)
-        for (int64_t j = 0; j < d; ++j) b16.data()[i * d + j] = float_to_bf16(value(i, j));
+        for (int64_t j = 0; j < d; ++j)
+          b16.data()[i * d + bf16_storage_index(d, j)] = float_to_bf16(value(i, j));
     }
   }
   float at(int64_t r, int64_t j) const {
-    return type == WeightType::kFloat32 ? f32.data()[r * depth + j] : bf16_to_float(b16.data()[r * depth + j]);
+    return type == WeightType::kFloat32 ? f32.data()[r * depth + j]
+                                        : bf16_to_float(b16.data()[r * depth + bf16_storage_index(depth, j)]);
   }
-  size_t bytes() const {
-    return static_cast<size_t>(rows * depth) * (type == WeightType::kFloat32 ? 4 : 2);
-  }
+  size_t bytes() const { return static_cast<size_t>(rows * depth) * (type == WeightType::kFloat32 ? 4 : 2); }
 };
 
 // One GEMM of the plan: out[c][r] = bias[r] + sum_j W[r][j] * in[c][j] for every column c; in[c] points
@@ -147,13 +185,18 @@ namespace detail {
 #endif
 
 #if defined(__AVX512F__)
-constexpr int kMR = 4, kNR = 6;
 using vec = __m512;
 inline vec vzero() { return _mm512_setzero_ps(); }
 inline vec vload(const float* p) { return _mm512_loadu_ps(p); }
 inline vec vload(const uint16_t* p) {
   return _mm512_castsi512_ps(
       _mm512_slli_epi32(_mm512_cvtepu16_epi32(_mm256_loadu_si256(reinterpret_cast<const __m256i*>(p))), 16));
+}
+// Half h (0: values 0..15, 1: values 16..31) of a bf16 chunk (see bf16_storage_index).
+inline vec vload_bf16_half(const uint16_t* chunk, int h) {
+  const __m512i v = _mm512_loadu_si512(chunk);
+  return _mm512_castsi512_ps(h == 0 ? _mm512_slli_epi32(v, 16)
+                                    : _mm512_and_si512(v, _mm512_set1_epi32(-65536)));
 }
 inline vec vfma(vec a, vec b, vec c) { return _mm512_fmadd_ps(a, b, c); }
 inline float vsum(vec v) {  // fixed order
@@ -164,15 +207,18 @@ inline float vsum(vec v) {  // fixed order
   s = _mm_add_ss(s, _mm_shuffle_ps(s, s, 1));
   return _mm_cvtss_f32(s);
 }
-constexpr int kVL = 16;
 #elif defined(__AVX2__) && defined(__FMA__)
-constexpr int kMR = 3, kNR = 4;
 using vec = __m256;
 inline vec vzero() { return _mm256_setzero_ps(); }
 inline vec vload(const float* p) { return _mm256_loadu_ps(p); }
 inline vec vload(const uint16_t* p) {
   return _mm256_castsi256_ps(
       _mm256_slli_epi32(_mm256_cvtepu16_epi32(_mm_loadu_si128(reinterpret_cast<const __m128i*>(p))), 16));
+}
+inline vec vload_bf16_half(const uint16_t* chunk, int h) {
+  const __m256i v = _mm256_loadu_si256(reinterpret_cast<const __m256i*>(chunk));
+  return _mm256_castsi256_ps(h == 0 ? _mm256_slli_epi32(v, 16)
+                                    : _mm256_and_si256(v, _mm256_set1_epi32(-65536)));
 }
 inline vec vfma(vec a, vec b, vec c) { return _mm256_fmadd_ps(a, b, c); }
 inline float vsum(vec v) {
@@ -182,10 +228,8 @@ inline float vsum(vec v) {
   s = _mm_add_ss(s, _mm_shuffle_ps(s, s, 1));
   return _mm_cvtss_f32(s);
 }
-constexpr int kVL = 8;
 #else
 // Portable: 8 independent float lanes held in an array (the compiler may vectorise it).
-constexpr int kMR = 2, kNR = 4;
 struct vec {
   float v[8];
 };
@@ -200,6 +244,11 @@ inline vec vload(const uint16_t* p) {
   for (int i = 0; i < 8; ++i) r.v[i] = bf16_to_float(p[i]);
   return r;
 }
+inline vec vload_bf16_half(const uint16_t* chunk, int h) {
+  vec r;
+  for (int i = 0; i < 8; ++i) r.v[i] = bf16_to_float(chunk[2 * i + h]);
+  return r;
+}
 inline vec vfma(vec a, vec b, vec c) {
   for (int i = 0; i < 8; ++i) c.v[i] = a.v[i] * b.v[i] + c.v[i];
   return c;
@@ -209,22 +258,54 @@ inline float vsum(vec v) {
   for (int i = 0; i < 8; ++i) s += v.v[i];
   return s;
 }
-constexpr int kVL = 8;
 #endif
+
+// Micro-kernel shapes: MR weight rows against NR columns per call. At batch 1 a GEMM is bound by
+// streaming its weights, so a tile of columns is swept in as few passes over the rows as possible (a
+// second pass re-reads the rows from L2 with no memory stream in flight): the compact shape (most FMAs
+// per load) covers up to its NR columns, and for many columns (batched plans, bound by the FMAs); the
+// mid and wide shapes sweep 8 / 16 columns (horizons 8 and 16) in one pass. bfloat16's compact shape
+// takes more rows on AVX-512: more weight streams in flight per thread, as each row is half the bytes.
+enum class Sweep { kCompact, kMid, kWide };
+template <class WT, Sweep S>
+struct Shape {
+#if defined(__AVX512F__)
+  static constexpr int kMR = S == Sweep::kCompact ? (std::is_same_v<WT, float> ? 4 : 6)
+                             : S == Sweep::kMid   ? 3
+                                                  : 1;
+  static constexpr int kNR = S == Sweep::kCompact ? (std::is_same_v<WT, float> ? 6 : 4)
+                             : S == Sweep::kMid   ? 8
+                                                  : 16;
+#elif defined(__AVX2__) && defined(__FMA__)
+  static constexpr int kMR = S == Sweep::kCompact ? 3 : S == Sweep::kMid ? 2 : 1;
+  static constexpr int kNR = S == Sweep::kCompact ? 4 : S == Sweep::kMid ? 6 : 12;
+#else
+  static constexpr int kMR = S == Sweep::kCompact ? 2 : 1;
+  static constexpr int kNR = S == Sweep::kCompact ? 4 : S == Sweep::kMid ? 8 : 16;
+#endif
+};
+// The shape for a tile of n columns.
+template <class WT>
+inline Sweep sweep_for(int64_t n) {
+  if (n <= Shape<WT, Sweep::kCompact>::kNR) return Sweep::kCompact;
+  if (n <= Shape<WT, Sweep::kMid>::kNR) return Sweep::kMid;
+  if (n <= Shape<WT, Sweep::kWide>::kNR) return Sweep::kWide;
+  return Sweep::kCompact;
+}
 
 // MR weight rows against NR columns; each weight vector is loaded once and used for all NR columns.
 // The sum of one (row, column) depends only on that row and column, never on the blocking, so any split
 // of rows or columns over threads gives bitwise the same results.
 //
 // Each weight row is read once per GEMM, straight from memory, so its stream is prefetched
-// kPrefetchSteps vectors ahead: more requests in flight than the hardware prefetcher keeps (about 10 %
-// faster at full size, docs/performance.md). A prefetch is a hint and never faults.
-constexpr int64_t kPrefetchSteps = 16;
+// kPrefetchBytes ahead: more requests in flight than the hardware prefetcher keeps (about 10 % faster at
+// full size, docs/performance.md). A prefetch is a hint and never faults.
+constexpr uintptr_t kPrefetchBytes = 1024;
 template <class WT>
 inline void prefetch_ahead(const WT* p) {
 #if defined(__GNUC__) || defined(__clang__)
   // Address arithmetic on integers: the target may lie past the end of the buffer.
-  const uintptr_t ahead = reinterpret_cast<uintptr_t>(p) + sizeof(WT) * kPrefetchSteps * kVL;
+  const uintptr_t ahead = reinterpret_cast<uintptr_t>(p) + kPrefetchBytes;
   __builtin_prefetch(reinterpret_cast<const void*>(ahead), 0, 3);
 #else
   (void)p;
@@ -237,7 +318,22 @@ inline void micro(const WT* w, int64_t depth, const float* const* in, float* con
   vec acc[MR][NR];
   for (int r = 0; r < MR; ++r)
     for (int c = 0; c < NR; ++c) acc[r][c] = vzero();
-  for (int64_t j = 0; j < depth; j += kVL) {
+  int64_t j = 0;
+  if constexpr (std::is_same_v<WT, uint16_t>) {
+    // Whole bf16 chunks: one load per row and chunk, each lane summing in the same order as below.
+    for (const int64_t whole = depth / kBf16Chunk * kBf16Chunk; j < whole; j += kBf16Chunk) {
+      for (int r = 0; r < MR; ++r) prefetch_ahead(w + r * depth + j);
+      for (int h = 0; h < 2; ++h) {
+        vec wv[MR];
+        for (int r = 0; r < MR; ++r) wv[r] = vload_bf16_half(w + r * depth + j, h);
+        for (int c = 0; c < NR; ++c) {
+          const vec xv = vload(in[c] + j + h * kVL);
+          for (int r = 0; r < MR; ++r) acc[r][c] = vfma(wv[r], xv, acc[r][c]);
+        }
+      }
+    }
+  }
+  for (; j < depth; j += kVL) {  // float32 rows, and the in-order bf16 tail
     vec wv[MR];
     for (int r = 0; r < MR; ++r) prefetch_ahead(w + r * depth + j);
     for (int r = 0; r < MR; ++r) wv[r] = vload(w + r * depth + j);
@@ -254,27 +350,33 @@ inline void micro(const WT* w, int64_t depth, const float* const* in, float* con
     }
 }
 
-template <class WT, int MR>
-inline void micro_nr(int nr, const WT* w, int64_t depth, const float* const* in, float* const* out, int64_t row,
-                     const float* bias, bool relu) {
-  switch (nr) {
-    case 1: micro<WT, MR, 1>(w, depth, in, out, row, bias, relu); break;
-    case 2: micro<WT, MR, 2>(w, depth, in, out, row, bias, relu); break;
-    case 3: micro<WT, MR, 3>(w, depth, in, out, row, bias, relu); break;
-    case 4: micro<WT, MR, 4>(w, depth, in, out, row, bias, relu); break;
-    case 5: if constexpr (kNR >= 5) micro<WT, MR, 5>(w, depth, in, out, row, bias, relu); break;
-    default: if constexpr (kNR >= 6) micro<WT, MR, 6>(w, depth, in, out, row, bias, relu); break;
-  }
+// micro<WT, MR, nr> for 1 <= nr <= NR (the last call of a column range may be narrower).
+template <class WT, int MR, int NR>
+inline void micro_cols(int nr, const WT* w, int64_t depth, const float* const* in, float* const* out,
+                       int64_t row, const float* bias, bool relu) {
+  if constexpr (NR > 1)
+    if (nr < NR) return micro_cols<WT, MR, NR - 1>(nr, w, depth, in, out, row, bias, relu);
+  micro<WT, MR, NR>(w, depth, in, out, row, bias, relu);
 }
 
-template <class WT>
-inline void micro_dispatch(int mr, int nr, const WT* w, int64_t depth, const float* const* in, float* const* out,
-                           int64_t row, const float* bias, bool relu) {
-  switch (mr) {
-    case 1: micro_nr<WT, 1>(nr, w, depth, in, out, row, bias, relu); break;
-    case 2: micro_nr<WT, 2>(nr, w, depth, in, out, row, bias, relu); break;
-    case 3: if constexpr (kMR >= 3) micro_nr<WT, 3>(nr, w, depth, in, out, row, bias, relu); break;
-    default: if constexpr (kMR >= 4) micro_nr<WT, 4>(nr, w, depth, in, out, row, bias, relu); break;
+// Rows [r0, r1) against columns [c0, c0 + n): rows in blocks of MR (the last few one by one), the columns
+// in the fewest calls of at most NR, of near-equal width (8 columns as 4 + 4, not 6 + 2).
+template <class WT, int MR, int NR>
+inline void sweep(const GemmTask& t, const WT* w, int64_t r0, int64_t r1, int64_t c0, int64_t n) {
+  const int64_t calls = (n + NR - 1) / NR, depth = t.w->depth;
+  for (int64_t r = r0; r < r1;) {
+    const bool block = r + MR <= r1;
+    for (int64_t k = 0; k < calls; ++k) {
+      const int64_t c = c0 + n * k / calls;
+      const int nr = static_cast<int>(c0 + n * (k + 1) / calls - c);
+      if (block)
+        micro_cols<WT, MR, NR>(nr, w + r * depth, depth, t.in.data() + c, t.out.data() + c, r,
+                               t.w->bias.data(), t.relu);
+      else
+        micro_cols<WT, 1, NR>(nr, w + r * depth, depth, t.in.data() + c, t.out.data() + c, r,
+                              t.w->bias.data(), t.relu);
+    }
+    r += block ? MR : 1;
   }
 }
 
@@ -282,16 +384,18 @@ template <class WT>
 inline void gemm_rows_impl(const GemmTask& t, const WT* w, int64_t r0, int64_t r1) {
   const int64_t ncols = static_cast<int64_t>(t.in.size());
   const int64_t tile = t.col_tile > 0 ? t.col_tile : ncols;
-  const int64_t depth = t.w->depth;
   for (int64_t c0 = 0; c0 < ncols; c0 += tile) {
-    const int64_t c1 = std::min(ncols, c0 + tile);
-    for (int64_t r = r0; r < r1; r += kMR) {
-      const int mr = static_cast<int>(std::min<int64_t>(kMR, r1 - r));
-      for (int64_t c = c0; c < c1; c += kNR) {
-        const int nr = static_cast<int>(std::min<int64_t>(kNR, c1 - c));
-        micro_dispatch<WT>(mr, nr, w + r * depth, depth, t.in.data() + c, t.out.data() + c, r, t.w->bias.data(),
-                           t.relu);
-      }
+    const int64_t n = std::min(ncols, c0 + tile) - c0;
+    switch (sweep_for<WT>(n)) {
+      case Sweep::kCompact:
+        sweep<WT, Shape<WT, Sweep::kCompact>::kMR, Shape<WT, Sweep::kCompact>::kNR>(t, w, r0, r1, c0, n);
+        break;
+      case Sweep::kMid:
+        sweep<WT, Shape<WT, Sweep::kMid>::kMR, Shape<WT, Sweep::kMid>::kNR>(t, w, r0, r1, c0, n);
+        break;
+      case Sweep::kWide:
+        sweep<WT, Shape<WT, Sweep::kWide>::kMR, Shape<WT, Sweep::kWide>::kNR>(t, w, r0, r1, c0, n);
+        break;
     }
   }
 }
@@ -312,12 +416,27 @@ inline void gemm_rows(const GemmTask& t, int64_t r0, int64_t r1) {
     detail::gemm_rows_impl<uint16_t>(t, t.w->b16.data(), r0, r1);
 }
 
-// Thread tid's share of `rows` rows, in multiples of the micro-kernel height.
-inline void split_rows(int64_t rows, int tid, int nthreads, int64_t* r0, int64_t* r1) {
-  const int64_t blocks = (rows + detail::kMR - 1) / detail::kMR;
+// Thread tid's share of a GEMM's rows, in multiples of the height of the micro-kernel that sweeps them.
+inline void split_rows(const GemmTask& t, int tid, int nthreads, int64_t* r0, int64_t* r1) {
+  const int64_t ncols = static_cast<int64_t>(t.in.size());
+  const int64_t n = t.col_tile > 0 ? std::min(ncols, t.col_tile) : ncols;
+  auto height = [n](auto wt) -> int64_t {
+    using WT = decltype(wt);
+    switch (detail::sweep_for<WT>(n)) {
+      case detail::Sweep::kCompact:
+        return detail::Shape<WT, detail::Sweep::kCompact>::kMR;
+      case detail::Sweep::kMid:
+        return detail::Shape<WT, detail::Sweep::kMid>::kMR;
+      default:
+        return detail::Shape<WT, detail::Sweep::kWide>::kMR;
+    }
+  };
+  const int64_t rows = t.w->rows;
+  const int64_t mr = t.w->type == WeightType::kFloat32 ? height(float{}) : height(uint16_t{});
+  const int64_t blocks = (rows + mr - 1) / mr;
   const int64_t b0 = blocks * tid / nthreads, b1 = blocks * (tid + 1) / nthreads;
-  *r0 = std::min(rows, b0 * detail::kMR);
-  *r1 = std::min(rows, b1 * detail::kMR);
+  *r0 = std::min(rows, b0 * mr);
+  *r1 = std::min(rows, b1 * mr);
 }
 
 // Reference twin: the same GEMM with a plain double-accumulated loop.
@@ -391,7 +510,8 @@ inline void group_norm_mish(const GroupNormJob& j) {
 }
 
 // LayerNorm over n values in place, optionally followed by ReLU (PointNet blocks).
-inline void layer_norm_row(float* x, int64_t n, const float* gamma, const float* beta, double eps, bool relu) {
+inline void layer_norm_row(float* x, int64_t n, const float* gamma, const float* beta, double eps,
+                           bool relu) {
   double s = 0;
   for (int64_t i = 0; i < n; ++i) s += x[i];
   const double mean = s / static_cast<double>(n);

@@ -647,7 +647,7 @@ class InferencePlan {
     } else {
       for (const GemmTask& g : ph.gemms) {
         int64_t r0, r1;
-        split_rows(g.w->rows, tid, nt, &r0, &r1);
+        split_rows(g, tid, nt, &r0, &r1);
         gemm_rows(g, r0, r1);
       }
       const int64_t nj = static_cast<int64_t>(ph.norms.size());
