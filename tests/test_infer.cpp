@@ -309,6 +309,11 @@ TEST(InferKernels, Bf16RoundingAndMish) {
   EXPECT_TRUE(std::isnan(infer::bf16_to_float(infer::float_to_bf16(std::nanf("")))));
   for (float x = -30.0f; x < 30.0f; x += 0.37f)
     EXPECT_NEAR(infer::mish(x), infer::mish_reference(x), 1e-6 * std::max(1.0f, std::fabs(x))) << x;
+  for (float x : {-1e30f, -200.0f, 21.0f, 50.0f, 1e30f})  // the clamped ranges
+    EXPECT_NEAR(infer::mish(x), infer::mish_reference(x), 1e-6 * std::fabs(x)) << x;
+  EXPECT_TRUE(std::isnan(infer::mish(std::nanf(""))));
+  for (float x = -87.0f; x <= 20.0f; x += 0.0137f)
+    EXPECT_NEAR(infer::exp_clamped(x), std::exp(static_cast<double>(x)), 4e-7 * std::exp(static_cast<double>(x))) << x;
 }
 
 TEST(InferKernels, GroupNormFusedMatchesReference) {

@@ -451,13 +451,35 @@ inline void gemm_reference(const GemmTask& t) {
     }
 }
 
-// Mish with one exp: x * tanh(softplus(x)) = x * n / (n + 2), n = e^x (e^x + 2); PyTorch's softplus
-// threshold (x > 20 gives x).
+// e^x for x in [-87, 20] (arguments are clamped to it), relative error about 2e-7: Cody-Waite range
+// reduction to 2^n e^f, |f| <= ln2 / 2, and the Cephes polynomial. Branch-free and without library calls
+// (std::exp is one per element), so loops over it vectorise.
+inline float exp_clamped(float x) {
+  x = std::max(-87.0f, std::min(x, 20.0f));  // in this order NaN becomes -87: no NaN reaches the int cast
+  // n = round(x / ln2) by the 1.5 * 2^23 trick: plain float adds, where std::floor would keep GCC from
+  // vectorising the loop (it may raise FP exceptions).
+  constexpr float kRound = 12582912.0f;
+  const float n = (x * 1.44269504088896341f + kRound) - kRound;
+  const float f = (x - n * 0.693359375f) - n * -2.12194440e-4f;
+  float p = 1.9875691500e-4f;
+  p = p * f + 1.3981999507e-3f;
+  p = p * f + 8.3334519073e-3f;
+  p = p * f + 4.1665795894e-2f;
+  p = p * f + 1.6666665459e-1f;
+  p = p * f + 5.0000001201e-1f;
+  p = p * f * f + f + 1.0f;
+  const int32_t bits = (static_cast<int32_t>(n) + 127) << 23;  // 2^n, n in [-126, 29]
+  float scale;
+  std::memcpy(&scale, &bits, 4);
+  return p * scale;
+}
+
+// Mish with one exp: x * tanh(softplus(x)) = x * m / (m + 2), m = e^x (e^x + 2). Beyond x = 20 (PyTorch's
+// softplus threshold) m / (m + 2) rounds to exactly 1 in float, so the clamp inside exp_clamped gives x.
 inline float mish(float x) {
-  if (x > 20.0f) return x;
-  const float e = std::exp(x);
-  const float n = e * (e + 2.0f);
-  return x * n / (n + 2.0f);
+  const float e = exp_clamped(x);
+  const float m = e * (e + 2.0f);
+  return x * (m / (m + 2.0f));  // not (x * m) / ..., which overflows for large x
 }
 inline float mish_reference(float x) { return x * std::tanh(x > 20.0f ? x : std::log1p(std::exp(x))); }
 
@@ -497,15 +519,27 @@ inline void group_norm_mish(const GroupNormJob& j) {
       v += d * d;
     }
   const double rstd = 1.0 / std::sqrt(v / n + j.eps);
+  // Channels in blocks: the normalise + Mish loop has no branches (it vectorises), the optional FiLM,
+  // residual and second destination are separate loops over the block.
+  constexpr int64_t kBlock = 64;
+  float y[kBlock];
+  const float meanf = static_cast<float>(mean), rstdf = static_cast<float>(rstd);
   for (int64_t l = 0; l < j.L; ++l)
-    for (int64_t c = j.c0; c < j.c0 + j.cg; ++c) {
-      const float g = static_cast<float>((j.src[l * j.src_ld + c] - mean) * rstd * j.gamma[c] + j.beta[c]);
-      float y = kReference ? mish_reference(g) : mish(g);
-      if (j.film_scale) y = j.film_scale[c] * y;
-      if (j.film_bias) y = y + j.film_bias[c];
-      if (j.res) y = y + j.res[l * j.res_ld + c];
-      j.dst[l * j.dst_ld + c] = y;
-      if (j.dst2) j.dst2[l * j.dst2_ld + c] = y;
+    for (int64_t c0 = j.c0; c0 < j.c0 + j.cg; c0 += kBlock) {
+      const int64_t nb = std::min(kBlock, j.c0 + j.cg - c0);
+      const float* src = j.src + l * j.src_ld + c0;
+      for (int64_t i = 0; i < nb; ++i) {
+        const float g = (src[i] - meanf) * rstdf * j.gamma[c0 + i] + j.beta[c0 + i];
+        y[i] = kReference ? mish_reference(g) : mish(g);
+      }
+      if (j.film_scale)
+        for (int64_t i = 0; i < nb; ++i) y[i] = j.film_scale[c0 + i] * y[i];
+      if (j.film_bias)
+        for (int64_t i = 0; i < nb; ++i) y[i] = y[i] + j.film_bias[c0 + i];
+      if (j.res)
+        for (int64_t i = 0; i < nb; ++i) y[i] = y[i] + j.res[l * j.res_ld + c0 + i];
+      std::memcpy(j.dst + l * j.dst_ld + c0, y, static_cast<size_t>(nb) * sizeof(float));
+      if (j.dst2) std::memcpy(j.dst2 + l * j.dst2_ld + c0, y, static_cast<size_t>(nb) * sizeof(float));
     }
 }
 
