@@ -5,13 +5,17 @@
 // Counters: ms, weight_GBps (weight bytes / time), GFLOPs, floor_ratio (time / (bytes / probe bandwidth)).
 // Also: --zoo adds the ordinary Variable-path predict_action for comparison (slow at full size);
 // --checkpoint=FILE times the "full" benchmarks on a policy checkpoint's weights instead of random ones
-// (benchmarks/compare_pytorch_inference.py passes the checkpoint it times PyTorch on).
+// (benchmarks/compare_pytorch_inference.py passes the checkpoint it times PyTorch on);
+// --profile[=R] then times every U-Net phase of the full size at batch 1, 2 threads, f32 and bf16
+// alternated over R rounds (default 20), and prints the time by the GEMMs' column count (the horizon).
 #include <benchmark/benchmark.h>
 
 #include <algorithm>
+#include <array>
 #include <chrono>
 #include <cstdint>
 #include <cstdio>
+#include <cstdlib>
 #include <cstring>
 #include <map>
 #include <memory>
@@ -164,13 +168,57 @@ void run_zoo(benchmark::State& state, bool full, int64_t batch, int threads) {
   state.counters["ms"] = 1e3 * seconds / static_cast<double>(std::max<int64_t>(iters, 1));
 }
 
+// --profile: where a full-size U-Net evaluation's time goes, by the column count of each phase's GEMMs
+// (at batch 1 the horizon of the level: 4, 8 or 16; 0 for norm and update phases), f32 against bf16.
+void print_profile(int rounds) {
+  Model& m = model(true);
+  std::unique_ptr<InferencePlan> plans[2];
+  const WeightType types[2] = {WeightType::kFloat32, WeightType::kBFloat16};
+  forediff::SampleOptions<float> so;
+  so.initial_noise = &m.noise[1];
+  (void)plan(m, 1, WeightType::kFloat32);  // the batch-1 inputs
+  for (int k = 0; k < 2; ++k) {
+    PlanOptions o;
+    o.batch = 1, o.num_points = kPoints, o.weights = types[k], o.threads = 2, o.profile = true;
+    plans[k] = std::make_unique<InferencePlan>(*m.policy, o);
+    plans[k]->predict(m.obs[1], so);  // warm-up and conditions
+    plans[k]->reset_profile();
+  }
+  for (int r = 0; r < rounds; ++r)  // alternated, so drifting bandwidth hits both alike
+    for (auto& p : plans) p->denoise_once(0);
+  std::map<int64_t, std::array<double, 3>> by_columns;  // columns -> f32 s, bf16 s, f32 weight bytes
+  for (int k = 0; k < 2; ++k) {
+    const auto& prof = plans[k]->profile();
+    for (const auto& ph : prof) {
+      auto& row = by_columns[ph.columns];
+      row[k] += ph.seconds / static_cast<double>(plans[k]->profiled_evaluations());
+      if (k == 0) row[2] += ph.weight_bytes;
+    }
+  }
+  std::printf("\nprofile: full size, batch 1, 2 threads, %d U-Net evaluations each, f32 and bf16 alternated\n", rounds);
+  std::printf("%8s %10s %9s %9s %11s %11s %8s\n", "columns", "f32 MB", "f32 ms", "bf16 ms", "f32 GB/s", "bf16 GB/s",
+              "speed-up");
+  double total[2] = {0, 0};
+  for (const auto& [cols, row] : by_columns) {
+    total[0] += row[0], total[1] += row[1];
+    std::printf("%8lld %10.1f %9.2f %9.2f %11.1f %11.1f %7.2fx\n", static_cast<long long>(cols), row[2] * 1e-6,
+                1e3 * row[0], 1e3 * row[1], cols ? row[2] / row[0] * 1e-9 : 0.0,
+                cols ? row[2] / 2 / row[1] * 1e-9 : 0.0, row[0] / row[1]);
+  }
+  std::printf("%8s %10s %9.2f %9.2f %11s %11s %7.2fx\n", "all", "", 1e3 * total[0], 1e3 * total[1], "", "",
+              total[0] / total[1]);
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
   bool zoo = false;
+  int profile_rounds = 0;
   std::vector<char*> args;
   for (int i = 0; i < argc; ++i) {
     if (std::strcmp(argv[i], "--zoo") == 0) zoo = true;
+    else if (std::strcmp(argv[i], "--profile") == 0) profile_rounds = 20;
+    else if (std::strncmp(argv[i], "--profile=", 10) == 0) profile_rounds = std::max(1, std::atoi(argv[i] + 10));
     else if (std::strncmp(argv[i], "--checkpoint=", 13) == 0) g_checkpoint = argv[i] + 13;
     else args.push_back(argv[i]);
   }
@@ -202,6 +250,7 @@ int main(int argc, char** argv) {
           ->Iterations(full ? 1 : 3);
   benchmark::RunSpecifiedBenchmarks();
   benchmark::Shutdown();
+  if (profile_rounds > 0) print_profile(profile_rounds);
   // A shared machine's bandwidth drifts: the probe again, to show how far it moved during the run.
   std::printf("bandwidth probe after the run: %.1f GB/s with 2 threads (floors above use %.1f)\n",
               probe_bandwidth(2) * 1e-9, g_bandwidth * 1e-9);

@@ -198,6 +198,42 @@ TEST(InferPlan, NoHeapAllocationInsidePredict) {
   EXPECT_GT(g_allocations.load() - b2, 0);
 }
 
+TEST(InferPlan, ProfileTimesEveryPhaseWithoutChangingResults) {
+  const Fixture f = make(small_config("foresight"), 2, 32);
+  PlanOptions o;
+  o.batch = 2, o.num_points = 32, o.threads = 2;
+  InferencePlan plain(*f.policy, o);
+  EXPECT_TRUE(plain.profile().empty());
+  o.profile = true;
+  InferencePlan timed(*f.policy, o);
+  SampleOptions<float> so;
+  so.initial_noise = &f.noise;
+  const auto expected = plain.predict(f.obs, so).action_pred.to_vector();
+  EXPECT_EQ(timed.predict(f.obs, so).action_pred.to_vector(), expected);
+  EXPECT_EQ(timed.profiled_evaluations(), f.policy->config().num_inference_steps);
+  double bytes = 0;
+  int64_t gemm_phases = 0;
+  for (const auto& ph : timed.profile()) {
+    EXPECT_GE(ph.seconds, 0.0);
+    bytes += ph.weight_bytes;
+    if (ph.columns > 0) {
+      ++gemm_phases;
+      EXPECT_EQ(ph.columns % o.batch, 0) << "columns are positions x batch";
+    } else {
+      EXPECT_EQ(ph.weight_bytes, 0.0);
+    }
+  }
+  EXPECT_GT(gemm_phases, 0);
+  EXPECT_DOUBLE_EQ(bytes, timed.unet_weight_bytes());
+  const long long before = g_allocations.load();  // timing allocates nothing either
+  timed.denoise_once(2);
+  EXPECT_EQ(g_allocations.load() - before, 0);
+  EXPECT_EQ(timed.profiled_evaluations(), f.policy->config().num_inference_steps + 1);
+  timed.reset_profile();
+  EXPECT_EQ(timed.profiled_evaluations(), 0);
+  for (const auto& ph : timed.profile()) EXPECT_EQ(ph.seconds, 0.0);
+}
+
 TEST(InferPlan, PredictIsRepeatable) {
   const Fixture f = make(small_config("dp3"), 1, 32);
   PlanOptions o;

@@ -5,6 +5,7 @@
 // per-observation part (once per action). Supports dp3, foresight and lowdim policies with DDIM.
 #pragma once
 
+#include <chrono>
 #include <functional>
 #include <memory>
 #include <string>
@@ -23,6 +24,15 @@ struct PlanOptions {
   WeightType weights = WeightType::kFloat32;
   int threads = 0;         // 0: forediff::get_num_threads() at construction
   bool reference = false;  // run the plain reference twin of every kernel, single-threaded
+  bool profile = false;    // time every U-Net phase (see InferencePlan::profile)
+};
+
+// Time spent in one phase of the U-Net (summed over the evaluations since the last reset), with what the
+// phase streams: its GEMMs' weight bytes and their column count (0: no GEMM, a norm or update pass).
+struct PhaseTime {
+  double seconds = 0;
+  double weight_bytes = 0;
+  int64_t columns = 0;
 };
 
 class InferencePlan {
@@ -43,6 +53,13 @@ class InferencePlan {
     arena_ = AlignedBuffer<float>(arena_used_);
     layout(arena_.data());
     sd_.clear();
+    if (opt_.profile)
+      for (const Phase& ph : unet_) {
+        PhaseTime p;
+        for (const GemmTask& g : ph.gemms) p.weight_bytes += static_cast<double>(g.w->bytes());
+        p.columns = ph.gemms.empty() ? 0 : static_cast<int64_t>(ph.gemms.front().in.size());
+        profile_.push_back(p);
+      }
     const int64_t B = opt_.batch;
     out_.action_pred = Tensor<float>({B, cfg_.horizon, cfg_.action_dim});
     out_.action = Tensor<float>({B, cfg_.n_action_steps, cfg_.action_dim});
@@ -59,6 +76,16 @@ class InferencePlan {
   double action_weight_bytes() const { return pre_bytes_ + unet_bytes_ * static_cast<double>(steps_.size()); }
   double action_flops() const { return pre_flops_ + unet_flops_ * static_cast<double>(steps_.size()); }
   size_t arena_bytes() const { return arena_.size() * sizeof(float); }
+
+  // With PlanOptions::profile: wall time of every U-Net phase, measured by thread 0 from the phase's start
+  // to the barrier after it (so a phase's time includes waiting for the slowest thread), and the number
+  // of U-Net evaluations it covers. Empty without the option.
+  const std::vector<PhaseTime>& profile() const { return profile_; }
+  int64_t profiled_evaluations() const { return profiled_evaluations_; }
+  void reset_profile() {
+    for (PhaseTime& p : profile_) p.seconds = 0;
+    profiled_evaluations_ = 0;
+  }
 
   // The planned predict_action: same inputs and options as DiffusionPolicy::predict_action. Returns the
   // plan's own output tensors (overwritten by the next call).
@@ -709,11 +736,16 @@ class InferencePlan {
         barrier();
       }
     const int s0 = full ? 0 : only_step, s1 = full ? static_cast<int>(steps_.size()) : only_step + 1;
+    const bool timed = opt_.profile && tid == 0;
     for (int s = s0; s < s1; ++s) {
-      for (const Phase& ph : unet_) {
-        run_phase(ph, tid, nt, s);
+      for (size_t i = 0; i < unet_.size(); ++i) {
+        const auto start = timed ? std::chrono::steady_clock::now() : std::chrono::steady_clock::time_point();
+        run_phase(unet_[i], tid, nt, s);
         barrier();
+        if (timed)
+          profile_[i].seconds += std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
       }
+      if (timed) ++profiled_evaluations_;
       if (full) {
         if (tid == 0) ddim_step(s);
         barrier();
@@ -750,6 +782,8 @@ class InferencePlan {
   std::vector<std::vector<float>> kept_;
   std::vector<FilmBlock> films_;
   std::vector<Phase> pre_, unet_;
+  std::vector<PhaseTime> profile_;
+  int64_t profiled_evaluations_ = 0;
   Phase cond_phase_;
   int64_t pad_ = 2, cond_ld_ = 0, state_ld_ = 0;
   float* cond_raw_ = nullptr;
