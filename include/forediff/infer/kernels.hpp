@@ -59,7 +59,7 @@ inline float bf16_to_float(uint16_t h) {
 // A zero-filled, fixed-size buffer (the plan's arena and packed weights), 64-byte aligned. Buffers of
 // kHugePageBytes or more start on a huge-page boundary and ask Linux for transparent huge pages (a hint
 // the kernel may ignore): the weights are streamed once per step, and through 4 KiB pages that is a TLB
-// miss every 4 KiB, dear under a hypervisor's nested paging (8-10 % of a full-size U-Net evaluation,
+// miss every 4 KiB, dear under a hypervisor's nested paging (8-10 % faster GEMMs over full-size layers,
 // docs/performance.md).
 constexpr size_t kHugePageBytes = size_t(2) << 20;
 template <class T>
