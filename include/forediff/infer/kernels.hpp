@@ -312,6 +312,23 @@ inline void prefetch_ahead(const WT* p) {
 #endif
 }
 
+// Prefetch into L2 only (the target may lie past the end of the buffer, as above).
+template <class WT>
+inline void prefetch_to_l2(const WT* p) {
+#if defined(__GNUC__) || defined(__clang__)
+  __builtin_prefetch(reinterpret_cast<const void*>(reinterpret_cast<uintptr_t>(p)), 0, 2);
+#else
+  (void)p;
+#endif
+}
+
+// The bf16 shapes with fewer rows than the compact one (mid, wide) keep few weight streams in flight, so
+// they also fetch the same position of the next row block into L2: twice the streams, and the next call
+// finds its rows in L2 (horizon 8: bf16 1.4x -> 1.6-1.7x faster than f32 in the profile,
+// docs/performance.md; f32 and the compact shapes do not gain).
+template <class WT, int MR>
+constexpr bool kPrefetchNextBlock = std::is_same_v<WT, uint16_t> && MR < Shape<WT, Sweep::kCompact>::kMR;
+
 template <class WT, int MR, int NR>
 inline void micro(const WT* w, int64_t depth, const float* const* in, float* const* out, int64_t row,
                   const float* bias, bool relu) {
@@ -323,6 +340,8 @@ inline void micro(const WT* w, int64_t depth, const float* const* in, float* con
     // Whole bf16 chunks: one load per row and chunk, each lane summing in the same order as below.
     for (const int64_t whole = depth / kBf16Chunk * kBf16Chunk; j < whole; j += kBf16Chunk) {
       for (int r = 0; r < MR; ++r) prefetch_ahead(w + r * depth + j);
+      if constexpr (kPrefetchNextBlock<WT, MR>)
+        for (int r = 0; r < MR; ++r) prefetch_to_l2(w + (MR + r) * depth + j);
       for (int h = 0; h < 2; ++h) {
         vec wv[MR];
         for (int r = 0; r < MR; ++r) wv[r] = vload_bf16_half(w + r * depth + j, h);
