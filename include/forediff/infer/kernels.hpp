@@ -324,7 +324,7 @@ inline void prefetch_to_l2(const WT* p) {
 
 // The bf16 shapes with fewer rows than the compact one (mid, wide) keep few weight streams in flight, so
 // they also fetch the same position of the next row block into L2: twice the streams, and the next call
-// finds its rows in L2 (horizon 8: bf16 1.4x -> 1.6-1.7x faster than f32 in the profile,
+// finds its rows in L2 (horizon 8: bf16 1.3-1.5x -> 1.5-1.6x faster than f32 in the profile,
 // docs/performance.md; f32 and the compact shapes do not gain).
 template <class WT, int MR>
 constexpr bool kPrefetchNextBlock = std::is_same_v<WT, uint16_t> && MR < Shape<WT, Sweep::kCompact>::kMR;
