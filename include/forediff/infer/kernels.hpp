@@ -284,13 +284,21 @@ struct Shape {
   static constexpr int kNR = S == Sweep::kCompact ? 4 : S == Sweep::kMid ? 8 : 16;
 #endif
 };
-// The shape for a tile of n columns.
+// The shape for a tile of n columns, and its row count.
 template <class WT>
 inline Sweep sweep_for(int64_t n) {
   if (n <= Shape<WT, Sweep::kCompact>::kNR) return Sweep::kCompact;
   if (n <= Shape<WT, Sweep::kMid>::kNR) return Sweep::kMid;
   if (n <= Shape<WT, Sweep::kWide>::kNR) return Sweep::kWide;
   return Sweep::kCompact;
+}
+template <class WT>
+inline int64_t sweep_rows(int64_t n) {
+  switch (sweep_for<WT>(n)) {
+    case Sweep::kCompact: return Shape<WT, Sweep::kCompact>::kMR;
+    case Sweep::kMid: return Shape<WT, Sweep::kMid>::kMR;
+    default: return Shape<WT, Sweep::kWide>::kMR;
+  }
 }
 
 // MR weight rows against NR columns; each weight vector is loaded once and used for all NR columns.
@@ -301,24 +309,14 @@ inline Sweep sweep_for(int64_t n) {
 // kPrefetchBytes ahead: more requests in flight than the hardware prefetcher keeps (about 10 % faster at
 // full size, docs/performance.md). A prefetch is a hint and never faults.
 constexpr uintptr_t kPrefetchBytes = 1024;
-template <class WT>
-inline void prefetch_ahead(const WT* p) {
+// A prefetch of p + ahead bytes, with GCC's locality hint (3: into L1, 2: into L2).
+template <int kLocality, class WT>
+inline void prefetch(const WT* p, uintptr_t ahead) {
 #if defined(__GNUC__) || defined(__clang__)
   // Address arithmetic on integers: the target may lie past the end of the buffer.
-  const uintptr_t ahead = reinterpret_cast<uintptr_t>(p) + kPrefetchBytes;
-  __builtin_prefetch(reinterpret_cast<const void*>(ahead), 0, 3);
+  __builtin_prefetch(reinterpret_cast<const void*>(reinterpret_cast<uintptr_t>(p) + ahead), 0, kLocality);
 #else
-  (void)p;
-#endif
-}
-
-// Prefetch into L2 only (the target may lie past the end of the buffer, as above).
-template <class WT>
-inline void prefetch_to_l2(const WT* p) {
-#if defined(__GNUC__) || defined(__clang__)
-  __builtin_prefetch(reinterpret_cast<const void*>(reinterpret_cast<uintptr_t>(p)), 0, 2);
-#else
-  (void)p;
+  (void)p, (void)ahead;
 #endif
 }
 
@@ -339,9 +337,9 @@ inline void micro(const WT* w, int64_t depth, const float* const* in, float* con
   if constexpr (std::is_same_v<WT, uint16_t>) {
     // Whole bf16 chunks: one load per row and chunk, each lane summing in the same order as below.
     for (const int64_t whole = depth / kBf16Chunk * kBf16Chunk; j < whole; j += kBf16Chunk) {
-      for (int r = 0; r < MR; ++r) prefetch_ahead(w + r * depth + j);
+      for (int r = 0; r < MR; ++r) prefetch<3>(w + r * depth + j, kPrefetchBytes);
       if constexpr (kPrefetchNextBlock<WT, MR>)
-        for (int r = 0; r < MR; ++r) prefetch_to_l2(w + (MR + r) * depth + j);
+        for (int r = 0; r < MR; ++r) prefetch<2>(w + (MR + r) * depth + j, 0);
       for (int h = 0; h < 2; ++h) {
         vec wv[MR];
         for (int r = 0; r < MR; ++r) wv[r] = vload_bf16_half(w + r * depth + j, h);
@@ -354,7 +352,7 @@ inline void micro(const WT* w, int64_t depth, const float* const* in, float* con
   }
   for (; j < depth; j += kVL) {  // float32 rows, and the in-order bf16 tail
     vec wv[MR];
-    for (int r = 0; r < MR; ++r) prefetch_ahead(w + r * depth + j);
+    for (int r = 0; r < MR; ++r) prefetch<3>(w + r * depth + j, kPrefetchBytes);
     for (int r = 0; r < MR; ++r) wv[r] = vload(w + r * depth + j);
     for (int c = 0; c < NR; ++c) {
       const vec xv = vload(in[c] + j);
@@ -439,19 +437,9 @@ inline void gemm_rows(const GemmTask& t, int64_t r0, int64_t r1) {
 inline void split_rows(const GemmTask& t, int tid, int nthreads, int64_t* r0, int64_t* r1) {
   const int64_t ncols = static_cast<int64_t>(t.in.size());
   const int64_t n = t.col_tile > 0 ? std::min(ncols, t.col_tile) : ncols;
-  auto height = [n](auto wt) -> int64_t {
-    using WT = decltype(wt);
-    switch (detail::sweep_for<WT>(n)) {
-      case detail::Sweep::kCompact:
-        return detail::Shape<WT, detail::Sweep::kCompact>::kMR;
-      case detail::Sweep::kMid:
-        return detail::Shape<WT, detail::Sweep::kMid>::kMR;
-      default:
-        return detail::Shape<WT, detail::Sweep::kWide>::kMR;
-    }
-  };
+  const int64_t mr =
+      t.w->type == WeightType::kFloat32 ? detail::sweep_rows<float>(n) : detail::sweep_rows<uint16_t>(n);
   const int64_t rows = t.w->rows;
-  const int64_t mr = t.w->type == WeightType::kFloat32 ? height(float{}) : height(uint16_t{});
   const int64_t blocks = (rows + mr - 1) / mr;
   const int64_t b0 = blocks * tid / nthreads, b1 = blocks * (tid + 1) / nthreads;
   *r0 = std::min(rows, b0 * mr);
