@@ -106,18 +106,24 @@ Model& model(bool full) {
   return m;
 }
 
+// The observations and initial noise of a batch size (made once, the same for every plan of the model).
+void make_inputs(Model& m, int64_t batch) {
+  if (m.noise.count(batch)) return;
+  const PolicyConfig& cfg = m.policy->config();
+  Generator gen(2 + static_cast<uint64_t>(batch));
+  m.obs[batch].agent_pos = Tensor<float>::randn({batch, cfg.n_obs_steps, cfg.state_dim}, gen);
+  m.obs[batch].point_cloud =
+      Tensor<float>::rand({batch, cfg.n_obs_steps, kPoints, m.policy->point_cloud_channels()}, gen, -1.0f, 1.0f);
+  m.noise[batch] = Tensor<float>::randn({batch, cfg.horizon, cfg.action_dim}, gen);
+}
+
 InferencePlan& plan(Model& m, int64_t batch, WeightType wt) {
   auto& p = m.plans[{batch, static_cast<int>(wt)}];
   if (!p) {
     PlanOptions o;
     o.batch = batch, o.num_points = kPoints, o.weights = wt;
     p = std::make_unique<InferencePlan>(*m.policy, o);
-    const PolicyConfig& cfg = m.policy->config();
-    Generator gen(2 + static_cast<uint64_t>(batch));
-    m.obs[batch].agent_pos = Tensor<float>::randn({batch, cfg.n_obs_steps, cfg.state_dim}, gen);
-    m.obs[batch].point_cloud =
-        Tensor<float>::rand({batch, cfg.n_obs_steps, kPoints, m.policy->point_cloud_channels()}, gen, -1.0f, 1.0f);
-    m.noise[batch] = Tensor<float>::randn({batch, cfg.horizon, cfg.action_dim}, gen);
+    make_inputs(m, batch);
   }
   return *p;
 }
@@ -153,7 +159,7 @@ void run(benchmark::State& state, bool full, bool whole_action, int64_t batch, i
 
 void run_zoo(benchmark::State& state, bool full, int64_t batch, int threads) {
   Model& m = model(full);
-  (void)plan(m, batch, WeightType::kFloat32);  // inputs
+  make_inputs(m, batch);
   forediff::ThreadCountGuard guard(threads);
   forediff::SampleOptions<float> so;
   so.initial_noise = &m.noise[batch];
@@ -174,9 +180,9 @@ void print_profile(int rounds) {
   Model& m = model(true);
   std::unique_ptr<InferencePlan> plans[2];
   const WeightType types[2] = {WeightType::kFloat32, WeightType::kBFloat16};
+  make_inputs(m, 1);
   forediff::SampleOptions<float> so;
   so.initial_noise = &m.noise[1];
-  (void)plan(m, 1, WeightType::kFloat32);  // the batch-1 inputs
   for (int k = 0; k < 2; ++k) {
     PlanOptions o;
     o.batch = 1, o.num_points = kPoints, o.weights = types[k], o.threads = 2, o.profile = true;
