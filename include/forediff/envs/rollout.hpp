@@ -42,14 +42,13 @@ struct DemoSet {
 };
 
 namespace detail {
-// Appends the environment's frame record of its current observation; the first record fixes the sizes
-// and every later one must match them.
+// Appends the environment's frame record of its current observation; the first record with data fixes
+// the sizes (they stay 0 until then) and every later one must match them.
 inline void record_frame(const Env& env, const std::string& task, DemoSet* d, std::vector<uint8_t>* img,
                          std::vector<float>* depth, std::vector<float>* full) {
   const std::optional<FrameRecord> r = env.frame_record();
   if (!r) return;
-  const bool first = d->img.empty() && d->full_state.empty() && img->empty() && full->empty();
-  if (first) {
+  if (d->image_height == 0 && d->image_width == 0 && d->full_state_dim == 0) {
     d->image_height = r->height, d->image_width = r->width;
     d->full_state_dim = int64_t(r->full_state.size());
   }
