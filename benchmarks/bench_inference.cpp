@@ -41,8 +41,8 @@ double g_bandwidth = 0;      // bytes / s, from the probe
 std::string g_checkpoint;    // --checkpoint: the "full" model's weights (else random at DP3 MetaWorld size)
 
 // Streaming read of a buffer far larger than the last-level cache, split over the given threads, with
-// the same software prefetch as the GEMM kernel. The bandwidth is the best of the passes: the floor is a
-// bound, and on a shared machine the slower passes measure the neighbours.
+// software prefetch like the GEMM kernel's (2 KiB ahead here, 1 KiB there). The bandwidth is the best of
+// the passes: the floor is a bound, and on a shared machine the slower passes measure the neighbours.
 double probe_bandwidth(int threads, size_t bytes = size_t(1) << 30, int passes = 7) {
   constexpr size_t kBlock = 64;                // floats per step: 4 cache lines, 4 independent vectors
   constexpr uintptr_t kPrefetchBytes = 2048;   // ahead of the read position
