@@ -1,12 +1,13 @@
 // Latency of the planned inference path (infer/plan.hpp): one U-Net evaluation and one full
 // predict_action (encoder + 10 DDIM steps), full DP3 MetaWorld size and a small size, batch 1 and 8,
-// 1 and 2 threads, float32 and bfloat16 weights. Before the timings a bandwidth probe streams a 1 GiB
+// 1 and 2 threads, float32 and bfloat16 weights (and bf16-amx, bfloat16 weights and columns on AMX tiles,
+// where the machine has them). Before the timings a bandwidth probe streams a 1 GiB
 // buffer; every timing also reports its ratio to the bandwidth floor of its weight bytes.
 // Counters: ms, weight_GBps (weight bytes / time), GFLOPs, floor_ratio (time / (bytes / probe bandwidth)).
 // Also: --zoo adds the ordinary Variable-path predict_action for comparison (slow at full size);
 // --checkpoint=FILE times the "full" benchmarks on a policy checkpoint's weights instead of random ones
 // (benchmarks/compare_pytorch_inference.py passes the checkpoint it times PyTorch on);
-// --profile[=R] then times every U-Net phase of the full size at batch 1, 2 threads, f32 and bf16
+// --profile[=R] then times every U-Net phase of the full size at batch 1, 2 threads, each weight type
 // alternated over R rounds (default 20), and prints the time by the GEMMs' column count (the horizon).
 #include <benchmark/benchmark.h>
 
@@ -174,45 +175,62 @@ void run_zoo(benchmark::State& state, bool full, int64_t batch, int threads) {
   state.counters["ms"] = 1e3 * seconds / static_cast<double>(std::max<int64_t>(iters, 1));
 }
 
+// The weight types this machine runs: f32, bf16, and bf16-amx where it has AMX tiles.
+std::vector<WeightType> weight_types() {
+  std::vector<WeightType> types{WeightType::kFloat32, WeightType::kBFloat16};
+  if (forediff::infer::amx_available()) types.push_back(WeightType::kBFloat16Amx);
+  return types;
+}
+
 // --profile: where a full-size U-Net evaluation's time goes, by the column count of each phase's GEMMs
-// (at batch 1 the horizon of the level: 4, 8 or 16; 0 for norm and update phases), f32 against bf16.
+// (at batch 1 the horizon of the level: 4, 8 or 16; 0 for norm and update phases), per weight type, with
+// each type's speed-up over f32.
 void print_profile(int rounds) {
   Model& m = model(true);
-  std::unique_ptr<InferencePlan> plans[2];
-  const WeightType types[2] = {WeightType::kFloat32, WeightType::kBFloat16};
+  const std::vector<WeightType> types = weight_types();
+  const size_t nt = types.size();
+  std::vector<std::unique_ptr<InferencePlan>> plans;
   make_inputs(m, 1);
   forediff::SampleOptions<float> so;
   so.initial_noise = &m.noise[1];
-  for (int k = 0; k < 2; ++k) {
+  for (WeightType wt : types) {
     PlanOptions o;
-    o.batch = 1, o.num_points = kPoints, o.weights = types[k], o.threads = 2, o.profile = true;
-    plans[k] = std::make_unique<InferencePlan>(*m.policy, o);
-    plans[k]->predict(m.obs[1], so);  // warm-up and conditions
-    plans[k]->reset_profile();
+    o.batch = 1, o.num_points = kPoints, o.weights = wt, o.threads = 2, o.profile = true;
+    plans.push_back(std::make_unique<InferencePlan>(*m.policy, o));
+    plans.back()->predict(m.obs[1], so);  // warm-up and conditions
+    plans.back()->reset_profile();
   }
-  for (int r = 0; r < rounds; ++r)  // alternated, so drifting bandwidth hits both alike
+  for (int r = 0; r < rounds; ++r)  // alternated, so drifting bandwidth hits every type alike
     for (auto& p : plans) p->denoise_once(0);
-  std::map<int64_t, std::array<double, 3>> by_columns;  // columns -> f32 s, bf16 s, f32 weight bytes
-  for (int k = 0; k < 2; ++k) {
-    const auto& prof = plans[k]->profile();
-    for (const auto& ph : prof) {
-      auto& row = by_columns[ph.columns];
-      row[k] += ph.seconds / static_cast<double>(plans[k]->profiled_evaluations());
-      if (k == 0) row[2] += ph.weight_bytes;
+  struct Row {
+    std::vector<double> seconds, bytes;
+  };
+  std::map<int64_t, Row> by_columns;
+  for (size_t k = 0; k < nt; ++k)
+    for (const auto& ph : plans[k]->profile()) {
+      Row& row = by_columns[ph.columns];
+      row.seconds.resize(nt), row.bytes.resize(nt);
+      row.seconds[k] += ph.seconds / static_cast<double>(plans[k]->profiled_evaluations());
+      row.bytes[k] += ph.weight_bytes;
     }
-  }
-  std::printf("\nprofile: full size, batch 1, 2 threads, %d U-Net evaluations each, f32 and bf16 alternated\n", rounds);
-  std::printf("%8s %10s %9s %9s %11s %11s %8s\n", "columns", "f32 MB", "f32 ms", "bf16 ms", "f32 GB/s", "bf16 GB/s",
-              "speed-up");
-  double total[2] = {0, 0};
+  std::printf("\nprofile: full size, batch 1, 2 threads, %d U-Net evaluations each, weight types alternated\n", rounds);
+  std::printf("%8s %10s", "columns", "f32 MB");
+  for (WeightType wt : types) std::printf(" %9s ms %8s GB/s", forediff::infer::weight_type_name(wt), "");
+  for (size_t k = 1; k < nt; ++k) std::printf(" %8s", forediff::infer::weight_type_name(types[k]));
+  std::printf("\n");
+  std::vector<double> total(nt, 0.0);
+  auto print_row = [&](const char* label, const std::vector<double>& sec, const std::vector<double>* bytes) {
+    std::printf("%8s %10s", label, bytes ? std::to_string(static_cast<long long>((*bytes)[0] * 1e-6)).c_str() : "");
+    for (size_t k = 0; k < nt; ++k)
+      std::printf(" %12.2f %13.1f", 1e3 * sec[k], bytes && sec[k] > 0 ? (*bytes)[k] / sec[k] * 1e-9 : 0.0);
+    for (size_t k = 1; k < nt; ++k) std::printf(" %7.2fx", sec[k] > 0 ? sec[0] / sec[k] : 0.0);
+    std::printf("\n");
+  };
   for (const auto& [cols, row] : by_columns) {
-    total[0] += row[0], total[1] += row[1];
-    std::printf("%8lld %10.1f %9.2f %9.2f %11.1f %11.1f %7.2fx\n", static_cast<long long>(cols), row[2] * 1e-6,
-                1e3 * row[0], 1e3 * row[1], cols ? row[2] / row[0] * 1e-9 : 0.0,
-                cols ? row[2] / 2 / row[1] * 1e-9 : 0.0, row[0] / row[1]);
+    for (size_t k = 0; k < nt; ++k) total[k] += row.seconds[k];
+    print_row(std::to_string(static_cast<long long>(cols)).c_str(), row.seconds, cols ? &row.bytes : nullptr);
   }
-  std::printf("%8s %10s %9.2f %9.2f %11s %11s %7.2fx\n", "all", "", 1e3 * total[0], 1e3 * total[1], "", "",
-              total[0] / total[1]);
+  print_row("all", total, nullptr);
 }
 
 }  // namespace
@@ -232,13 +250,14 @@ int main(int argc, char** argv) {
   benchmark::Initialize(&n, args.data());
   g_bandwidth = probe_bandwidth(2);
   const double bw1 = probe_bandwidth(1, size_t(1) << 30, 5);
-  std::printf("bandwidth probe (1 GiB streaming read, best pass): %.1f GB/s with 2 threads, %.1f GB/s with 1; kernels %s\n",
-              g_bandwidth * 1e-9, bw1 * 1e-9, forediff::infer::kernel_isa());
+  std::printf("bandwidth probe (1 GiB streaming read, best pass): %.1f GB/s with 2 threads, %.1f GB/s with 1; kernels %s%s\n",
+              g_bandwidth * 1e-9, bw1 * 1e-9, forediff::infer::kernel_isa(),
+              forediff::infer::amx_available() ? ", AMX-BF16 tiles" : "");
   for (bool full : {false, true})
     for (bool whole : {false, true})
       for (int64_t batch : {1, 8})
         for (int threads : {1, 2})
-          for (WeightType wt : {WeightType::kFloat32, WeightType::kBFloat16}) {
+          for (WeightType wt : weight_types()) {
             const std::string name = std::string(full ? "full" : "small") + "/" + (whole ? "predict_action" : "unet") +
                                      "/b" + std::to_string(batch) + "/t" + std::to_string(threads) + "/" +
                                      forediff::infer::weight_type_name(wt);

@@ -19,11 +19,11 @@ namespace {
 
 const char* kUsage =
     "usage: forediff-eval --checkpoint POLICY.safetensors --task T --episodes N --seed S [--threads N]\n"
-    "                     [--points P] [--noise STD] [--assets METAWORLD_ASSETS_DIR] [--weights f32|bf16|zoo]\n"
+    "                     [--points P] [--noise STD] [--assets METAWORLD_ASSETS_DIR] [--weights f32|bf16|bf16-amx|zoo]\n"
     "Episode i resets with seed S + i. Clouds have the number of points the checkpoint's metadata names\n"
     "(num_points, or data.num_points of an embedded training config), else --points (default 512).\n"
-    "All running episodes share one predict_action call; --weights f32 (default for DDIM) or bf16 runs the\n"
-    "planned inference path, zoo the ordinary module forward.\n";
+    "All running episodes share one predict_action call; --weights f32 (default for DDIM), bf16 or bf16-amx\n"
+    "runs the planned inference path (docs/performance.md), zoo the ordinary module forward.\n";
 
 double median(std::vector<double> v) {
   if (v.empty()) return 0;
@@ -102,15 +102,13 @@ int run(int argc, char** argv) {
   // batch is padded with copies of the last running one (their actions are dropped).
   const bool ddim = cfg.noise_scheduler.type == forediff::SchedulerType::DDIM;
   const std::string weights = args.get("weights", ddim ? "f32" : "zoo");
-  FOREDIFF_CHECK(weights == "zoo" || weights == "f32" || weights == "bf16", "--weights: expected zoo, f32 or bf16, got '",
-                 weights, "'");
   std::unique_ptr<forediff::infer::InferencePlan> plan;
   forediff::ActionPredictor<float> predictor;
   if (weights != "zoo") {
     forediff::infer::PlanOptions po;
     po.batch = episodes;
     po.num_points = cfg.uses_point_cloud() ? o.num_points : 0;
-    po.weights = weights == "bf16" ? forediff::infer::WeightType::kBFloat16 : forediff::infer::WeightType::kFloat32;
+    po.weights = forediff::infer::parse_weight_type(weights, "--weights (zoo or a weight type)");
     plan = std::make_unique<forediff::infer::InferencePlan>(policy, po);
     predictor = [&plan, episodes](const forediff::Observation<float>& obs, const forediff::SampleOptions<float>& so) {
       const int64_t b = obs.agent_pos.size(0);

@@ -19,12 +19,13 @@ namespace {
 
 const char* kUsage =
     "usage: forediff-infer --checkpoint POLICY.safetensors --obs OBS.safetensors --out ACTIONS.safetensors\n"
-    "                      [--threads N] [--benchmark R] [--seed S] [--weights zoo|f32|bf16]\n"
+    "                      [--threads N] [--benchmark R] [--seed S] [--weights zoo|f32|bf16|bf16-amx]\n"
     "Runs the policy on the observations (point_cloud [B, n_obs_steps, N, C], agent_pos [B, n_obs_steps, D],\n"
     "optional noise [B, horizon, action_dim]) and writes action and action_pred. Without noise the initial\n"
     "sample is drawn from --seed (default 0). --benchmark R times R further calls and prints JSON.\n"
     "--weights f32 (default for DDIM policies) or bf16 runs the planned inference path (prepacked float32 /\n"
-    "bfloat16 weights); zoo runs the ordinary module forward (the default for DDPM policies).\n";
+    "bfloat16 weights); bf16-amx also rounds the U-Net's activations to bfloat16 and runs its GEMMs on AMX\n"
+    "tiles (Sapphire Rapids or later); zoo runs the ordinary module forward (the default for DDPM policies).\n";
 
 using forediff::Tensor;
 
@@ -65,7 +66,7 @@ int run(int argc, char** argv) {
   if (threads > 0) forediff::set_num_threads(static_cast<int>(threads));
   if (args.has("weights")) {
     const std::string w = args.get("weights", "");
-    FOREDIFF_CHECK(w == "zoo" || w == "f32" || w == "bf16", "--weights: expected zoo, f32 or bf16, got '", w, "'");
+    if (w != "zoo") (void)forediff::infer::parse_weight_type(w, "--weights (zoo or a weight type)");  // before loading
   }
 
   auto loaded = forediff::load_policy_checkpoint<float>(checkpoint);
@@ -98,7 +99,7 @@ int run(int argc, char** argv) {
     forediff::infer::PlanOptions po;
     po.batch = batch;
     po.num_points = cfg.uses_point_cloud() ? obs.point_cloud.size(2) : 0;
-    po.weights = weights == "bf16" ? forediff::infer::WeightType::kBFloat16 : forediff::infer::WeightType::kFloat32;
+    po.weights = forediff::infer::parse_weight_type(weights, "--weights");
     plan = std::make_unique<forediff::infer::InferencePlan>(policy, po);
   }
   auto predict = [&]() {

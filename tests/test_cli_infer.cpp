@@ -16,6 +16,7 @@
 
 #include <nlohmann/json.hpp>
 
+#include "forediff/infer/amx.hpp"
 #include "forediff/models/checkpoint.hpp"
 
 namespace fs = std::filesystem;
@@ -90,9 +91,11 @@ TEST_F(InferCli, WritesTheActionsPredictActionGives) {
   so.initial_noise = &noise_;
   const auto expected = policy_->predict_action({point_cloud_, agent_pos_}, so);
   // zoo: the same module forward on the same F32 weights, bit for bit; f32 (the default): the planned
-  // path, equal up to float rounding; bf16: reduced-precision weights (docs/performance.md).
-  for (const auto& [weights, tolerance] : std::vector<std::pair<std::string, double>>{
-           {"zoo", 0.0}, {"", 1e-4}, {"f32", 1e-4}, {"bf16", 5e-2}}) {
+  // path, equal up to float rounding; bf16: reduced-precision weights, bf16-amx also activations
+  // (docs/performance.md), where this machine has AMX tiles.
+  std::vector<std::pair<std::string, double>> modes{{"zoo", 0.0}, {"", 1e-4}, {"f32", 1e-4}, {"bf16", 5e-2}};
+  if (forediff::infer::amx_available()) modes.push_back({"bf16-amx", 5e-2});
+  for (const auto& [weights, tolerance] : modes) {
     SCOPED_TRACE("weights '" + weights + "'");
     const std::string extra = weights.empty() ? "" : " --weights " + weights;
     const auto r = run_tool(args("obs.safetensors", "act.safetensors") + extra);

@@ -9,6 +9,7 @@
 #include <new>
 
 #include "forediff/forediff.hpp"
+#include "forediff/infer/amx.hpp"
 #include "forediff/infer/plan.hpp"
 
 // Counting global operator new / delete for this test binary (GCC flags free() in a replaced delete).
@@ -138,6 +139,30 @@ void check_policy(const PolicyConfig& cfg, int64_t batch) {
   o.threads = 1;
   const PolicyOutput<float> pb1 = planned(f, o);
   EXPECT_EQ(pb1.action_pred.to_vector(), pb.action_pred.to_vector()) << "bf16: 1 and 2 threads differ";
+  // bf16-amx: the reference twin (bf16 columns, any machine) within the bf16 tolerance of the zoo policy;
+  // the tiles, where this machine has them, close to their twin and the same for 1 and 2 threads.
+  o.weights = WeightType::kBFloat16Amx;
+  o.reference = true;
+  const PolicyOutput<float> pa_ref = planned(f, o);
+  EXPECT_LE(max_abs_diff(pa_ref.action_pred, ref.action_pred) / scale, kBf16Tol);
+  o.reference = false;
+  if (infer::amx_available()) {
+    const PolicyOutput<float> pa1 = planned(f, o);
+    o.threads = 2;
+    const PolicyOutput<float> pa2 = planned(f, o);
+    const double amx = max_abs_diff(pa1.action_pred, ref.action_pred) / scale;
+    std::cout << "  bf16-amx err " << amx << ", against its reference twin "
+              << max_abs_diff(pa1.action_pred, pa_ref.action_pred) / scale << "\n";
+    EXPECT_LE(amx, kBf16Tol);
+    // Not closer than that: the twin sums in another order, and a last-bit difference in a column moves
+    // its bf16 rounding by a whole bf16 step (2^-9), layer after layer (the GEMM test compares to 1e-4).
+    EXPECT_LE(max_abs_diff(pa1.action_pred, pa_ref.action_pred) / scale, kBf16Tol);
+    EXPECT_EQ(pa1.action_pred.to_vector(), pa2.action_pred.to_vector()) << "bf16-amx: 1 and 2 threads differ";
+    o.threads = 1;
+  } else {
+    EXPECT_THROW(planned(f, o), Error);  // no tiles: a clear error, not a silent fallback
+  }
+  o.weights = WeightType::kBFloat16;
 }
 
 TEST(InferPlan, Dp3MatchesZooPolicy) { check_policy(small_config("dp3"), 1); }
@@ -192,6 +217,14 @@ TEST(InferPlan, NoHeapAllocationInsidePredict) {
   for (int i = 0; i < 3; ++i) plan.predict(f.obs, so);
   plan.denoise_once(3);
   EXPECT_EQ(g_allocations.load() - before, 0);
+  if (infer::amx_available()) {  // nor does the AMX path (staging lives in the arena)
+    o.weights = WeightType::kBFloat16Amx;
+    InferencePlan amx(*f.policy, o);
+    amx.predict(f.obs, so);
+    const long long b1 = g_allocations.load();
+    amx.predict(f.obs, so);
+    EXPECT_EQ(g_allocations.load() - b1, 0);
+  }
   // The counter works: the ordinary path allocates.
   const long long b2 = g_allocations.load();
   (void)zoo(f);
@@ -257,6 +290,18 @@ TEST(InferPlan, ReportsSizes) {
   EXPECT_DOUBLE_EQ(p32.unet_weight_bytes(), 2 * p16.unet_weight_bytes());
   EXPECT_DOUBLE_EQ(p32.unet_flops(), p16.unet_flops());
   EXPECT_GT(p32.action_flops(), 10 * p32.unet_flops());
+  o.weights = WeightType::kBFloat16Amx;
+  o.reference = true;  // builds on any machine
+  InferencePlan pa(*f.policy, o);
+  EXPECT_GE(pa.unet_weight_bytes(), p16.unet_weight_bytes());  // panels of 16 rows, chunks of 32: padded
+  EXPECT_LE(pa.unet_weight_bytes(), 1.5 * p16.unet_weight_bytes());
+  EXPECT_DOUBLE_EQ(pa.unet_flops(), p16.unet_flops());
+}
+
+TEST(InferKernels, WeightTypeNames) {
+  for (WeightType t : {WeightType::kFloat32, WeightType::kBFloat16, WeightType::kBFloat16Amx})
+    EXPECT_EQ(infer::parse_weight_type(infer::weight_type_name(t)), t);
+  EXPECT_THROW(infer::parse_weight_type("int8"), Error);
 }
 
 TEST(InferPlan, Errors) {
@@ -336,6 +381,52 @@ TEST(InferKernels, GemmMatchesReference) {
             }
           EXPECT_EQ(out, whole);
         }
+}
+
+// The AMX tiles against the reference twin on bf16-rounded columns: one-tile (up to 16 columns) and
+// two-tile kernels, partial panels and column tiles, depth padding, staging split over "threads".
+TEST(InferKernels, AmxGemmMatchesReference) {
+  if (!infer::amx_available()) GTEST_SKIP() << "this machine runs no AMX-BF16 tiles";
+  Generator gen(4);
+  for (int64_t rows : {1, 13, 16, 40, 70, 130})  // partial and whole panels, 1-4 panels per call, tails
+    for (int64_t ncols : {1, 4, 7, 16, 17, 33, 40})  // one tile, two tiles, an odd third tile
+      for (int64_t depth : {16, 48, 96}) {  // half a chunk, 1.5 chunks, 3 chunks
+        const Tensor<float> w = Tensor<float>::randn({rows, depth}, gen);
+        const Tensor<float> x = Tensor<float>::randn({ncols, depth}, gen);
+        infer::PackedWeights pw;
+        pw.pack(rows, depth, WeightType::kBFloat16Amx, [&](int64_t r, int64_t j) { return w.data()[r * depth + j]; });
+        for (int64_t r = 0; r < rows; ++r) pw.bias[static_cast<size_t>(r)] = 0.1f * static_cast<float>(r) - 2.0f;
+        for (int64_t r = 0; r < rows; ++r)
+          for (int64_t j = 0; j < depth; ++j)
+            ASSERT_EQ(pw.at(r, j), infer::bf16_to_float(infer::float_to_bf16(w.data()[r * depth + j]))) << r << ", " << j;
+        std::vector<float> out(static_cast<size_t>(ncols * rows)), ref(out.size());
+        infer::GemmTask t, tr;
+        t.w = tr.w = &pw;
+        t.relu = tr.relu = rows == 40;
+        for (int64_t c = 0; c < ncols; ++c) {
+          t.in.push_back(x.data() + c * depth);
+          tr.in.push_back(x.data() + c * depth);
+          t.out.push_back(out.data() + c * rows);
+          tr.out.push_back(ref.data() + c * rows);
+        }
+        // Staging over 3 "threads" (shares of whole chunks), into a buffer that holds garbage before.
+        std::vector<uint16_t> staged(static_cast<size_t>(infer::amx_columns_size(t)), 0x7fc0);
+        t.columns_bf16 = staged.data();
+        for (int tid = 0; tid < 3; ++tid) infer::amx_stage_columns(t, tid, 3);
+        infer::amx_gemm_rows(t, 0, rows);
+        infer::gemm_reference(tr);
+        for (size_t i = 0; i < out.size(); ++i)
+          ASSERT_NEAR(out[i], ref[i], 1e-4) << "rows " << rows << " cols " << ncols << " depth " << depth << " at " << i;
+        std::vector<float> whole = out;
+        std::fill(out.begin(), out.end(), 0.0f);
+        for (int n : {2, 3})
+          for (int tid = 0; tid < n; ++tid) {
+            int64_t r0, r1;
+            infer::split_rows(t, tid, n, &r0, &r1);
+            infer::amx_gemm_rows(t, r0, r1);
+          }
+        EXPECT_EQ(out, whole);
+      }
 }
 
 TEST(InferKernels, Bf16RoundingAndMish) {

@@ -9,6 +9,7 @@
 #include <cstdint>
 #include <cstring>
 #include <new>
+#include <string>
 #include <type_traits>
 #include <vector>
 
@@ -25,10 +26,23 @@
 namespace forediff {
 namespace infer {
 
-// Storage type of packed weights. Accumulation is float32 for both.
-enum class WeightType { kFloat32, kBFloat16 };
+// Numeric mode of a GEMM's packed weights. Accumulation is float32 in all three.
+// kFloat32, kBFloat16: float32 / bfloat16 weights times float32 activations, on the FMA kernels below.
+// kBFloat16Amx: bfloat16 weights times activations rounded to bfloat16, on AMX tiles (infer/amx.hpp;
+// needs AMX-BF16 at run time, see amx_available()).
+enum class WeightType { kFloat32, kBFloat16, kBFloat16Amx };
 
-inline const char* weight_type_name(WeightType t) { return t == WeightType::kFloat32 ? "f32" : "bf16"; }
+inline const char* weight_type_name(WeightType t) {
+  return t == WeightType::kFloat32 ? "f32" : t == WeightType::kBFloat16 ? "bf16" : "bf16-amx";
+}
+// The WeightType of a name weight_type_name gives; anything else is an error naming the choices,
+// prefixed by `what` (where the name came from, e.g. a command-line option).
+inline WeightType parse_weight_type(const std::string& name, const std::string& what = "weight type") {
+  for (WeightType t : {WeightType::kFloat32, WeightType::kBFloat16, WeightType::kBFloat16Amx})
+    if (name == weight_type_name(t)) return t;
+  FOREDIFF_CHECK(false, what, ": expected f32, bf16 or bf16-amx, got '", name, "'");
+  return WeightType::kFloat32;
+}
 
 // Name of the instruction path the kernels were compiled for.
 inline const char* kernel_isa() {
@@ -41,13 +55,14 @@ inline const char* kernel_isa() {
 #endif
 }
 
-// Round-to-nearest-even float -> bfloat16 bits (NaN stays NaN).
+// Round-to-nearest-even float -> bfloat16 bits (NaN stays NaN, quiet). Branch-free: loops over it
+// vectorise (the AMX path rounds every activation column with it).
 inline uint16_t float_to_bf16(float f) {
   uint32_t u;
   std::memcpy(&u, &f, 4);
-  if ((u & 0x7fffffffu) > 0x7f800000u) return static_cast<uint16_t>((u >> 16) | 0x40u);
-  u += 0x7fffu + ((u >> 16) & 1u);
-  return static_cast<uint16_t>(u >> 16);
+  const uint32_t rounded = (u + 0x7fffu + ((u >> 16) & 1u)) >> 16;
+  const uint32_t quiet_nan = (u >> 16) | 0x40u;
+  return static_cast<uint16_t>((u & 0x7fffffffu) > 0x7f800000u ? quiet_nan : rounded);
 }
 inline float bf16_to_float(uint16_t h) {
   const uint32_t u = static_cast<uint32_t>(h) << 16;
@@ -128,8 +143,19 @@ inline int64_t bf16_storage_index(int64_t depth, int64_t j) {
   return base + (k < detail::kVL ? 2 * k : 2 * (k - detail::kVL) + 1);
 }
 
+// The AMX layout (WeightType::kBFloat16Amx): rows in panels of kAmxRows, depth in chunks of kAmxDepth
+// (both zero-padded); panel p's chunks are contiguous 1 KiB tiles, and a tile holds its 16 rows'
+// values in pairs: value (n, 2i + q) of the tile at 32 i + 2 n + q (the "VNNI" pair layout the tile
+// product reads as its second operand). Returns the storage index of value (r, j).
+constexpr int64_t kAmxRows = 16, kAmxDepth = 32;
+inline int64_t amx_storage_index(int64_t depth, int64_t r, int64_t j) {
+  const int64_t chunks = round_up(depth, kAmxDepth) / kAmxDepth;
+  const int64_t p = r / kAmxRows, n = r % kAmxRows, k = j / kAmxDepth, i = j % kAmxDepth / 2, q = j % 2;
+  return ((p * chunks + k) * 16 + i) * 32 + 2 * n + q;
+}
+
 // Weight rows of one GEMM: rows x depth (depth a multiple of kDepthAlign, zero-padded), in float32 or
-// bfloat16, plus a float bias per row.
+// bfloat16 (in the FMA kernels' or the AMX layout), plus a float bias per row.
 struct PackedWeights {
   int64_t rows = 0, depth = 0;
   WeightType type = WeightType::kFloat32;
@@ -148,18 +174,26 @@ struct PackedWeights {
       f32 = AlignedBuffer<float>(static_cast<size_t>(r * d));
       for (int64_t i = 0; i < r; ++i)
         for (int64_t j = 0; j < d; ++j) f32.data()[i * d + j] = value(i, j);
-    } else {
+    } else if (t == WeightType::kBFloat16) {
       b16 = AlignedBuffer<uint16_t>(static_cast<size_t>(r * d));
       for (int64_t i = 0; i < r; ++i)
         for (int64_t j = 0; j < d; ++j)
           b16.data()[i * d + bf16_storage_index(d, j)] = float_to_bf16(value(i, j));
+    } else {
+      b16 = AlignedBuffer<uint16_t>(static_cast<size_t>(round_up(r, kAmxRows) * round_up(d, kAmxDepth)));
+      for (int64_t i = 0; i < r; ++i)
+        for (int64_t j = 0; j < d; ++j) b16.data()[amx_storage_index(d, i, j)] = float_to_bf16(value(i, j));
     }
   }
   float at(int64_t r, int64_t j) const {
-    return type == WeightType::kFloat32 ? f32.data()[r * depth + j]
-                                        : bf16_to_float(b16.data()[r * depth + bf16_storage_index(depth, j)]);
+    switch (type) {
+      case WeightType::kFloat32: return f32.data()[r * depth + j];
+      case WeightType::kBFloat16: return bf16_to_float(b16.data()[r * depth + bf16_storage_index(depth, j)]);
+      default: return bf16_to_float(b16.data()[amx_storage_index(depth, r, j)]);
+    }
   }
-  size_t bytes() const { return static_cast<size_t>(rows * depth) * (type == WeightType::kFloat32 ? 4 : 2); }
+  // Bytes streamed per GEMM (the AMX layout's padding included).
+  size_t bytes() const { return type == WeightType::kFloat32 ? f32.size() * 4 : b16.size() * 2; }
 };
 
 // One GEMM of the plan: out[c][r] = bias[r] + sum_j W[r][j] * in[c][j] for every column c; in[c] points
@@ -171,6 +205,9 @@ struct GemmTask {
   std::vector<float*> out;
   int64_t col_tile = 0;
   bool relu = false;  // apply max(0, .) on store
+  // kBFloat16Amx only: where the columns are staged in bfloat16 (amx_stage_columns; amx_columns_size
+  // values). The plan points it into its arena.
+  uint16_t* columns_bf16 = nullptr;
 };
 
 namespace detail {
@@ -425,7 +462,9 @@ inline void gemm_rows_impl(const GemmTask& t, const WT* w, int64_t r0, int64_t r
 }  // namespace detail
 
 // Rows [r0, r1) of a GEMM task (the part one thread streams).
+// kBFloat16Amx tasks run on amx_gemm_rows (infer/amx.hpp) instead.
 inline void gemm_rows(const GemmTask& t, int64_t r0, int64_t r1) {
+  FOREDIFF_CHECK(t.w->type != WeightType::kBFloat16Amx, "gemm_rows: bf16-amx weights run on amx_gemm_rows");
   if (r0 >= r1) return;
   if (t.w->type == WeightType::kFloat32)
     detail::gemm_rows_impl<float>(t, t.w->f32.data(), r0, r1);
@@ -437,8 +476,9 @@ inline void gemm_rows(const GemmTask& t, int64_t r0, int64_t r1) {
 inline void split_rows(const GemmTask& t, int tid, int nthreads, int64_t* r0, int64_t* r1) {
   const int64_t ncols = static_cast<int64_t>(t.in.size());
   const int64_t n = t.col_tile > 0 ? std::min(ncols, t.col_tile) : ncols;
-  const int64_t mr =
-      t.w->type == WeightType::kFloat32 ? detail::sweep_rows<float>(n) : detail::sweep_rows<uint16_t>(n);
+  const int64_t mr = t.w->type == WeightType::kFloat32  ? detail::sweep_rows<float>(n)
+                     : t.w->type == WeightType::kBFloat16 ? detail::sweep_rows<uint16_t>(n)
+                                                          : kAmxRows;  // whole panels
   const int64_t rows = t.w->rows;
   const int64_t blocks = (rows + mr - 1) / mr;
   const int64_t b0 = blocks * tid / nthreads, b1 = blocks * (tid + 1) / nthreads;
@@ -446,12 +486,17 @@ inline void split_rows(const GemmTask& t, int tid, int nthreads, int64_t* r0, in
   *r1 = std::min(rows, b1 * mr);
 }
 
-// Reference twin: the same GEMM with a plain double-accumulated loop.
+// Reference twin: the same GEMM with a plain double-accumulated loop (kBFloat16Amx: on the columns
+// rounded to bfloat16, as the tiles see them).
 inline void gemm_reference(const GemmTask& t) {
+  const bool bf16_columns = t.w->type == WeightType::kBFloat16Amx;
   for (size_t c = 0; c < t.in.size(); ++c)
     for (int64_t r = 0; r < t.w->rows; ++r) {
       double s = t.w->bias[static_cast<size_t>(r)];
-      for (int64_t j = 0; j < t.w->depth; ++j) s += static_cast<double>(t.w->at(r, j)) * t.in[c][j];
+      for (int64_t j = 0; j < t.w->depth; ++j) {
+        const float x = bf16_columns ? bf16_to_float(float_to_bf16(t.in[c][j])) : t.in[c][j];
+        s += static_cast<double>(t.w->at(r, j)) * x;
+      }
       float v = static_cast<float>(s);
       if (t.relu) v = std::max(v, 0.0f);
       t.out[c][r] = v;

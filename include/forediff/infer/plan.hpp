@@ -2,7 +2,9 @@
 // count): weights prepacked (float32 or bfloat16) into the rows the GEMM kernel streams, every activation
 // in one arena (no heap allocation inside predict after construction), one thread team per call with
 // barriers between phases, the FiLM projections split into a per-timestep part (computed at build) and a
-// per-observation part (once per action). Supports dp3, foresight and lowdim policies with DDIM.
+// per-observation part (once per action). Supports dp3, foresight and lowdim policies with DDIM. The
+// U-Net's GEMMs run in the numeric mode PlanOptions::weights names (infer/kernels.hpp, infer/amx.hpp);
+// the encoder's and the FiLM projections' are always float32.
 #pragma once
 
 #include <chrono>
@@ -12,6 +14,7 @@
 #include <vector>
 
 #include "forediff/core/threading.hpp"
+#include "forediff/infer/amx.hpp"
 #include "forediff/infer/kernels.hpp"
 #include "forediff/models/diffusion_policy.hpp"
 
@@ -21,7 +24,7 @@ namespace infer {
 struct PlanOptions {
   int64_t batch = 1;
   int64_t num_points = 0;  // N of the point clouds the plan takes (required for point-cloud policies)
-  WeightType weights = WeightType::kFloat32;
+  WeightType weights = WeightType::kFloat32;  // kBFloat16Amx needs amx_available() (or reference)
   int threads = 0;         // 0: forediff::get_num_threads() at construction
   bool reference = false;  // run the plain reference twin of every kernel, single-threaded
   bool profile = false;    // time every U-Net phase (see InferencePlan::profile)
@@ -45,13 +48,18 @@ class InferencePlan {
     if (cfg_.uses_point_cloud())
       FOREDIFF_CHECK(opt_.num_points > 0, "InferencePlan: num_points must be positive for policy '", cfg_.policy,
                      "', got ", opt_.num_points);
+    FOREDIFF_CHECK(opt_.weights != WeightType::kBFloat16Amx || opt_.reference || amx_available(),
+                   "InferencePlan: bf16-amx weights need AMX-BF16 tiles (Intel Xeon Sapphire Rapids or later, Linux "
+                   "5.16 or later), which this machine does not offer; use bf16");
     threads_ = opt_.reference ? 1 : (opt_.threads > 0 ? opt_.threads : get_num_threads());
     sd_ = policy.full_state_dict();
     normalizer_ = policy.normalizer();
     build_schedule(policy);
     layout(nullptr);  // measure the arena
-    arena_ = AlignedBuffer<float>(arena_used_);
+    const size_t staging_floats = (stage_columns(nullptr) + 1) / 2;
+    arena_ = AlignedBuffer<float>(arena_used_ + staging_floats);
     layout(arena_.data());
+    stage_columns(reinterpret_cast<uint16_t*>(arena_.data() + arena_used_));
     sd_.clear();
     if (opt_.profile)
       for (const Phase& ph : unet_) {
@@ -332,6 +340,24 @@ class InferencePlan {
     FOREDIFF_CHECK(acts_.size() < acts_.capacity(), "InferencePlan: too many activation buffers");
     acts_.push_back(a);
     return acts_.back();
+  }
+
+  // Points every bf16-amx GEMM at its part of one staging area for its bfloat16 columns (GEMMs of one
+  // phase side by side, phases reusing it: a phase's columns are staged after the barrier ending the
+  // previous phase). Returns the area's size in values; base null: only measure.
+  size_t stage_columns(uint16_t* base) {
+    size_t need = 0;
+    for (std::vector<Phase>* phases : {&pre_, &unet_})
+      for (Phase& ph : *phases) {
+        size_t offset = 0;
+        for (GemmTask& g : ph.gemms) {
+          if (g.w->type != WeightType::kBFloat16Amx) continue;
+          if (base) g.columns_bf16 = base + offset;
+          offset += static_cast<size_t>(round_up(amx_columns_size(g), 32));  // 64-byte aligned parts
+        }
+        need = std::max(need, offset);
+      }
+    return need;
   }
 
   void layout(float* base) {
@@ -667,15 +693,31 @@ class InferencePlan {
       FOREDIFF_CHECK(so.generator, "InferencePlan::predict: eta = ", cfg_.noise_scheduler.eta, " > 0 needs a generator");
   }
 
+  // Waits for the team (called by every thread of it, or by the only one).
+  static void barrier(int nt) {
+#ifdef _OPENMP
+    if (nt > 1) {
+#pragma omp barrier
+    }
+#else
+    (void)nt;
+#endif
+  }
+
   void run_phase(const Phase& ph, int tid, int nt, int step) {
     if (opt_.reference) {
       for (const GemmTask& g : ph.gemms) gemm_reference(g);
       for (const GroupNormJob& j : ph.norms) group_norm_mish<true>(j);
     } else {
+      bool staged = false;  // the same on every thread: the phase decides
+      for (const GemmTask& g : ph.gemms)
+        if (g.columns_bf16) amx_stage_columns(g, tid, nt), staged = true;
+      if (staged) barrier(nt);
       for (const GemmTask& g : ph.gemms) {
         int64_t r0, r1;
         split_rows(g, tid, nt, &r0, &r1);
-        gemm_rows(g, r0, r1);
+        if (g.columns_bf16) amx_gemm_rows(g, r0, r1);
+        else gemm_rows(g, r0, r1);
       }
       const int64_t nj = static_cast<int64_t>(ph.norms.size());
       for (int64_t i = nj * tid / nt; i < nj * (tid + 1) / nt; ++i) group_norm_mish(ph.norms[static_cast<size_t>(i)]);
@@ -721,19 +763,10 @@ class InferencePlan {
   }
 
   void body(int tid, int nt, bool full, int only_step) {
-    auto barrier = [nt]() {
-#ifdef _OPENMP
-      if (nt > 1) {
-#pragma omp barrier
-      }
-#else
-      (void)nt;
-#endif
-    };
     if (full)
       for (const Phase& ph : pre_) {
         run_phase(ph, tid, nt, 0);
-        barrier();
+        barrier(nt);
       }
     const int s0 = full ? 0 : only_step, s1 = full ? static_cast<int>(steps_.size()) : only_step + 1;
     const bool timed = opt_.profile && tid == 0;
@@ -741,14 +774,14 @@ class InferencePlan {
       for (size_t i = 0; i < unet_.size(); ++i) {
         const auto start = timed ? std::chrono::steady_clock::now() : std::chrono::steady_clock::time_point();
         run_phase(unet_[i], tid, nt, s);
-        barrier();
+        barrier(nt);
         if (timed)
           profile_[i].seconds += std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
       }
       if (timed) ++profiled_evaluations_;
       if (full) {
         if (tid == 0) ddim_step(s);
-        barrier();
+        barrier(nt);
       }
     }
     if (full && tid == 0) finish();

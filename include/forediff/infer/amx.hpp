@@ -1,0 +1,270 @@
+// The AMX-BF16 path of the plan's GEMM (WeightType::kBFloat16Amx). Intel's tile unit (Sapphire Rapids
+// and later) multiplies a 16 x 32 bfloat16 tile by a 32 x 16 one into a 16 x 16 float tile in one
+// instruction, so at batch 1 a GEMM costs only the stream of its weights at every horizon, where the FMA
+// kernels spend 8 or 16 FMAs on each bf16 weight at horizons 8 and 16 and fall behind the memory
+// (docs/performance.md). The tile product takes bfloat16 on both sides: the activation columns are
+// rounded to bfloat16 once per GEMM (amx_stage_columns), which makes this a numeric mode of its own;
+// products are exact and sums float32.
+//
+// Operands: C[m][n] += sum_k A[m][k] B[k][n], A = the staged columns (row m of A = GEMM column m, 32 depth
+// values), B = a weight tile in the pair layout of amx_storage_index; row m of C is then 16 consecutive
+// outputs of column m. The sum of one (row, column) depends on that row and column only, so any split of
+// the panels over threads gives bitwise the same results.
+//
+// Compiled on x86-64 Linux with GCC or Clang: the tile instructions are written as inline assembly, so no
+// -mamx flags are needed and builds for other x86 CPUs carry the path too; it runs only where
+// amx_available() says so.
+#pragma once
+
+#include <cstdint>
+
+#include "forediff/infer/kernels.hpp"
+
+#if defined(__x86_64__) && defined(__linux__) && (defined(__GNUC__) || defined(__clang__))
+#define FOREDIFF_AMX_COMPILED 1
+#include <cpuid.h>
+#include <sys/syscall.h>
+#include <unistd.h>
+#endif
+
+namespace forediff {
+namespace infer {
+
+// Whether this process can run AMX-BF16 tiles: the CPU has AMX-TILE and AMX-BF16 (CPUID leaf 7), the OS
+// saves tile state (XCR0 bits 17-18), and Linux granted the process the tile data permission
+// (arch_prctl ARCH_REQ_XCOMP_PERM, Linux 5.16 or later). Asked once; the permission is process-wide.
+inline bool amx_available() {
+#if defined(FOREDIFF_AMX_COMPILED)
+  static const bool available = [] {
+    unsigned a = 0, b = 0, c = 0, d = 0;
+    if (!__get_cpuid(1, &a, &b, &c, &d) || !(c & (1u << 27))) return false;  // OSXSAVE: xgetbv works
+    if (!__get_cpuid_count(7, 0, &a, &b, &c, &d)) return false;
+    if (!(d & (1u << 24)) || !(d & (1u << 22))) return false;  // AMX-TILE, AMX-BF16
+    uint32_t xcr0_lo = 0, xcr0_hi = 0;
+    __asm__ volatile("xgetbv" : "=a"(xcr0_lo), "=d"(xcr0_hi) : "c"(0));
+    if ((xcr0_lo & (3u << 17)) != (3u << 17)) return false;  // XTILECFG, XTILEDATA
+    constexpr long kArchReqXcompPerm = 0x1023, kXfeatureXtiledata = 18;
+    return syscall(SYS_arch_prctl, kArchReqXcompPerm, kXfeatureXtiledata) == 0;
+  }();
+  return available;
+#else
+  return false;
+#endif
+}
+
+// Staged columns: tiles of 16 columns (an even number of tiles where there are several, for the
+// two-tile kernel; the padding columns are never read back), each column's bfloat16 values at a stride
+// of the padded depth plus one cache line, so a tile's 16 rows do not all fall into one L1 set.
+constexpr int64_t kAmxCols = 16;
+inline int64_t amx_column_stride(int64_t depth) { return round_up(depth, kAmxDepth) + kAmxDepth; }
+inline int64_t amx_column_tiles(int64_t ncols) {
+  const int64_t tiles = (ncols + kAmxCols - 1) / kAmxCols;
+  return tiles > 1 ? round_up(tiles, 2) : tiles;
+}
+// Values of the staging buffer a task needs (GemmTask::columns_bf16).
+inline int64_t amx_columns_size(const GemmTask& t) {
+  return amx_column_tiles(static_cast<int64_t>(t.in.size())) * kAmxCols * amx_column_stride(t.w->depth);
+}
+
+// Thread tid's share of staging: every column's depth chunks [k0, k1), rounded to bfloat16, and zeros in
+// the depth padding. Each share is whole 64-byte lines, so threads never write the same line. All
+// shares must be staged (a barrier) before any thread runs amx_gemm_rows on the task.
+inline void amx_stage_columns(const GemmTask& t, int tid, int nthreads) {
+  const int64_t depth = t.w->depth, chunks = round_up(depth, kAmxDepth) / kAmxDepth;
+  const int64_t stride = amx_column_stride(depth);
+  const int64_t j0 = chunks * tid / nthreads * kAmxDepth, j1 = chunks * (tid + 1) / nthreads * kAmxDepth;
+  for (size_t c = 0; c < t.in.size(); ++c) {
+    uint16_t* dst = t.columns_bf16 + static_cast<int64_t>(c) * stride;
+    const float* src = t.in[c];
+    const int64_t used = std::min(j1, depth);
+    for (int64_t j = j0; j < used; ++j) dst[j] = float_to_bf16(src[j]);
+    for (int64_t j = std::max(j0, depth); j < j1; ++j) dst[j] = 0;
+  }
+}
+
+#if defined(FOREDIFF_AMX_COMPILED)
+namespace amx_detail {
+
+// Tile registers by number; "memory" on loads and stores orders them against the plain stores and loads
+// of the staging and result buffers around them.
+#define FOREDIFF_TILE_LOAD(tmm, base, stride_bytes)                                                    \
+  __asm__ volatile("tileloadd (%0,%1,1), %%tmm" #tmm ::"r"(static_cast<const void*>(base)), \
+                   "r"(static_cast<long>(stride_bytes))                                                \
+                   : "memory")
+#define FOREDIFF_TILE_STORE(tmm, base, stride_bytes)                                                      \
+  __asm__ volatile("tilestored %%tmm" #tmm ", (%0,%1,1)" ::"r"(static_cast<void*>(base)), \
+                   "r"(static_cast<long>(stride_bytes))                                                   \
+                   : "memory")
+#define FOREDIFF_TILE_ZERO(tmm) __asm__ volatile("tilezero %%tmm" #tmm ::)
+// C += A B: tdpbf16ps takes B, A, C in AT&T order.
+#define FOREDIFF_TILE_DP(c, a, b) __asm__ volatile("tdpbf16ps %%tmm" #b ", %%tmm" #a ", %%tmm" #c ::)
+
+// Palette 1: tmm0-3 results and tmm4 columns with `rows` rows (the column count of a one-tile GEMM, 16
+// otherwise), tmm5-7 16 rows (weights, or the second column tile); every row 64 bytes.
+struct alignas(64) TileConfig {
+  uint8_t palette = 1, start_row = 0;
+  uint8_t reserved[14] = {};
+  uint16_t colsb[16] = {};
+  uint8_t rows[16] = {};
+};
+inline void configure_tiles(int rows) {
+  TileConfig cfg;
+  for (int t = 0; t < 8; ++t) {
+    cfg.colsb[t] = 64;
+    cfg.rows[t] = static_cast<uint8_t>(t < 5 ? rows : 16);
+  }
+  __asm__ volatile("ldtilecfg %0" ::"m"(cfg));
+}
+inline void release_tiles() { __asm__ volatile("tilerelease" ::); }
+
+// Each panel's weights are one sequential stream; every chunk step also prefetches the tile
+// kAmxPrefetchBytes ahead in it, all 16 lines (the hardware prefetcher alone keeps too few requests in
+// flight: horizon-4 levels 25 -> 28-29 GB/s in the profile, docs/performance.md; 3 KiB is no better).
+constexpr uintptr_t kAmxPrefetchBytes = 2048;
+inline void prefetch_tile_ahead(const uint16_t* tile) {
+  for (uintptr_t line = 0; line < 16; ++line) detail::prefetch<3>(tile, kAmxPrefetchBytes + 64 * line);
+}
+
+// NP (1-4) weight panels against one column tile: C[p] in tmm p, columns in tmm4, weights rotating
+// through tmm5-7. Results to out[p] (16 x 16 floats each, row = column).
+template <int NP>
+inline void panels_one_tile(const uint16_t* w, int64_t chunks, const uint16_t* cols, int64_t col_stride_bytes,
+                            float (*out)[kAmxCols * kAmxRows]) {
+  static_assert(NP >= 1 && NP <= 4, "one-tile kernel: 1 to 4 panels");
+  const int64_t panel = chunks * kAmxRows * kAmxDepth;
+  FOREDIFF_TILE_ZERO(0);
+  if constexpr (NP > 1) FOREDIFF_TILE_ZERO(1);
+  if constexpr (NP > 2) FOREDIFF_TILE_ZERO(2);
+  if constexpr (NP > 3) FOREDIFF_TILE_ZERO(3);
+  for (int64_t k = 0; k < chunks; ++k) {
+    const uint16_t* wk = w + k * kAmxRows * kAmxDepth;
+    for (int p = 0; p < NP; ++p) prefetch_tile_ahead(wk + p * panel);
+    FOREDIFF_TILE_LOAD(4, cols + k * kAmxDepth, col_stride_bytes);
+    FOREDIFF_TILE_LOAD(5, wk, 64);
+    FOREDIFF_TILE_DP(0, 4, 5);
+    if constexpr (NP > 1) {
+      FOREDIFF_TILE_LOAD(6, wk + panel, 64);
+      FOREDIFF_TILE_DP(1, 4, 6);
+    }
+    if constexpr (NP > 2) {
+      FOREDIFF_TILE_LOAD(7, wk + 2 * panel, 64);
+      FOREDIFF_TILE_DP(2, 4, 7);
+    }
+    if constexpr (NP > 3) {
+      FOREDIFF_TILE_LOAD(5, wk + 3 * panel, 64);
+      FOREDIFF_TILE_DP(3, 4, 5);
+    }
+  }
+  FOREDIFF_TILE_STORE(0, out[0], 64);
+  if constexpr (NP > 1) FOREDIFF_TILE_STORE(1, out[1], 64);
+  if constexpr (NP > 2) FOREDIFF_TILE_STORE(2, out[2], 64);
+  if constexpr (NP > 3) FOREDIFF_TILE_STORE(3, out[3], 64);
+}
+
+// NP (1-2) weight panels against two column tiles: C[tile][p] in tmm 2 tile + p, columns in tmm4-5,
+// weights in tmm6-7. Results to out[2 tile + p].
+template <int NP>
+inline void panels_two_tiles(const uint16_t* w, int64_t chunks, const uint16_t* cols, int64_t col_stride_bytes,
+                             int64_t tile_stride, float (*out)[kAmxCols * kAmxRows]) {
+  static_assert(NP >= 1 && NP <= 2, "two-tile kernel: 1 or 2 panels");
+  const int64_t panel = chunks * kAmxRows * kAmxDepth;
+  FOREDIFF_TILE_ZERO(0);
+  FOREDIFF_TILE_ZERO(2);
+  if constexpr (NP > 1) {
+    FOREDIFF_TILE_ZERO(1);
+    FOREDIFF_TILE_ZERO(3);
+  }
+  for (int64_t k = 0; k < chunks; ++k) {
+    const uint16_t* wk = w + k * kAmxRows * kAmxDepth;
+    for (int p = 0; p < NP; ++p) prefetch_tile_ahead(wk + p * panel);
+    FOREDIFF_TILE_LOAD(4, cols + k * kAmxDepth, col_stride_bytes);
+    FOREDIFF_TILE_LOAD(5, cols + tile_stride + k * kAmxDepth, col_stride_bytes);
+    FOREDIFF_TILE_LOAD(6, wk, 64);
+    FOREDIFF_TILE_DP(0, 4, 6);
+    FOREDIFF_TILE_DP(2, 5, 6);
+    if constexpr (NP > 1) {
+      FOREDIFF_TILE_LOAD(7, wk + panel, 64);
+      FOREDIFF_TILE_DP(1, 4, 7);
+      FOREDIFF_TILE_DP(3, 5, 7);
+    }
+  }
+  FOREDIFF_TILE_STORE(0, out[0], 64);
+  FOREDIFF_TILE_STORE(2, out[2], 64);
+  if constexpr (NP > 1) {
+    FOREDIFF_TILE_STORE(1, out[1], 64);
+    FOREDIFF_TILE_STORE(3, out[3], 64);
+  }
+}
+
+#undef FOREDIFF_TILE_LOAD
+#undef FOREDIFF_TILE_STORE
+#undef FOREDIFF_TILE_ZERO
+#undef FOREDIFF_TILE_DP
+
+// One result tile (columns [c0, c0 + 16) x rows [r0, r0 + 16), both clipped) into the task's outputs.
+inline void emit_tile(const GemmTask& t, const float* tile, int64_t c0, int64_t r0) {
+  const int64_t ncols = std::min<int64_t>(kAmxCols, static_cast<int64_t>(t.in.size()) - c0);
+  const int64_t nrows = std::min<int64_t>(kAmxRows, t.w->rows - r0);
+  const float* bias = t.w->bias.data() + r0;
+  for (int64_t m = 0; m < ncols; ++m) {
+    float* o = t.out[static_cast<size_t>(c0 + m)] + r0;
+    const float* v = tile + m * kAmxRows;
+    for (int64_t n = 0; n < nrows; ++n) o[n] = t.relu ? std::max(v[n] + bias[n], 0.0f) : v[n] + bias[n];
+  }
+}
+
+}  // namespace amx_detail
+#endif
+
+// Rows [r0, r1) of a kBFloat16Amx task (r0 a multiple of kAmxRows, as split_rows gives), its columns
+// staged. Configures the calling thread's tiles and releases them on return.
+inline void amx_gemm_rows(const GemmTask& t, int64_t r0, int64_t r1) {
+  FOREDIFF_CHECK(t.w->type == WeightType::kBFloat16Amx && t.columns_bf16 && r0 % kAmxRows == 0,
+                 "amx_gemm_rows: needs bf16-amx weights, staged columns and a panel-aligned first row");
+  if (r0 >= r1) return;
+#if defined(FOREDIFF_AMX_COMPILED)
+  using namespace amx_detail;
+  const int64_t ncols = static_cast<int64_t>(t.in.size()), tiles = amx_column_tiles(ncols);
+  const int64_t depth = t.w->depth, chunks = round_up(depth, kAmxDepth) / kAmxDepth;
+  const int64_t col_stride = amx_column_stride(depth), tile_stride = kAmxCols * col_stride;
+  const int64_t panel = chunks * kAmxRows * kAmxDepth;
+  const uint16_t* w = t.w->b16.data();
+  const uint16_t* cols = t.columns_bf16;
+  const int64_t p0 = r0 / kAmxRows, p1 = (r1 + kAmxRows - 1) / kAmxRows;
+  alignas(64) float result[4][kAmxCols * kAmxRows];
+  configure_tiles(tiles == 1 ? static_cast<int>(ncols) : kAmxCols);
+  if (tiles == 1) {
+    for (int64_t p = p0; p < p1; p += 4) {
+      const uint16_t* wp = w + p * panel;
+      const int64_t np = std::min<int64_t>(4, p1 - p);
+      switch (np) {
+        case 4: panels_one_tile<4>(wp, chunks, cols, 2 * col_stride, result); break;
+        case 3: panels_one_tile<3>(wp, chunks, cols, 2 * col_stride, result); break;
+        case 2: panels_one_tile<2>(wp, chunks, cols, 2 * col_stride, result); break;
+        default: panels_one_tile<1>(wp, chunks, cols, 2 * col_stride, result); break;
+      }
+      for (int64_t i = 0; i < np; ++i) emit_tile(t, result[i], 0, (p + i) * kAmxRows);
+    }
+  } else {
+    for (int64_t p = p0; p < p1; p += 2) {
+      const uint16_t* wp = w + p * panel;
+      const int64_t np = std::min<int64_t>(2, p1 - p);
+      for (int64_t ct = 0; ct < tiles; ct += 2) {
+        const uint16_t* c = cols + ct * tile_stride;
+        if (np == 2) panels_two_tiles<2>(wp, chunks, c, 2 * col_stride, tile_stride, result);
+        else panels_two_tiles<1>(wp, chunks, c, 2 * col_stride, tile_stride, result);
+        for (int64_t tile = 0; tile < 2; ++tile)
+          for (int64_t i = 0; i < np; ++i)
+            if ((ct + tile) * kAmxCols < ncols)
+              emit_tile(t, result[2 * tile + i], (ct + tile) * kAmxCols, (p + i) * kAmxRows);
+      }
+    }
+  }
+  release_tiles();
+#else
+  FOREDIFF_CHECK(false, "amx_gemm_rows: this build has no AMX path (x86-64 Linux with GCC or Clang only)");
+#endif
+}
+
+}  // namespace infer
+}  // namespace forediff
