@@ -10,9 +10,9 @@ usage: compare_pytorch_inference.py BENCH_INFERENCE FOREDIFF_INFER [--threads 2]
    an observation file (point clouds, states and the initial noise).
 2. Times PyTorch: the U-Net eager and TorchScript-frozen (torch.jit.freeze(trace); the faster counts)
    and predict_action eager, each the median of --repeats after a warm-up.
-3. Runs BENCH_INFERENCE --checkpoint=... (the U-Net, f32 and bf16 weights) and FOREDIFF_INFER on the same
-   files (predict_action, f32 and bf16), compares forediff's actions with PyTorch's and prints the
-   speed-ups. Needs about 2 GB in the work folder (default: a temporary one, removed afterwards).
+3. Runs BENCH_INFERENCE --checkpoint=... (the U-Net, f32 and bf16 weights, and bf16-amx where the machine
+   has AMX tiles) and FOREDIFF_INFER on the same files (predict_action, the same weight types), compares
+   forediff's actions with PyTorch's and prints the speed-ups. Needs about 2 GB in the work folder (default: a temporary one, removed afterwards).
 """
 import argparse
 import json
@@ -130,16 +130,17 @@ def main():
     rows = {b["run_name"].split("/")[4]: b for b in data["benchmarks"] if b.get("aggregate_name") == "median"}
     result = {"torch_unet_eager_ms": eager_ms, "torch_unet_frozen_ms": frozen_ms,
               "torch_predict_action_ms": torch_action_ms}
-    for wt in ("f32", "bf16"):
+    weight_types = [wt for wt in ("f32", "bf16", "bf16-amx") if wt in rows]
+    for wt in weight_types:
         r = rows[wt]
         result[f"forediff_unet_{wt}_ms"] = r["ms"]
-        print(f"  forediff U-Net {wt:4s}  {r['ms']:9.1f} ms  (floor ratio {r['floor_ratio']:.2f}, "
+        print(f"  forediff U-Net {wt:8s}  {r['ms']:9.1f} ms  (floor ratio {r['floor_ratio']:.2f}, "
               f"{r['weight_GBps']:.1f} GB/s, probe {r['bw_probe_GBps']:.1f} GB/s)  "
               f"speed-up over PyTorch {torch_unet_ms / r['ms']:6.1f}x")
 
     # ---- forediff: predict_action on the same checkpoint and observations
     scale = float(torch_action.abs().max())
-    for wt in ("f32", "bf16"):
+    for wt in weight_types:
         out_path = os.path.join(workdir, f"actions_{wt}.safetensors")
         line = run_json([a.infer, "--checkpoint", checkpoint, "--obs", obs_path, "--out", out_path, "--weights", wt,
                          "--threads", str(a.threads), "--benchmark", str(a.repeats)]).strip().splitlines()[-1]
@@ -149,7 +150,7 @@ def main():
         ms = timing["ms_per_action_median"]
         result[f"forediff_predict_action_{wt}_ms"] = ms
         result[f"max_abs_action_error_{wt}"] = err
-        print(f"  forediff predict_action {wt:4s} {ms:9.1f} ms  speed-up over PyTorch "
+        print(f"  forediff predict_action {wt:8s} {ms:9.1f} ms  speed-up over PyTorch "
               f"{torch_action_ms / ms:6.1f}x;  max |action - PyTorch's| {err:.2e} (actions up to {scale:.2f})")
     result["action_scale"] = scale
     print(json.dumps(result))
