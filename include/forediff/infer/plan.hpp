@@ -56,10 +56,10 @@ class InferencePlan {
     normalizer_ = policy.normalizer();
     build_schedule(policy);
     layout(nullptr);  // measure the arena
-    const size_t staging_floats = (stage_columns(nullptr) + 1) / 2;
+    const size_t staging_floats = (assign_staging(nullptr) + 1) / 2;
     arena_ = AlignedBuffer<float>(arena_used_ + staging_floats);
     layout(arena_.data());
-    stage_columns(reinterpret_cast<uint16_t*>(arena_.data() + arena_used_));
+    assign_staging(reinterpret_cast<uint16_t*>(arena_.data() + arena_used_));
     sd_.clear();
     if (opt_.profile)
       for (const Phase& ph : unet_) {
@@ -345,7 +345,7 @@ class InferencePlan {
   // Points every bf16-amx GEMM at its part of one staging area for its bfloat16 columns (GEMMs of one
   // phase side by side, phases reusing it: a phase's columns are staged after the barrier ending the
   // previous phase). Returns the area's size in values; base null: only measure.
-  size_t stage_columns(uint16_t* base) {
+  size_t assign_staging(uint16_t* base) {
     size_t need = 0;
     for (std::vector<Phase>* phases : {&pre_, &unet_})
       for (Phase& ph : *phases) {
