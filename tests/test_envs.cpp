@@ -13,6 +13,7 @@
 #include <nlohmann/json.hpp>
 
 #include "forediff/envs/rollout.hpp"
+#include "forediff/infer/amx.hpp"
 #include "forediff/io/zarr.hpp"
 #include "forediff/models/checkpoint.hpp"
 
@@ -465,6 +466,17 @@ TEST(Envs, ClosedLoopEvaluationOfATinyRandomPolicy) {
     const std::string err =
         run_command(tool.string() + " --checkpoint " + ckpt + " --task nope --episodes 1 2>&1", status);
     EXPECT_EQ(status, 2) << err;
+    const std::string bad_weights =
+        run_command(tool.string() + " --checkpoint " + ckpt + " --task reach --episodes 1 --weights int4 2>&1", status);
+    EXPECT_EQ(status, 2) << bad_weights;
+    EXPECT_NE(bad_weights.find("--weights"), std::string::npos) << bad_weights;
+    if (forediff::infer::amx_available()) {  // the tiles' numeric mode runs the same episode
+      const std::string amx = run_command(
+          tool.string() + " --checkpoint " + ckpt + " --task reach --episodes 1 --seed 1 --threads 1 --weights bf16-amx 2>&1",
+          status);
+      ASSERT_EQ(status, 0) << amx;
+      EXPECT_EQ(nlohmann::json::parse(amx)["weights"], "bf16-amx");
+    }
   } else {
     std::fprintf(stderr, "note: %s not built; its command-line check was skipped\n", tool.c_str());
   }

@@ -220,10 +220,10 @@ inline void emit_tile(const GemmTask& t, const float* tile, int64_t c0, int64_t 
 // staged. Configures the calling thread's tiles and releases them on return. Without amx_available()
 // it is an error (a tile instruction there would be an illegal-instruction signal).
 inline void amx_gemm_rows(const GemmTask& t, int64_t r0, int64_t r1) {
+  if (r0 >= r1) return;
   FOREDIFF_CHECK(t.w->type == WeightType::kBFloat16Amx && t.columns_bf16 && r0 % kAmxRows == 0,
                  "amx_gemm_rows: needs bf16-amx weights, staged columns and a panel-aligned first row");
   FOREDIFF_CHECK(amx_available(), "amx_gemm_rows: this machine runs no AMX-BF16 tiles");
-  if (r0 >= r1) return;
 #if defined(FOREDIFF_AMX_COMPILED)
   using namespace amx_detail;
   const int64_t ncols = static_cast<int64_t>(t.in.size()), tiles = amx_column_tiles(ncols);
