@@ -22,7 +22,7 @@ const char* kUsage =
     "                     [--points P] [--noise STD] [--assets METAWORLD_ASSETS_DIR] [--weights f32|bf16|bf16-amx|zoo]\n"
     "Episode i resets with seed S + i. Clouds have the number of points the checkpoint's metadata names\n"
     "(num_points, or data.num_points of an embedded training config), else --points (default 512).\n"
-    "All running episodes share one predict_action call; --weights f32 (default for DDIM), bf16 or bf16-amx\n"
+    "All running episodes share one predict_action call; --weights f32 (the default), bf16 or bf16-amx\n"
     "runs the planned inference path (docs/performance.md), zoo the ordinary module forward.\n";
 
 double median(std::vector<double> v) {
@@ -100,8 +100,7 @@ int run(int argc, char** argv) {
                  o.cloud_channels, " channels, expected 3 or 6");
   // The planned inference path, built once for the full batch of episodes; while episodes finish, the
   // batch is padded with copies of the last running one (their actions are dropped).
-  const bool ddim = cfg.noise_scheduler.type == forediff::SchedulerType::DDIM;
-  const std::string weights = args.get("weights", ddim ? "f32" : "zoo");
+  const std::string weights = args.get("weights", "f32");
   std::unique_ptr<forediff::infer::InferencePlan> plan;
   forediff::ActionPredictor<float> predictor;
   if (weights != "zoo") {

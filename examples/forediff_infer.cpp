@@ -23,9 +23,9 @@ const char* kUsage =
     "Runs the policy on the observations (point_cloud [B, n_obs_steps, N, C], agent_pos [B, n_obs_steps, D],\n"
     "optional noise [B, horizon, action_dim]) and writes action and action_pred. Without noise the initial\n"
     "sample is drawn from --seed (default 0). --benchmark R times R further calls and prints JSON.\n"
-    "--weights f32 (default for DDIM policies) or bf16 runs the planned inference path (prepacked float32 /\n"
-    "bfloat16 weights); bf16-amx also rounds the U-Net's activations to bfloat16 and runs its GEMMs on AMX\n"
-    "tiles (Sapphire Rapids or later); zoo runs the ordinary module forward (the default for DDPM policies).\n";
+    "--weights f32 (the default) or bf16 runs the planned inference path (prepacked float32 / bfloat16\n"
+    "weights); bf16-amx also rounds the U-Net's activations to bfloat16 and runs its GEMMs on AMX tiles\n"
+    "(Sapphire Rapids or later); zoo runs the ordinary module forward.\n";
 
 using forediff::Tensor;
 
@@ -92,8 +92,7 @@ int run(int argc, char** argv) {
                    forediff::to_string(noise.shape()), " must be [", batch, ", ", cfg.horizon, ", ", cfg.action_dim, "]");
 
   forediff::Generator gen(static_cast<uint64_t>(seed));
-  const bool ddim = cfg.noise_scheduler.type == forediff::SchedulerType::DDIM;
-  const std::string weights = args.get("weights", ddim ? "f32" : "zoo");
+  const std::string weights = args.get("weights", "f32");
   std::unique_ptr<forediff::infer::InferencePlan> plan;
   if (weights != "zoo") {
     forediff::infer::PlanOptions po;

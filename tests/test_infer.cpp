@@ -326,7 +326,54 @@ TEST(InferPlan, Errors) {
   c.noise_scheduler.type = SchedulerType::DDPM;
   const Fixture g = make(c, 1, 8);
   o.batch = 1, o.num_points = 8;
-  EXPECT_THROW(InferencePlan(*g.policy, o), Error);
+  InferencePlan ddpm(*g.policy, o);
+  SampleOptions<float> noise_only;
+  noise_only.initial_noise = &g.noise;
+  EXPECT_THROW(ddpm.predict(g.obs, noise_only), Error);  // DDPM steps draw noise: a generator is needed
+}
+
+// DDPM (the original Diffusion Policy's sampler): every step draws noise from the generator, in the
+// scheduler's order, so with equal generators the plan follows the zoo policy's trajectory; fixed_small
+// over all 100 training steps, and fixed_large / epsilon / clipping over 20 (jumps of 5 steps).
+TEST(InferPlan, DdpmMatchesZooPolicy) {
+  for (int variant = 0; variant < 2; ++variant) {
+    PolicyConfig c = small_config("dp3");
+    c.noise_scheduler.type = SchedulerType::DDPM;
+    c.noise_scheduler.num_train_timesteps = 100;
+    if (variant == 0) {
+      c.num_inference_steps = 100;
+      c.noise_scheduler.variance_type = VarianceType::FixedSmall;
+    } else {
+      c.num_inference_steps = 20;
+      c.noise_scheduler.variance_type = VarianceType::FixedLarge;
+      c.noise_scheduler.prediction_type = PredictionType::Epsilon;
+      c.noise_scheduler.clip_sample = true;
+    }
+    const Fixture f = make(c, 2, 24);
+    Generator g_zoo(11);
+    SampleOptions<float> so;
+    so.generator = &g_zoo;
+    const PolicyOutput<float> ref = f.policy->predict_action(f.obs, so);
+    const double scale = std::max(1.0, max_abs(ref.action_pred));
+    PlanOptions o;
+    o.batch = 2, o.num_points = 24;
+    std::vector<float> first;
+    for (int threads : {1, 2}) {
+      o.threads = threads;
+      InferencePlan plan(*f.policy, o);
+      Generator g(11);
+      so.generator = &g;
+      const auto& out = plan.predict(f.obs, so);
+      EXPECT_LE(max_abs_diff(out.action_pred, ref.action_pred) / scale, kF32Tol) << "variant " << variant;
+      if (first.empty()) first = out.action_pred.to_vector();
+      else EXPECT_EQ(out.action_pred.to_vector(), first) << "1 and 2 threads differ";
+    }
+    o.weights = WeightType::kBFloat16;
+    InferencePlan bf(*f.policy, o);
+    Generator g(11);
+    so.generator = &g;
+    EXPECT_LE(max_abs_diff(bf.predict(f.obs, so).action_pred, ref.action_pred) / scale, kBf16Tol);
+  }
 }
 
 // ---- kernels against their twins ----

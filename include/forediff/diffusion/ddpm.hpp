@@ -60,6 +60,20 @@ class DDPMScheduler {
     }
   }
 
+  // The float factors of one step at `timestep` (shared by step() and by inference paths that run the
+  // update themselves): x0 from the model output by the prediction type (sqrt_a, sqrt_b), then
+  // prev = coeff_x0 * x0 + coeff_xt * sample + noise_std * noise, noise_std 0 at timestep 0.
+  struct StepFactors {
+    float sqrt_a, sqrt_b, coeff_x0, coeff_xt, noise_std;
+  };
+  StepFactors step_factors(int64_t timestep) const {
+    detail::check_timestep(schedule_, timestep, "DDPMScheduler::step_factors");
+    const Coefficients c = coefficients(timestep);
+    const float b_t = 1.0f - c.a_t, b_prev = 1.0f - c.a_prev;
+    return StepFactors{std::sqrt(c.a_t), std::sqrt(b_t), (std::sqrt(c.a_prev) * c.beta_t) / b_t,
+                       std::sqrt(c.alpha_t) * b_prev / b_t, timestep > 0 ? noise_std(timestep) : 0.0f};
+  }
+
   // One ancestral step from `timestep` to timestep - step_ratio. For timestep > 0 the noise is
   // `variance_noise` when given, else drawn from `generator` (randn in T); one of them is required
   // then, and both together are an error. timestep 0 adds no noise and draws nothing.
@@ -71,13 +85,9 @@ class DDPMScheduler {
     const char* op = "DDPMScheduler::step";
     detail::check_same_shape(model_output, "model_output", sample, "sample", op);
     detail::check_timestep(schedule_, timestep, op);
-    const Coefficients c = coefficients(timestep);
-    const float b_t = 1.0f - c.a_t;
-    const float b_prev = 1.0f - c.a_prev;
-    const T sqrt_a = static_cast<T>(std::sqrt(c.a_t));
-    const T sqrt_b = static_cast<T>(std::sqrt(b_t));
-    const T coeff_x0 = static_cast<T>((std::sqrt(c.a_prev) * c.beta_t) / b_t);
-    const T coeff_xt = static_cast<T>(std::sqrt(c.alpha_t) * b_prev / b_t);
+    const StepFactors f = step_factors(timestep);
+    const T sqrt_a = static_cast<T>(f.sqrt_a), sqrt_b = static_cast<T>(f.sqrt_b);
+    const T coeff_x0 = static_cast<T>(f.coeff_x0), coeff_xt = static_cast<T>(f.coeff_xt);
 
     Tensor<T> noise;
     const bool add_noise_term = timestep > 0;
@@ -93,7 +103,7 @@ class DDPMScheduler {
         noise = Tensor<T>::randn(sample.shape(), *generator);
       }
     }
-    const T c_noise = add_noise_term ? static_cast<T>(noise_std(timestep)) : T(0);
+    const T c_noise = static_cast<T>(f.noise_std);
 
     const Tensor<T> m = model_output.contiguous(), x = sample.contiguous();
     SchedulerStepOutput<T> out{Tensor<T>(sample.shape()), Tensor<T>(sample.shape())};

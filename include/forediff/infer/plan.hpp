@@ -2,7 +2,7 @@
 // count): weights prepacked (float32 or bfloat16) into the rows the GEMM kernel streams, every activation
 // in one arena (no heap allocation inside predict after construction), one thread team per call with
 // barriers between phases, the FiLM projections split into a per-timestep part (computed at build) and a
-// per-observation part (once per action). Supports dp3, foresight and lowdim policies with DDIM. The
+// per-observation part (once per action). Supports dp3, foresight and lowdim policies, DDIM and DDPM. The
 // U-Net's GEMMs run in the numeric mode PlanOptions::weights names (infer/kernels.hpp, infer/amx.hpp);
 // the encoder's and the FiLM projections' are always float32.
 #pragma once
@@ -43,8 +43,6 @@ class InferencePlan {
   InferencePlan(const DiffusionPolicy<float>& policy, const PlanOptions& options)
       : cfg_(policy.config()), opt_(options) {
     FOREDIFF_CHECK(opt_.batch > 0, "InferencePlan: batch must be positive, got ", opt_.batch);
-    FOREDIFF_CHECK(cfg_.noise_scheduler.type == SchedulerType::DDIM,
-                   "InferencePlan: only DDIM schedulers are planned (config uses DDPM)");
     if (cfg_.uses_point_cloud())
       FOREDIFF_CHECK(opt_.num_points > 0, "InferencePlan: num_points must be positive for policy '", cfg_.policy,
                      "', got ", opt_.num_points);
@@ -128,9 +126,13 @@ class InferencePlan {
     std::vector<GroupNormJob> norms;
     std::function<void(int tid, int nt, int step)> custom;
   };
+  // One denoising step's scheduler factors (DDIM: x0 and eps from the output, then sqrt_a_prev x0 + c_dir
+  // eps + c_noise z; DDPM: coeff_x0 x0 + coeff_xt x + c_noise z, z drawn where t > 0) and its timestep's
+  // embedding.
   struct StepInfo {
     int64_t t = 0;
     float sqrt_a = 0, sqrt_b = 0, sqrt_a_prev = 0, c_dir = 0, c_noise = 0;
+    float coeff_x0 = 0, coeff_xt = 0;
     std::vector<float> temb_mish;  // mish(step embedding) [dsed]
   };
   struct FilmBlock {  // the per-step FiLM add of one residual block
@@ -147,26 +149,47 @@ class InferencePlan {
     return it->second.contiguous();
   }
 
+  // The steps of the policy's scheduler, with the factors its step() uses (the DDPM ones from
+  // DDPMScheduler::step_factors; the DDIM ones as DDIMScheduler::step computes them).
   void build_schedule(const DiffusionPolicy<float>& policy) {
-    DDIMScheduler sch(cfg_.noise_scheduler);
-    sch.set_timesteps(cfg_.num_inference_steps);
+    ddpm_ = cfg_.noise_scheduler.type == SchedulerType::DDPM;
+    std::vector<int64_t> timesteps;
+    if (ddpm_) {
+      DDPMScheduler sch(cfg_.noise_scheduler);
+      sch.set_timesteps(cfg_.num_inference_steps);
+      for (int64_t t : sch.timesteps()) {
+        const DDPMScheduler::StepFactors f = sch.step_factors(t);
+        StepInfo s;
+        s.t = t;
+        s.sqrt_a = f.sqrt_a, s.sqrt_b = f.sqrt_b, s.coeff_x0 = f.coeff_x0, s.coeff_xt = f.coeff_xt;
+        s.c_noise = f.noise_std;
+        steps_.push_back(std::move(s));
+      }
+    } else {
+      DDIMScheduler sch(cfg_.noise_scheduler);
+      sch.set_timesteps(cfg_.num_inference_steps);
+      for (int64_t t : sch.timesteps()) {
+        StepInfo s;
+        s.t = t;
+        const int64_t prev = t - sch.step_ratio();
+        const float a_t = sch.schedule().alphas_cumprod[static_cast<size_t>(t)];
+        const float a_prev = sch.alpha_prod_prev(prev);
+        const float b_t = 1.0f - a_t;
+        const float var = sch.variance(t, prev);
+        const float std_dev = static_cast<float>(cfg_.noise_scheduler.eta) * std::sqrt(var);
+        s.sqrt_a = std::sqrt(a_t), s.sqrt_b = std::sqrt(b_t), s.sqrt_a_prev = std::sqrt(a_prev);
+        s.c_dir = std::sqrt(1.0f - a_prev - std_dev * std_dev), s.c_noise = std_dev;
+        steps_.push_back(std::move(s));
+      }
+    }
     NoGradGuard ng;
-    for (int64_t t : sch.timesteps()) {
-      StepInfo s;
-      s.t = t;
-      const int64_t prev = t - sch.step_ratio();
-      const float a_t = sch.schedule().alphas_cumprod[static_cast<size_t>(t)];
-      const float a_prev = sch.alpha_prod_prev(prev);
-      const float b_t = 1.0f - a_t;
-      const float var = sch.variance(t, prev);
-      const float std_dev = static_cast<float>(cfg_.noise_scheduler.eta) * std::sqrt(var);
-      s.sqrt_a = std::sqrt(a_t), s.sqrt_b = std::sqrt(b_t), s.sqrt_a_prev = std::sqrt(a_prev);
-      s.c_dir = std::sqrt(1.0f - a_prev - std_dev * std_dev), s.c_noise = std_dev;
-      const Tensor<float> emb = policy.model->step_embedding(Tensor<float>::full({1}, static_cast<float>(t))).value();
+    for (StepInfo& s : steps_) {
+      const Tensor<float> emb = policy.model->step_embedding(Tensor<float>::full({1}, static_cast<float>(s.t))).value();
       for (int64_t j = 0; j < emb.numel(); ++j) s.temb_mish.push_back(mish_reference(emb.data()[j]));
-      steps_.push_back(std::move(s));
     }
   }
+  // Whether a step draws noise from the generator (as the scheduler's step() does).
+  bool draws_noise(const StepInfo& s) const { return ddpm_ ? s.t > 0 : cfg_.noise_scheduler.eta > 0; }
 
   float* alloc(int64_t n) {
     float* p = arena_base_ ? arena_base_ + arena_used_ : nullptr;
@@ -689,8 +712,11 @@ class InferencePlan {
         for (int64_t l = 0; l < H; ++l)
           for (int64_t a = 0; a < Da; ++a) x_.row(b, l)[a] = static_cast<float>(so.generator->normal());
     }
-    if (cfg_.noise_scheduler.eta > 0)
-      FOREDIFF_CHECK(so.generator, "InferencePlan::predict: eta = ", cfg_.noise_scheduler.eta, " > 0 needs a generator");
+    bool noisy = false;
+    for (const StepInfo& s : steps_) noisy = noisy || draws_noise(s);
+    if (noisy)
+      FOREDIFF_CHECK(so.generator, "InferencePlan::predict: the ", ddpm_ ? "DDPM steps" : "DDIM steps with eta > 0",
+                     " draw noise and need a generator");
   }
 
   // Waits for the team (called by every thread of it, or by the only one).
@@ -725,12 +751,14 @@ class InferencePlan {
     if (ph.custom) ph.custom(tid, nt, step);
   }
 
-  void ddim_step(int step) {
+  // The scheduler's update of the trajectory after step `step`'s U-Net output (elementwise, in the
+  // order and with the factors of DDIMScheduler::step / DDPMScheduler::step, the noise drawn likewise).
+  void scheduler_step(int step) {
     const StepInfo& s = steps_[static_cast<size_t>(step)];
     const int64_t B = opt_.batch, H = cfg_.horizon, Da = cfg_.action_dim;
     const PredictionType pt = cfg_.noise_scheduler.prediction_type;
     const bool legacy = cfg_.noise_scheduler.legacy_sample_direction, clip = cfg_.noise_scheduler.clip_sample;
-    const bool noise = cfg_.noise_scheduler.eta > 0;
+    const bool noise = draws_noise(s);
     for (int64_t b = 0; b < B; ++b)
       for (int64_t l = 0; l < H; ++l)
         for (int64_t a = 0; a < Da; ++a) {
@@ -743,7 +771,7 @@ class InferencePlan {
             default: x0 = s.sqrt_a * xv - s.sqrt_b * m, eps = s.sqrt_a * m + s.sqrt_b * xv; break;
           }
           if (clip) x0 = std::clamp(x0, -1.0f, 1.0f);
-          float p = s.sqrt_a_prev * x0 + s.c_dir * eps;
+          float p = ddpm_ ? s.coeff_x0 * x0 + s.coeff_xt * xv : s.sqrt_a_prev * x0 + s.c_dir * eps;
           if (noise) p = p + s.c_noise * static_cast<float>(gen_->normal());
           xv = p;
         }
@@ -780,7 +808,7 @@ class InferencePlan {
       }
       if (timed) ++profiled_evaluations_;
       if (full) {
-        if (tid == 0) ddim_step(s);
+        if (tid == 0) scheduler_step(s);
         barrier(nt);
       }
     }
@@ -818,6 +846,7 @@ class InferencePlan {
   std::vector<PhaseTime> profile_;
   int64_t profiled_evaluations_ = 0;
   Phase cond_phase_;
+  bool ddpm_ = false;  // the policy's scheduler is DDPM (else DDIM)
   int64_t pad_ = 2, cond_ld_ = 0, state_ld_ = 0;
   float* cond_raw_ = nullptr;
   float* cond_mish_ = nullptr;
