@@ -1,10 +1,10 @@
 // Latency of the planned inference path (infer/plan.hpp): one U-Net evaluation and one full
 // predict_action (encoder + 10 DDIM steps), full DP3 MetaWorld size and a small size, batch 1 and 8,
-// 1 and 2 threads, float32 and bfloat16 weights (and bf16-amx, bfloat16 weights and columns on AMX tiles,
-// where the machine has them). Before the timings a bandwidth probe streams a 1 GiB
-// buffer; every timing also reports its ratio to the bandwidth floor of its weight bytes.
-// Counters: ms, weight_GBps (weight bytes / time), GFLOPs, floor_ratio (time / (bytes / probe bandwidth)).
-// Also: --zoo adds the ordinary Variable-path predict_action for comparison (slow at full size);
+// 1 and 2 threads, float32 and bfloat16 weights (and, where the machine has AMX tiles, bf16-amx: bfloat16
+// weights and columns, and int8-amx: int8 weights and columns). Before the timings a bandwidth probe streams
+// a 1 GiB buffer; every timing also reports its ratio to the bandwidth floor of its weight bytes. Counters:
+// ms, weight_GBps (weight bytes / time), GFLOPs, floor_ratio (time / (bytes / probe bandwidth)). Also: --zoo
+// adds the ordinary Variable-path predict_action for comparison (slow at full size);
 // --checkpoint=FILE times the "full" benchmarks on a policy checkpoint's weights instead of random ones
 // (benchmarks/compare_pytorch_inference.py passes the checkpoint it times PyTorch on);
 // --profile[=R] then times every U-Net phase of the full size at batch 1, 2 threads, each weight type
@@ -175,10 +175,11 @@ void run_zoo(benchmark::State& state, bool full, int64_t batch, int threads) {
   state.counters["ms"] = 1e3 * seconds / static_cast<double>(std::max<int64_t>(iters, 1));
 }
 
-// The weight types this machine runs: f32, bf16, and bf16-amx where it has AMX tiles.
+// The weight types this machine runs: f32, bf16, and bf16-amx / int8-amx where it has the tiles.
 std::vector<WeightType> weight_types() {
   std::vector<WeightType> types{WeightType::kFloat32, WeightType::kBFloat16};
-  if (forediff::infer::amx_available()) types.push_back(WeightType::kBFloat16Amx);
+  for (WeightType t : {WeightType::kBFloat16Amx, WeightType::kInt8Amx})
+    if (forediff::infer::amx_supports(t)) types.push_back(t);
   return types;
 }
 
@@ -213,14 +214,17 @@ void print_profile(int rounds) {
       row.seconds[k] += ph.seconds / static_cast<double>(plans[k]->profiled_evaluations());
       row.bytes[k] += ph.weight_bytes;
     }
-  std::printf("\nprofile: full size, batch 1, 2 threads, %d U-Net evaluations each, weight types alternated\n", rounds);
+  std::printf(
+      "\nprofile: full size, batch 1, 2 threads, %d U-Net evaluations each, weight types alternated\n",
+      rounds);
   std::printf("%8s %10s", "columns", "f32 MB");
   for (WeightType wt : types) std::printf(" %9s ms %8s GB/s", forediff::infer::weight_type_name(wt), "");
   for (size_t k = 1; k < nt; ++k) std::printf(" %8s", forediff::infer::weight_type_name(types[k]));
   std::printf("\n");
   std::vector<double> total(nt, 0.0);
   auto print_row = [&](const char* label, const std::vector<double>& sec, const std::vector<double>* bytes) {
-    std::printf("%8s %10s", label, bytes ? std::to_string(static_cast<long long>((*bytes)[0] * 1e-6)).c_str() : "");
+    std::printf("%8s %10s", label,
+                bytes ? std::to_string(static_cast<long long>((*bytes)[0] * 1e-6)).c_str() : "");
     for (size_t k = 0; k < nt; ++k)
       std::printf(" %12.2f %13.1f", 1e3 * sec[k], bytes && sec[k] > 0 ? (*bytes)[k] / sec[k] * 1e-9 : 0.0);
     for (size_t k = 1; k < nt; ++k) std::printf(" %7.2fx", sec[k] > 0 ? sec[0] / sec[k] : 0.0);
@@ -250,9 +254,13 @@ int main(int argc, char** argv) {
   benchmark::Initialize(&n, args.data());
   g_bandwidth = probe_bandwidth(2);
   const double bw1 = probe_bandwidth(1, size_t(1) << 30, 5);
-  std::printf("bandwidth probe (1 GiB streaming read, best pass): %.1f GB/s with 2 threads, %.1f GB/s with 1; kernels %s%s\n",
-              g_bandwidth * 1e-9, bw1 * 1e-9, forediff::infer::kernel_isa(),
-              forediff::infer::amx_available() ? ", AMX-BF16 tiles" : "");
+  std::printf(
+      "bandwidth probe (1 GiB streaming read, best pass): %.1f GB/s with 2 threads, %.1f GB/s with 1; "
+      "kernels %s%s\n",
+      g_bandwidth * 1e-9, bw1 * 1e-9, forediff::infer::kernel_isa(),
+      forediff::infer::amx_supports(WeightType::kInt8Amx) ? ", AMX-BF16 and AMX-INT8 tiles"
+      : forediff::infer::amx_available()                  ? ", AMX-BF16 tiles"
+                                                          : "");
   for (bool full : {false, true})
     for (bool whole : {false, true})
       for (int64_t batch : {1, 8})

@@ -19,11 +19,12 @@ namespace {
 
 const char* kUsage =
     "usage: forediff-eval --checkpoint POLICY.safetensors --task T --episodes N --seed S [--threads N]\n"
-    "                     [--points P] [--noise STD] [--assets METAWORLD_ASSETS_DIR] [--weights f32|bf16|bf16-amx|zoo]\n"
+    "                     [--points P] [--noise STD] [--assets METAWORLD_ASSETS_DIR]\n"
+    "                     [--weights f32|bf16|bf16-amx|int8-amx|zoo]\n"
     "Episode i resets with seed S + i. Clouds have the number of points the checkpoint's metadata names\n"
     "(num_points, or data.num_points of an embedded training config), else --points (default 512).\n"
-    "All running episodes share one predict_action call; --weights f32 (the default), bf16 or bf16-amx\n"
-    "runs the planned inference path (docs/performance.md), zoo the ordinary module forward.\n";
+    "All running episodes share one predict_action call; --weights f32 (the default), bf16, bf16-amx or\n"
+    "int8-amx runs the planned inference path (docs/performance.md), zoo the ordinary module forward.\n";
 
 double median(std::vector<double> v) {
   if (v.empty()) return 0;

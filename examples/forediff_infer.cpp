@@ -19,13 +19,16 @@ namespace {
 
 const char* kUsage =
     "usage: forediff-infer --checkpoint POLICY.safetensors --obs OBS.safetensors --out ACTIONS.safetensors\n"
-    "                      [--threads N] [--benchmark R] [--seed S] [--weights zoo|f32|bf16|bf16-amx]\n"
-    "Runs the policy on the observations (point_cloud [B, n_obs_steps, N, C], agent_pos [B, n_obs_steps, D],\n"
-    "optional noise [B, horizon, action_dim]) and writes action and action_pred. Without noise the initial\n"
-    "sample is drawn from --seed (default 0). --benchmark R times R further calls and prints JSON.\n"
+    "                      [--threads N] [--benchmark R] [--seed S]\n"
+    "                      [--weights zoo|f32|bf16|bf16-amx|int8-amx]\n"
+    "Runs the policy on the observations (point_cloud [B, n_obs_steps, N, C],\n"
+    "agent_pos [B, n_obs_steps, D], optional noise [B, horizon, action_dim]) and writes action and\n"
+    "action_pred. Without noise the initial sample is drawn from --seed (default 0). --benchmark R times\n"
+    "R further calls and prints JSON.\n"
     "--weights f32 (the default) or bf16 runs the planned inference path (prepacked float32 / bfloat16\n"
-    "weights); bf16-amx also rounds the U-Net's activations to bfloat16 and runs its GEMMs on AMX tiles\n"
-    "(Sapphire Rapids or later); zoo runs the ordinary module forward.\n";
+    "weights); bf16-amx also rounds the U-Net's activations to bfloat16, int8-amx quantises its weights and\n"
+    "activations to int8, and both run its GEMMs on AMX tiles (Sapphire Rapids or later); zoo runs the\n"
+    "ordinary module forward. docs/performance.md gives each mode's speed and error.\n";
 
 using forediff::Tensor;
 
@@ -66,7 +69,8 @@ int run(int argc, char** argv) {
   if (threads > 0) forediff::set_num_threads(static_cast<int>(threads));
   if (args.has("weights")) {
     const std::string w = args.get("weights", "");
-    if (w != "zoo") (void)forediff::infer::parse_weight_type(w, "--weights (zoo or a weight type)");  // before loading
+    if (w != "zoo")
+      (void)forediff::infer::parse_weight_type(w, "--weights (zoo or a weight type)");  // before loading
   }
 
   auto loaded = forediff::load_policy_checkpoint<float>(checkpoint);

@@ -466,14 +466,15 @@ TEST(Envs, ClosedLoopEvaluationOfATinyRandomPolicy) {
     const std::string err =
         run_command(tool.string() + " --checkpoint " + ckpt + " --task nope --episodes 1 2>&1", status);
     EXPECT_EQ(status, 2) << err;
-    const std::string bad_weights =
-        run_command(tool.string() + " --checkpoint " + ckpt + " --task reach --episodes 1 --weights int4 2>&1", status);
+    const std::string bad_weights = run_command(
+        tool.string() + " --checkpoint " + ckpt + " --task reach --episodes 1 --weights int4 2>&1", status);
     EXPECT_EQ(status, 2) << bad_weights;
     EXPECT_NE(bad_weights.find("--weights"), std::string::npos) << bad_weights;
     if (forediff::infer::amx_available()) {  // the tiles' numeric mode runs the same episode
-      const std::string amx = run_command(
-          tool.string() + " --checkpoint " + ckpt + " --task reach --episodes 1 --seed 1 --threads 1 --weights bf16-amx 2>&1",
-          status);
+      const std::string amx =
+          run_command(tool.string() + " --checkpoint " + ckpt +
+                          " --task reach --episodes 1 --seed 1 --threads 1 --weights bf16-amx 2>&1",
+                      status);
       ASSERT_EQ(status, 0) << amx;
       EXPECT_EQ(nlohmann::json::parse(amx)["weights"], "bf16-amx");
     }

@@ -6,6 +6,7 @@
 #include <atomic>
 #include <cmath>
 #include <cstdlib>
+#include <cstring>
 #include <new>
 
 #include "forediff/forediff.hpp"
@@ -111,6 +112,9 @@ PolicyOutput<float> planned(const Fixture& f, PlanOptions o) {
 constexpr double kF32Tol = 1e-4;
 // bfloat16 weights (8 significant bits): per-weight relative error 2^-9, a few 1e-3 on actions in [-2, 2].
 constexpr double kBf16Tol = 5e-2;
+// int8 weights and activations (per output channel / per column scales): a quantisation step of 1/254
+// of each vector's range, on both operands.
+constexpr double kInt8Tol = 1e-1;
 
 void check_policy(const PolicyConfig& cfg, int64_t batch) {
   const int64_t N = 24;
@@ -161,6 +165,23 @@ void check_policy(const PolicyConfig& cfg, int64_t batch) {
     o.threads = 1;
   } else {
     EXPECT_THROW(planned(f, o), Error);  // no tiles: a clear error, not a silent fallback
+  }
+  // int8-amx: int8 weights and columns; its twin runs anywhere, the tiles where the machine has them.
+  o.weights = WeightType::kInt8Amx;
+  o.reference = true;
+  const PolicyOutput<float> pi_ref = planned(f, o);
+  const double int8_twin = max_abs_diff(pi_ref.action_pred, ref.action_pred) / scale;
+  EXPECT_LE(int8_twin, kInt8Tol);
+  o.reference = false;
+  if (infer::amx_supports(WeightType::kInt8Amx)) {
+    const PolicyOutput<float> pi1 = planned(f, o);
+    o.threads = 2;
+    const PolicyOutput<float> pi2 = planned(f, o);
+    const double int8 = max_abs_diff(pi1.action_pred, ref.action_pred) / scale;
+    std::cout << "  int8-amx err " << int8 << " (its twin " << int8_twin << ")\n";
+    EXPECT_LE(int8, kInt8Tol);
+    EXPECT_EQ(pi1.action_pred.to_vector(), pi2.action_pred.to_vector()) << "int8-amx: 1 and 2 threads differ";
+    o.threads = 1;
   }
   o.weights = WeightType::kBFloat16;
 }
@@ -299,7 +320,8 @@ TEST(InferPlan, ReportsSizes) {
 }
 
 TEST(InferKernels, WeightTypeNames) {
-  for (WeightType t : {WeightType::kFloat32, WeightType::kBFloat16, WeightType::kBFloat16Amx})
+  for (WeightType t :
+       {WeightType::kFloat32, WeightType::kBFloat16, WeightType::kBFloat16Amx, WeightType::kInt8Amx})
     EXPECT_EQ(infer::parse_weight_type(infer::weight_type_name(t)), t);
   EXPECT_THROW(infer::parse_weight_type("int8"), Error);
 }
@@ -365,8 +387,10 @@ TEST(InferPlan, DdpmMatchesZooPolicy) {
       so.generator = &g;
       const auto& out = plan.predict(f.obs, so);
       EXPECT_LE(max_abs_diff(out.action_pred, ref.action_pred) / scale, kF32Tol) << "variant " << variant;
-      if (first.empty()) first = out.action_pred.to_vector();
-      else EXPECT_EQ(out.action_pred.to_vector(), first) << "1 and 2 threads differ";
+      if (first.empty())
+        first = out.action_pred.to_vector();
+      else
+        EXPECT_EQ(out.action_pred.to_vector(), first) << "1 and 2 threads differ";
     }
     o.weights = WeightType::kBFloat16;
     InferencePlan bf(*f.policy, o);
@@ -430,50 +454,81 @@ TEST(InferKernels, GemmMatchesReference) {
         }
 }
 
-// The AMX tiles against the reference twin on bf16-rounded columns: one-tile (up to 16 columns) and
-// two-tile kernels, partial panels and column tiles, depth padding, staging split over "threads".
+// The AMX tiles against the reference twin on the columns as the tiles see them (bf16-rounded, or
+// int8-quantised): one-tile (up to 16 columns) and two-tile kernels, partial panels and column tiles,
+// depth padding, staging split over "threads".
 TEST(InferKernels, AmxGemmMatchesReference) {
-  if (!infer::amx_available()) GTEST_SKIP() << "this machine runs no AMX-BF16 tiles";
-  Generator gen(4);
-  for (int64_t rows : {1, 13, 16, 40, 70, 130})  // partial and whole panels, 1-4 panels per call, tails
-    for (int64_t ncols : {1, 4, 7, 16, 17, 33, 40})  // one tile, two tiles, an odd third tile
-      for (int64_t depth : {16, 48, 96}) {  // half a chunk, 1.5 chunks, 3 chunks
-        const Tensor<float> w = Tensor<float>::randn({rows, depth}, gen);
-        const Tensor<float> x = Tensor<float>::randn({ncols, depth}, gen);
-        infer::PackedWeights pw;
-        pw.pack(rows, depth, WeightType::kBFloat16Amx, [&](int64_t r, int64_t j) { return w.data()[r * depth + j]; });
-        for (int64_t r = 0; r < rows; ++r) pw.bias[static_cast<size_t>(r)] = 0.1f * static_cast<float>(r) - 2.0f;
-        for (int64_t r = 0; r < rows; ++r)
-          for (int64_t j = 0; j < depth; ++j)
-            ASSERT_EQ(pw.at(r, j), infer::bf16_to_float(infer::float_to_bf16(w.data()[r * depth + j]))) << r << ", " << j;
-        std::vector<float> out(static_cast<size_t>(ncols * rows)), ref(out.size());
-        infer::GemmTask t, tr;
-        t.w = tr.w = &pw;
-        t.relu = tr.relu = rows == 40;
-        for (int64_t c = 0; c < ncols; ++c) {
-          t.in.push_back(x.data() + c * depth);
-          tr.in.push_back(x.data() + c * depth);
-          t.out.push_back(out.data() + c * rows);
-          tr.out.push_back(ref.data() + c * rows);
-        }
-        // Staging over 3 "threads" (shares of whole chunks), into a buffer that holds garbage before.
-        std::vector<uint16_t> staged(static_cast<size_t>(infer::amx_columns_size(t)), 0x7fc0);
-        t.columns_bf16 = staged.data();
-        for (int tid = 0; tid < 3; ++tid) infer::amx_stage_columns(t, tid, 3);
-        infer::amx_gemm_rows(t, 0, rows);
-        infer::gemm_reference(tr);
-        for (size_t i = 0; i < out.size(); ++i)
-          ASSERT_NEAR(out[i], ref[i], 1e-4) << "rows " << rows << " cols " << ncols << " depth " << depth << " at " << i;
-        std::vector<float> whole = out;
-        std::fill(out.begin(), out.end(), 0.0f);
-        for (int n : {2, 3})
-          for (int tid = 0; tid < n; ++tid) {
-            int64_t r0, r1;
-            infer::split_rows(t, tid, n, &r0, &r1);
-            infer::amx_gemm_rows(t, r0, r1);
+  int tested = 0;
+  for (WeightType wt : {WeightType::kBFloat16Amx, WeightType::kInt8Amx}) {
+    if (!infer::amx_supports(wt)) continue;
+    ++tested;
+    Generator gen(4);
+    for (int64_t rows : {1, 13, 16, 40, 70, 130})      // partial and whole panels, 1-4 panels per call, tails
+      for (int64_t ncols : {1, 4, 7, 16, 17, 33, 40})  // one tile, two tiles, an odd third tile
+        for (int64_t depth : {16, 48, 96, 144}) {      // within one chunk, across chunks, padded
+          const Tensor<float> w = Tensor<float>::randn({rows, depth}, gen);
+          const Tensor<float> x = Tensor<float>::randn({ncols, depth}, gen);
+          infer::PackedWeights pw;
+          pw.pack(rows, depth, wt, [&](int64_t r, int64_t j) { return w.data()[r * depth + j]; });
+          for (int64_t r = 0; r < rows; ++r)
+            pw.bias[static_cast<size_t>(r)] = 0.1f * static_cast<float>(r) - 2.0f;
+          for (int64_t r = 0; r < rows; ++r) {
+            const float* row = w.data() + r * depth;
+            const float scale = infer::int8_scale(row, depth);
+            for (int64_t j = 0; j < depth; ++j) {
+              const float want = wt == WeightType::kBFloat16Amx
+                                     ? infer::bf16_to_float(infer::float_to_bf16(row[j]))
+                                     : infer::quantize_int8(row[j], infer::int8_inverse_scale(scale)) * scale;
+              ASSERT_EQ(pw.at(r, j), want) << r << ", " << j;
+              if (wt == WeightType::kInt8Amx) {
+                ASSERT_NEAR(pw.at(r, j), row[j], 0.5f * scale + 1e-7f);
+              }
+            }
           }
-        EXPECT_EQ(out, whole);
-      }
+          std::vector<float> out(static_cast<size_t>(ncols * rows)), ref(out.size());
+          infer::GemmTask t, tr;
+          t.w = tr.w = &pw;
+          t.relu = tr.relu = rows == 40;
+          for (int64_t c = 0; c < ncols; ++c) {
+            t.in.push_back(x.data() + c * depth);
+            tr.in.push_back(x.data() + c * depth);
+            t.out.push_back(out.data() + c * rows);
+            tr.out.push_back(ref.data() + c * rows);
+          }
+          // Staging over 3 "threads" (shares of whole chunks), into a buffer that holds garbage before.
+          infer::AlignedBuffer<unsigned char> staged(static_cast<size_t>(infer::amx_staging_bytes(t)));
+          std::memset(staged.data(), 0x7f, staged.size());
+          t.staged = staged.data();
+          for (int tid = 0; tid < 3; ++tid) infer::amx_stage_columns(t, tid, 3);
+          infer::amx_gemm_rows(t, 0, rows);
+          infer::gemm_reference(tr);
+          for (size_t i = 0; i < out.size(); ++i)
+            ASSERT_NEAR(out[i], ref[i], 1e-4) << infer::weight_type_name(wt) << " rows " << rows << " cols "
+                                              << ncols << " depth " << depth << " at " << i;
+          std::vector<float> whole = out;
+          std::fill(out.begin(), out.end(), 0.0f);
+          for (int n : {2, 3})
+            for (int tid = 0; tid < n; ++tid) {
+              int64_t r0, r1;
+              infer::split_rows(t, tid, n, &r0, &r1);
+              infer::amx_gemm_rows(t, r0, r1);
+            }
+          EXPECT_EQ(out, whole);
+        }
+  }
+  if (tested == 0) GTEST_SKIP() << "this machine runs no AMX tiles";
+}
+
+TEST(InferKernels, Int8Quantisation) {
+  const float x[5] = {0.5f, -1.27f, 0.0f, 1.0f, -0.005f};
+  const float scale = infer::int8_scale(x, 5), inv = infer::int8_inverse_scale(scale);
+  EXPECT_FLOAT_EQ(scale, 0.01f);
+  EXPECT_EQ(infer::quantize_int8(x[0], inv), 50);
+  EXPECT_EQ(infer::quantize_int8(x[1], inv), -127);
+  EXPECT_EQ(infer::quantize_int8(x[4], inv), 0);              // -0.5 rounds to even
+  EXPECT_EQ(infer::quantize_int8(1e30f, inv), 127);           // clamped
+  EXPECT_EQ(infer::quantize_int8(std::nanf(""), inv), -127);  // defined, not undefined behaviour
+  EXPECT_EQ(infer::int8_inverse_scale(0.0f), 0.0f);           // an all-zero column quantises to zeros
 }
 
 TEST(InferKernels, Bf16RoundingAndMish) {

@@ -1,15 +1,17 @@
-// The AMX-BF16 path of the plan's GEMM (WeightType::kBFloat16Amx). Intel's tile unit (Sapphire Rapids
-// and later) multiplies a 16 x 32 bfloat16 tile by a 32 x 16 one into a 16 x 16 float tile in one
-// instruction, so at batch 1 a GEMM costs only the stream of its weights at every horizon, where the FMA
-// kernels spend 8 or 16 FMAs on each bf16 weight at horizons 8 and 16 and fall behind the memory
-// (docs/performance.md). The tile product takes bfloat16 on both sides: the activation columns are
-// rounded to bfloat16 once per GEMM (amx_stage_columns), which makes this a numeric mode of its own;
-// products are exact and sums float32.
+// The AMX paths of the plan's GEMM (WeightType::kBFloat16Amx, kInt8Amx). Intel's tile unit (Sapphire
+// Rapids and later) multiplies a 16 x 64-byte tile by a 64-byte x 16 one into a 16 x 16 tile of 32-bit
+// sums in one instruction (tdpbf16ps: bfloat16 pairs into float; tdpbssd: int8 fours into int32), so at
+// batch 1 a GEMM costs only the stream of its weights at every horizon, where the FMA kernels spend 8 or
+// 16 FMAs on each bf16 weight at horizons 8 and 16 and fall behind the memory (docs/performance.md). The
+// tile product takes the same type on both sides: the activation columns are rounded to bfloat16, or
+// quantised to int8 with one scale per column, once per GEMM (amx_stage_columns); that makes each a
+// numeric mode of its own. bf16 products are exact and summed in float; int8 sums are exact int32.
 //
-// Operands: C[m][n] += sum_k A[m][k] B[k][n], A = the staged columns (row m of A = GEMM column m, 32 depth
-// values), B = a weight tile in the pair layout of amx_storage_index; row m of C is then 16 consecutive
-// outputs of column m. The sum of one (row, column) depends on that row and column only, so any split of
-// the panels over threads gives bitwise the same results.
+// Operands: C[m][n] += sum_k A[m][k] B[k][n], A = the staged columns (row m of A = GEMM column m, 64
+// bytes of depth values), B = a weight tile in the layout of amx_storage_index / amx_int8_storage_index;
+// row m of C is then 16 consecutive outputs of column m. Both layouts make a tile 1 KiB and a depth chunk
+// 64 bytes, so one kernel serves both. The sum of one (row, column) depends on that row and column only,
+// so any split of the panels over threads gives bitwise the same results.
 //
 // Compiled on x86-64 Linux with GCC or Clang: the tile instructions are written as inline assembly, so no
 // -mamx flags are needed and builds for other x86 CPUs carry the path too; it runs only where
@@ -30,55 +32,90 @@
 namespace forediff {
 namespace infer {
 
-// Whether this process can run AMX-BF16 tiles: the CPU has AMX-TILE and AMX-BF16 (CPUID leaf 7), the OS
-// saves tile state (XCR0 bits 17-18), and Linux granted the process the tile data permission
-// (arch_prctl ARCH_REQ_XCOMP_PERM, Linux 5.16 or later). Asked once; the permission is process-wide.
-inline bool amx_available() {
+// Whether this process can run a type's tiles: the CPU has AMX-TILE and AMX-BF16 (kBFloat16Amx) or
+// AMX-INT8 (kInt8Amx) (CPUID leaf 7), the OS saves tile state (XCR0 bits 17-18), and Linux granted the
+// process the tile data permission (arch_prctl ARCH_REQ_XCOMP_PERM, Linux 5.16 or later). Asked once;
+// the permission is process-wide. False for the FMA types.
+inline bool amx_supports(WeightType type) {
 #if defined(FOREDIFF_AMX_COMPILED)
-  static const bool available = [] {
+  struct Support {
+    bool bf16 = false, int8 = false;
+  };
+  static const Support support = [] {
+    Support s;
     unsigned a = 0, b = 0, c = 0, d = 0;
-    if (!__get_cpuid(1, &a, &b, &c, &d) || !(c & (1u << 27))) return false;  // OSXSAVE: xgetbv works
-    if (!__get_cpuid_count(7, 0, &a, &b, &c, &d)) return false;
-    if (!(d & (1u << 24)) || !(d & (1u << 22))) return false;  // AMX-TILE, AMX-BF16
+    if (!__get_cpuid(1, &a, &b, &c, &d) || !(c & (1u << 27))) return s;           // OSXSAVE: xgetbv works
+    if (!__get_cpuid_count(7, 0, &a, &b, &c, &d) || !(d & (1u << 24))) return s;  // AMX-TILE
+    const bool bf16 = d & (1u << 22), int8 = d & (1u << 25);
     uint32_t xcr0_lo = 0, xcr0_hi = 0;
     __asm__ volatile("xgetbv" : "=a"(xcr0_lo), "=d"(xcr0_hi) : "c"(0));
-    if ((xcr0_lo & (3u << 17)) != (3u << 17)) return false;  // XTILECFG, XTILEDATA
+    if ((xcr0_lo & (3u << 17)) != (3u << 17)) return s;  // XTILECFG, XTILEDATA
     constexpr long kArchReqXcompPerm = 0x1023, kXfeatureXtiledata = 18;
-    return syscall(SYS_arch_prctl, kArchReqXcompPerm, kXfeatureXtiledata) == 0;
+    if (syscall(SYS_arch_prctl, kArchReqXcompPerm, kXfeatureXtiledata) != 0) return s;
+    s.bf16 = bf16, s.int8 = int8;
+    return s;
   }();
-  return available;
+  return type == WeightType::kBFloat16Amx ? support.bf16 : type == WeightType::kInt8Amx && support.int8;
 #else
+  (void)type;
   return false;
 #endif
 }
+// AMX-BF16 tiles (the kBFloat16Amx mode).
+inline bool amx_available() { return amx_supports(WeightType::kBFloat16Amx); }
 
 // Staged columns: tiles of 16 columns (an even number of tiles where there are several, for the
-// two-tile kernel; the padding columns are never read back), each column's bfloat16 values at a stride
-// of the padded depth plus one cache line, so a tile's 16 rows do not all fall into one L1 set.
-constexpr int64_t kAmxCols = 16;
-inline int64_t amx_column_stride(int64_t depth) { return round_up(depth, kAmxDepth) + kAmxDepth; }
+// two-tile kernel; the padding columns are never read back), each column's values (bfloat16, or int8)
+// in 64-byte depth chunks at a stride of its chunks plus one, so a tile's 16 rows do not all fall into
+// one L1 set; for int8, the column scales after the columns.
+constexpr int64_t kAmxCols = 16, kAmxChunkBytes = 64;
+inline int64_t amx_depth_chunks(const PackedWeights& w) {
+  const int64_t per_chunk = w.type == WeightType::kInt8Amx ? kAmxInt8Depth : kAmxDepth;
+  return round_up(w.depth, per_chunk) / per_chunk;
+}
+inline int64_t amx_column_stride_bytes(const PackedWeights& w) {
+  return (amx_depth_chunks(w) + 1) * kAmxChunkBytes;
+}
 inline int64_t amx_column_tiles(int64_t ncols) {
   const int64_t tiles = (ncols + kAmxCols - 1) / kAmxCols;
   return tiles > 1 ? round_up(tiles, 2) : tiles;
 }
-// Values of the staging buffer a task needs (GemmTask::columns_bf16).
-inline int64_t amx_columns_size(const GemmTask& t) {
-  return amx_column_tiles(static_cast<int64_t>(t.in.size())) * kAmxCols * amx_column_stride(t.w->depth);
+inline int64_t amx_staged_columns_bytes(const GemmTask& t) {
+  return amx_column_tiles(static_cast<int64_t>(t.in.size())) * kAmxCols * amx_column_stride_bytes(*t.w);
+}
+// Bytes of the staging buffer a task needs (GemmTask::staged), a multiple of 64.
+inline int64_t amx_staging_bytes(const GemmTask& t) {
+  const int64_t scales = t.w->type == WeightType::kInt8Amx ? static_cast<int64_t>(t.in.size()) * 4 : 0;
+  return amx_staged_columns_bytes(t) + round_up(scales, 64);
+}
+inline float* amx_column_scales(const GemmTask& t) {
+  return reinterpret_cast<float*>(t.staged + amx_staged_columns_bytes(t));
 }
 
-// Thread tid's share of staging: every column's depth chunks [k0, k1), rounded to bfloat16, and zeros in
-// the depth padding. Each share is whole 64-byte lines, so threads never write the same line. All
-// shares must be staged (a barrier) before any thread runs amx_gemm_rows on the task.
+// Thread tid's share of staging: every column's depth chunks [k0, k1), rounded to bfloat16 or quantised
+// to int8 (each thread finds the column's scale itself, thread 0 stores it), zeros in the depth padding.
+// Each share is whole 64-byte lines, so threads never write the same line. All shares must be staged
+// (a barrier) before any thread runs amx_gemm_rows on the task.
 inline void amx_stage_columns(const GemmTask& t, int tid, int nthreads) {
-  const int64_t depth = t.w->depth, chunks = round_up(depth, kAmxDepth) / kAmxDepth;
-  const int64_t stride = amx_column_stride(depth);
-  const int64_t j0 = chunks * tid / nthreads * kAmxDepth, j1 = chunks * (tid + 1) / nthreads * kAmxDepth;
+  const int64_t depth = t.w->depth, chunks = amx_depth_chunks(*t.w), stride = amx_column_stride_bytes(*t.w);
+  const bool int8 = t.w->type == WeightType::kInt8Amx;
+  const int64_t per_chunk = int8 ? kAmxInt8Depth : kAmxDepth;
+  const int64_t j0 = chunks * tid / nthreads * per_chunk, j1 = chunks * (tid + 1) / nthreads * per_chunk;
+  const int64_t used = std::min(j1, depth);
   for (size_t c = 0; c < t.in.size(); ++c) {
-    uint16_t* dst = t.columns_bf16 + static_cast<int64_t>(c) * stride;
+    unsigned char* column = t.staged + static_cast<int64_t>(c) * stride;
     const float* src = t.in[c];
-    const int64_t used = std::min(j1, depth);
-    for (int64_t j = j0; j < used; ++j) dst[j] = float_to_bf16(src[j]);
-    for (int64_t j = std::max(j0, depth); j < j1; ++j) dst[j] = 0;
+    if (int8) {
+      const float scale = int8_scale(src, depth), inv = int8_inverse_scale(scale);
+      if (tid == 0) amx_column_scales(t)[c] = scale;
+      int8_t* dst = reinterpret_cast<int8_t*>(column);
+      for (int64_t j = j0; j < used; ++j) dst[j] = quantize_int8(src[j], inv);
+      for (int64_t j = std::max(j0, depth); j < j1; ++j) dst[j] = 0;
+    } else {
+      uint16_t* dst = reinterpret_cast<uint16_t*>(column);
+      for (int64_t j = j0; j < used; ++j) dst[j] = float_to_bf16(src[j]);
+      for (int64_t j = std::max(j0, depth); j < j1; ++j) dst[j] = 0;
+    }
   }
 }
 
@@ -87,17 +124,25 @@ namespace amx_detail {
 
 // Tile registers by number; "memory" on loads and stores orders them against the plain stores and loads
 // of the staging and result buffers around them.
-#define FOREDIFF_TILE_LOAD(tmm, base, stride_bytes)                                                    \
+#define FOREDIFF_TILE_LOAD(tmm, base, stride_bytes)                                         \
   __asm__ volatile("tileloadd (%0,%1,1), %%tmm" #tmm ::"r"(static_cast<const void*>(base)), \
-                   "r"(static_cast<long>(stride_bytes))                                                \
+                   "r"(static_cast<long>(stride_bytes))                                     \
                    : "memory")
-#define FOREDIFF_TILE_STORE(tmm, base, stride_bytes)                                                      \
+#define FOREDIFF_TILE_STORE(tmm, base, stride_bytes)                                      \
   __asm__ volatile("tilestored %%tmm" #tmm ", (%0,%1,1)" ::"r"(static_cast<void*>(base)), \
-                   "r"(static_cast<long>(stride_bytes))                                                   \
+                   "r"(static_cast<long>(stride_bytes))                                   \
                    : "memory")
 #define FOREDIFF_TILE_ZERO(tmm) __asm__ volatile("tilezero %%tmm" #tmm ::)
-// C += A B: tdpbf16ps takes B, A, C in AT&T order.
-#define FOREDIFF_TILE_DP(c, a, b) __asm__ volatile("tdpbf16ps %%tmm" #b ", %%tmm" #a ", %%tmm" #c ::)
+// C += A B: the instructions take B, A, C in AT&T order.
+#define FOREDIFF_TILE_DP_BF16(c, a, b) __asm__ volatile("tdpbf16ps %%tmm" #b ", %%tmm" #a ", %%tmm" #c ::)
+#define FOREDIFF_TILE_DP_INT8(c, a, b) __asm__ volatile("tdpbssd %%tmm" #b ", %%tmm" #a ", %%tmm" #c ::)
+#define FOREDIFF_TILE_DP(c, a, b)     \
+  do {                                \
+    if constexpr (kInt8)              \
+      FOREDIFF_TILE_DP_INT8(c, a, b); \
+    else                              \
+      FOREDIFF_TILE_DP_BF16(c, a, b); \
+  } while (0)
 
 // Palette 1: tmm0-3 results and tmm4 columns with `rows` rows (the column count of a one-tile GEMM, 16
 // otherwise), tmm5-7 16 rows (weights, or the second column tile); every row 64 bytes.
@@ -121,25 +166,28 @@ inline void release_tiles() { __asm__ volatile("tilerelease" ::); }
 // kAmxPrefetchBytes ahead in it, all 16 lines (the hardware prefetcher alone keeps too few requests in
 // flight: horizon-4 levels 25 -> 28-29 GB/s in the profile, docs/performance.md; 3 KiB is no better).
 constexpr uintptr_t kAmxPrefetchBytes = 2048;
-inline void prefetch_tile_ahead(const uint16_t* tile) {
+inline void prefetch_tile_ahead(const unsigned char* tile) {
   for (uintptr_t line = 0; line < 16; ++line) detail::prefetch<3>(tile, kAmxPrefetchBytes + 64 * line);
 }
 
+// Weight tiles are kTileBytes, a panel `chunks` of them; the columns advance kAmxChunkBytes per chunk.
+constexpr int64_t kTileBytes = 1024;
+
 // NP (1-4) weight panels against one column tile: C[p] in tmm p, columns in tmm4, weights rotating
-// through tmm5-7. Results to out[p] (16 x 16 floats each, row = column).
-template <int NP>
-inline void panels_one_tile(const uint16_t* w, int64_t chunks, const uint16_t* cols, int64_t col_stride_bytes,
-                            float (*out)[kAmxCols * kAmxRows]) {
+// through tmm5-7. Results to out[p] (16 x 16 32-bit sums each, row = column).
+template <bool kInt8, int NP>
+inline void panels_one_tile(const unsigned char* w, int64_t chunks, const unsigned char* cols,
+                            int64_t col_stride_bytes, float (*out)[kAmxCols * kAmxRows]) {
   static_assert(NP >= 1 && NP <= 4, "one-tile kernel: 1 to 4 panels");
-  const int64_t panel = chunks * kAmxRows * kAmxDepth;
+  const int64_t panel = chunks * kTileBytes;
   FOREDIFF_TILE_ZERO(0);
   if constexpr (NP > 1) FOREDIFF_TILE_ZERO(1);
   if constexpr (NP > 2) FOREDIFF_TILE_ZERO(2);
   if constexpr (NP > 3) FOREDIFF_TILE_ZERO(3);
   for (int64_t k = 0; k < chunks; ++k) {
-    const uint16_t* wk = w + k * kAmxRows * kAmxDepth;
+    const unsigned char* wk = w + k * kTileBytes;
     for (int p = 0; p < NP; ++p) prefetch_tile_ahead(wk + p * panel);
-    FOREDIFF_TILE_LOAD(4, cols + k * kAmxDepth, col_stride_bytes);
+    FOREDIFF_TILE_LOAD(4, cols + k * kAmxChunkBytes, col_stride_bytes);
     FOREDIFF_TILE_LOAD(5, wk, 64);
     FOREDIFF_TILE_DP(0, 4, 5);
     if constexpr (NP > 1) {
@@ -163,11 +211,12 @@ inline void panels_one_tile(const uint16_t* w, int64_t chunks, const uint16_t* c
 
 // NP (1-2) weight panels against two column tiles: C[tile][p] in tmm 2 tile + p, columns in tmm4-5,
 // weights in tmm6-7. Results to out[2 tile + p].
-template <int NP>
-inline void panels_two_tiles(const uint16_t* w, int64_t chunks, const uint16_t* cols, int64_t col_stride_bytes,
-                             int64_t tile_stride, float (*out)[kAmxCols * kAmxRows]) {
+template <bool kInt8, int NP>
+inline void panels_two_tiles(const unsigned char* w, int64_t chunks, const unsigned char* cols,
+                             int64_t col_stride_bytes, int64_t tile_stride,
+                             float (*out)[kAmxCols * kAmxRows]) {
   static_assert(NP >= 1 && NP <= 2, "two-tile kernel: 1 or 2 panels");
-  const int64_t panel = chunks * kAmxRows * kAmxDepth;
+  const int64_t panel = chunks * kTileBytes;
   FOREDIFF_TILE_ZERO(0);
   FOREDIFF_TILE_ZERO(2);
   if constexpr (NP > 1) {
@@ -175,10 +224,10 @@ inline void panels_two_tiles(const uint16_t* w, int64_t chunks, const uint16_t* 
     FOREDIFF_TILE_ZERO(3);
   }
   for (int64_t k = 0; k < chunks; ++k) {
-    const uint16_t* wk = w + k * kAmxRows * kAmxDepth;
+    const unsigned char* wk = w + k * kTileBytes;
     for (int p = 0; p < NP; ++p) prefetch_tile_ahead(wk + p * panel);
-    FOREDIFF_TILE_LOAD(4, cols + k * kAmxDepth, col_stride_bytes);
-    FOREDIFF_TILE_LOAD(5, cols + tile_stride + k * kAmxDepth, col_stride_bytes);
+    FOREDIFF_TILE_LOAD(4, cols + k * kAmxChunkBytes, col_stride_bytes);
+    FOREDIFF_TILE_LOAD(5, cols + tile_stride + k * kAmxChunkBytes, col_stride_bytes);
     FOREDIFF_TILE_LOAD(6, wk, 64);
     FOREDIFF_TILE_DP(0, 4, 6);
     FOREDIFF_TILE_DP(2, 5, 6);
@@ -200,71 +249,102 @@ inline void panels_two_tiles(const uint16_t* w, int64_t chunks, const uint16_t* 
 #undef FOREDIFF_TILE_STORE
 #undef FOREDIFF_TILE_ZERO
 #undef FOREDIFF_TILE_DP
+#undef FOREDIFF_TILE_DP_BF16
+#undef FOREDIFF_TILE_DP_INT8
 
-// One result tile (columns [c0, c0 + 16) x rows [r0, r0 + 16), both clipped) into the task's outputs.
+// One result tile (columns [c0, c0 + 16) x rows [r0, r0 + 16), both clipped) into the task's outputs;
+// int8 sums scaled by their column's and row's scales.
+template <bool kInt8>
 inline void emit_tile(const GemmTask& t, const float* tile, int64_t c0, int64_t r0) {
   const int64_t ncols = std::min<int64_t>(kAmxCols, static_cast<int64_t>(t.in.size()) - c0);
   const int64_t nrows = std::min<int64_t>(kAmxRows, t.w->rows - r0);
   const float* bias = t.w->bias.data() + r0;
   for (int64_t m = 0; m < ncols; ++m) {
     float* o = t.out[static_cast<size_t>(c0 + m)] + r0;
-    const float* v = tile + m * kAmxRows;
-    for (int64_t n = 0; n < nrows; ++n) o[n] = t.relu ? std::max(v[n] + bias[n], 0.0f) : v[n] + bias[n];
+    if constexpr (kInt8) {
+      int32_t sums[kAmxRows];
+      std::memcpy(sums, tile + m * kAmxRows, sizeof(sums));
+      const float col_scale = amx_column_scales(t)[c0 + m];
+      const float* row_scale = t.w->row_scale.data() + r0;
+      for (int64_t n = 0; n < nrows; ++n) {
+        const float v = static_cast<float>(sums[n]) * col_scale * row_scale[n] + bias[n];
+        o[n] = t.relu ? std::max(v, 0.0f) : v;
+      }
+    } else {
+      const float* v = tile + m * kAmxRows;
+      for (int64_t n = 0; n < nrows; ++n) o[n] = t.relu ? std::max(v[n] + bias[n], 0.0f) : v[n] + bias[n];
+    }
   }
 }
 
-}  // namespace amx_detail
-#endif
-
-// Rows [r0, r1) of a kBFloat16Amx task (r0 a multiple of kAmxRows, as split_rows gives), its columns
-// staged. Configures the calling thread's tiles and releases them on return. Without amx_available()
-// it is an error (a tile instruction there would be an illegal-instruction signal).
-inline void amx_gemm_rows(const GemmTask& t, int64_t r0, int64_t r1) {
-  if (r0 >= r1) return;
-  FOREDIFF_CHECK(t.w->type == WeightType::kBFloat16Amx && t.columns_bf16 && r0 % kAmxRows == 0,
-                 "amx_gemm_rows: needs bf16-amx weights, staged columns and a panel-aligned first row");
-  FOREDIFF_CHECK(amx_available(), "amx_gemm_rows: this machine runs no AMX-BF16 tiles");
-#if defined(FOREDIFF_AMX_COMPILED)
-  using namespace amx_detail;
+// Rows [r0, r1) (panel-aligned r0) of a task whose columns are staged, on one tile type.
+template <bool kInt8>
+inline void gemm_panels(const GemmTask& t, const unsigned char* w, int64_t r0, int64_t r1) {
   const int64_t ncols = static_cast<int64_t>(t.in.size()), tiles = amx_column_tiles(ncols);
-  const int64_t depth = t.w->depth, chunks = round_up(depth, kAmxDepth) / kAmxDepth;
-  const int64_t col_stride = amx_column_stride(depth), tile_stride = kAmxCols * col_stride;
-  const int64_t panel = chunks * kAmxRows * kAmxDepth;
-  const uint16_t* w = t.w->b16.data();
-  const uint16_t* cols = t.columns_bf16;
+  const int64_t chunks = amx_depth_chunks(*t.w), col_stride = amx_column_stride_bytes(*t.w);
+  const int64_t tile_stride = kAmxCols * col_stride, panel = chunks * kTileBytes;
+  const unsigned char* cols = t.staged;
   const int64_t p0 = r0 / kAmxRows, p1 = (r1 + kAmxRows - 1) / kAmxRows;
   alignas(64) float result[4][kAmxCols * kAmxRows];
   configure_tiles(tiles == 1 ? static_cast<int>(ncols) : kAmxCols);
   if (tiles == 1) {
     for (int64_t p = p0; p < p1; p += 4) {
-      const uint16_t* wp = w + p * panel;
+      const unsigned char* wp = w + p * panel;
       const int64_t np = std::min<int64_t>(4, p1 - p);
       switch (np) {
-        case 4: panels_one_tile<4>(wp, chunks, cols, 2 * col_stride, result); break;
-        case 3: panels_one_tile<3>(wp, chunks, cols, 2 * col_stride, result); break;
-        case 2: panels_one_tile<2>(wp, chunks, cols, 2 * col_stride, result); break;
-        default: panels_one_tile<1>(wp, chunks, cols, 2 * col_stride, result); break;
+        case 4:
+          panels_one_tile<kInt8, 4>(wp, chunks, cols, col_stride, result);
+          break;
+        case 3:
+          panels_one_tile<kInt8, 3>(wp, chunks, cols, col_stride, result);
+          break;
+        case 2:
+          panels_one_tile<kInt8, 2>(wp, chunks, cols, col_stride, result);
+          break;
+        default:
+          panels_one_tile<kInt8, 1>(wp, chunks, cols, col_stride, result);
+          break;
       }
-      for (int64_t i = 0; i < np; ++i) emit_tile(t, result[i], 0, (p + i) * kAmxRows);
+      for (int64_t i = 0; i < np; ++i) emit_tile<kInt8>(t, result[i], 0, (p + i) * kAmxRows);
     }
   } else {
     for (int64_t p = p0; p < p1; p += 2) {
-      const uint16_t* wp = w + p * panel;
+      const unsigned char* wp = w + p * panel;
       const int64_t np = std::min<int64_t>(2, p1 - p);
       for (int64_t ct = 0; ct < tiles; ct += 2) {
-        const uint16_t* c = cols + ct * tile_stride;
-        if (np == 2) panels_two_tiles<2>(wp, chunks, c, 2 * col_stride, tile_stride, result);
-        else panels_two_tiles<1>(wp, chunks, c, 2 * col_stride, tile_stride, result);
+        const unsigned char* c = cols + ct * tile_stride;
+        if (np == 2)
+          panels_two_tiles<kInt8, 2>(wp, chunks, c, col_stride, tile_stride, result);
+        else
+          panels_two_tiles<kInt8, 1>(wp, chunks, c, col_stride, tile_stride, result);
         for (int64_t tile = 0; tile < 2; ++tile)
           for (int64_t i = 0; i < np; ++i)
             if ((ct + tile) * kAmxCols < ncols)
-              emit_tile(t, result[2 * tile + i], (ct + tile) * kAmxCols, (p + i) * kAmxRows);
+              emit_tile<kInt8>(t, result[2 * tile + i], (ct + tile) * kAmxCols, (p + i) * kAmxRows);
       }
     }
   }
   release_tiles();
-#else
-  FOREDIFF_CHECK(false, "amx_gemm_rows: this build has no AMX path (x86-64 Linux with GCC or Clang only)");
+}
+
+}  // namespace amx_detail
+#endif
+
+// Rows [r0, r1) of an AMX task (runs_on_amx; r0 a multiple of kAmxRows, as split_rows gives), its
+// columns staged. Configures the calling thread's tiles and releases them on return. Without
+// amx_supports(type) it is an error (a tile instruction there would be an illegal-instruction signal).
+inline void amx_gemm_rows(const GemmTask& t, int64_t r0, int64_t r1) {
+  if (r0 >= r1) return;
+  FOREDIFF_CHECK(
+      runs_on_amx(t.w->type) && t.staged && r0 % kAmxRows == 0,
+      "amx_gemm_rows: needs bf16-amx or int8-amx weights, staged columns and a panel-aligned first row");
+  FOREDIFF_CHECK(amx_supports(t.w->type), "amx_gemm_rows: this machine runs no ", weight_type_name(t.w->type),
+                 " tiles");
+#if defined(FOREDIFF_AMX_COMPILED)
+  if (t.w->type == WeightType::kInt8Amx)
+    amx_detail::gemm_panels<true>(t, reinterpret_cast<const unsigned char*>(t.w->i8.data()), r0, r1);
+  else
+    amx_detail::gemm_panels<false>(t, reinterpret_cast<const unsigned char*>(t.w->b16.data()), r0, r1);
 #endif
 }
 

@@ -30,17 +30,32 @@ namespace infer {
 // kFloat32, kBFloat16: float32 / bfloat16 weights times float32 activations, on the FMA kernels below.
 // kBFloat16Amx: bfloat16 weights times activations rounded to bfloat16, on AMX tiles (infer/amx.hpp;
 // needs AMX-BF16 at run time, see amx_available()).
-enum class WeightType { kFloat32, kBFloat16, kBFloat16Amx };
+// kInt8Amx: int8 weights (one scale per output channel) times int8 activations (one scale per column,
+// i.e. per position and batch element, from the column's largest magnitude), exact int32 sums, on AMX
+// tiles (needs AMX-INT8).
+enum class WeightType { kFloat32, kBFloat16, kBFloat16Amx, kInt8Amx };
 
 inline const char* weight_type_name(WeightType t) {
-  return t == WeightType::kFloat32 ? "f32" : t == WeightType::kBFloat16 ? "bf16" : "bf16-amx";
+  switch (t) {
+    case WeightType::kFloat32:
+      return "f32";
+    case WeightType::kBFloat16:
+      return "bf16";
+    case WeightType::kBFloat16Amx:
+      return "bf16-amx";
+    default:
+      return "int8-amx";
+  }
 }
+// Whether a weight type runs on the AMX tiles (infer/amx.hpp) rather than the FMA kernels.
+inline bool runs_on_amx(WeightType t) { return t == WeightType::kBFloat16Amx || t == WeightType::kInt8Amx; }
 // The WeightType of a name weight_type_name gives; anything else is an error naming the choices,
 // prefixed by `what` (where the name came from, e.g. a command-line option).
 inline WeightType parse_weight_type(const std::string& name, const std::string& what = "weight type") {
-  for (WeightType t : {WeightType::kFloat32, WeightType::kBFloat16, WeightType::kBFloat16Amx})
+  for (WeightType t :
+       {WeightType::kFloat32, WeightType::kBFloat16, WeightType::kBFloat16Amx, WeightType::kInt8Amx})
     if (name == weight_type_name(t)) return t;
-  FOREDIFF_CHECK(false, what, ": expected f32, bf16 or bf16-amx, got '", name, "'");
+  FOREDIFF_CHECK(false, what, ": expected f32, bf16, bf16-amx or int8-amx, got '", name, "'");
   return WeightType::kFloat32;
 }
 
@@ -70,6 +85,22 @@ inline float bf16_to_float(uint16_t h) {
   std::memcpy(&f, &u, 4);
   return f;
 }
+
+// Symmetric int8 quantisation: scale = largest |value| / 127 (0 for an all-zero vector), q = x / scale
+// rounded to nearest even, within [-127, 127]. Branch-free (loops over it vectorise); NaN gives -127,
+// never undefined behaviour.
+inline float int8_scale(const float* x, int64_t n) {
+  float m = 0.0f;
+  for (int64_t i = 0; i < n; ++i) m = std::max(m, std::fabs(x[i]));
+  return m / 127.0f;
+}
+inline int8_t quantize_int8(float x, float inv_scale) {
+  float v = x * inv_scale;
+  v = v >= -127.0f ? (v <= 127.0f ? v : 127.0f) : -127.0f;
+  constexpr float kRound = 12582912.0f;  // 1.5 * 2^23: adding and subtracting it rounds to nearest even
+  return static_cast<int8_t>(static_cast<int32_t>((v + kRound) - kRound));
+}
+inline float int8_inverse_scale(float scale) { return scale > 0.0f ? 1.0f / scale : 0.0f; }
 
 // A zero-filled, fixed-size buffer (the plan's arena and packed weights), 64-byte aligned. Buffers of
 // kHugePageBytes or more start on a huge-page boundary and ask Linux for transparent huge pages (a hint
@@ -147,11 +178,19 @@ inline int64_t bf16_storage_index(int64_t depth, int64_t j) {
 // (both zero-padded); panel p's chunks are contiguous 1 KiB tiles, and a tile holds its 16 rows'
 // values in pairs: value (n, 2i + q) of the tile at 32 i + 2 n + q (the "VNNI" pair layout the tile
 // product reads as its second operand). Returns the storage index of value (r, j).
-constexpr int64_t kAmxRows = 16, kAmxDepth = 32;
+// The int8 layout (kInt8Amx) is the same with chunks of kAmxInt8Depth values held in fours: value
+// (n, 4i + q) of a tile at 64 i + 4 n + q.
+constexpr int64_t kAmxRows = 16, kAmxDepth = 32, kAmxInt8Depth = 64;
 inline int64_t amx_storage_index(int64_t depth, int64_t r, int64_t j) {
   const int64_t chunks = round_up(depth, kAmxDepth) / kAmxDepth;
   const int64_t p = r / kAmxRows, n = r % kAmxRows, k = j / kAmxDepth, i = j % kAmxDepth / 2, q = j % 2;
   return ((p * chunks + k) * 16 + i) * 32 + 2 * n + q;
+}
+inline int64_t amx_int8_storage_index(int64_t depth, int64_t r, int64_t j) {
+  const int64_t chunks = round_up(depth, kAmxInt8Depth) / kAmxInt8Depth;
+  const int64_t p = r / kAmxRows, n = r % kAmxRows, k = j / kAmxInt8Depth, i = j % kAmxInt8Depth / 4,
+                q = j % 4;
+  return ((p * chunks + k) * 16 + i) * 64 + 4 * n + q;
 }
 
 // Weight rows of one GEMM: rows x depth (depth a multiple of kDepthAlign, zero-padded), in float32 or
@@ -161,6 +200,8 @@ struct PackedWeights {
   WeightType type = WeightType::kFloat32;
   AlignedBuffer<float> f32;
   AlignedBuffer<uint16_t> b16;
+  AlignedBuffer<int8_t> i8;
+  std::vector<float> row_scale;  // kInt8Amx: value = i8 * row_scale[row]
   std::vector<float> bias;
 
   // Packs from a row-major float matrix: value(r, j) for j < used_depth, zeros beyond.
@@ -179,21 +220,42 @@ struct PackedWeights {
       for (int64_t i = 0; i < r; ++i)
         for (int64_t j = 0; j < d; ++j)
           b16.data()[i * d + bf16_storage_index(d, j)] = float_to_bf16(value(i, j));
-    } else {
+    } else if (t == WeightType::kBFloat16Amx) {
       b16 = AlignedBuffer<uint16_t>(static_cast<size_t>(round_up(r, kAmxRows) * round_up(d, kAmxDepth)));
       for (int64_t i = 0; i < r; ++i)
         for (int64_t j = 0; j < d; ++j) b16.data()[amx_storage_index(d, i, j)] = float_to_bf16(value(i, j));
+    } else {
+      i8 = AlignedBuffer<int8_t>(static_cast<size_t>(round_up(r, kAmxRows) * round_up(d, kAmxInt8Depth)));
+      row_scale.assign(static_cast<size_t>(r), 0.0f);
+      std::vector<float> row(static_cast<size_t>(d));
+      for (int64_t i = 0; i < r; ++i) {
+        for (int64_t j = 0; j < d; ++j) row[static_cast<size_t>(j)] = value(i, j);
+        const float scale = int8_scale(row.data(), d), inv = int8_inverse_scale(scale);
+        row_scale[static_cast<size_t>(i)] = scale;
+        for (int64_t j = 0; j < d; ++j)
+          i8.data()[amx_int8_storage_index(d, i, j)] = quantize_int8(row[static_cast<size_t>(j)], inv);
+      }
     }
   }
   float at(int64_t r, int64_t j) const {
     switch (type) {
-      case WeightType::kFloat32: return f32.data()[r * depth + j];
-      case WeightType::kBFloat16: return bf16_to_float(b16.data()[r * depth + bf16_storage_index(depth, j)]);
-      default: return bf16_to_float(b16.data()[amx_storage_index(depth, r, j)]);
+      case WeightType::kFloat32:
+        return f32.data()[r * depth + j];
+      case WeightType::kBFloat16:
+        return bf16_to_float(b16.data()[r * depth + bf16_storage_index(depth, j)]);
+      case WeightType::kBFloat16Amx:
+        return bf16_to_float(b16.data()[amx_storage_index(depth, r, j)]);
+      default:
+        return static_cast<float>(i8.data()[amx_int8_storage_index(depth, r, j)]) *
+               row_scale[static_cast<size_t>(r)];
     }
   }
-  // Bytes streamed per GEMM (the AMX layout's padding included).
-  size_t bytes() const { return type == WeightType::kFloat32 ? f32.size() * 4 : b16.size() * 2; }
+  // Bytes streamed per GEMM (the AMX layouts' padding included).
+  size_t bytes() const {
+    return type == WeightType::kFloat32   ? f32.size() * 4
+           : type == WeightType::kInt8Amx ? i8.size()
+                                          : b16.size() * 2;
+  }
 };
 
 // One GEMM of the plan: out[c][r] = bias[r] + sum_j W[r][j] * in[c][j] for every column c; in[c] points
@@ -205,9 +267,10 @@ struct GemmTask {
   std::vector<float*> out;
   int64_t col_tile = 0;
   bool relu = false;  // apply max(0, .) on store
-  // kBFloat16Amx only: where the columns are staged in bfloat16 (amx_stage_columns; amx_columns_size
-  // values). The plan points it into its arena.
-  uint16_t* columns_bf16 = nullptr;
+  // AMX types only: where the columns are staged, rounded to bfloat16 or quantised to int8 with their
+  // scales (amx_stage_columns; amx_staging_bytes bytes, 64-byte aligned). The plan points it into its
+  // arena.
+  unsigned char* staged = nullptr;
 };
 
 namespace detail {
@@ -462,9 +525,10 @@ inline void gemm_rows_impl(const GemmTask& t, const WT* w, int64_t r0, int64_t r
 }  // namespace detail
 
 // Rows [r0, r1) of a GEMM task (the part one thread streams).
-// kBFloat16Amx tasks run on amx_gemm_rows (infer/amx.hpp) instead.
+// AMX tasks (runs_on_amx) run on amx_gemm_rows (infer/amx.hpp) instead.
 inline void gemm_rows(const GemmTask& t, int64_t r0, int64_t r1) {
-  FOREDIFF_CHECK(t.w->type != WeightType::kBFloat16Amx, "gemm_rows: bf16-amx weights run on amx_gemm_rows");
+  FOREDIFF_CHECK(!runs_on_amx(t.w->type), "gemm_rows: ", weight_type_name(t.w->type),
+                 " weights run on amx_gemm_rows");
   if (r0 >= r1) return;
   if (t.w->type == WeightType::kFloat32)
     detail::gemm_rows_impl<float>(t, t.w->f32.data(), r0, r1);
@@ -476,9 +540,9 @@ inline void gemm_rows(const GemmTask& t, int64_t r0, int64_t r1) {
 inline void split_rows(const GemmTask& t, int tid, int nthreads, int64_t* r0, int64_t* r1) {
   const int64_t ncols = static_cast<int64_t>(t.in.size());
   const int64_t n = t.col_tile > 0 ? std::min(ncols, t.col_tile) : ncols;
-  const int64_t mr = t.w->type == WeightType::kFloat32  ? detail::sweep_rows<float>(n)
+  const int64_t mr = t.w->type == WeightType::kFloat32    ? detail::sweep_rows<float>(n)
                      : t.w->type == WeightType::kBFloat16 ? detail::sweep_rows<uint16_t>(n)
-                                                          : kAmxRows;  // whole panels
+                                                          : kAmxRows;  // AMX: whole panels
   const int64_t rows = t.w->rows;
   const int64_t blocks = (rows + mr - 1) / mr;
   const int64_t b0 = blocks * tid / nthreads, b1 = blocks * (tid + 1) / nthreads;
@@ -486,21 +550,27 @@ inline void split_rows(const GemmTask& t, int tid, int nthreads, int64_t* r0, in
   *r1 = std::min(rows, b1 * mr);
 }
 
-// Reference twin: the same GEMM with a plain double-accumulated loop (kBFloat16Amx: on the columns
-// rounded to bfloat16, as the tiles see them).
+// Reference twin: the same GEMM with a plain double-accumulated loop (AMX types: on the columns as the
+// tiles see them, rounded to bfloat16 or quantised to int8 and scaled back).
 inline void gemm_reference(const GemmTask& t) {
-  const bool bf16_columns = t.w->type == WeightType::kBFloat16Amx;
-  for (size_t c = 0; c < t.in.size(); ++c)
+  const WeightType type = t.w->type;
+  for (size_t c = 0; c < t.in.size(); ++c) {
+    const float scale = type == WeightType::kInt8Amx ? int8_scale(t.in[c], t.w->depth) : 0.0f;
+    const float inv = int8_inverse_scale(scale);
     for (int64_t r = 0; r < t.w->rows; ++r) {
       double s = t.w->bias[static_cast<size_t>(r)];
       for (int64_t j = 0; j < t.w->depth; ++j) {
-        const float x = bf16_columns ? bf16_to_float(float_to_bf16(t.in[c][j])) : t.in[c][j];
+        const float v = t.in[c][j];
+        const float x = type == WeightType::kBFloat16Amx ? bf16_to_float(float_to_bf16(v))
+                        : type == WeightType::kInt8Amx   ? static_cast<float>(quantize_int8(v, inv)) * scale
+                                                         : v;
         s += static_cast<double>(t.w->at(r, j)) * x;
       }
       float v = static_cast<float>(s);
       if (t.relu) v = std::max(v, 0.0f);
       t.out[c][r] = v;
     }
+  }
 }
 
 // e^x for x in [-87, 20] (arguments are clamped to it), relative error about 2e-7: Cody-Waite range

@@ -24,7 +24,7 @@ namespace infer {
 struct PlanOptions {
   int64_t batch = 1;
   int64_t num_points = 0;  // N of the point clouds the plan takes (required for point-cloud policies)
-  WeightType weights = WeightType::kFloat32;  // kBFloat16Amx needs amx_available() (or reference)
+  WeightType weights = WeightType::kFloat32;  // the AMX types need amx_supports(weights) (or reference)
   int threads = 0;         // 0: forediff::get_num_threads() at construction
   bool reference = false;  // run the plain reference twin of every kernel, single-threaded
   bool profile = false;    // time every U-Net phase (see InferencePlan::profile)
@@ -46,18 +46,20 @@ class InferencePlan {
     if (cfg_.uses_point_cloud())
       FOREDIFF_CHECK(opt_.num_points > 0, "InferencePlan: num_points must be positive for policy '", cfg_.policy,
                      "', got ", opt_.num_points);
-    FOREDIFF_CHECK(opt_.weights != WeightType::kBFloat16Amx || opt_.reference || amx_available(),
-                   "InferencePlan: bf16-amx weights need AMX-BF16 tiles (Intel Xeon Sapphire Rapids or later, Linux "
-                   "5.16 or later), which this machine does not offer; use bf16");
+    FOREDIFF_CHECK(
+        !runs_on_amx(opt_.weights) || opt_.reference || amx_supports(opt_.weights),
+        "InferencePlan: ", weight_type_name(opt_.weights),
+        " weights need AMX tiles (AMX-BF16 / AMX-INT8: Intel Xeon Sapphire "
+        "Rapids or later, Linux 5.16 or later), which this machine does not offer; use f32 or bf16");
     threads_ = opt_.reference ? 1 : (opt_.threads > 0 ? opt_.threads : get_num_threads());
     sd_ = policy.full_state_dict();
     normalizer_ = policy.normalizer();
     build_schedule(policy);
     layout(nullptr);  // measure the arena
-    const size_t staging_floats = (assign_staging(nullptr) + 1) / 2;
+    const size_t staging_floats = (assign_staging(nullptr) + sizeof(float) - 1) / sizeof(float);
     arena_ = AlignedBuffer<float>(arena_used_ + staging_floats);
     layout(arena_.data());
-    assign_staging(reinterpret_cast<uint16_t*>(arena_.data() + arena_used_));
+    assign_staging(reinterpret_cast<unsigned char*>(arena_.data() + arena_used_));
     sd_.clear();
     if (opt_.profile)
       for (const Phase& ph : unet_) {
@@ -184,7 +186,8 @@ class InferencePlan {
     }
     NoGradGuard ng;
     for (StepInfo& s : steps_) {
-      const Tensor<float> emb = policy.model->step_embedding(Tensor<float>::full({1}, static_cast<float>(s.t))).value();
+      const Tensor<float> emb =
+          policy.model->step_embedding(Tensor<float>::full({1}, static_cast<float>(s.t))).value();
       for (int64_t j = 0; j < emb.numel(); ++j) s.temb_mish.push_back(mish_reference(emb.data()[j]));
     }
   }
@@ -365,18 +368,18 @@ class InferencePlan {
     return acts_.back();
   }
 
-  // Points every bf16-amx GEMM at its part of one staging area for its bfloat16 columns (GEMMs of one
+  // Points every AMX GEMM at its part of one staging area for its converted columns (GEMMs of one
   // phase side by side, phases reusing it: a phase's columns are staged after the barrier ending the
-  // previous phase). Returns the area's size in values; base null: only measure.
-  size_t assign_staging(uint16_t* base) {
+  // previous phase). Returns the area's size in bytes; base null: only measure.
+  size_t assign_staging(unsigned char* base) {
     size_t need = 0;
     for (std::vector<Phase>* phases : {&pre_, &unet_})
       for (Phase& ph : *phases) {
         size_t offset = 0;
         for (GemmTask& g : ph.gemms) {
-          if (g.w->type != WeightType::kBFloat16Amx) continue;
-          if (base) g.columns_bf16 = base + offset;
-          offset += static_cast<size_t>(round_up(amx_columns_size(g), 32));  // 64-byte aligned parts
+          if (!runs_on_amx(g.w->type)) continue;
+          if (base) g.staged = base + offset;
+          offset += static_cast<size_t>(amx_staging_bytes(g));  // multiples of 64 bytes
         }
         need = std::max(need, offset);
       }
@@ -715,8 +718,8 @@ class InferencePlan {
     bool noisy = false;
     for (const StepInfo& s : steps_) noisy = noisy || draws_noise(s);
     if (noisy)
-      FOREDIFF_CHECK(so.generator, "InferencePlan::predict: the ", ddpm_ ? "DDPM steps" : "DDIM steps with eta > 0",
-                     " draw noise and need a generator");
+      FOREDIFF_CHECK(so.generator, "InferencePlan::predict: the ",
+                     ddpm_ ? "DDPM steps" : "DDIM steps with eta > 0", " draw noise and need a generator");
   }
 
   // Waits for the team (called by every thread of it, or by the only one).
@@ -737,13 +740,15 @@ class InferencePlan {
     } else {
       bool staged = false;  // the same on every thread: the phase decides
       for (const GemmTask& g : ph.gemms)
-        if (g.columns_bf16) amx_stage_columns(g, tid, nt), staged = true;
+        if (g.staged) amx_stage_columns(g, tid, nt), staged = true;
       if (staged) barrier(nt);
       for (const GemmTask& g : ph.gemms) {
         int64_t r0, r1;
         split_rows(g, tid, nt, &r0, &r1);
-        if (g.columns_bf16) amx_gemm_rows(g, r0, r1);
-        else gemm_rows(g, r0, r1);
+        if (g.staged)
+          amx_gemm_rows(g, r0, r1);
+        else
+          gemm_rows(g, r0, r1);
       }
       const int64_t nj = static_cast<int64_t>(ph.norms.size());
       for (int64_t i = nj * tid / nt; i < nj * (tid + 1) / nt; ++i) group_norm_mish(ph.norms[static_cast<size_t>(i)]);
