@@ -410,6 +410,40 @@ TEST(InferKernels, CompiledPath) {
 #endif
 }
 
+// A GEMM task on packed weights and its reference twin, over the same ncols columns of x (depth
+// values each), writing out / ref (column-major: column c at c * rows).
+struct GemmPair {
+  infer::GemmTask task, twin;
+  std::vector<float> out, ref;
+};
+GemmPair gemm_pair(const infer::PackedWeights& pw, const Tensor<float>& x, int64_t ncols) {
+  GemmPair g;
+  const int64_t rows = pw.rows, depth = pw.depth;
+  g.out.assign(static_cast<size_t>(ncols * rows), 0.0f);
+  g.ref.assign(g.out.size(), 0.0f);
+  g.task.w = g.twin.w = &pw;
+  for (int64_t c = 0; c < ncols; ++c) {
+    g.task.in.push_back(x.data() + c * depth);
+    g.twin.in.push_back(x.data() + c * depth);
+    g.task.out.push_back(g.out.data() + c * rows);
+    g.twin.out.push_back(g.ref.data() + c * rows);
+  }
+  return g;
+}
+// Running `rows_kernel` over the rows split_rows gives 2 and 3 "threads" rewrites `out` bitwise the same.
+template <class RowsKernel>
+void expect_split_invariant(const infer::GemmTask& t, std::vector<float>& out, RowsKernel rows_kernel) {
+  const std::vector<float> whole = out;
+  std::fill(out.begin(), out.end(), 0.0f);
+  for (int n : {2, 3})
+    for (int tid = 0; tid < n; ++tid) {
+      int64_t r0, r1;
+      infer::split_rows(t, tid, n, &r0, &r1);
+      rows_kernel(t, r0, r1);
+    }
+  EXPECT_EQ(out, whole);
+}
+
 TEST(InferKernels, GemmMatchesReference) {
   Generator gen(3);
   for (auto wt : {WeightType::kFloat32, WeightType::kBFloat16})
@@ -429,28 +463,12 @@ TEST(InferKernels, GemmMatchesReference) {
                         wt == WeightType::kFloat32 ? v : infer::bf16_to_float(infer::float_to_bf16(v)))
                   << r << ", " << j << " of depth " << depth;
             }
-          std::vector<float> out(static_cast<size_t>(ncols * rows)), ref(out.size());
-          infer::GemmTask t, tr;
-          t.w = tr.w = &pw;
-          t.col_tile = depth == 48 ? 5 : 0;  // tiles of 5 columns, or all columns at once
-          for (int64_t c = 0; c < ncols; ++c) {
-            t.in.push_back(x.data() + c * depth);
-            tr.in.push_back(x.data() + c * depth);
-            t.out.push_back(out.data() + c * rows);
-            tr.out.push_back(ref.data() + c * rows);
-          }
-          infer::gemm_rows(t, 0, rows);
-          infer::gemm_reference(tr);
-          for (size_t i = 0; i < out.size(); ++i) EXPECT_NEAR(out[i], ref[i], 1e-4) << i;
-          // Split over "threads": bitwise the same.
-          std::vector<float> whole = out;
-          for (int n : {2, 3})
-            for (int tid = 0; tid < n; ++tid) {
-              int64_t r0, r1;
-              infer::split_rows(t, tid, n, &r0, &r1);
-              infer::gemm_rows(t, r0, r1);
-            }
-          EXPECT_EQ(out, whole);
+          GemmPair g = gemm_pair(pw, x, ncols);
+          g.task.col_tile = depth == 48 ? 5 : 0;  // tiles of 5 columns, or all columns at once
+          infer::gemm_rows(g.task, 0, rows);
+          infer::gemm_reference(g.twin);
+          for (size_t i = 0; i < g.out.size(); ++i) EXPECT_NEAR(g.out[i], g.ref[i], 1e-4) << i;
+          expect_split_invariant(g.task, g.out, infer::gemm_rows);  // split over "threads": bitwise the same
         }
 }
 
@@ -485,35 +503,20 @@ TEST(InferKernels, AmxGemmMatchesReference) {
               }
             }
           }
-          std::vector<float> out(static_cast<size_t>(ncols * rows)), ref(out.size());
-          infer::GemmTask t, tr;
-          t.w = tr.w = &pw;
-          t.relu = tr.relu = rows == 40;
-          for (int64_t c = 0; c < ncols; ++c) {
-            t.in.push_back(x.data() + c * depth);
-            tr.in.push_back(x.data() + c * depth);
-            t.out.push_back(out.data() + c * rows);
-            tr.out.push_back(ref.data() + c * rows);
-          }
+          GemmPair g = gemm_pair(pw, x, ncols);
+          infer::GemmTask& t = g.task;
+          t.relu = g.twin.relu = rows == 40;
           // Staging over 3 "threads" (shares of whole chunks), into a buffer that holds garbage before.
           infer::AlignedBuffer<unsigned char> staged(static_cast<size_t>(infer::amx_staging_bytes(t)));
           std::memset(staged.data(), 0x7f, staged.size());
           t.staged = staged.data();
           for (int tid = 0; tid < 3; ++tid) infer::amx_stage_columns(t, tid, 3);
           infer::amx_gemm_rows(t, 0, rows);
-          infer::gemm_reference(tr);
-          for (size_t i = 0; i < out.size(); ++i)
-            ASSERT_NEAR(out[i], ref[i], 1e-4) << infer::weight_type_name(wt) << " rows " << rows << " cols "
-                                              << ncols << " depth " << depth << " at " << i;
-          std::vector<float> whole = out;
-          std::fill(out.begin(), out.end(), 0.0f);
-          for (int n : {2, 3})
-            for (int tid = 0; tid < n; ++tid) {
-              int64_t r0, r1;
-              infer::split_rows(t, tid, n, &r0, &r1);
-              infer::amx_gemm_rows(t, r0, r1);
-            }
-          EXPECT_EQ(out, whole);
+          infer::gemm_reference(g.twin);
+          for (size_t i = 0; i < g.out.size(); ++i)
+            ASSERT_NEAR(g.out[i], g.ref[i], 1e-4) << infer::weight_type_name(wt) << " rows " << rows << " cols "
+                                                  << ncols << " depth " << depth << " at " << i;
+          expect_split_invariant(t, g.out, infer::amx_gemm_rows);
         }
   }
   if (tested == 0) GTEST_SKIP() << "this machine runs no AMX tiles";
