@@ -548,37 +548,46 @@ TEST(InferKernels, Bf16RoundingAndMish) {
     EXPECT_NEAR(infer::exp_clamped(x), std::exp(static_cast<double>(x)), 4e-7 * std::exp(static_cast<double>(x))) << x;
 }
 
+// Group widths below, at and past the fast path's 16 summing lanes (a tail of 5), rows at a stride
+// wider than the channels.
 TEST(InferKernels, GroupNormFusedMatchesReference) {
   Generator gen(5);
-  const int64_t L = 6, C = 16, ld = 16;
-  const Tensor<float> src = Tensor<float>::randn({L, ld}, gen, 0.5f, 2.0f);
-  const Tensor<float> res = Tensor<float>::randn({L, ld}, gen);
-  const Tensor<float> film = Tensor<float>::randn({2 * C}, gen);
-  const Tensor<float> gb = Tensor<float>::randn({2 * C}, gen);
-  std::vector<float> a(L * ld), b(L * ld);
-  for (int64_t g = 0; g < 4; ++g) {
-    infer::GroupNormJob j{src.data(), ld, L, g * 4, 4, gb.data(), gb.data() + C, 1e-5, film.data(), film.data() + C,
-                          res.data(), ld, a.data(), ld, b.data(), ld};
-    infer::group_norm_mish(j);
-    std::vector<float> r(L * ld);
-    j.dst = r.data(), j.dst2 = nullptr;
-    infer::group_norm_mish<true>(j);
-    for (int64_t l = 0; l < L; ++l)
-      for (int64_t c = g * 4; c < g * 4 + 4; ++c) {
-        EXPECT_NEAR(a[l * ld + c], r[l * ld + c], 1e-5);
-        EXPECT_EQ(a[l * ld + c], b[l * ld + c]);
-        // Plain formula.
-        double m = 0, v = 0;
-        for (int64_t ll = 0; ll < L; ++ll)
-          for (int64_t cc = g * 4; cc < g * 4 + 4; ++cc) m += src.data()[ll * ld + cc];
-        m /= L * 4;
-        for (int64_t ll = 0; ll < L; ++ll)
-          for (int64_t cc = g * 4; cc < g * 4 + 4; ++cc) v += std::pow(src.data()[ll * ld + cc] - m, 2);
-        v /= L * 4;
-        const double n = (src.data()[l * ld + c] - m) / std::sqrt(v + 1e-5) * gb.data()[c] + gb.data()[C + c];
-        const double want = film.data()[c] * infer::mish_reference(float(n)) + film.data()[C + c] + res.data()[l * ld + c];
-        EXPECT_NEAR(a[l * ld + c], want, 1e-4);
-      }
+  for (const int64_t cg : {4, 16, 37, 256}) {
+    const int64_t L = 6, C = 4 * cg, ld = C + 3;
+    const Tensor<float> src = Tensor<float>::randn({L, ld}, gen, 0.5f, 2.0f);
+    const Tensor<float> res = Tensor<float>::randn({L, ld}, gen);
+    const Tensor<float> film = Tensor<float>::randn({2 * C}, gen);
+    const Tensor<float> gb = Tensor<float>::randn({2 * C}, gen);
+    std::vector<float> a(L * ld), b(L * ld);
+    for (int64_t g = 0; g < 4; ++g) {
+      infer::GroupNormJob j{};
+      j.src = src.data(), j.src_ld = ld, j.L = L, j.c0 = g * cg, j.cg = cg;
+      j.gamma = gb.data(), j.beta = gb.data() + C, j.eps = 1e-5;
+      j.film_scale = film.data(), j.film_bias = film.data() + C, j.res = res.data(), j.res_ld = ld;
+      j.dst = a.data(), j.dst_ld = ld, j.dst2 = b.data(), j.dst2_ld = ld;
+      infer::group_norm_mish(j);
+      std::vector<float> r(L * ld);
+      j.dst = r.data(), j.dst2 = nullptr;
+      infer::group_norm_mish<true>(j);
+      // Plain formula.
+      double m = 0, v = 0;
+      for (int64_t l = 0; l < L; ++l)
+        for (int64_t c = g * cg; c < (g + 1) * cg; ++c) m += src.data()[l * ld + c];
+      m /= static_cast<double>(L * cg);
+      for (int64_t l = 0; l < L; ++l)
+        for (int64_t c = g * cg; c < (g + 1) * cg; ++c) v += std::pow(src.data()[l * ld + c] - m, 2);
+      v /= static_cast<double>(L * cg);
+      for (int64_t l = 0; l < L; ++l)
+        for (int64_t c = g * cg; c < (g + 1) * cg; ++c) {
+          EXPECT_NEAR(a[l * ld + c], r[l * ld + c], 1e-5) << cg;
+          EXPECT_EQ(a[l * ld + c], b[l * ld + c]);
+          const double n =
+              (src.data()[l * ld + c] - m) / std::sqrt(v + 1e-5) * gb.data()[c] + gb.data()[C + c];
+          const double want =
+              film.data()[c] * infer::mish_reference(float(n)) + film.data()[C + c] + res.data()[l * ld + c];
+          EXPECT_NEAR(a[l * ld + c], want, 1e-4) << cg;
+        }
+    }
   }
 }
 
