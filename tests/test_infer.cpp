@@ -532,6 +532,35 @@ TEST(InferKernels, Int8Quantisation) {
   EXPECT_EQ(infer::quantize_int8(1e30f, inv), 127);           // clamped
   EXPECT_EQ(infer::quantize_int8(std::nanf(""), inv), -127);  // defined, not undefined behaviour
   EXPECT_EQ(infer::int8_inverse_scale(0.0f), 0.0f);           // an all-zero column quantises to zeros
+  // The vector paths of int8_scale and quantize_int8_n give the plain loops' results bit for bit, NaN,
+  // infinities, clamped values and ties included, at lengths with and without a tail.
+  Generator gen(9);
+  for (const int64_t n : {1, 8, 15, 16, 37, 100}) {
+    const Tensor<float> r = Tensor<float>::randn({n}, gen, 0.0f, 3.0f);
+    std::vector<float> v(r.data(), r.data() + n);
+    const float special[] = {std::nanf(""), 1e30f, -1e30f, INFINITY, -INFINITY, 2.5f, -0.5f, 0.0f};
+    for (int64_t i = 0; i < n; i += 3) v[static_cast<size_t>(i)] = special[(i / 3) % 8];
+    for (const float inv : {1.0f, 0.37f, 0.0f}) {
+      std::vector<int8_t> q(static_cast<size_t>(n));
+      infer::quantize_int8_n(v.data(), n, inv, q.data());
+      for (int64_t i = 0; i < n; ++i)
+        EXPECT_EQ(q[static_cast<size_t>(i)], infer::quantize_int8(v[static_cast<size_t>(i)], inv))
+            << n << " " << i;
+    }
+    auto plain_scale = [n](const std::vector<float>& x) {
+      float m = 0.0f;
+      for (int64_t i = 0; i < n; ++i) m = std::max(m, std::fabs(x[static_cast<size_t>(i)]));
+      return m / 127.0f;
+    };
+    EXPECT_EQ(infer::int8_scale(v.data(), n), plain_scale(v)) << n;
+    // The largest magnitude first (in vector lane 0, NaN later in the same lane) or last (in the tail).
+    for (const int64_t peak : {int64_t(0), n - 1}) {
+      std::vector<float> w(r.data(), r.data() + n);
+      for (int64_t i = 8; i < n - 1; i += 8) w[static_cast<size_t>(i)] = std::nanf("");
+      w[static_cast<size_t>(peak)] = -50.0f;
+      EXPECT_EQ(infer::int8_scale(w.data(), n), plain_scale(w)) << n << " " << peak;
+    }
+  }
 }
 
 TEST(InferKernels, Bf16RoundingAndMish) {

@@ -109,7 +109,7 @@ inline void amx_stage_columns(const GemmTask& t, int tid, int nthreads) {
       const float scale = int8_scale(src, depth), inv = int8_inverse_scale(scale);
       if (tid == 0) amx_column_scales(t)[c] = scale;
       int8_t* dst = reinterpret_cast<int8_t*>(column);
-      for (int64_t j = j0; j < used; ++j) dst[j] = quantize_int8(src[j], inv);
+      if (used > j0) quantize_int8_n(src + j0, used - j0, inv, dst + j0);
       for (int64_t j = std::max(j0, depth); j < j1; ++j) dst[j] = 0;
     } else {
       uint16_t* dst = reinterpret_cast<uint16_t*>(column);

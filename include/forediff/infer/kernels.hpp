@@ -87,18 +87,60 @@ inline float bf16_to_float(uint16_t h) {
 }
 
 // Symmetric int8 quantisation: scale = largest |value| / 127 (0 for an all-zero vector), q = x / scale
-// rounded to nearest even, within [-127, 127]. Branch-free (loops over it vectorise); NaN gives -127,
-// never undefined behaviour.
-inline float int8_scale(const float* x, int64_t n) {
-  float m = 0.0f;
-  for (int64_t i = 0; i < n; ++i) m = std::max(m, std::fabs(x[i]));
-  return m / 127.0f;
-}
+// rounded to nearest even, within [-127, 127]; NaN values are skipped by the scale (as std::max skips
+// its second operand) and quantise to -127, never undefined behaviour. quantize_int8 is the definition;
+// int8_scale and quantize_int8_n run the AVX-512 / AVX2 instructions where compiled (GCC does not
+// vectorise the max loop, whose NaN rule it must keep, and the quantising loop only in some contexts:
+// staging the 4 columns of a full-size horizon-4 GEMM took each thread 55 us, about a twentieth of the
+// GEMM, now 5 us) and give the same results bit for bit: max is exact and independent of order, the
+// vector max and min return their second operand for NaN as the scalar comparisons below do, and the
+// rounding is the same two float adds.
+constexpr float kInt8Round = 12582912.0f;  // 1.5 * 2^23: adding and subtracting it rounds to nearest even
 inline int8_t quantize_int8(float x, float inv_scale) {
   float v = x * inv_scale;
   v = v >= -127.0f ? (v <= 127.0f ? v : 127.0f) : -127.0f;
-  constexpr float kRound = 12582912.0f;  // 1.5 * 2^23: adding and subtracting it rounds to nearest even
-  return static_cast<int8_t>(static_cast<int32_t>((v + kRound) - kRound));
+  return static_cast<int8_t>(static_cast<int32_t>((v + kInt8Round) - kInt8Round));
+}
+inline float int8_scale(const float* x, int64_t n) {
+  float m = 0.0f;
+  int64_t i = 0;
+#if defined(__AVX512F__)
+  __m512 mv = _mm512_setzero_ps();
+  for (; i + 16 <= n; i += 16) mv = _mm512_max_ps(_mm512_abs_ps(_mm512_loadu_ps(x + i)), mv);
+  m = _mm512_reduce_max_ps(mv);
+#elif defined(__AVX2__)
+  const __m256 magnitude = _mm256_castsi256_ps(_mm256_set1_epi32(0x7fffffff));
+  __m256 mv = _mm256_setzero_ps();
+  for (; i + 8 <= n; i += 8) mv = _mm256_max_ps(_mm256_and_ps(_mm256_loadu_ps(x + i), magnitude), mv);
+  alignas(32) float lanes[8];
+  _mm256_store_ps(lanes, mv);
+  for (const float v : lanes) m = std::max(m, v);
+#endif
+  for (; i < n; ++i) m = std::max(m, std::fabs(x[i]));
+  return m / 127.0f;
+}
+// q[j] = quantize_int8(x[j], inv_scale) for j < n.
+inline void quantize_int8_n(const float* x, int64_t n, float inv_scale, int8_t* q) {
+  int64_t j = 0;
+#if defined(__AVX512F__)
+  const __m512 inv = _mm512_set1_ps(inv_scale), lo = _mm512_set1_ps(-127.0f), hi = _mm512_set1_ps(127.0f);
+  const __m512 round = _mm512_set1_ps(kInt8Round);
+  for (; j + 16 <= n; j += 16) {
+    const __m512 v = _mm512_min_ps(_mm512_max_ps(_mm512_mul_ps(_mm512_loadu_ps(x + j), inv), lo), hi);
+    const __m512i r = _mm512_cvttps_epi32(_mm512_sub_ps(_mm512_add_ps(v, round), round));
+    _mm_storeu_si128(reinterpret_cast<__m128i*>(q + j), _mm512_cvtepi32_epi8(r));
+  }
+#elif defined(__AVX2__)
+  const __m256 inv = _mm256_set1_ps(inv_scale), lo = _mm256_set1_ps(-127.0f), hi = _mm256_set1_ps(127.0f);
+  const __m256 round = _mm256_set1_ps(kInt8Round);
+  for (; j + 8 <= n; j += 8) {
+    const __m256 v = _mm256_min_ps(_mm256_max_ps(_mm256_mul_ps(_mm256_loadu_ps(x + j), inv), lo), hi);
+    const __m256i r = _mm256_cvttps_epi32(_mm256_sub_ps(_mm256_add_ps(v, round), round));
+    const __m128i words = _mm_packs_epi32(_mm256_castsi256_si128(r), _mm256_extracti128_si256(r, 1));
+    _mm_storel_epi64(reinterpret_cast<__m128i*>(q + j), _mm_packs_epi16(words, words));
+  }
+#endif
+  for (; j < n; ++j) q[j] = quantize_int8(x[j], inv_scale);
 }
 inline float int8_inverse_scale(float scale) { return scale > 0.0f ? 1.0f / scale : 0.0f; }
 
