@@ -126,9 +126,14 @@ void check_policy(const PolicyConfig& cfg, int64_t batch) {
   const double scale = std::max(1.0, max_abs(ref.action_pred));
   EXPECT_LE(max_abs_diff(p1.action_pred, ref.action_pred) / scale, kF32Tol);
   EXPECT_LE(max_abs_diff(p1.action, ref.action) / scale, kF32Tol);
+  // Thread counts that do and do not divide the rows, panels and norm jobs evenly.
+  for (const int threads : {2, 3, 4}) {
+    o.threads = threads;
+    const PolicyOutput<float> pn = planned(f, o);
+    EXPECT_EQ(p1.action_pred.to_vector(), pn.action_pred.to_vector())
+        << "1 and " << threads << " threads differ";
+  }
   o.threads = 2;
-  const PolicyOutput<float> p2 = planned(f, o);
-  EXPECT_EQ(p1.action_pred.to_vector(), p2.action_pred.to_vector()) << "1 and 2 threads differ";
   o.reference = true;
   const PolicyOutput<float> pr = planned(f, o);
   EXPECT_LE(max_abs_diff(pr.action_pred, ref.action_pred) / scale, kF32Tol);
