@@ -672,9 +672,8 @@ struct GroupNormJob {
 namespace detail {
 // Sum of term(x) over a group's values in double. The fast path keeps kSumLanes partial sums (channel c
 // of a row into lane c % kSumLanes, then the lanes in a fixed order; it vectorises), where one serial
-// chain of double adds costs the add's latency per value: the normalisation passes then took longer than
-// the GEMM tail they follow (14 -> 3 us for 4 groups of 256 channels x 4 positions). The reference twin
-// sums in one chain.
+// chain of double adds costs the add's latency per value (14 -> 4 us per thread for 4 groups of 256
+// channels x 4 positions). The reference twin sums in one chain.
 constexpr int64_t kSumLanes = 16;
 template <bool kReference, class F>
 inline double group_sum(const GroupNormJob& j, F term) {
