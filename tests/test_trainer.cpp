@@ -13,16 +13,18 @@
 #include "forediff/io/zarr.hpp"
 #include "forediff/models/checkpoint.hpp"
 #include "forediff/train/trainer.hpp"
+#include "scratch_dir.hpp"
 
 using namespace forediff;
 namespace fs = std::filesystem;
 
 namespace {
 
+// A path `name` inside this process's scratch folder, which is removed when the process exits.
 std::string temp_dir(const std::string& name) {
-  const fs::path p = fs::temp_directory_path() / ("forediff_test_trainer_" + std::to_string(::getpid())) / name;
+  static const forediff_test::ScratchDir root("test_trainer");
+  const fs::path p = root / name;
   fs::remove_all(p);
-  fs::create_directories(p.parent_path());
   return p.string();
 }
 

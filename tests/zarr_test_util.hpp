@@ -1,5 +1,5 @@
 // Helpers shared by test_zarr and test_data: the golden arrays gen_zarr.py writes as raw
-// little-endian .bin files (dtype and shape in zarr/expected.json), and scratch folders.
+// little-endian .bin files (dtype and shape in zarr/expected.json), and file helpers.
 #pragma once
 
 #include <gtest/gtest.h>
@@ -14,8 +14,11 @@
 #include <vector>
 
 #include "forediff/core/tensor.hpp"
+#include "scratch_dir.hpp"
 
 namespace zarr_test {
+
+using forediff_test::ScratchDir;
 
 inline std::string golden_dir() { return std::string(FOREDIFF_GOLDEN_DIR) + "/zarr"; }
 
@@ -81,28 +84,6 @@ template <class T>
   }
   return ::testing::AssertionSuccess();
 }
-
-// A fresh scratch folder under the system temp dir, removed when the object goes out of scope.
-class ScratchDir {
- public:
-  explicit ScratchDir(const std::string& tag) {
-    static int counter = 0;
-    path_ = std::filesystem::temp_directory_path() /
-            ("forediff_" + tag + "_" + std::to_string(static_cast<long long>(::getpid())) + "_" +
-             std::to_string(counter++));
-    std::filesystem::remove_all(path_);
-    std::filesystem::create_directories(path_);
-  }
-  ~ScratchDir() {
-    std::error_code ec;
-    std::filesystem::remove_all(path_, ec);
-  }
-  std::string str() const { return path_.string(); }
-  std::string operator/(const std::string& name) const { return (path_ / name).string(); }
-
- private:
-  std::filesystem::path path_;
-};
 
 inline std::vector<unsigned char> read_bytes(const std::string& path) {
   std::ifstream in(path, std::ios::binary);
