@@ -1,9 +1,12 @@
 // Latency of the planned inference path (infer/plan.hpp): one U-Net evaluation and one full
 // predict_action (encoder + 10 DDIM steps), full DP3 MetaWorld size and a small size, batch 1 and 8,
 // 1 and 2 threads, float32 and bfloat16 weights (and, where the machine has AMX tiles, bf16-amx: bfloat16
-// weights and columns, and int8-amx: int8 weights and columns). Before the timings a bandwidth probe streams
-// a 1 GiB buffer; every timing also reports its ratio to the bandwidth floor of its weight bytes. Counters:
-// ms, weight_GBps (weight bytes / time), GFLOPs, floor_ratio (time / (bytes / probe bandwidth)). Also: --zoo
+// weights and columns, and int8-amx: int8 weights and columns). Before the timings two probes
+// (machine_probes.hpp) measure the machine's limits: a bandwidth probe streams a 1 GiB buffer, an FMA probe
+// runs register-only multiply-adds; every timing reports its ratio to the bandwidth floor of its weight
+// bytes and, on the FMA kernels, the fraction of the FMA peak it reaches. Counters: ms, weight_GBps (weight
+// bytes / time), GFLOPs, floor_ratio (time / (bytes / probe bandwidth)), fma_peak_ratio (GFLOPs / the
+// probe's peak for the same thread count; f32 and bf16 only). Also: --zoo
 // adds the ordinary Variable-path predict_action for comparison (slow at full size);
 // --checkpoint=FILE times the "full" benchmarks on a policy checkpoint's weights instead of random ones
 // (benchmarks/compare_pytorch_inference.py passes the checkpoint it times PyTorch on);
@@ -26,6 +29,7 @@
 
 #include "forediff/forediff.hpp"
 #include "forediff/infer/plan.hpp"
+#include "machine_probes.hpp"
 
 namespace {
 
@@ -39,44 +43,8 @@ using forediff::infer::WeightType;
 
 constexpr int64_t kPoints = 512;
 double g_bandwidth = 0;      // bytes / s, from the probe
+std::map<int, double> g_fma_peak;  // FLOP / s of the FMA probe, by thread count
 std::string g_checkpoint;    // --checkpoint: the "full" model's weights (else random at DP3 MetaWorld size)
-
-// Streaming read of a buffer far larger than the last-level cache, split over the given threads, with
-// software prefetch like the GEMM kernel's (2 KiB ahead here, 1 KiB there). The bandwidth is the best of
-// the passes: the floor is a bound, and on a shared machine the slower passes measure the neighbours.
-double probe_bandwidth(int threads, size_t bytes = size_t(1) << 30, int passes = 7) {
-  constexpr size_t kBlock = 64;                // floats per step: 4 cache lines, 4 independent vectors
-  constexpr uintptr_t kPrefetchBytes = 2048;   // ahead of the read position
-  const size_t n = bytes / sizeof(float);
-  forediff::infer::AlignedBuffer<float> buf(n);
-  for (size_t i = 0; i < n; i += 1024) buf.data()[i] = 1.0f;
-  double best = 0;
-  volatile float sink = 0;
-  for (int p = 0; p < passes; ++p) {
-    const auto t0 = std::chrono::steady_clock::now();
-    float total = 0;
-#pragma omp parallel num_threads(threads) reduction(+ : total)
-    {
-#ifdef _OPENMP
-      const int tid = omp_get_thread_num(), nt = omp_get_num_threads();
-#else
-      const int tid = 0, nt = 1;
-#endif
-      const size_t b = n * tid / nt, e = n * (tid + 1) / nt;
-      float acc[kBlock] = {0};
-      const float* d = buf.data();
-      for (size_t i = b; i + kBlock <= e; i += kBlock) {
-        __builtin_prefetch(reinterpret_cast<const void*>(reinterpret_cast<uintptr_t>(d + i) + kPrefetchBytes), 0, 3);
-        for (size_t k = 0; k < kBlock; ++k) acc[k] += d[i + k];
-      }
-      for (size_t k = 0; k < kBlock; ++k) total += acc[k];
-    }
-    sink = sink + total;
-    best = std::max(best, static_cast<double>(bytes) /
-                              std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count());
-  }
-  return best;
-}
 
 PolicyConfig config_for(bool full) {
   PolicyConfig c;  // DP3 MetaWorld defaults: down_dims 512/1024/2048, horizon 16, 10 DDIM steps
@@ -156,6 +124,9 @@ void run(benchmark::State& state, bool full, bool whole_action, int64_t batch, i
   state.counters["floor_ms"] = 1e3 * bytes / g_bandwidth;
   state.counters["floor_ratio"] = t / (bytes / g_bandwidth);
   state.counters["bw_probe_GBps"] = g_bandwidth * 1e-9;
+  // The FMA kernels' compute bound; the AMX tiles are not bound by it.
+  if (!forediff::infer::runs_on_amx(wt))
+    state.counters["fma_peak_ratio"] = flops / t / g_fma_peak.at(threads);
 }
 
 void run_zoo(benchmark::State& state, bool full, int64_t batch, int threads) {
@@ -252,8 +223,10 @@ int main(int argc, char** argv) {
   }
   int n = static_cast<int>(args.size());
   benchmark::Initialize(&n, args.data());
+  using forediff_bench::probe_bandwidth;
   g_bandwidth = probe_bandwidth(2);
   const double bw1 = probe_bandwidth(1, size_t(1) << 30, 5);
+  for (int threads : {1, 2}) g_fma_peak[threads] = forediff_bench::probe_fma_peak(threads);
   std::printf(
       "bandwidth probe (1 GiB streaming read, best pass): %.1f GB/s with 2 threads, %.1f GB/s with 1; "
       "kernels %s%s\n",
@@ -261,6 +234,9 @@ int main(int argc, char** argv) {
       forediff::infer::amx_supports(WeightType::kInt8Amx) ? ", AMX-BF16 and AMX-INT8 tiles"
       : forediff::infer::amx_available()                  ? ", AMX-BF16 tiles"
                                                           : "");
+  std::printf(
+      "FMA probe (register-only %s multiply-adds, best pass): %.0f GFLOP/s with 2 threads, %.0f with 1\n",
+      forediff::infer::kernel_isa(), g_fma_peak[2] * 1e-9, g_fma_peak[1] * 1e-9);
   for (bool full : {false, true})
     for (bool whole : {false, true})
       for (int64_t batch : {1, 8})

@@ -26,6 +26,16 @@
 namespace forediff {
 namespace infer {
 
+// GCC 12's AVX-512 intrinsic headers build many intrinsics on an `_mm512_undefined_*()` operand that the
+// compiler then reports as (maybe) uninitialised once inlined (GCC bug 105593, fixed in GCC 13): silenced
+// from here to the end of the kernels (int8_scale and detail::vsum use such intrinsics).
+#if defined(__AVX512F__) && defined(__GNUC__) && !defined(__clang__) && __GNUC__ < 13
+#define FOREDIFF_GCC12_AVX512_DIAGNOSTICS 1
+#pragma GCC diagnostic push
+#pragma GCC diagnostic ignored "-Wuninitialized"
+#pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
+#endif
+
 // Numeric mode of a GEMM's packed weights. Accumulation is float32 in all three.
 // kFloat32, kBFloat16: float32 / bfloat16 weights times float32 activations, on the FMA kernels below.
 // kBFloat16Amx: bfloat16 weights times activations rounded to bfloat16, on AMX tiles (infer/amx.hpp;
@@ -316,15 +326,6 @@ struct GemmTask {
 };
 
 namespace detail {
-
-// GCC 12's AVX-512 intrinsic headers build many intrinsics on an `_mm512_undefined_*()` operand that the
-// compiler then reports as (maybe) uninitialised once inlined (GCC bug 105593, fixed in GCC 13).
-#if defined(__AVX512F__) && defined(__GNUC__) && !defined(__clang__) && __GNUC__ < 13
-#define FOREDIFF_GCC12_AVX512_DIAGNOSTICS 1
-#pragma GCC diagnostic push
-#pragma GCC diagnostic ignored "-Wuninitialized"
-#pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
-#endif
 
 #if defined(__AVX512F__)
 using vec = __m512;
