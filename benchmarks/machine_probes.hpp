@@ -34,6 +34,21 @@ inline int team_size() {
 #endif
 }
 
+// The best rate of `passes` runs of `pass`, each doing `work` units (bytes, FLOP) and returning a value
+// that depends on all of it (kept, so the compiler cannot drop the work).
+template <class Pass>
+inline double best_rate(int passes, double work, Pass pass) {
+  double best = 0;
+  volatile float sink = 0;
+  for (int p = 0; p < passes; ++p) {
+    const auto t0 = std::chrono::steady_clock::now();
+    sink = sink + pass();
+    best =
+        std::max(best, work / std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count());
+  }
+  return best;
+}
+
 // Streaming read of a buffer far larger than the last-level cache, split over the given threads, with
 // software prefetch like the GEMM kernel's (2 KiB ahead here, 1 KiB there). Bytes per second.
 inline double probe_bandwidth(int threads, size_t bytes = size_t(1) << 30, int passes = 7) {
@@ -42,10 +57,7 @@ inline double probe_bandwidth(int threads, size_t bytes = size_t(1) << 30, int p
   const size_t n = bytes / sizeof(float);
   forediff::infer::AlignedBuffer<float> buf(n);
   for (size_t i = 0; i < n; i += 1024) buf.data()[i] = 1.0f;
-  double best = 0;
-  volatile float sink = 0;
-  for (int p = 0; p < passes; ++p) {
-    const auto t0 = std::chrono::steady_clock::now();
+  return best_rate(passes, static_cast<double>(bytes), [&] {
     float total = 0;
 #pragma omp parallel num_threads(threads) reduction(+ : total)
     {
@@ -60,11 +72,8 @@ inline double probe_bandwidth(int threads, size_t bytes = size_t(1) << 30, int p
       }
       for (size_t k = 0; k < kBlock; ++k) total += acc[k];
     }
-    sink = sink + total;
-    best = std::max(best, static_cast<double>(bytes) /
-                              std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count());
-  }
-  return best;
+    return total;
+  });
 }
 
 // Multiply-add rate of the vector path the kernels were compiled for (kernel_isa()) with every operand in
@@ -80,10 +89,8 @@ inline double probe_fma_peak(int threads, int passes = 5) {
     decay[l] = 0.999999f, offset[l] = 1e-7f;  // every chain tends to 0.1: no overflow, no subnormals
     for (int c = 0; c < kChains; ++c) start[c][l] = 1.0f + 0.01f * static_cast<float>(c + l);
   }
-  double best = 0;
-  volatile float sink = 0;
-  for (int p = 0; p < passes; ++p) {
-    const auto t0 = std::chrono::steady_clock::now();
+  const double flops = 2.0 * d::kVL * kChains * static_cast<double>(kSteps) * threads;
+  return best_rate(passes, flops, [&] {
     float total = 0;
 #pragma omp parallel num_threads(threads) reduction(+ : total)
     {
@@ -94,11 +101,8 @@ inline double probe_fma_peak(int threads, int passes = 5) {
         for (int c = 0; c < kChains; ++c) acc[c] = d::vfma(acc[c], x, y);
       for (int c = 0; c < kChains; ++c) total += d::vsum(acc[c]);
     }
-    sink = sink + total;
-    const double seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
-    best = std::max(best, 2.0 * d::kVL * kChains * static_cast<double>(kSteps) * threads / seconds);
-  }
-  return best;
+    return total;
+  });
 }
 
 }  // namespace forediff_bench
