@@ -4,6 +4,7 @@
 
 #include <cmath>
 #include <functional>
+#include <limits>
 #include <string>
 
 #include "forediff/io/safetensors.hpp"
@@ -231,6 +232,22 @@ TEST(ClipGradNorm, LeavesSmallGradientsAloneAndRejectsBadNorm) {
   EXPECT_NEAR(clip_grad_norm_(p, 1.0), 0.5, 1e-7);
   EXPECT_EQ(p[0].second.grad().data()[0], 0.3f);
   EXPECT_THROW(clip_grad_norm_(p, 0.0), Error);
+}
+
+TEST(FirstNonfiniteGradient, NamesTheFirstParameterWithNanOrInf) {
+  NamedParameters<float> p{{"a", Variable<float>(Tensor<float>::zeros({2}), true)},
+                           {"no_grad", Variable<float>(Tensor<float>::zeros({1}), true)},
+                           {"b", Variable<float>(Tensor<float>::zeros({3}), true)},
+                           {"c", Variable<float>(Tensor<float>::zeros({1}), true)}};
+  p[0].second.grad() = Tensor<float>::from_vector({2}, {1.0f, -2.0f});
+  p[2].second.grad() = Tensor<float>::from_vector({3}, {0.0f, 3.0e38f, -1.0e-40f});  // large and subnormal
+  p[3].second.grad() = Tensor<float>::from_vector({1}, {0.5f});
+  EXPECT_EQ(first_nonfinite_gradient(p), "");  // "no_grad" has no gradient: skipped
+  p[2].second.grad().data()[2] = -std::numeric_limits<float>::infinity();
+  EXPECT_EQ(first_nonfinite_gradient(p), "b");
+  p[3].second.grad().data()[0] = std::nanf("");
+  p[2].second.grad().data()[2] = 1.0f;
+  EXPECT_EQ(first_nonfinite_gradient(p), "c");
 }
 
 }  // namespace

@@ -8,6 +8,8 @@
 #include <cstring>
 #include <filesystem>
 #include <fstream>
+#include <limits>
+#include <optional>
 #include <random>
 
 #include "forediff/io/zarr.hpp"
@@ -202,30 +204,61 @@ TEST_F(SingleThread, ResumeAfterSigintIsBitIdentical) {
   EXPECT_THROW(Trainer(TrainConfig::from_json(j), data, temp_dir("run_c"), quiet).run(true), Error);
 }
 
-TEST_F(SingleThread, NonFiniteLossStopsAndKeepsLastGoodCheckpoint) {
-  const std::string data = write_dataset("nan_data", 4, 24);
+// Runs a small DP3 training whose options `o` make step 5 non-finite (2 steps per epoch, a checkpoint
+// every epoch; gradients clipped if asked), and checks it stops there with the message `expected`, naming the
+// step-4 checkpoint, which still holds finite weights. Returns the message.
+std::string expect_stop_at_step_5(const std::string& tag, TrainerOptions o, const std::string& expected,
+                                  std::optional<double> grad_clip_norm = std::nullopt) {
+  const std::string data = write_dataset(tag + "_data", 4, 24);
   nlohmann::json j = small_config("dp3", 40);
+  if (grad_clip_norm) j["training"]["grad_clip_norm"] = *grad_clip_norm;
   j["training"]["batch_size"] = 32;  // 3 training episodes x 21 windows: 2 steps per epoch
   j["training"]["val_ratio"] = 0.25;
   j["training"]["checkpoint_every_epochs"] = 1;
-  TrainerOptions o;
   o.progress = ProgressMode::kNone;
-  o.before_step = [](int64_t step, DiffusionPolicy<float>& p) {
-    if (step == 5) p.named_parameters().back().second.value().fill_(std::nanf(""));
-  };
-  const std::string run = temp_dir("nan_run");
+  const std::string run = temp_dir(tag + "_run");
   std::string msg;
   try {
     Trainer(TrainConfig::from_json(j), data, run, o).run();
   } catch (const Error& e) {
     msg = e.what();
   }
+  EXPECT_NE(msg.find(expected), std::string::npos) << msg;
   EXPECT_NE(msg.find("at step 5"), std::string::npos) << msg;
   EXPECT_NE(msg.find("step 4"), std::string::npos) << msg;  // the last checkpoint
   const SafetensorsFile f = SafetensorsFile::read(run + "/checkpoint.safetensors");
   EXPECT_EQ(f.metadata().at("train_step"), "4");
   for (const auto& [n, t] : load_policy_checkpoint<float>(f).policy->state_dict())
-    for (int64_t k = 0; k < t.numel(); ++k) ASSERT_TRUE(std::isfinite(t.contiguous().data()[k])) << n;
+    for (int64_t k = 0; k < t.numel(); ++k) EXPECT_TRUE(std::isfinite(t.contiguous().data()[k])) << n;
+  return msg;
+}
+
+TEST_F(SingleThread, NonFiniteLossStopsAndKeepsLastGoodCheckpoint) {
+  TrainerOptions o;
+  o.before_step = [](int64_t step, DiffusionPolicy<float>& p) {
+    if (step == 5) p.named_parameters().back().second.value().fill_(std::nanf(""));
+  };
+  expect_stop_at_step_5("nan_loss", o, "the loss is nan");
+}
+
+// A finite loss with a non-finite gradient (as an overflow in backward gives) stops the run too, before
+// the update, naming the parameter.
+TEST_F(SingleThread, NonFiniteGradientStopsAndKeepsLastGoodCheckpoint) {
+  std::string poisoned;
+  TrainerOptions o;
+  o.after_backward = [&poisoned](int64_t step, DiffusionPolicy<float>& p) {
+    if (step != 5) return;
+    auto params = p.named_parameters();
+    auto& [name, v] = params[params.size() / 2];
+    poisoned = name;
+    ASSERT_TRUE(v.grad().defined()) << name;
+    v.grad().data()[0] = std::numeric_limits<float>::infinity();
+  };
+  for (const std::optional<double> clip : {std::optional<double>(), std::optional<double>(1.0)}) {
+    const std::string msg =
+        expect_stop_at_step_5(clip ? "inf_grad_clipped" : "inf_grad", o, "is not finite (the loss is ", clip);
+    EXPECT_NE(msg.find("the gradient of " + poisoned + " is not finite"), std::string::npos) << msg;
+  }
 }
 
 // Trains a small policy and checks the loss falls and held-out actions beat the mean action by far.

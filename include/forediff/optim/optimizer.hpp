@@ -226,6 +226,19 @@ class SGD {
   std::vector<Tensor<T>> buffers_;
 };
 
+// The name of the first parameter whose gradient holds a NaN or an infinity ("" if none). Parameters
+// without a gradient are skipped.
+template <class T>
+std::string first_nonfinite_gradient(const NamedParameters<T>& params) {
+  for (const auto& [n, p] : params) {
+    if (!p.grad().defined()) continue;
+    const Tensor<T> g = detail::contiguous_grad(p);
+    for (int64_t k = 0; k < g.numel(); ++k)
+      if (!std::isfinite(static_cast<double>(g.data()[k]))) return n;
+  }
+  return "";
+}
+
 // torch.nn.utils.clip_grad_norm_ (norm 2): total = ||(||g_1||, ..., ||g_n||)||, accumulated in double;
 // when max_norm / (total + 1e-6) < 1 every gradient is scaled by it. Returns the total norm (before
 // clipping). Parameters without a gradient are ignored.

@@ -54,6 +54,9 @@ struct TrainerOptions {
   const volatile std::sig_atomic_t* interrupt_flag = &g_train_interrupted;
   // Called before each optimiser step with its 0-based index (monitoring and fault-injection tests).
   std::function<void(int64_t step, DiffusionPolicy<float>& policy)> before_step;
+  // Called once the step's gradients are computed, before they are checked, clipped and applied (to
+  // inspect or log them; fault-injection tests).
+  std::function<void(int64_t step, DiffusionPolicy<float>& policy)> after_backward;
 };
 
 struct TrainResult {
@@ -305,18 +308,25 @@ class Trainer {
     lo.epoch = static_cast<double>(epoch_);
     LossTerms<float> terms = policy_->compute_loss(batch, lo);
     const double loss = terms.loss.value().item();
-    if (!std::isfinite(loss) || !std::isfinite(terms.diffusion_loss) || !std::isfinite(terms.consistency_loss)) {
-      end_progress();
-      const std::string kept = last_saved_step_ >= 0
-                                   ? checkpoint_path() + " keeps the last good weights (step " +
-                                         std::to_string(last_saved_step_) + ")"
-                                   : "no checkpoint had been saved yet";
-      fail("train: the loss is ", loss, " at step ", step_, " (epoch ", epoch_, "); training stopped, ", kept);
-    }
+    if (!std::isfinite(loss) || !std::isfinite(terms.diffusion_loss) ||
+        !std::isfinite(terms.consistency_loss))
+      stop_non_finite(detail::concat_message("the loss is ", loss));
     terms.loss.backward();
+    if (opt_.after_backward) opt_.after_backward(step_, *policy_);
+    // A finite loss can still have a non-finite gradient (an overflow in backward); applied, it would turn
+    // the weights, the EMA and the next checkpoint into NaN. Clipping computes the norm anyway, which is
+    // NaN or infinite then; without clipping one pass over the gradients checks them.
     auto params = optim_->parameters();
     std::optional<double> grad_norm;
     if (t.grad_clip_norm) grad_norm = clip_grad_norm_(params, *t.grad_clip_norm);
+    if (grad_norm ? !std::isfinite(*grad_norm) : !first_nonfinite_gradient(params).empty()) {
+      // (A norm can also overflow with every gradient finite; then no parameter is named.)
+      const std::string name = first_nonfinite_gradient(params);
+      stop_non_finite(
+          name.empty()
+              ? detail::concat_message("the gradient norm is ", *grad_norm, " (the loss is ", loss, ")")
+              : detail::concat_message("the gradient of ", name, " is not finite (the loss is ", loss, ")"));
+    }
     optim_->step();
     if (ema_) ema_->step(*policy_);
     nlohmann::json line{{"step", step_},
@@ -332,6 +342,17 @@ class Trainer {
     ++step_;
     progress(terms, lr);
     return loss;
+  }
+
+  // Ends a run whose step went non-finite, before anything of that step is applied or written, so the last
+  // checkpoint (named in the message) keeps the last good weights.
+  [[noreturn]] void stop_non_finite(const std::string& what) {
+    end_progress();
+    const std::string kept = last_saved_step_ >= 0
+                                 ? checkpoint_path() + " keeps the last good weights (step " +
+                                       std::to_string(last_saved_step_) + ")"
+                                 : "no checkpoint had been saved yet";
+    fail("train: ", what, " at step ", step_, " (epoch ", epoch_, "); training stopped, ", kept);
   }
 
   // ---- checkpoints ----
