@@ -1,7 +1,8 @@
 // Whole-policy parity with the independent PyTorch twin (tests/reference/torch_policies.py, golden files
 // from gen_policies.py): encoder features, U-Net outputs, predict_action (legacy and corrected DDIM),
-// compute_loss and every parameter gradient, for dp3 / foresight (early, mid, none) / lowdim in float
-// and double; plus strict loading of the full-size DP3 MetaWorld state dict and its error paths.
+// compute_loss and every parameter gradient, for dp3 / foresight (early, mid, none) / lowdim with prediction
+// type sample and dp3 (epsilon) / foresight (v_prediction), in float and double; plus strict loading of the
+// full-size DP3 MetaWorld state dict and its error paths.
 #include <gtest/gtest.h>
 
 #include <algorithm>
@@ -247,7 +248,7 @@ TEST_P(PolicyParity, Float) { check_case<float>(GetParam()); }
 
 INSTANTIATE_TEST_SUITE_P(Cases, PolicyParity,
                          ::testing::Values("dp3", "dp3_color", "foresight_early", "foresight_mid",
-                                           "foresight_none", "lowdim"));
+                                           "foresight_none", "lowdim", "dp3_epsilon", "foresight_vpred"));
 
 // ---- loading errors name the key
 TEST(PolicyLoad, MissingKeyNamesIt) {

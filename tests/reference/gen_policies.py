@@ -1,6 +1,7 @@
 #!/usr/bin/python3
 """Golden files for whole policies (tests/test_policies.cpp): the PyTorch twin of torch_policies.py at a
-small config, for dp3, dp3 with colour, foresight (injection early / mid / none) and lowdim, in float32 and
+small config, for dp3, dp3 with colour, foresight (injection early / mid / none) and lowdim (prediction type
+sample, the DP3 / ForeDiffusion setting), dp3 with epsilon and foresight with v_prediction, in float32 and
 float64. Each policies_<case>_<dtype>.safetensors holds every parameter by state-dict name, the normaliser,
 the config JSON (metadata "config"), raw observations, encoder features, U-Net outputs, predict_action
 from given noise (legacy and corrected DDIM direction) and compute_loss with its parameter gradients."""
@@ -18,15 +19,17 @@ B, N, TO, H, NA, DA, DS = 3, 64, 2, 16, 8, 4, 9
 FRAMES = TO + 1  # ForeDiffusion reads frame TO as its target
 
 
-def make_config(policy, injection="early", use_pc_color=False, step_dim=16):
+def make_config(policy, injection="early", use_pc_color=False, step_dim=16, prediction_type="sample",
+                clip_sample=True):
     cfg = {
         "policy": policy, "horizon": H, "n_obs_steps": TO, "n_action_steps": NA, "action_dim": DA,
         "state_dim": DS, "use_pc_color": use_pc_color, "encoder_output_dim": 64, "state_mlp_size": [64, 64],
         "down_dims": [32, 64, 128], "kernel_size": 5, "n_groups": 8, "diffusion_step_embed_dim": step_dim,
         "num_inference_steps": 10,
         "noise_scheduler": {"type": "ddim", "num_train_timesteps": 100, "beta_schedule": "squaredcos_cap_v2",
-                            "beta_start": 0.0001, "beta_end": 0.02, "clip_sample": True, "set_alpha_to_one": True,
-                            "steps_offset": 0, "prediction_type": "sample", "legacy_sample_direction": True},
+                            "beta_start": 0.0001, "beta_end": 0.02, "clip_sample": clip_sample,
+                            "set_alpha_to_one": True, "steps_offset": 0, "prediction_type": prediction_type,
+                            "legacy_sample_direction": True},
     }
     if policy == "foresight":
         cfg["foresight"] = {"injection": injection, "beta": 0.1, "detach_target": False}
@@ -135,6 +138,9 @@ CASES = [
     ("foresight_mid", make_config("foresight", "mid", step_dim=32), 14),
     ("foresight_none", make_config("foresight", "none"), 15),
     ("lowdim", make_config("lowdim"), 16),
+    # the other prediction types through a whole policy (DDIM sampling and the loss target)
+    ("dp3_epsilon", make_config("dp3", prediction_type="epsilon", clip_sample=False), 17),
+    ("foresight_vpred", make_config("foresight", "early", prediction_type="v_prediction"), 18),
 ]
 
 

@@ -230,13 +230,17 @@ def squaredcos_alphas_cumprod(n=100, max_beta=0.999):
 
 
 class DDIM:
-    """prediction_type sample, clip_sample, set_alpha_to_one, steps_offset 0, eta 0. Coefficients are
-    float32 0-d tensors as in diffusers; the update runs in the sample's dtype."""
+    """prediction_type sample, epsilon or v_prediction; clip_sample on or off; set_alpha_to_one,
+    steps_offset 0, eta 0. Coefficients are float32 0-d tensors as in diffusers; the update runs in the
+    sample's dtype. `legacy` is diffusers 0.11.1's direction term, which uses the raw network output; it
+    only differs from the corrected one (the predicted noise) for prediction_type sample."""
 
-    def __init__(self, num_train_timesteps=100, legacy=True):
+    def __init__(self, num_train_timesteps=100, legacy=True, prediction_type="sample", clip_sample=True):
         self.n = num_train_timesteps
         self.abar = squaredcos_alphas_cumprod(num_train_timesteps)
         self.legacy = legacy
+        self.prediction_type = prediction_type
+        self.clip_sample = clip_sample
         self.final = torch.tensor(1.0, dtype=torch.float32)
 
     def set_timesteps(self, k):
@@ -249,22 +253,37 @@ class DDIM:
         a_t = self.abar[t]
         a_prev = self.abar[prev] if prev >= 0 else self.final
         b_t = 1 - a_t
-        x0 = model_output
-        if self.legacy:
-            eps = model_output  # 0.11.1: the raw network output sits where epsilon belongs
+        sa, sb = a_t.sqrt().to(sample.dtype), b_t.sqrt().to(sample.dtype)
+        if self.prediction_type == "sample":
+            x0 = model_output
+            eps = model_output if self.legacy else (sample - sa * x0) / sb
+        elif self.prediction_type == "epsilon":
+            eps = model_output
+            x0 = (sample - sb * eps) / sa
+        elif self.prediction_type == "v_prediction":
+            x0 = sa * sample - sb * model_output
+            eps = sa * model_output + sb * sample
         else:
-            eps = (sample - a_t.sqrt().to(sample.dtype) * x0) / b_t.sqrt().to(sample.dtype)
-        x0 = torch.clamp(x0, -1, 1)
+            raise ValueError(self.prediction_type)
+        if self.clip_sample:
+            x0 = torch.clamp(x0, -1, 1)
         var = ((1 - a_prev) / b_t) * (1 - a_t / a_prev)
         std = 0.0 * var ** 0.5
         direction = ((1 - a_prev - std ** 2) ** 0.5).to(sample.dtype) * eps
         return a_prev.sqrt().to(sample.dtype) * x0 + direction
 
     def add_noise(self, x0, noise, timesteps):
-        abar = self.abar.to(x0.dtype)[timesteps]
-        sa = (abar ** 0.5)[:, None, None]
-        sb = ((1 - abar) ** 0.5)[:, None, None]
+        sa, sb = self._scales(x0.dtype, timesteps)
         return sa * x0 + sb * noise
+
+    def velocity(self, x0, noise, timesteps):
+        """The v_prediction target: sqrt(abar) noise - sqrt(1 - abar) x0."""
+        sa, sb = self._scales(x0.dtype, timesteps)
+        return sa * noise - sb * x0
+
+    def _scales(self, dtype, timesteps):
+        abar = self.abar.to(dtype)[timesteps]
+        return (abar ** 0.5)[:, None, None], ((1 - abar) ** 0.5)[:, None, None]
 
 
 # ---------------------------------------------------------------- policies
@@ -326,7 +345,8 @@ class Policy(nn.Module):
     def predict_action(self, point_cloud, agent_pos, noise, legacy, steps=None):
         with torch.no_grad():
             g, g_hat, _ = self.condition(point_cloud, agent_pos, False)
-            sched = DDIM(self.cfg["noise_scheduler"]["num_train_timesteps"], legacy)
+            ns = self.cfg["noise_scheduler"]
+            sched = DDIM(ns["num_train_timesteps"], legacy, ns["prediction_type"], ns["clip_sample"])
             sched.set_timesteps(steps or self.cfg["num_inference_steps"])
             x = noise.clone()
             for t in sched.timesteps:
@@ -341,10 +361,12 @@ class Policy(nn.Module):
         fore = self.policy == "foresight"
         g, g_hat, future = self.condition(point_cloud, agent_pos, fore)
         traj = normalize(self.normalizer["action"], action)
+        pt = self.cfg["noise_scheduler"]["prediction_type"]
         sched = DDIM(self.cfg["noise_scheduler"]["num_train_timesteps"])
         noisy = sched.add_noise(traj, noise, timesteps)
         pred = self.denoise(noisy, timesteps, g, g_hat)
-        l_diff = F.mse_loss(pred, traj)  # prediction_type sample: the target is the clean trajectory
+        target = {"sample": traj, "epsilon": noise, "v_prediction": sched.velocity(traj, noise, timesteps)}[pt]
+        l_diff = F.mse_loss(pred, target)
         if not fore:
             return l_diff, torch.zeros((), dtype=l_diff.dtype), l_diff
         l_cons = F.mse_loss(g_hat, future)  # the future feature is not detached (released code)
