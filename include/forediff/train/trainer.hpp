@@ -54,7 +54,7 @@ struct TrainerOptions {
   const volatile std::sig_atomic_t* interrupt_flag = &g_train_interrupted;
   // Called before each optimiser step with its 0-based index (monitoring and fault-injection tests).
   std::function<void(int64_t step, DiffusionPolicy<float>& policy)> before_step;
-  // Called once the step's gradients are computed, before they are checked, clipped and applied (to
+  // Called once the step's gradients are computed, before they are clipped, checked and applied (to
   // inspect or log them; fault-injection tests).
   std::function<void(int64_t step, DiffusionPolicy<float>& policy)> after_backward;
 };
