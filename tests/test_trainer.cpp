@@ -228,8 +228,13 @@ std::string expect_stop_at_step_5(const std::string& tag, TrainerOptions o, cons
   EXPECT_NE(msg.find("step 4"), std::string::npos) << msg;  // the last checkpoint
   const SafetensorsFile f = SafetensorsFile::read(run + "/checkpoint.safetensors");
   EXPECT_EQ(f.metadata().at("train_step"), "4");
-  for (const auto& [n, t] : load_policy_checkpoint<float>(f).policy->state_dict())
-    for (int64_t k = 0; k < t.numel(); ++k) EXPECT_TRUE(std::isfinite(t.contiguous().data()[k])) << n;
+  std::string non_finite;  // the first checkpoint tensor with a NaN or an infinity
+  for (const auto& [n, t] : load_policy_checkpoint<float>(f).policy->state_dict()) {
+    const Tensor<float> values = t.contiguous();
+    for (int64_t k = 0; k < values.numel() && non_finite.empty(); ++k)
+      if (!std::isfinite(values.data()[k])) non_finite = n;
+  }
+  EXPECT_EQ(non_finite, "");
   return msg;
 }
 

@@ -319,14 +319,14 @@ class Trainer {
     auto params = optim_->parameters();
     std::optional<double> grad_norm;
     if (t.grad_clip_norm) grad_norm = clip_grad_norm_(params, *t.grad_clip_norm);
-    if (grad_norm ? !std::isfinite(*grad_norm) : !first_nonfinite_gradient(params).empty()) {
-      // (A norm can also overflow with every gradient finite; then no parameter is named.)
-      const std::string name = first_nonfinite_gradient(params);
+    const bool norm_ok = grad_norm && std::isfinite(*grad_norm);
+    const std::string bad = norm_ok ? std::string() : first_nonfinite_gradient(params);
+    if (!bad.empty())
       stop_non_finite(
-          name.empty()
-              ? detail::concat_message("the gradient norm is ", *grad_norm, " (the loss is ", loss, ")")
-              : detail::concat_message("the gradient of ", name, " is not finite (the loss is ", loss, ")"));
-    }
+          detail::concat_message("the gradient of ", bad, " is not finite (the loss is ", loss, ")"));
+    if (grad_norm && !norm_ok)  // the norm overflowed with every gradient finite
+      stop_non_finite(
+          detail::concat_message("the gradient norm is ", *grad_norm, " (the loss is ", loss, ")"));
     optim_->step();
     if (ema_) ema_->step(*policy_);
     nlohmann::json line{{"step", step_},
