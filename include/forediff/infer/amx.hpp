@@ -170,6 +170,16 @@ inline void prefetch_tile_ahead(const unsigned char* tile) {
   for (uintptr_t line = 0; line < 16; ++line) detail::prefetch<3>(tile, kAmxPrefetchBytes + 64 * line);
 }
 
+// Reads one byte of each of a weight tile's 16 lines just before the tile load. With the prefetches
+// alone the tile loads streamed the weights at ~87 % of the f32 kernel's rate, while plain loads of the
+// same lines streamed like f32; these plain loads ahead of each tile load bring the horizon-4 levels to
+// f32's rate and make the whole U-Net 8-9 % faster (docs/performance.md). A volatile byte load is an
+// ordinary load on every x86-64 build, so no vector ISA is needed.
+inline void touch_tile(const unsigned char* tile) {
+  for (int line = 0; line < 16; ++line)
+    (void)*reinterpret_cast<const volatile unsigned char*>(tile + 64 * line);
+}
+
 // Weight tiles are kTileBytes, a panel `chunks` of them; the columns advance kAmxChunkBytes per chunk.
 constexpr int64_t kTileBytes = 1024;
 
@@ -188,17 +198,21 @@ inline void panels_one_tile(const unsigned char* w, int64_t chunks, const unsign
     const unsigned char* wk = w + k * kTileBytes;
     for (int p = 0; p < NP; ++p) prefetch_tile_ahead(wk + p * panel);
     FOREDIFF_TILE_LOAD(4, cols + k * kAmxChunkBytes, col_stride_bytes);
+    touch_tile(wk);
     FOREDIFF_TILE_LOAD(5, wk, 64);
     FOREDIFF_TILE_DP(0, 4, 5);
     if constexpr (NP > 1) {
+      touch_tile(wk + panel);
       FOREDIFF_TILE_LOAD(6, wk + panel, 64);
       FOREDIFF_TILE_DP(1, 4, 6);
     }
     if constexpr (NP > 2) {
+      touch_tile(wk + 2 * panel);
       FOREDIFF_TILE_LOAD(7, wk + 2 * panel, 64);
       FOREDIFF_TILE_DP(2, 4, 7);
     }
     if constexpr (NP > 3) {
+      touch_tile(wk + 3 * panel);
       FOREDIFF_TILE_LOAD(5, wk + 3 * panel, 64);
       FOREDIFF_TILE_DP(3, 4, 5);
     }
@@ -228,10 +242,12 @@ inline void panels_two_tiles(const unsigned char* w, int64_t chunks, const unsig
     for (int p = 0; p < NP; ++p) prefetch_tile_ahead(wk + p * panel);
     FOREDIFF_TILE_LOAD(4, cols + k * kAmxChunkBytes, col_stride_bytes);
     FOREDIFF_TILE_LOAD(5, cols + tile_stride + k * kAmxChunkBytes, col_stride_bytes);
+    touch_tile(wk);
     FOREDIFF_TILE_LOAD(6, wk, 64);
     FOREDIFF_TILE_DP(0, 4, 6);
     FOREDIFF_TILE_DP(2, 5, 6);
     if constexpr (NP > 1) {
+      touch_tile(wk + panel);
       FOREDIFF_TILE_LOAD(7, wk + panel, 64);
       FOREDIFF_TILE_DP(1, 4, 7);
       FOREDIFF_TILE_DP(3, 5, 7);
