@@ -12,7 +12,10 @@ function(forediff_add_test name)
   cmake_parse_arguments(arg "" "TEST_PREFIX" "" ${ARGN})
   add_executable(${name} ${arg_UNPARSED_ARGUMENTS})
   target_link_libraries(${name} PRIVATE forediff::forediff forediff_build_flags GTest::gtest GTest::gtest_main)
+  # FOREDIFF_POISON_UNINITIALIZED: Tensor::uninitialized buffers start as NaN (core/storage.hpp), so an
+  # op that leaves part of such an output unwritten fails its comparison against the reference.
   target_compile_definitions(${name} PRIVATE
+    FOREDIFF_POISON_UNINITIALIZED
     FOREDIFF_GOLDEN_DIR="${FOREDIFF_GOLDEN_DIR}"
     FOREDIFF_SOURCE_DIR="${PROJECT_SOURCE_DIR}"
     FOREDIFF_SHARED_DIR="${FOREDIFF_SHARED_DIR}"

@@ -198,6 +198,28 @@ TYPED_TEST(TensorTyped, CopyFillAndConvert) {
 // ---------------------------------------------------------------------------------------------
 // alignment and creation
 
+// The tests are built with FOREDIFF_POISON_UNINITIALIZED (tests/CMakeLists.txt), which makes every
+// element of Tensor::uninitialized NaN until written: that is what lets the op tests catch an output
+// element an op forgot to write. This checks the poison is live, and that the ordinary constructor and
+// clone (which starts from an uninitialized buffer) are unaffected.
+TEST(Tensor, UninitializedIsPoisonedInTestsAndZeroFillStaysForTheConstructor) {
+#ifndef FOREDIFF_POISON_UNINITIALIZED
+  FAIL() << "the tests must be built with FOREDIFF_POISON_UNINITIALIZED";
+#endif
+  const Tensor<float> f = Tensor<float>::uninitialized({3, 5});
+  const Tensor<double> d = Tensor<double>::uninitialized({7});
+  EXPECT_EQ(f.shape(), (Shape{3, 5}));
+  EXPECT_TRUE(f.is_contiguous());
+  EXPECT_TRUE(aligned64(f.data()));
+  for (float v : f.to_vector()) EXPECT_TRUE(std::isnan(v));
+  for (double v : d.to_vector()) EXPECT_TRUE(std::isnan(v));
+  EXPECT_EQ(Tensor<float>::uninitialized({0}).numel(), 0);
+  for (float v : Tensor<float>({3, 5}).to_vector()) EXPECT_EQ(v, 0.0f);
+  const Tensor<float> base = Tensor<float>::arange(0.f, 12.f).reshape({3, 4});
+  EXPECT_EQ(base.transpose(0, 1).clone().to_vector(),
+            (std::vector<float>{0, 4, 8, 1, 5, 9, 2, 6, 10, 3, 7, 11}));
+}
+
 TEST(Tensor, FreshTensorsAre64ByteAligned) {
   fd::Generator gen(3);
   for (int64_t n : {1, 3, 7, 17, 64, 1000, 4097}) {

@@ -35,6 +35,17 @@ class Tensor {
         shape_(std::move(shape)),
         strides_(contiguous_strides(shape_)) {}
 
+  // A contiguous tensor whose elements are unset (like torch.empty): for outputs that the caller
+  // writes in full before anything reads them. Saves the zero fill of Tensor(shape); see
+  // Storage(size, Uninitialized) for how the tests catch an element left unwritten.
+  static Tensor uninitialized(Shape shape) {
+    Tensor t;
+    t.storage_ = std::make_shared<Storage<T>>(shape_numel(shape), Uninitialized{});
+    t.shape_ = std::move(shape);
+    t.strides_ = contiguous_strides(t.shape_);
+    return t;
+  }
+
   // A view; used by the view operations and by code that builds views over existing storage.
   Tensor(std::shared_ptr<Storage<T>> storage, Shape shape, Shape strides, int64_t offset)
       : storage_(std::move(storage)), shape_(std::move(shape)), strides_(std::move(strides)), offset_(offset) {
@@ -253,7 +264,7 @@ class Tensor {
   // ---- copies ----
   Tensor contiguous() const { return is_contiguous() ? *this : clone(); }
   Tensor clone() const {
-    Tensor out(shape_);
+    Tensor out = uninitialized(shape_);
     out.copy_(*this);
     return out;
   }

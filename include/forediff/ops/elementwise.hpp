@@ -17,7 +17,7 @@ inline constexpr int64_t kElementwiseChunk = 16384;
 // out[i] = f(a[i]) for every element.
 template <class T, class F>
 Tensor<T> unary_map(const Tensor<T>& a, F f) {
-  Tensor<T> out(a.shape());
+  Tensor<T> out = Tensor<T>::uninitialized(a.shape());  // every element written below
   T* o = out.data();
   if (a.is_contiguous()) {
     const T* x = a.data();
@@ -37,7 +37,7 @@ Tensor<T> unary_map(const Tensor<T>& a, F f) {
 template <class T, class F>
 Tensor<T> binary_map(const Tensor<T>& a, const Tensor<T>& b, F f, const char* op) {
   const Shape shape = broadcast_shapes(a.shape(), b.shape(), op);
-  Tensor<T> out(shape);
+  Tensor<T> out = Tensor<T>::uninitialized(shape);  // every element written below
   T* o = out.data();
   const T* x = a.data();
   const T* y = b.data();
@@ -65,7 +65,7 @@ Tensor<T> binary_map(const Tensor<T>& a, const Tensor<T>& b, F f, const char* op
 template <class T, class F>
 Tensor<T> ternary_map(const Tensor<T>& a, const Tensor<T>& b, const Tensor<T>& c, F f, const char* op) {
   const Shape shape = broadcast_shapes(broadcast_shapes(a.shape(), b.shape(), op), c.shape(), op);
-  Tensor<T> out(shape);
+  Tensor<T> out = Tensor<T>::uninitialized(shape);  // every element written below
   T* o = out.data();
   if (a.shape() == shape && b.shape() == shape && c.shape() == shape && a.is_contiguous() &&
       b.is_contiguous() && c.is_contiguous()) {

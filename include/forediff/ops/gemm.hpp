@@ -103,7 +103,7 @@ Tensor<T> matmul(const Tensor<T>& a_in, const Tensor<T>& b_in) {
   const auto B = detail::as_matrix_operand(b.expand(b_full));
   Shape out_shape = batch;
   out_shape.insert(out_shape.end(), {n, m});
-  Tensor<T> out(out_shape);
+  Tensor<T> out = Tensor<T>::uninitialized(out_shape);  // every batch block written with beta = 0
   const int64_t nbatch = shape_numel(batch);
   // Batch index -> element offsets of each operand (broadcast dims have stride 0).
   auto batch_offset = [&](const Tensor<T>& t, int64_t bi) {

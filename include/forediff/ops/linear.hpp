@@ -95,7 +95,8 @@ Tensor<T> linear(const Tensor<T>& x, const Tensor<T>& W, const Tensor<T>& b = Te
   const Tensor<T> xc = x.contiguous(), Wc = W.contiguous();
   Shape out_shape = x.shape();
   out_shape.back() = outf;
-  Tensor<T> out(out_shape);
+  // Written in full: the bias rows below, or the product with beta = 0 (which overwrites).
+  Tensor<T> out = Tensor<T>::uninitialized(out_shape);
   T* y = out.data();
   if (b.defined()) {
     // Start from the bias (beta = 1 below) so the product adds onto it in one pass.
@@ -125,14 +126,14 @@ void linear_backward(const Tensor<T>& g, const Tensor<T>& x, const Tensor<T>& W,
     const Tensor<T> Wc = W.contiguous();
     Shape xs = g.shape();
     xs.back() = in;
-    *dx = Tensor<T>(xs);
+    *dx = Tensor<T>::uninitialized(xs);  // beta = 0 overwrites
     detail::gemm_tiled<T>(false, false, rows, in, outf, T(1), gc.data(), outf, Wc.data(), in, T(0), dx->data(), in);
   }
   if (dW) {
     FOREDIFF_CHECK(x.defined(), "linear_backward: the weight gradient needs the input");
     const int64_t in = x.size(-1);
     const Tensor<T> xc = x.contiguous();
-    *dW = Tensor<T>({outf, in});
+    *dW = Tensor<T>::uninitialized({outf, in});  // beta = 0 overwrites
     detail::gemm_tiled<T>(true, false, outf, in, rows, T(1), gc.data(), outf, xc.data(), in, T(0), dW->data(), in);
   }
   if (db) {

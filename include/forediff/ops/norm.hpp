@@ -85,7 +85,7 @@ Tensor<T> group_norm(const Tensor<T>& x, int64_t groups, const Tensor<T>& weight
   const Tensor<T> xc = x.contiguous();
   const Tensor<T> wc = weight.defined() ? weight.contiguous() : Tensor<T>();
   const Tensor<T> bc = bias.defined() ? bias.contiguous() : Tensor<T>();
-  Tensor<T> out(x.shape());
+  Tensor<T> out = Tensor<T>::uninitialized(x.shape());  // every row written below
   Tensor<A> mean({B * groups}), rstd({B * groups});
   const T* xp = xc.data();
   T* yp = out.data();
@@ -221,7 +221,7 @@ Tensor<T> layer_norm(const Tensor<T>& x, const Shape& normalized_shape, const Te
   const Tensor<T> xc = x.contiguous();
   const Tensor<T> wc = weight.defined() ? weight.contiguous() : Tensor<T>();
   const Tensor<T> bc = bias.defined() ? bias.contiguous() : Tensor<T>();
-  Tensor<T> out(x.shape());
+  Tensor<T> out = Tensor<T>::uninitialized(x.shape());  // every row written below
   Tensor<A> mean({R}), rstd({R});
   const T* xp = xc.data();
   T* yp = out.data();
@@ -277,7 +277,7 @@ void layer_norm_backward(const Tensor<T>& g, const Tensor<T>& x, const Shape& no
   const bool want_affine = dweight || dbias;
   std::vector<A> pw(want_affine ? static_cast<size_t>(nblocks * N) : 0, A(0));
   std::vector<A> pb(want_affine ? static_cast<size_t>(nblocks * N) : 0, A(0));
-  if (dx) *dx = Tensor<T>(x.shape());
+  if (dx) *dx = Tensor<T>::uninitialized(x.shape());  // every row written below
   T* dxp = dx ? dx->data() : nullptr;
   const A inv_n = A(1) / static_cast<A>(std::max<int64_t>(1, N));
   parallel_for_chunks(nblocks, 1, [&](int64_t b0, int64_t b1) {
