@@ -44,7 +44,7 @@ class InferCli : public ::testing::Test {
   void SetUp() override {
     dir_ = fs::temp_directory_path() / ("forediff_cli_infer_" + std::to_string(::getpid()));
     fs::create_directories(dir_);
-    config_.policy = "foresight";
+    config_.policy = PolicyKind::kForeDiffusion;
     config_.down_dims = {16, 32, 64};
     config_.diffusion_step_embed_dim = 16;
     config_.num_inference_steps = 4;

@@ -400,7 +400,7 @@ TEST(Envs, DemonstrationsRoundTripThroughDp3Zarr) {
 
 TEST(Envs, ClosedLoopEvaluationOfATinyRandomPolicy) {
   PolicyConfig cfg;
-  cfg.policy = "dp3";
+  cfg.policy = PolicyKind::kDp3;
   cfg.horizon = 8;
   cfg.n_obs_steps = 2;
   cfg.n_action_steps = 4;

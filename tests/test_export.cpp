@@ -95,7 +95,7 @@ void check_export(const Case& c, bool use_ema) {
   ASSERT_EQ(file.metadata().count("config"), 1u);
   const nlohmann::json j = nlohmann::json::parse(file.metadata().at("config"));
   const PolicyConfig cfg = PolicyConfig::from_json(j);  // strict: an unknown key would throw
-  EXPECT_EQ(cfg.policy, c.policy);
+  EXPECT_EQ(cfg.policy, parse_policy_kind(c.policy));
   EXPECT_EQ(cfg.horizon, 8);
   EXPECT_EQ(cfg.n_obs_steps, 2);
   EXPECT_EQ(cfg.n_action_steps, 4);
@@ -117,7 +117,7 @@ void check_export(const Case& c, bool use_ema) {
   EXPECT_TRUE(cfg.noise_scheduler.set_alpha_to_one);
   EXPECT_TRUE(cfg.noise_scheduler.legacy_sample_direction);
   if (c.policy == "foresight") {
-    EXPECT_EQ(cfg.foresight.injection, "early");
+    EXPECT_EQ(cfg.foresight.injection, ForesightInjection::kEarly);
   }
 
   for (const auto& n : file.names()) {

@@ -52,14 +52,14 @@ using infer::WeightType;
 
 PolicyConfig small_config(const std::string& policy, const std::string& injection = "early") {
   PolicyConfig c;
-  c.policy = policy;
+  c.policy = parse_policy_kind(policy);
   c.down_dims = {32, 64, 128};
   c.diffusion_step_embed_dim = 16;
   c.encoder_output_dim = 24;
   c.state_mlp_size = {16, 20};
   c.state_dim = 5;
   c.action_dim = 3;
-  c.foresight.injection = injection;
+  c.foresight.injection = parse_foresight_injection(injection);
   return c;
 }
 
@@ -229,6 +229,53 @@ TEST(InferPlan, OneBlockUnet) {
   PlanOptions o;
   o.num_points = 16;
   EXPECT_LE(max_abs_diff(planned(f, o).action_pred, ref.action_pred) / std::max(1.0, max_abs(ref.action_pred)), kF32Tol);
+}
+
+// The plan is lowered from the module tree, so U-Nets with other numbers of stages than DP3's three plan
+// the same way (with the mid-and-up foresight injection, whose blocks differ in condition width).
+TEST(InferPlan, UnetsOfOtherDepthsMatchZooPolicy) {
+  for (const std::vector<int64_t>& dims : {std::vector<int64_t>{24, 48}, std::vector<int64_t>{16, 24, 32, 48}}) {
+    PolicyConfig c = small_config("foresight", "mid");
+    c.down_dims = dims;
+    const Fixture f = make(c, 2, 16);
+    const PolicyOutput<float> ref = zoo(f);
+    PlanOptions o;
+    o.batch = 2, o.num_points = 16, o.threads = 1;
+    const PolicyOutput<float> p1 = planned(f, o);
+    EXPECT_LE(max_abs_diff(p1.action_pred, ref.action_pred) / std::max(1.0, max_abs(ref.action_pred)), kF32Tol)
+        << dims.size() << " stages";
+    o.threads = 3;
+    EXPECT_EQ(planned(f, o).action_pred.to_vector(), p1.action_pred.to_vector()) << dims.size() << " stages";
+  }
+}
+
+// A sampler other than the policy's own plans without touching the lowering: here four Euler steps
+// x <- x + dt * v on continuous model times (a flow-matching update), against the zoo policy's loop run
+// with the same schedule.
+TEST(InferPlan, AnySamplingSchedulePlans) {
+  const Fixture f = make(small_config("dp3"), 2, 16);
+  SamplingSchedule euler;
+  euler.rule.prediction = PredictionType::Sample;  // the model output is used as it is (here a velocity)
+  euler.rule.clip_sample = false;
+  for (int i = 0; i < 4; ++i) {
+    euler.times.push_back(99.0 * (1.0 - i / 4.0));
+    ReverseStepFactors step;
+    step.coeff_x0 = 0.25f;  // dt
+    step.coeff_x = 1.0f;
+    euler.factors.push_back(step);
+  }
+  NoGradGuard no_grad;
+  const auto cond = f.policy->encode(f.obs, false);
+  const PolicyOutput<float> ref = f.policy->finish(f.policy->run_reverse_process(f.noise.clone(), cond, nullptr, euler));
+  PlanOptions o;
+  o.batch = 2, o.num_points = 16, o.threads = 2;
+  InferencePlan plan(*f.policy, o, euler);
+  SampleOptions<float> so;
+  so.initial_noise = &f.noise;
+  const auto& out = plan.predict(f.obs, so);
+  EXPECT_LE(max_abs_diff(out.action_pred, ref.action_pred) / std::max(1.0, max_abs(ref.action_pred)), kF32Tol);
+  EXPECT_GT(max_abs_diff(out.action_pred, zoo(f).action_pred), 1e-3) << "the schedule must change the result";
+  EXPECT_THROW(InferencePlan(*f.policy, o, SamplingSchedule{}), Error);  // no steps
 }
 
 TEST(InferPlan, NoHeapAllocationInsidePredict) {

@@ -174,7 +174,7 @@ void check_case(const std::string& name) {
              relative_error(out.value(), g.get("unet.out_t" + std::to_string(t))), Tol<T>::single);
     }
     const Tensor<T> mixed = g.get("unet.mixed_timesteps");
-    const Tensor<T> ext = fore && cfg.foresight.injection != "none" ? c.foresight.value() : Tensor<T>();
+    const Tensor<T> ext = fore && cfg.foresight.injection != ForesightInjection::kNone ? c.foresight.value() : Tensor<T>();
     const Variable<T> out =
         policy->model->forward(traj, mixed, c.global_cond, ext.defined() ? Variable<T>(ext) : Variable<T>());
     report("unet mixed timesteps (model->forward)", relative_error(out.value(), g.get("unet.out_mixed")),
@@ -313,7 +313,7 @@ TEST(PolicyLoad, FullSizeDp3MetaworldLoadsStrictly) {
   ASSERT_GT(shapes.size(), 100u);
 
   PolicyConfig cfg;  // defaults: dp3, MetaWorld sizes
-  ASSERT_EQ(cfg.policy, "dp3");
+  ASSERT_EQ(cfg.policy, PolicyKind::kDp3);
   cfg.num_inference_steps = 2;
   Generator gen(7);
   DiffusionPolicy<float> policy(cfg, gen);

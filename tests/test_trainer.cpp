@@ -200,7 +200,7 @@ TEST_F(SingleThread, ResumeAfterSigintIsBitIdentical) {
   for (size_t i = 0; i < la.size(); ++i) EXPECT_EQ(la[i], lb[i]) << "log line " << i;
   // The checkpoint is the EMA policy and loads as an inference checkpoint.
   const LoadedPolicy<float> loaded = load_policy_checkpoint<float>(a + "/checkpoint.safetensors");
-  EXPECT_EQ(loaded.policy->config().policy, "foresight");
+  EXPECT_EQ(loaded.policy->config().policy, PolicyKind::kForeDiffusion);
   EXPECT_THROW(Trainer(TrainConfig::from_json(j), data, temp_dir("run_c"), quiet).run(true), Error);
 }
 

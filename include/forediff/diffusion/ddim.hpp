@@ -1,6 +1,7 @@
-// DDIMScheduler: diffusers 0.11.1's DDIM sampler (set_timesteps, step, add_noise, get_velocity) on
-// forediff tensors, with the 0.11.1 direction term (legacy_sample_direction, the update the published
-// DP3 / ForeDiffusion results used) or the corrected one. Tables float32, elementwise math in T.
+// DDIMScheduler: diffusers 0.11.1's DDIM sampler (set_timesteps, step_factors, step, add_noise,
+// get_velocity) on forediff tensors, with the 0.11.1 direction term (legacy_sample_direction, the update
+// the published DP3 / ForeDiffusion results used) or the corrected one. Tables float32, elementwise math
+// in T; the update itself is reverse_step.hpp's.
 #pragma once
 
 #include <algorithm>
@@ -11,16 +12,11 @@
 #include "forediff/core/rng.hpp"
 #include "forediff/core/tensor.hpp"
 #include "forediff/diffusion/noising.hpp"
+#include "forediff/diffusion/reverse_step.hpp"
 #include "forediff/diffusion/schedule.hpp"
 #include "forediff/diffusion/scheduler_config.hpp"
 
 namespace forediff {
-
-template <class T>
-struct SchedulerStepOutput {
-  Tensor<T> prev_sample;           // x_{t_prev}, the next input of the denoising loop
-  Tensor<T> pred_original_sample;  // the (clipped, when clip_sample) predicted x0
-};
 
 class DDIMScheduler {
  public:
@@ -75,6 +71,38 @@ class DDIMScheduler {
     return (b_prev / b_t) * (1.0f - a_t / a_prev);
   }
 
+  // The factors of the step from `timestep` to timestep - step_ratio (DDIM eq. 12 with sigma_t = eta *
+  // sqrt(variance)): x_prev = sqrt(abar_prev) x0 + sqrt(1 - abar_prev - sigma_t^2) eps + sigma_t z.
+  ReverseStepFactors step_factors(int64_t timestep) const {
+    const char* op = "DDIMScheduler::step_factors";
+    FOREDIFF_CHECK(num_inference_steps_ > 0, op, ": call set_timesteps before stepping");
+    detail::check_timestep(schedule_, timestep, op);
+    const int64_t prev_timestep = timestep - step_ratio();
+    // Scalar coefficients in float, as diffusers computes them on 0-d float32 tensors.
+    const float a_t = schedule_.alphas_cumprod[static_cast<size_t>(timestep)];
+    const float a_prev = alpha_prod_prev(prev_timestep);
+    const float std_dev = static_cast<float>(config_.eta) * std::sqrt(variance(timestep, prev_timestep));
+    ReverseStepFactors f;
+    f.sqrt_a = std::sqrt(a_t);
+    f.sqrt_b = std::sqrt(1.0f - a_t);
+    f.coeff_x0 = std::sqrt(a_prev);
+    f.coeff_eps = std::sqrt(1.0f - a_prev - std_dev * std_dev);
+    f.noise_std = std_dev;
+    f.draws_noise = config_.eta > 0;
+    return f;
+  }
+
+  // The sampling loop over the current timesteps (set_timesteps first).
+  SamplingSchedule sampling_schedule() const {
+    SamplingSchedule s;
+    s.rule = ReverseStepRule::of(config_);
+    for (int64_t t : timesteps_) {
+      s.times.push_back(static_cast<double>(t));
+      s.factors.push_back(step_factors(t));
+    }
+    return s;
+  }
+
   // One reverse step from `timestep` to timestep - step_ratio. With eta > 0 the added noise is
   // `variance_noise` when given (same shape as sample), else drawn from `generator` (one randn per
   // element, in T); giving both, or neither, is an error.
@@ -82,76 +110,12 @@ class DDIMScheduler {
   SchedulerStepOutput<T> step(const Tensor<T>& model_output, int64_t timestep, const Tensor<T>& sample,
                               Generator* generator = nullptr,
                               const Tensor<T>* variance_noise = nullptr) const {
-    static_assert(std::is_floating_point_v<T>, "DDIMScheduler::step needs a floating-point tensor");
     const char* op = "DDIMScheduler::step";
     FOREDIFF_CHECK(num_inference_steps_ > 0, op, ": call set_timesteps before stepping");
     detail::check_same_shape(model_output, "model_output", sample, "sample", op);
     detail::check_timestep(schedule_, timestep, op);
-    const int64_t prev_timestep = timestep - step_ratio();
-
-    // Scalar coefficients in float, as diffusers computes them on 0-d float32 tensors.
-    const float a_t = schedule_.alphas_cumprod[static_cast<size_t>(timestep)];
-    const float a_prev = alpha_prod_prev(prev_timestep);
-    const float b_t = 1.0f - a_t;
-    const float var = variance(timestep, prev_timestep);
-    const float std_dev = static_cast<float>(config_.eta) * std::sqrt(var);
-    const float dir_coeff = std::sqrt(1.0f - a_prev - std_dev * std_dev);
-    const T sqrt_a = static_cast<T>(std::sqrt(a_t));
-    const T sqrt_b = static_cast<T>(std::sqrt(b_t));
-    const T sqrt_a_prev = static_cast<T>(std::sqrt(a_prev));
-    const T c_dir = static_cast<T>(dir_coeff);
-    const T c_noise = static_cast<T>(std_dev);
-
-    Tensor<T> noise;
-    const bool add_noise_term = config_.eta > 0;
-    if (add_noise_term) {
-      FOREDIFF_CHECK(!(generator && variance_noise), op,
-                     ": give either a generator or variance_noise, not both");
-      FOREDIFF_CHECK(generator || variance_noise, op, ": eta = ", config_.eta,
-                     " > 0 needs a generator or variance_noise");
-      if (variance_noise) {
-        detail::check_same_shape(*variance_noise, "variance_noise", sample, "sample", op);
-        noise = variance_noise->contiguous();
-      } else {
-        noise = Tensor<T>::randn(sample.shape(), *generator);
-      }
-    }
-
-    const Tensor<T> m = model_output.contiguous(), x = sample.contiguous();
-    SchedulerStepOutput<T> out{Tensor<T>(sample.shape()), Tensor<T>(sample.shape())};
-    const T* pm = m.data();
-    const T* px = x.data();
-    const T* pn = add_noise_term ? noise.data() : nullptr;
-    T* prev = out.prev_sample.data();
-    T* x0_out = out.pred_original_sample.data();
-    const PredictionType pt = config_.prediction_type;
-    const bool legacy = config_.legacy_sample_direction;
-    const bool clip = config_.clip_sample;
-    for (int64_t i = 0; i < x.numel(); ++i) {
-      T x0, eps;
-      switch (pt) {
-        case PredictionType::Epsilon:
-          x0 = (px[i] - sqrt_b * pm[i]) / sqrt_a;
-          eps = pm[i];
-          break;
-        case PredictionType::Sample:
-          x0 = pm[i];
-          // 0.11.1 fed the raw model output (here x0) into the direction term.
-          eps = legacy ? pm[i] : (px[i] - sqrt_a * x0) / sqrt_b;
-          break;
-        case PredictionType::VPrediction:
-        default:
-          x0 = sqrt_a * px[i] - sqrt_b * pm[i];
-          eps = sqrt_a * pm[i] + sqrt_b * px[i];
-          break;
-      }
-      if (clip) x0 = std::clamp(x0, T(-1), T(1));
-      T p = sqrt_a_prev * x0 + c_dir * eps;
-      if (add_noise_term) p = p + c_noise * pn[i];
-      prev[i] = p;
-      x0_out[i] = x0;
-    }
-    return out;
+    return apply_reverse_step(ReverseStepRule::of(config_), step_factors(timestep), model_output, sample, generator,
+                              variance_noise, op);
   }
 
   template <class T, class Timesteps>

@@ -10,8 +10,8 @@
 
 #include "forediff/core/rng.hpp"
 #include "forediff/core/tensor.hpp"
-#include "forediff/diffusion/ddim.hpp"
 #include "forediff/diffusion/noising.hpp"
+#include "forediff/diffusion/reverse_step.hpp"
 #include "forediff/diffusion/schedule.hpp"
 #include "forediff/diffusion/scheduler_config.hpp"
 
@@ -60,18 +60,31 @@ class DDPMScheduler {
     }
   }
 
-  // The float factors of one step at `timestep` (shared by step() and by inference paths that run the
-  // update themselves): x0 from the model output by the prediction type (sqrt_a, sqrt_b), then
-  // prev = coeff_x0 * x0 + coeff_xt * sample + noise_std * noise, noise_std 0 at timestep 0.
-  struct StepFactors {
-    float sqrt_a, sqrt_b, coeff_x0, coeff_xt, noise_std;
-  };
-  StepFactors step_factors(int64_t timestep) const {
+  // The factors of the ancestral step at `timestep`: x_prev = coeff_x0 x0 + coeff_x sample + noise_std z
+  // (the posterior mean of DDPM eq. 7), no noise at timestep 0.
+  ReverseStepFactors step_factors(int64_t timestep) const {
     detail::check_timestep(schedule_, timestep, "DDPMScheduler::step_factors");
     const Coefficients c = coefficients(timestep);
     const float b_t = 1.0f - c.a_t, b_prev = 1.0f - c.a_prev;
-    return StepFactors{std::sqrt(c.a_t), std::sqrt(b_t), (std::sqrt(c.a_prev) * c.beta_t) / b_t,
-                       std::sqrt(c.alpha_t) * b_prev / b_t, timestep > 0 ? noise_std(timestep) : 0.0f};
+    ReverseStepFactors f;
+    f.sqrt_a = std::sqrt(c.a_t);
+    f.sqrt_b = std::sqrt(b_t);
+    f.coeff_x0 = (std::sqrt(c.a_prev) * c.beta_t) / b_t;
+    f.coeff_x = std::sqrt(c.alpha_t) * b_prev / b_t;
+    f.draws_noise = timestep > 0;
+    f.noise_std = f.draws_noise ? noise_std(timestep) : 0.0f;
+    return f;
+  }
+
+  // The sampling loop over the current timesteps.
+  SamplingSchedule sampling_schedule() const {
+    SamplingSchedule s;
+    s.rule = ReverseStepRule::of(config_);
+    for (int64_t t : timesteps_) {
+      s.times.push_back(static_cast<double>(t));
+      s.factors.push_back(step_factors(t));
+    }
+    return s;
   }
 
   // One ancestral step from `timestep` to timestep - step_ratio. For timestep > 0 the noise is
@@ -81,58 +94,11 @@ class DDPMScheduler {
   SchedulerStepOutput<T> step(const Tensor<T>& model_output, int64_t timestep, const Tensor<T>& sample,
                               Generator* generator = nullptr,
                               const Tensor<T>* variance_noise = nullptr) const {
-    static_assert(std::is_floating_point_v<T>, "DDPMScheduler::step needs a floating-point tensor");
     const char* op = "DDPMScheduler::step";
     detail::check_same_shape(model_output, "model_output", sample, "sample", op);
     detail::check_timestep(schedule_, timestep, op);
-    const StepFactors f = step_factors(timestep);
-    const T sqrt_a = static_cast<T>(f.sqrt_a), sqrt_b = static_cast<T>(f.sqrt_b);
-    const T coeff_x0 = static_cast<T>(f.coeff_x0), coeff_xt = static_cast<T>(f.coeff_xt);
-
-    Tensor<T> noise;
-    const bool add_noise_term = timestep > 0;
-    if (add_noise_term) {
-      FOREDIFF_CHECK(!(generator && variance_noise), op,
-                     ": give either a generator or variance_noise, not both");
-      FOREDIFF_CHECK(generator || variance_noise, op, ": timestep ", timestep,
-                     " > 0 needs a generator or variance_noise");
-      if (variance_noise) {
-        detail::check_same_shape(*variance_noise, "variance_noise", sample, "sample", op);
-        noise = variance_noise->contiguous();
-      } else {
-        noise = Tensor<T>::randn(sample.shape(), *generator);
-      }
-    }
-    const T c_noise = static_cast<T>(f.noise_std);
-
-    const Tensor<T> m = model_output.contiguous(), x = sample.contiguous();
-    SchedulerStepOutput<T> out{Tensor<T>(sample.shape()), Tensor<T>(sample.shape())};
-    const T* pm = m.data();
-    const T* px = x.data();
-    const T* pn = add_noise_term ? noise.data() : nullptr;
-    T* prev = out.prev_sample.data();
-    T* x0_out = out.pred_original_sample.data();
-    for (int64_t i = 0; i < x.numel(); ++i) {
-      T x0;
-      switch (config_.prediction_type) {
-        case PredictionType::Epsilon:
-          x0 = (px[i] - sqrt_b * pm[i]) / sqrt_a;
-          break;
-        case PredictionType::Sample:
-          x0 = pm[i];
-          break;
-        case PredictionType::VPrediction:
-        default:
-          x0 = sqrt_a * px[i] - sqrt_b * pm[i];
-          break;
-      }
-      if (config_.clip_sample) x0 = std::clamp(x0, T(-1), T(1));
-      T p = coeff_x0 * x0 + coeff_xt * px[i];
-      if (add_noise_term) p = p + c_noise * pn[i];
-      prev[i] = p;
-      x0_out[i] = x0;
-    }
-    return out;
+    return apply_reverse_step(ReverseStepRule::of(config_), step_factors(timestep), model_output, sample, generator,
+                              variance_noise, op);
   }
 
   template <class T, class Timesteps>

@@ -80,8 +80,8 @@ LoadedPolicy<T> load_policy_checkpoint(const SafetensorsFile& file) {
   StateDict<T> norm;
   for (const auto& name : file.names())
     if (name.rfind("normalizer.", 0) == 0) norm.emplace(name, file.get<T>(name));
-  std::vector<std::string> required{"action", "agent_pos"};
-  if (config.uses_point_cloud()) required.push_back("point_cloud");
+  std::vector<std::string> required{kActionField, kAgentPosField};
+  if (config.uses_point_cloud()) required.push_back(kPointCloudField);
   try {
     out.policy->normalizer().load_state_dict(norm, "normalizer.", required);
   } catch (const Error& e) {

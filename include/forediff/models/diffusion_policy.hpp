@@ -1,7 +1,7 @@
-// DiffusionPolicy: the zoo's full policies behind one interface. The config's `policy` picks
-//   "lowdim"    Diffusion Policy on robot state only (G = the n_obs_steps normalised states),
-//   "dp3"       3D Diffusion Policy (G = DP3 encoder features of the n_obs_steps frames),
-//   "foresight" ForeDiffusion (DP3 plus the future-view predictor G_hat and the dual loss).
+// DiffusionPolicy: the members of the policy family (policy_family.hpp) behind one interface, assembled
+// from the config's parts: the observation encoder (none for low-dim, DP3's for point clouds), the
+// conditioning (the U-Net's condition widths, the foresight head), the generator (the sampling loop of
+// diffusion/sampling.hpp) and the training objective.
 // Parameter names are those of the PyTorch policies: obs_encoder.*, model.* (model.feature_predictor.*
 // for ForeDiffusion); the normaliser is saved beside them under normalizer.params_dict.*.
 #pragma once
@@ -11,14 +11,19 @@
 #include <vector>
 
 #include "forediff/autograd/nn_functions.hpp"
-#include "forediff/diffusion/ddim.hpp"
-#include "forediff/diffusion/ddpm.hpp"
+#include "forediff/diffusion/noising.hpp"
+#include "forediff/diffusion/sampling.hpp"
 #include "forediff/models/dp3_encoder.hpp"
 #include "forediff/models/foresight.hpp"
 #include "forediff/models/normalizer.hpp"
 #include "forediff/models/policy_config.hpp"
 
 namespace forediff {
+
+// The normaliser fields of a policy's data (DP3's names: normalizer.params_dict.<field>.*).
+inline constexpr const char* kActionField = "action";
+inline constexpr const char* kAgentPosField = "agent_pos";
+inline constexpr const char* kPointCloudField = "point_cloud";
 
 // Raw (unnormalised) observations: point_cloud [B, frames, N, C] (C = 3 or 6; ignored by lowdim),
 // agent_pos [B, frames, state_dim]. predict_action reads frames [0, n_obs_steps).
@@ -69,29 +74,35 @@ class DiffusionPolicy : public Module<T> {
  public:
   DiffusionPolicy(const PolicyConfig& config, Generator& gen) : config_(config) {
     config_.validate();
-    if (config_.uses_point_cloud()) {
-      Dp3EncoderOptions eo;
-      eo.state_dim = config_.state_dim;
-      eo.use_pc_color = config_.use_pc_color;
-      eo.encoder_output_dim = config_.encoder_output_dim;
-      eo.state_mlp_size = config_.state_mlp_size;
-      obs_encoder = this->register_module("obs_encoder", std::make_shared<Dp3Encoder<T>>(eo, gen));
+    const PolicyParts parts = config_.parts();
+    switch (parts.observation) {
+      case ObservationKind::kPointCloud: {
+        Dp3EncoderOptions eo;
+        eo.state_dim = config_.state_dim;
+        eo.use_pc_color = config_.use_pc_color;
+        eo.encoder_output_dim = config_.encoder_output_dim;
+        eo.state_mlp_size = config_.state_mlp_size;
+        obs_encoder = this->register_module("obs_encoder", std::make_shared<Dp3Encoder<T>>(eo, gen));
+        break;
+      }
+      case ObservationKind::kLowDim: break;  // G is the normalised state itself
     }
+    const ConditioningSpec& cond = parts.conditioning;
     UnetOptions uo;
     uo.input_dim = config_.action_dim;
-    uo.global_cond_dim = config_.global_cond_dim();
+    uo.global_cond_dim = cond.global_cond_dim;
     uo.diffusion_step_embed_dim = config_.diffusion_step_embed_dim;
     uo.down_dims = config_.down_dims;
     uo.kernel_size = config_.kernel_size;
     uo.n_groups = config_.n_groups;
     uo.cond_predict_scale = config_.cond_predict_scale;
-    if (config_.uses_foresight()) {
-      const std::string& inj = config_.foresight.injection;
-      if (inj != "none") {
-        uo.extra_cond_dim = config_.frame_feature_dim();
-        uo.extra_cond_blocks = inj == "early" ? ExtraConditionBlocks::kAll : ExtraConditionBlocks::kMidAndUp;
-      }
-      auto unet = std::make_shared<ForesightUnet1D<T>>(uo, config_.frame_feature_dim(), gen);
+    if (cond.injects()) {
+      uo.extra_cond_dim = cond.foresight_dim;
+      uo.extra_cond_blocks =
+          cond.injection == ForesightInjection::kEarly ? ExtraConditionBlocks::kAll : ExtraConditionBlocks::kMidAndUp;
+    }
+    if (cond.foresight_head) {
+      auto unet = std::make_shared<ForesightUnet1D<T>>(uo, cond.foresight_dim, gen);
       predictor_ = unet->feature_predictor;
       model = this->register_module("model", std::static_pointer_cast<ConditionalUnet1D<T>>(unet));
     } else {
@@ -99,16 +110,21 @@ class DiffusionPolicy : public Module<T> {
     }
   }
 
-  std::string type_name() const override { return "DiffusionPolicy(" + config_.policy + ")"; }
+  std::string type_name() const override {
+    return std::string("DiffusionPolicy(") + policy_kind_name(config_.policy) + ")";
+  }
   const PolicyConfig& config() const { return config_; }
   LinearNormalizer<T>& normalizer() { return normalizer_; }
   const LinearNormalizer<T>& normalizer() const { return normalizer_; }
   const std::shared_ptr<FeaturePredictor<T>>& feature_predictor() const { return predictor_; }
+  const NormalizerField<T>& action_normalizer() const { return normalizer_.field(kActionField); }
+  const NormalizerField<T>& state_normalizer() const { return normalizer_.field(kAgentPosField); }
+  const NormalizerField<T>& point_cloud_normalizer() const { return normalizer_.field(kPointCloudField); }
 
   // Channels of the point clouds the policy takes (3 or 6): those its normaliser was fitted on (DP3
   // fits it on xyz + rgb even when only xyz feed the encoder), else the encoder's own.
   int64_t point_cloud_channels() const {
-    if (normalizer_.has("point_cloud")) return normalizer_.field("point_cloud").channels();
+    if (normalizer_.has(kPointCloudField)) return point_cloud_normalizer().channels();
     return config_.use_pc_color ? 6 : 3;
   }
 
@@ -136,9 +152,9 @@ class DiffusionPolicy : public Module<T> {
                    "DiffusionPolicy: agent_pos ", ap.defined() ? to_string(ap.shape()) : "undefined", " must be [B, >= ",
                    frames, ", ", config_.state_dim, "]");
     const int64_t batch = ap.size(0);
-    const Tensor<T> state = normalizer_.normalize("agent_pos", ap.narrow(1, 0, frames).contiguous());
+    const Tensor<T> state = normalizer_.normalize(kAgentPosField, ap.narrow(1, 0, frames).contiguous());
     Condition c;
-    if (!config_.uses_point_cloud()) {
+    if (config_.parts().observation == ObservationKind::kLowDim) {
       c.global_cond = Variable<T>(state.narrow(1, 0, to).reshape({batch, to * config_.state_dim}));
       return c;
     }
@@ -149,7 +165,7 @@ class DiffusionPolicy : public Module<T> {
                    "DiffusionPolicy: point_cloud ", pc.defined() ? to_string(pc.shape()) : "undefined", " must be [",
                    batch, ", >= ", frames, ", N, >= ", channels, "]");
     const int64_t n = pc.size(2);
-    const Tensor<T> points = normalizer_.normalize("point_cloud", pc.narrow(1, 0, frames).contiguous());
+    const Tensor<T> points = normalizer_.normalize(kPointCloudField, pc.narrow(1, 0, frames).contiguous());
     Variable<T> feats = obs_encoder->forward(Variable<T>(points.reshape({batch * frames, n, pc.size(3)})),
                                              Variable<T>(state.reshape({batch * frames, config_.state_dim})));
     const int64_t f = config_.frame_feature_dim();
@@ -162,7 +178,7 @@ class DiffusionPolicy : public Module<T> {
 
   // The denoiser on a normalised trajectory [B, horizon, Da] at timesteps [B].
   Variable<T> denoise(const Variable<T>& trajectory, const Tensor<T>& timesteps, const Condition& c) const {
-    const bool inject = predictor_ && config_.foresight.injection != "none";
+    const bool inject = model->options().extra_cond_dim > 0;
     return model->forward(trajectory, timesteps, c.global_cond, inject ? c.foresight : Variable<T>());
   }
 
@@ -186,27 +202,33 @@ class DiffusionPolicy : public Module<T> {
     return finish(x);
   }
 
-  // The reverse diffusion loop on a normalised trajectory; public so that alternative inference paths
-  // can reuse the encoding and compare.
+  // The reverse diffusion loop on a normalised trajectory, with the policy's own sampler or any other
+  // sampling schedule; public so that alternative inference paths can reuse the encoding and compare.
   Tensor<T> run_reverse_process(Tensor<T> x, const Condition& cond, Generator* gen) const {
+    return run_reverse_process(std::move(x), cond, gen, sampling_schedule());
+  }
+  Tensor<T> run_reverse_process(Tensor<T> x, const Condition& cond, Generator* gen,
+                                const SamplingSchedule& schedule) const {
     const int64_t batch = x.size(0);
-    auto loop = [&](auto scheduler) {
-      scheduler.set_timesteps(config_.num_inference_steps);
-      for (int64_t t : scheduler.timesteps()) {
-        const Tensor<T> ts = Tensor<T>::full({batch}, static_cast<T>(t));
-        const Tensor<T> out = denoise(Variable<T>(x), ts, cond).value();
-        x = scheduler.step(out, t, x, gen).prev_sample;
-      }
-    };
-    if (config_.noise_scheduler.type == SchedulerType::DDIM) loop(DDIMScheduler(config_.noise_scheduler));
-    else loop(DDPMScheduler(config_.noise_scheduler));
+    FOREDIFF_CHECK(gen || !schedule.draws_noise(), "predict_action: the sampling steps draw noise and need a generator");
+    for (size_t i = 0; i < schedule.size(); ++i) {
+      const Tensor<T> ts = Tensor<T>::full({batch}, static_cast<T>(schedule.times[i]));
+      const Tensor<T> out = denoise(Variable<T>(x), ts, cond).value();
+      const Tensor<T>* no_given_noise = nullptr;
+      x = apply_reverse_step(schedule.rule, schedule.factors[i], out, x, gen, no_given_noise, "predict_action").prev_sample;
+    }
     return x;
+  }
+
+  // The generator part: the sampler and step count the config names, as a sampling loop.
+  SamplingSchedule sampling_schedule() const {
+    return make_sampling_schedule(config_.noise_scheduler, config_.num_inference_steps);
   }
 
   // Unnormalise a normalised trajectory and cut the executed steps n_obs_steps-1 .. +n_action_steps.
   PolicyOutput<T> finish(const Tensor<T>& normalised_trajectory) const {
     PolicyOutput<T> out;
-    out.action_pred = normalizer_.unnormalize("action", normalised_trajectory);
+    out.action_pred = normalizer_.unnormalize(kActionField, normalised_trajectory);
     out.action = out.action_pred.narrow(1, config_.n_obs_steps - 1, config_.n_action_steps).contiguous();
     return out;
   }
@@ -218,11 +240,11 @@ class DiffusionPolicy : public Module<T> {
                    "compute_loss: action ", act.defined() ? to_string(act.shape()) : "undefined", " must be [B, ",
                    config_.horizon, ", ", config_.action_dim, "]");
     const int64_t b = act.size(0);
-    const bool foresight = static_cast<bool>(predictor_);
+    const bool foresight = config_.parts().objective == TrainingObjective::kDenoisingAndForesight;
     const Condition cond = encode(batch.obs, /*with_future=*/foresight);
     FOREDIFF_CHECK(cond.global_cond.size(0) == b, "compute_loss: observations have batch ", cond.global_cond.size(0),
                    ", actions ", b);
-    const Tensor<T> trajectory = normalizer_.normalize("action", act.contiguous());
+    const Tensor<T> trajectory = normalizer_.normalize(kActionField, act.contiguous());
     Tensor<T> noise;
     if (opt.noise) {
       FOREDIFF_CHECK(opt.noise->shape() == trajectory.shape(), "compute_loss: noise ", to_string(opt.noise->shape()),

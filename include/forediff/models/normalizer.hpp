@@ -19,6 +19,19 @@ struct NormalizerField {
   Tensor<T> scale, offset;
   Tensor<T> min, max, mean, std;  // input_stats; std is unbiased (n - 1), as torch.std
   int64_t channels() const { return scale.defined() ? scale.numel() : 0; }
+
+  // The affine map of one row: its first n channels (n <= channels()), x * scale + offset forward and
+  // (x - offset) / scale back. Every normalisation of the library goes through these two.
+  void normalize_row(const T* x, T* out, int64_t n) const {
+    const T* s = scale.data();
+    const T* o = offset.data();
+    for (int64_t c = 0; c < n; ++c) out[c] = x[c] * s[c] + o[c];
+  }
+  void unnormalize_row(const T* x, T* out, int64_t n) const {
+    const T* s = scale.data();
+    const T* o = offset.data();
+    for (int64_t c = 0; c < n; ++c) out[c] = (x[c] - o[c]) / s[c];
+  }
 };
 
 template <class T>
@@ -208,15 +221,12 @@ class LinearNormalizer {
     const Tensor<T> xc = x.contiguous();
     Tensor<T> out(x.shape());
     const T* px = xc.data();
-    const T* scale = f.scale.data();
-    const T* offset = f.offset.data();
     T* po = out.data();
     const int64_t rows = x.numel() / C;
-    for (int64_t r = 0; r < rows; ++r)
-      for (int64_t c = 0; c < C; ++c) {
-        const int64_t i = r * C + c;
-        po[i] = forward ? px[i] * scale[c] + offset[c] : (px[i] - offset[c]) / scale[c];
-      }
+    for (int64_t r = 0; r < rows; ++r) {
+      if (forward) f.normalize_row(px + r * C, po + r * C, C);
+      else f.unnormalize_row(px + r * C, po + r * C, C);
+    }
     return out;
   }
 

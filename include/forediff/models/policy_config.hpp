@@ -1,8 +1,10 @@
-// PolicyConfig: the `config` JSON object of a policy checkpoint (CHECKPOINT.md), shared by every zoo
-// member. Reading is strict: unknown keys, wrong JSON types and sizes that do not fit give
-// forediff::Error naming the key. Absent keys take DP3's MetaWorld settings.
+// PolicyConfig: the `config` JSON object of a policy checkpoint (docs/checkpoint_format.md), shared by
+// every member of the policy family (policy_family.hpp). Reading is strict: unknown keys, wrong JSON
+// types and sizes that do not fit give forediff::Error naming the key. Absent keys take DP3's MetaWorld
+// settings.
 #pragma once
 
+#include <algorithm>
 #include <cmath>
 #include <string>
 #include <vector>
@@ -11,32 +13,58 @@
 
 #include "forediff/core/error.hpp"
 #include "forediff/diffusion/scheduler_config.hpp"
+#include "forediff/models/policy_family.hpp"
 
 namespace forediff {
 
-// ForeDiffusion's foresight options. injection: "early" (the released code: every residual block sees
-// [t|G|G_hat]), "mid" (the paper's text: down blocks [t|G], mid and up blocks [t|G|G_hat]) or "none".
-// beta_schedule: "fixed" (beta, as the released code applies it), "dynamic" (the paper's exponential
-// ramp beta_start * (beta/beta_start)^(epoch/ramp_epochs), capped at beta) or "none" (no L_cons).
+// ForeDiffusion's foresight options (policy_family.hpp gives the meaning of each injection and schedule).
 struct ForesightConfig {
-  std::string injection = "early";
+  ForesightInjection injection = ForesightInjection::kEarly;
   double beta = 0.1;
-  std::string beta_schedule = "fixed";
+  ForesightBetaSchedule beta_schedule = ForesightBetaSchedule::kFixed;
   double beta_start = 0.01;
   double ramp_epochs = 1000.0;
   bool detach_target = false;  // the released code does not detach the future feature
 
-  // beta at a (fractional) epoch.
+  // beta at a (fractional) epoch; the dynamic ramp is beta_start * (beta / beta_start)^(epoch /
+  // ramp_epochs), capped at beta.
   double beta_at(double epoch) const {
-    if (beta_schedule == "none") return 0.0;
-    if (beta_schedule == "fixed") return beta;
-    const double w = beta_start * std::pow(beta / beta_start, std::max(0.0, epoch) / ramp_epochs);
-    return std::min(w, beta);
+    switch (beta_schedule) {
+      case ForesightBetaSchedule::kNone: return 0.0;
+      case ForesightBetaSchedule::kFixed: return beta;
+      case ForesightBetaSchedule::kDynamic:
+      default: {
+        const double w = beta_start * std::pow(beta / beta_start, std::max(0.0, epoch) / ramp_epochs);
+        return std::min(w, beta);
+      }
+    }
   }
 };
 
+// The conditioning part of a policy: what the U-Net's residual blocks receive besides the step embedding.
+struct ConditioningSpec {
+  int64_t global_cond_dim = 0;  // G
+  bool foresight_head = false;  // G_hat is predicted from G (and trained by L_cons)
+  int64_t foresight_dim = 0;    // the size of G_hat (one frame feature); 0 without the head
+  ForesightInjection injection = ForesightInjection::kNone;  // where G_hat enters the U-Net
+  bool injects() const { return foresight_head && injection != ForesightInjection::kNone; }
+};
+
+// The generator part: the sampler and its number of steps.
+struct GeneratorSpec {
+  SchedulerType sampler = SchedulerType::DDIM;
+  int64_t steps = 10;
+};
+
+struct PolicyParts {
+  ObservationKind observation = ObservationKind::kPointCloud;
+  ConditioningSpec conditioning;
+  GeneratorSpec generator;
+  TrainingObjective objective = TrainingObjective::kDenoising;
+};
+
 struct PolicyConfig {
-  std::string policy = "dp3";  // "dp3", "foresight" (ForeDiffusion) or "lowdim" (state-only Diffusion Policy)
+  PolicyKind policy = PolicyKind::kDp3;
   int64_t horizon = 16, n_obs_steps = 2, n_action_steps = 8;
   int64_t action_dim = 4, state_dim = 9;
   bool use_pc_color = false;
@@ -49,20 +77,38 @@ struct PolicyConfig {
   SchedulerConfig noise_scheduler = SchedulerConfig::dp3_published();
   ForesightConfig foresight;
 
-  bool uses_point_cloud() const { return policy != "lowdim"; }
+  const PolicyKindInfo& kind_info() const { return policy_kind_info(policy); }
+  bool uses_point_cloud() const { return kind_info().observation == ObservationKind::kPointCloud; }
   // ForeDiffusion always has the future-view predictor (and L_cons); injection "none" only keeps G_hat
   // out of the U-Net, which is the paper's "no injection" ablation.
-  bool uses_foresight() const { return policy == "foresight"; }
+  bool uses_foresight() const { return kind_info().foresight_head; }
   int64_t frame_feature_dim() const { return encoder_output_dim + state_mlp_size.back(); }
   int64_t global_cond_dim() const {
     return uses_point_cloud() ? n_obs_steps * frame_feature_dim() : n_obs_steps * state_dim;
   }
-  // Frames an observation window needs at training time (ForeDiffusion also reads frame n_obs_steps).
-  int64_t observation_frames_for_training() const { return policy == "foresight" ? n_obs_steps + 1 : n_obs_steps; }
+  // Frames an observation window needs at training time (the foresight objective also reads frame
+  // n_obs_steps, the target of G_hat).
+  int64_t observation_frames_for_training() const {
+    return kind_info().objective == TrainingObjective::kDenoisingAndForesight ? n_obs_steps + 1 : n_obs_steps;
+  }
+
+  // The member's four parts with this config's sizes.
+  PolicyParts parts() const {
+    const PolicyKindInfo& k = kind_info();
+    PolicyParts p;
+    p.observation = k.observation;
+    p.conditioning.global_cond_dim = global_cond_dim();
+    p.conditioning.foresight_head = k.foresight_head;
+    p.conditioning.foresight_dim = k.foresight_head ? frame_feature_dim() : 0;
+    p.conditioning.injection = k.foresight_head ? foresight.injection : ForesightInjection::kNone;
+    p.generator.sampler = noise_scheduler.type;
+    p.generator.steps = num_inference_steps;
+    p.objective = k.objective;
+    return p;
+  }
 
   void validate() const {
-    FOREDIFF_CHECK(policy == "dp3" || policy == "foresight" || policy == "lowdim", "config.policy: unknown policy \"",
-                   policy, "\" (expected dp3, foresight or lowdim)");
+    (void)kind_info();  // a PolicyKind outside the family (only by a cast) is an error
     FOREDIFF_CHECK(horizon > 0 && n_obs_steps > 0 && n_action_steps > 0, "config.horizon/n_obs_steps/n_action_steps: ",
                    "must be positive, got ", horizon, ", ", n_obs_steps, ", ", n_action_steps);
     FOREDIFF_CHECK(n_obs_steps - 1 + n_action_steps <= horizon, "config.n_action_steps: executing steps ",
@@ -91,11 +137,6 @@ struct PolicyConfig {
                    "config.num_inference_steps: must lie in [1, num_train_timesteps = ", noise_scheduler.num_train_timesteps,
                    "], got ", num_inference_steps);
     const auto& f = foresight;
-    FOREDIFF_CHECK(f.injection == "early" || f.injection == "mid" || f.injection == "none",
-                   "config.foresight.injection: unknown value \"", f.injection, "\" (expected early, mid or none)");
-    FOREDIFF_CHECK(f.beta_schedule == "fixed" || f.beta_schedule == "dynamic" || f.beta_schedule == "none",
-                   "config.foresight.beta_schedule: unknown value \"", f.beta_schedule,
-                   "\" (expected fixed, dynamic or none)");
     FOREDIFF_CHECK(std::isfinite(f.beta) && f.beta >= 0 && std::isfinite(f.beta_start) && f.beta_start > 0 &&
                        f.ramp_epochs > 0,
                    "config.foresight: beta must be >= 0, beta_start and ramp_epochs > 0");
@@ -119,7 +160,7 @@ struct PolicyConfig {
                      {"cond_predict_scale", cond_predict_scale},
                      {"num_inference_steps", num_inference_steps},
                      {"noise_scheduler", noise_scheduler.to_json()}};
-    if (policy == "foresight")
+    if (uses_foresight())
       j["foresight"] = {{"injection", foresight.injection},     {"beta", foresight.beta},
                         {"beta_schedule", foresight.beta_schedule}, {"beta_start", foresight.beta_start},
                         {"ramp_epochs", foresight.ramp_epochs}, {"detach_target", foresight.detach_target}};
@@ -154,7 +195,7 @@ struct PolicyConfig {
     for (auto it = j.begin(); it != j.end(); ++it) {
       const std::string& k = it.key();
       const nlohmann::json& v = it.value();
-      if (k == "policy") c.policy = get_string(v, k);
+      if (k == "policy") c.policy = parse_policy_kind(get_string(v, k));
       else if (k == "horizon") c.horizon = get_int(v, k);
       else if (k == "n_obs_steps") c.n_obs_steps = get_int(v, k);
       else if (k == "n_action_steps") c.n_action_steps = get_int(v, k);
@@ -174,9 +215,10 @@ struct PolicyConfig {
         FOREDIFF_CHECK(v.is_object(), "config.foresight: expected a JSON object, got ", v.type_name());
         for (auto f = v.begin(); f != v.end(); ++f) {
           const std::string fk = "foresight." + f.key();
-          if (f.key() == "injection") c.foresight.injection = get_string(f.value(), fk);
+          if (f.key() == "injection") c.foresight.injection = parse_foresight_injection(get_string(f.value(), fk));
           else if (f.key() == "beta") c.foresight.beta = get_number(f.value(), fk);
-          else if (f.key() == "beta_schedule") c.foresight.beta_schedule = get_string(f.value(), fk);
+          else if (f.key() == "beta_schedule")
+            c.foresight.beta_schedule = parse_foresight_beta_schedule(get_string(f.value(), fk));
           else if (f.key() == "beta_start") c.foresight.beta_start = get_number(f.value(), fk);
           else if (f.key() == "ramp_epochs") c.foresight.ramp_epochs = get_number(f.value(), fk);
           else if (f.key() == "detach_target") c.foresight.detach_target = get_bool(f.value(), fk);

@@ -21,11 +21,14 @@ class Conv1dBlock : public UnaryModule<T> {
  public:
   Conv1dBlock(int64_t in, int64_t out, int64_t kernel, int64_t groups, Generator& gen) : in_(in), out_(out), kernel_(kernel), groups_(groups) {
     block = this->register_module("block", std::make_shared<Sequential<T>>());
-    block->push_back(std::make_shared<Conv1d<T>>(Conv1dLayerOptions{in, out, kernel, 1, kernel / 2}, gen));
-    block->push_back(std::make_shared<GroupNorm<T>>(GroupNormOptions{groups, out}));
+    conv_ = block->push_back(std::make_shared<Conv1d<T>>(Conv1dLayerOptions{in, out, kernel, 1, kernel / 2}, gen));
+    norm_ = block->push_back(std::make_shared<GroupNorm<T>>(GroupNormOptions{groups, out}));
     block->push_back(std::make_shared<Mish<T>>());
   }
   std::string type_name() const override { return "Conv1dBlock"; }
+  const Conv1d<T>& conv() const { return *conv_; }
+  const GroupNorm<T>& norm() const { return *norm_; }
+  int64_t out_channels() const { return out_; }
   Variable<T> forward(const Variable<T>& x) override { return block->forward(x); }
   std::shared_ptr<Module<T>> clone() const override {
     Generator unused(0);
@@ -37,6 +40,8 @@ class Conv1dBlock : public UnaryModule<T> {
 
  private:
   int64_t in_, out_, kernel_, groups_;
+  std::shared_ptr<Conv1d<T>> conv_;
+  std::shared_ptr<GroupNorm<T>> norm_;
 };
 
 // Sinusoidal timestep embedding: [sin(t f_i), cos(t f_i)], f_i = exp(-i ln(10000) / (half - 1)).
@@ -77,7 +82,13 @@ class ConditionalResidualBlock1D : public Module<T> {
       residual_conv = this->register_module("residual_conv", std::make_shared<Conv1d<T>>(Conv1dLayerOptions{in, out, 1}, gen));
   }
   std::string type_name() const override { return "ConditionalResidualBlock1D"; }
+  int64_t in_channels() const { return in_; }
+  int64_t out_channels() const { return out_; }
+  // The width of the condition this block's FiLM reads: [step embedding | the first cond_dim - dsed
+  // values of the global (and extra) condition].
   int64_t cond_dim() const { return cond_dim_; }
+  // FiLM with a scale and a bias (cond_linear gives 2 * out values), or a bias only.
+  bool film_scale() const { return film_scale_; }
 
   // x [B, in, L], cond [B, cond_dim] -> [B, out, L].
   Variable<T> forward(const Variable<T>& x, const Variable<T>& cond) {
@@ -245,8 +256,8 @@ class ConditionalUnet1D : public Module<T> {
     }
     const int64_t start = o.down_dims.front();
     final_conv_ = this->register_module("final_conv", std::make_shared<Sequential<T>>());
-    final_conv_->push_back(std::make_shared<Conv1dBlock<T>>(start, start, o.kernel_size, o.n_groups, gen));
-    final_conv_->push_back(std::make_shared<Conv1d<T>>(Conv1dLayerOptions{start, o.input_dim, 1}, gen));
+    final_block_ = final_conv_->push_back(std::make_shared<Conv1dBlock<T>>(start, start, o.kernel_size, o.n_groups, gen));
+    final_out_ = final_conv_->push_back(std::make_shared<Conv1d<T>>(Conv1dLayerOptions{start, o.input_dim, 1}, gen));
   }
 
   std::string type_name() const override { return "ConditionalUnet1D"; }
@@ -316,10 +327,15 @@ class ConditionalUnet1D : public Module<T> {
   const std::vector<Stage>& up_stages() const { return up_; }
   const std::shared_ptr<Sequential<T>>& step_encoder() const { return step_encoder_; }
   const std::shared_ptr<Sequential<T>>& final_conv() const { return final_conv_; }
+  // The two layers of final_conv: a Conv1dBlock, then the 1x1 Conv1d to the action dimension.
+  const Conv1dBlock<T>& final_block() const { return *final_block_; }
+  const Conv1d<T>& final_projection() const { return *final_out_; }
 
  private:
   UnetOptions options_;
   std::shared_ptr<Sequential<T>> step_encoder_, final_conv_;
+  std::shared_ptr<Conv1dBlock<T>> final_block_;
+  std::shared_ptr<Conv1d<T>> final_out_;
   std::vector<Stage> down_, up_;
   std::vector<std::shared_ptr<ConditionalResidualBlock1D<T>>> mid_;
 };

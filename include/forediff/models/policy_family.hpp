@@ -1,0 +1,124 @@
+// The zoo's policies as one family. A member is a combination of four parts:
+//   - an observation encoder: the robot state alone, or DP3's point-cloud encoder (plus the state MLP);
+//   - a conditioning: the global condition G, optionally with ForeDiffusion's foresight head G_hat and
+//     the residual blocks it enters;
+//   - a generator: the sampler the scheduler config names, run for num_inference_steps steps
+//     (diffusion/sampling.hpp turns it into the sampling loop);
+//   - a training objective.
+// A config's "policy" names a member (PolicyKind); the policy, the trainer, the inference plan and the
+// tools ask for the member's parts, never for its name. A new member is a row in policy_kinds() and,
+// where it brings a new part, a case where that part is built.
+#pragma once
+
+#include <array>
+#include <ostream>
+#include <string>
+
+#include <nlohmann/json.hpp>
+
+#include "forediff/core/error.hpp"
+
+namespace forediff {
+
+enum class PolicyKind { kLowDim, kDp3, kForeDiffusion };
+
+enum class ObservationKind {
+  kLowDim,      // G = the n_obs_steps normalised states
+  kPointCloud,  // G = DP3 encoder features (PointNet over the cloud + state MLP) of the n_obs_steps frames
+};
+
+enum class TrainingObjective {
+  kDenoising,             // MSE between the U-Net output and the prediction type's target
+  kDenoisingAndForesight, // that plus beta * MSE(G_hat, feature of frame n_obs_steps) (ForeDiffusion's L_cons)
+};
+
+struct PolicyKindInfo {
+  PolicyKind kind;
+  const char* name;  // the config's "policy" value
+  ObservationKind observation;
+  bool foresight_head;
+  TrainingObjective objective;
+  const char* summary;
+};
+
+inline const std::array<PolicyKindInfo, 3>& policy_kinds() {
+  static const std::array<PolicyKindInfo, 3> kinds{{
+      {PolicyKind::kLowDim, "lowdim", ObservationKind::kLowDim, false, TrainingObjective::kDenoising,
+       "Diffusion Policy on the robot state only"},
+      {PolicyKind::kDp3, "dp3", ObservationKind::kPointCloud, false, TrainingObjective::kDenoising,
+       "3D Diffusion Policy (DP3)"},
+      {PolicyKind::kForeDiffusion, "foresight", ObservationKind::kPointCloud, true,
+       TrainingObjective::kDenoisingAndForesight, "ForeDiffusion: DP3 with the foresight head and the dual loss"},
+  }};
+  return kinds;
+}
+
+inline const PolicyKindInfo& policy_kind_info(PolicyKind kind) {
+  for (const PolicyKindInfo& k : policy_kinds())
+    if (k.kind == kind) return k;
+  fail("policy kind ", static_cast<int>(kind), " is not a member of the family");
+}
+
+inline const char* policy_kind_name(PolicyKind kind) { return policy_kind_info(kind).name; }
+
+// The member a config's "policy" string names; an unknown name is an error listing the known ones.
+inline PolicyKind parse_policy_kind(const std::string& name, const std::string& what = "config.policy") {
+  std::string known;
+  for (const PolicyKindInfo& k : policy_kinds()) {
+    if (name == k.name) return k.kind;
+    known += std::string(known.empty() ? "" : ", ") + k.name;
+  }
+  fail(what, ": unknown policy \"", name, "\" (expected one of ", known, ")");
+}
+
+inline std::ostream& operator<<(std::ostream& os, PolicyKind kind) { return os << policy_kind_name(kind); }
+// Written as its name (reading goes through parse_policy_kind, which rejects unknown names).
+inline void to_json(nlohmann::json& j, PolicyKind kind) { j = policy_kind_name(kind); }
+
+// Where ForeDiffusion's G_hat enters the U-Net: "early" (the released code: every residual block sees
+// [t | G | G_hat]), "mid" (the paper's text: down blocks [t | G], mid and up blocks [t | G | G_hat]) or
+// "none" (G_hat is predicted and trained but not injected: the paper's ablation).
+enum class ForesightInjection { kEarly, kMid, kNone };
+
+inline const char* foresight_injection_name(ForesightInjection i) {
+  switch (i) {
+    case ForesightInjection::kEarly: return "early";
+    case ForesightInjection::kMid: return "mid";
+    case ForesightInjection::kNone:
+    default: return "none";
+  }
+}
+inline ForesightInjection parse_foresight_injection(const std::string& s,
+                                                    const std::string& what = "config.foresight.injection") {
+  for (ForesightInjection i : {ForesightInjection::kEarly, ForesightInjection::kMid, ForesightInjection::kNone})
+    if (s == foresight_injection_name(i)) return i;
+  fail(what, ": unknown value \"", s, "\" (expected early, mid or none)");
+}
+inline std::ostream& operator<<(std::ostream& os, ForesightInjection i) { return os << foresight_injection_name(i); }
+inline void to_json(nlohmann::json& j, ForesightInjection i) { j = foresight_injection_name(i); }
+
+// How L_cons is weighted over training: "fixed" (beta, as the released code applies it), "dynamic" (the
+// paper's exponential ramp from beta_start to beta) or "none" (no L_cons).
+enum class ForesightBetaSchedule { kFixed, kDynamic, kNone };
+
+inline const char* foresight_beta_schedule_name(ForesightBetaSchedule s) {
+  switch (s) {
+    case ForesightBetaSchedule::kFixed: return "fixed";
+    case ForesightBetaSchedule::kDynamic: return "dynamic";
+    case ForesightBetaSchedule::kNone:
+    default: return "none";
+  }
+}
+inline ForesightBetaSchedule parse_foresight_beta_schedule(
+    const std::string& s, const std::string& what = "config.foresight.beta_schedule") {
+  for (ForesightBetaSchedule b :
+       {ForesightBetaSchedule::kFixed, ForesightBetaSchedule::kDynamic, ForesightBetaSchedule::kNone})
+    if (s == foresight_beta_schedule_name(b)) return b;
+  fail(what, ": unknown value \"", s, "\" (expected fixed, dynamic or none)");
+}
+inline std::ostream& operator<<(std::ostream& os, ForesightBetaSchedule s) {
+  return os << foresight_beta_schedule_name(s);
+}
+inline void to_json(nlohmann::json& j, ForesightBetaSchedule s) { j = foresight_beta_schedule_name(s); }
+
+}  // namespace forediff
