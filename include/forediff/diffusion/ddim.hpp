@@ -94,13 +94,7 @@ class DDIMScheduler {
 
   // The sampling loop over the current timesteps (set_timesteps first).
   SamplingSchedule sampling_schedule() const {
-    SamplingSchedule s;
-    s.rule = ReverseStepRule::of(config_);
-    for (int64_t t : timesteps_) {
-      s.times.push_back(static_cast<double>(t));
-      s.factors.push_back(step_factors(t));
-    }
-    return s;
+    return detail::sampling_schedule_of(*this);
   }
 
   // One reverse step from `timestep` to timestep - step_ratio. With eta > 0 the added noise is
@@ -112,10 +106,7 @@ class DDIMScheduler {
                               const Tensor<T>* variance_noise = nullptr) const {
     const char* op = "DDIMScheduler::step";
     FOREDIFF_CHECK(num_inference_steps_ > 0, op, ": call set_timesteps before stepping");
-    detail::check_same_shape(model_output, "model_output", sample, "sample", op);
-    detail::check_timestep(schedule_, timestep, op);
-    return apply_reverse_step(ReverseStepRule::of(config_), step_factors(timestep), model_output, sample, generator,
-                              variance_noise, op);
+    return detail::scheduler_step(*this, op, model_output, timestep, sample, generator, variance_noise);
   }
 
   template <class T, class Timesteps>

@@ -78,13 +78,7 @@ class DDPMScheduler {
 
   // The sampling loop over the current timesteps.
   SamplingSchedule sampling_schedule() const {
-    SamplingSchedule s;
-    s.rule = ReverseStepRule::of(config_);
-    for (int64_t t : timesteps_) {
-      s.times.push_back(static_cast<double>(t));
-      s.factors.push_back(step_factors(t));
-    }
-    return s;
+    return detail::sampling_schedule_of(*this);
   }
 
   // One ancestral step from `timestep` to timestep - step_ratio. For timestep > 0 the noise is
@@ -94,11 +88,8 @@ class DDPMScheduler {
   SchedulerStepOutput<T> step(const Tensor<T>& model_output, int64_t timestep, const Tensor<T>& sample,
                               Generator* generator = nullptr,
                               const Tensor<T>* variance_noise = nullptr) const {
-    const char* op = "DDPMScheduler::step";
-    detail::check_same_shape(model_output, "model_output", sample, "sample", op);
-    detail::check_timestep(schedule_, timestep, op);
-    return apply_reverse_step(ReverseStepRule::of(config_), step_factors(timestep), model_output, sample, generator,
-                              variance_noise, op);
+    return detail::scheduler_step(*this, "DDPMScheduler::step", model_output, timestep, sample, generator,
+                                  variance_noise);
   }
 
   template <class T, class Timesteps>

@@ -135,4 +135,28 @@ struct SamplingSchedule {
   }
 };
 
+namespace detail {
+// What DDIMScheduler and DDPMScheduler share around their own step_factors: step() (the checks, then the
+// factors applied) and the sampling loop over their current timesteps.
+template <class Scheduler, class T>
+SchedulerStepOutput<T> scheduler_step(const Scheduler& s, const char* op, const Tensor<T>& model_output,
+                                      int64_t timestep, const Tensor<T>& sample, Generator* generator,
+                                      const Tensor<T>* variance_noise) {
+  check_same_shape(model_output, "model_output", sample, "sample", op);
+  check_timestep(s.schedule(), timestep, op);
+  return apply_reverse_step(ReverseStepRule::of(s.config()), s.step_factors(timestep), model_output, sample,
+                            generator, variance_noise, op);
+}
+template <class Scheduler>
+SamplingSchedule sampling_schedule_of(const Scheduler& s) {
+  SamplingSchedule out;
+  out.rule = ReverseStepRule::of(s.config());
+  for (int64_t t : s.timesteps()) {
+    out.times.push_back(static_cast<double>(t));
+    out.factors.push_back(s.step_factors(t));
+  }
+  return out;
+}
+}  // namespace detail
+
 }  // namespace forediff

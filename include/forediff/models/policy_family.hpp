@@ -13,6 +13,7 @@
 #include <array>
 #include <ostream>
 #include <string>
+#include <utility>
 
 #include <nlohmann/json.hpp>
 
@@ -75,24 +76,38 @@ inline std::ostream& operator<<(std::ostream& os, PolicyKind kind) { return os <
 // Written as its name (reading goes through parse_policy_kind, which rejects unknown names).
 inline void to_json(nlohmann::json& j, PolicyKind kind) { j = policy_kind_name(kind); }
 
+namespace detail {
+// An enum's config names: name_of and parse_name over one table, so the two directions cannot disagree.
+template <class E, size_t N>
+using EnumNames = std::array<std::pair<E, const char*>, N>;
+template <class E, size_t N>
+const char* name_of(const EnumNames<E, N>& names, E value) {
+  for (const auto& [v, n] : names)
+    if (v == value) return n;
+  fail("enum value ", static_cast<int>(value), " has no name");
+}
+template <class E, size_t N>
+E parse_name(const EnumNames<E, N>& names, const std::string& s, const std::string& what) {
+  std::string known;
+  for (const auto& [v, n] : names) {
+    if (s == n) return v;
+    known += std::string(known.empty() ? "" : ", ") + n;
+  }
+  fail(what, ": unknown value \"", s, "\" (expected one of ", known, ")");
+}
+}  // namespace detail
+
 // Where ForeDiffusion's G_hat enters the U-Net: "early" (the released code: every residual block sees
 // [t | G | G_hat]), "mid" (the paper's text: down blocks [t | G], mid and up blocks [t | G | G_hat]) or
 // "none" (G_hat is predicted and trained but not injected: the paper's ablation).
 enum class ForesightInjection { kEarly, kMid, kNone };
+inline constexpr detail::EnumNames<ForesightInjection, 3> kForesightInjectionNames{
+    {{ForesightInjection::kEarly, "early"}, {ForesightInjection::kMid, "mid"}, {ForesightInjection::kNone, "none"}}};
 
-inline const char* foresight_injection_name(ForesightInjection i) {
-  switch (i) {
-    case ForesightInjection::kEarly: return "early";
-    case ForesightInjection::kMid: return "mid";
-    case ForesightInjection::kNone:
-    default: return "none";
-  }
-}
+inline const char* foresight_injection_name(ForesightInjection i) { return detail::name_of(kForesightInjectionNames, i); }
 inline ForesightInjection parse_foresight_injection(const std::string& s,
                                                     const std::string& what = "config.foresight.injection") {
-  for (ForesightInjection i : {ForesightInjection::kEarly, ForesightInjection::kMid, ForesightInjection::kNone})
-    if (s == foresight_injection_name(i)) return i;
-  fail(what, ": unknown value \"", s, "\" (expected early, mid or none)");
+  return detail::parse_name(kForesightInjectionNames, s, what);
 }
 inline std::ostream& operator<<(std::ostream& os, ForesightInjection i) { return os << foresight_injection_name(i); }
 inline void to_json(nlohmann::json& j, ForesightInjection i) { j = foresight_injection_name(i); }
@@ -100,21 +115,17 @@ inline void to_json(nlohmann::json& j, ForesightInjection i) { j = foresight_inj
 // How L_cons is weighted over training: "fixed" (beta, as the released code applies it), "dynamic" (the
 // paper's exponential ramp from beta_start to beta) or "none" (no L_cons).
 enum class ForesightBetaSchedule { kFixed, kDynamic, kNone };
+inline constexpr detail::EnumNames<ForesightBetaSchedule, 3> kForesightBetaScheduleNames{
+    {{ForesightBetaSchedule::kFixed, "fixed"},
+     {ForesightBetaSchedule::kDynamic, "dynamic"},
+     {ForesightBetaSchedule::kNone, "none"}}};
 
 inline const char* foresight_beta_schedule_name(ForesightBetaSchedule s) {
-  switch (s) {
-    case ForesightBetaSchedule::kFixed: return "fixed";
-    case ForesightBetaSchedule::kDynamic: return "dynamic";
-    case ForesightBetaSchedule::kNone:
-    default: return "none";
-  }
+  return detail::name_of(kForesightBetaScheduleNames, s);
 }
 inline ForesightBetaSchedule parse_foresight_beta_schedule(
     const std::string& s, const std::string& what = "config.foresight.beta_schedule") {
-  for (ForesightBetaSchedule b :
-       {ForesightBetaSchedule::kFixed, ForesightBetaSchedule::kDynamic, ForesightBetaSchedule::kNone})
-    if (s == foresight_beta_schedule_name(b)) return b;
-  fail(what, ": unknown value \"", s, "\" (expected fixed, dynamic or none)");
+  return detail::parse_name(kForesightBetaScheduleNames, s, what);
 }
 inline std::ostream& operator<<(std::ostream& os, ForesightBetaSchedule s) {
   return os << foresight_beta_schedule_name(s);
