@@ -384,4 +384,73 @@ TEST(PolicyLoad, FullSizeDp3MetaworldLoadsStrictly) {
   for (float v : out.action.to_vector()) EXPECT_LE(std::abs(v), 1.0f + 1e-5f);
 }
 
+// The policy family: every member's parts, and the config JSON read strictly with readable names.
+TEST(PolicyFamily, MembersAndTheirParts) {
+  PolicyConfig c;
+  c.policy = PolicyKind::kLowDim;
+  PolicyParts p = c.parts();
+  EXPECT_EQ(p.observation, ObservationKind::kLowDim);
+  EXPECT_EQ(p.conditioning.global_cond_dim, c.n_obs_steps * c.state_dim);
+  EXPECT_FALSE(p.conditioning.foresight_head);
+  EXPECT_EQ(p.objective, TrainingObjective::kDenoising);
+  c.policy = PolicyKind::kDp3;
+  p = c.parts();
+  EXPECT_EQ(p.observation, ObservationKind::kPointCloud);
+  EXPECT_EQ(p.conditioning.global_cond_dim, c.n_obs_steps * c.frame_feature_dim());
+  EXPECT_FALSE(p.conditioning.injects());
+  EXPECT_EQ(c.observation_frames_for_training(), c.n_obs_steps);
+  c.policy = PolicyKind::kForeDiffusion;
+  c.foresight.injection = ForesightInjection::kMid;
+  c.noise_scheduler.type = SchedulerType::DDPM;
+  c.num_inference_steps = 20;
+  p = c.parts();
+  EXPECT_TRUE(p.conditioning.foresight_head);
+  EXPECT_EQ(p.conditioning.foresight_dim, c.frame_feature_dim());
+  EXPECT_EQ(p.conditioning.injection, ForesightInjection::kMid);
+  EXPECT_EQ(p.generator.sampler, SchedulerType::DDPM);
+  EXPECT_EQ(p.generator.steps, 20);
+  EXPECT_EQ(p.objective, TrainingObjective::kDenoisingAndForesight);
+  EXPECT_EQ(c.observation_frames_for_training(), c.n_obs_steps + 1);
+  c.foresight.injection = ForesightInjection::kNone;
+  EXPECT_FALSE(c.parts().conditioning.injects());
+  EXPECT_TRUE(c.parts().conditioning.foresight_head);  // "none" keeps the head and L_cons
+  // Names both ways, for every member.
+  for (const PolicyKindInfo& k : policy_kinds()) EXPECT_EQ(parse_policy_kind(k.name), k.kind);
+}
+
+TEST(PolicyFamily, ConfigJsonIsReadableAndStrict) {
+  for (const char* name : {"lowdim", "dp3", "foresight"}) {
+    nlohmann::json j{{"policy", name}, {"down_dims", {16, 32}}};
+    if (std::string(name) == "foresight")
+      j["foresight"] = {{"injection", "mid"}, {"beta_schedule", "dynamic"}};
+    const PolicyConfig c = PolicyConfig::from_json(j);
+    const nlohmann::json out = c.to_json();
+    EXPECT_EQ(out.at("policy"), name);  // written as its name, not a number
+    EXPECT_EQ(PolicyConfig::from_json(out).to_json(), out);
+    if (c.uses_foresight()) {
+      EXPECT_EQ(out.at("foresight").at("injection"), "mid");
+      EXPECT_EQ(out.at("foresight").at("beta_schedule"), "dynamic");
+    } else {
+      EXPECT_EQ(out.count("foresight"), 0u);
+    }
+  }
+  auto expect_error = [](const nlohmann::json& j, const std::vector<std::string>& needles) {
+    try {
+      PolicyConfig::from_json(j);
+      ADD_FAILURE() << "no error for " << j.dump();
+    } catch (const Error& e) {
+      for (const std::string& n : needles)
+        EXPECT_NE(std::string(e.what()).find(n), std::string::npos) << j.dump() << " -> " << e.what();
+    }
+  };
+  expect_error({{"policy", "flowpolicy"}}, {"config.policy", "flowpolicy", "dp3", "foresight", "lowdim"});
+  expect_error({{"policy", 3}}, {"config.policy"});
+  expect_error({{"polcy", "dp3"}}, {"polcy", "unknown key"});
+  expect_error({{"policy", "foresight"}, {"foresight", {{"injection", "late"}}}},
+               {"config.foresight.injection", "late", "early", "mid", "none"});
+  expect_error({{"policy", "foresight"}, {"foresight", {{"beta_schedule", "ramp"}}}},
+               {"config.foresight.beta_schedule", "ramp"});
+  expect_error({{"policy", "foresight"}, {"foresight", {{"injection", true}}}}, {"config.foresight.injection"});
+}
+
 }  // namespace
