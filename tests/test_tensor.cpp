@@ -9,6 +9,8 @@
 #include <functional>
 #include <limits>
 #include <string>
+#include <type_traits>
+#include <utility>
 #include <vector>
 
 #include "forediff/core/tensor.hpp"
@@ -238,6 +240,62 @@ TEST(Tensor, FreshTensorsAre64ByteAligned) {
   }
   EXPECT_TRUE(aligned64(Tensor<double>({0}).storage()->data()));
   EXPECT_TRUE(aligned64(Tensor<double>::scalar(2.0).data()));
+}
+
+// core/aligned_buffer.hpp: the one allocator behind tensors and the inference plan.
+TEST(AlignedBuffer, AlignsSmallBuffersToCacheLinesAndLargeOnesToHugePages) {
+  for (size_t n : {size_t(0), size_t(1), size_t(3), size_t(1000)}) {
+    const fd::AlignedBuffer<float> b(n);
+    EXPECT_EQ(b.size(), n);
+    ASSERT_NE(b.data(), nullptr) << n;  // even for n == 0
+    EXPECT_TRUE(aligned64(b.data())) << n;
+    EXPECT_EQ(b.alignment(), fd::kBufferAlignment) << n;
+  }
+  const size_t large = fd::kHugePageBytes / sizeof(double);  // exactly one huge page
+  const fd::AlignedBuffer<double> big(large);
+  EXPECT_EQ(big.alignment(), fd::kHugePageBytes);
+  EXPECT_EQ(reinterpret_cast<std::uintptr_t>(big.data()) % fd::kHugePageBytes, 0u);
+  const fd::AlignedBuffer<double> just_below(large - 1);
+  EXPECT_EQ(just_below.alignment(), fd::kBufferAlignment);
+  const fd::AlignedBuffer<float> empty;
+  EXPECT_EQ(empty.data(), nullptr);
+  EXPECT_EQ(empty.size(), 0u);
+}
+
+TEST(AlignedBuffer, ZeroFillsUnlessAskedNotToAndThenPoisonsInTests) {
+#ifndef FOREDIFF_POISON_UNINITIALIZED
+  FAIL() << "the tests must be built with FOREDIFF_POISON_UNINITIALIZED";
+#endif
+  for (size_t n : {size_t(5), fd::kHugePageBytes / sizeof(float) + 3}) {
+    const fd::AlignedBuffer<float> zeros(n);
+    const fd::AlignedBuffer<float> unset(n, fd::Uninitialized{});
+    const fd::AlignedBuffer<int64_t> unset_ints(n, fd::Uninitialized{});
+    for (size_t i : {size_t(0), n / 2, n - 1}) {
+      EXPECT_EQ(zeros.data()[i], 0.0f) << n;
+      EXPECT_TRUE(std::isnan(unset.data()[i])) << n;
+      EXPECT_EQ(unset_ints.data()[i], -1) << n;  // every byte 0xFF
+    }
+  }
+}
+
+TEST(AlignedBuffer, MovesOwnershipAndRefusesImpossibleSizes) {
+  fd::AlignedBuffer<int32_t> a(10);
+  a.data()[3] = 7;
+  const int32_t* p = a.data();
+  fd::AlignedBuffer<int32_t> b(std::move(a));
+  EXPECT_EQ(b.data(), p);
+  EXPECT_EQ(b.size(), 10u);
+  EXPECT_EQ(b.data()[3], 7);
+  EXPECT_EQ(a.data(), nullptr);  // NOLINT(bugprone-use-after-move): the moved-from state is the contract
+  EXPECT_EQ(a.size(), 0u);
+  fd::AlignedBuffer<int32_t> c(2);
+  c = std::move(b);
+  EXPECT_EQ(c.data(), p);
+  EXPECT_EQ(c.size(), 10u);
+  static_assert(!std::is_copy_constructible_v<fd::AlignedBuffer<float>>);
+  static_assert(!std::is_copy_assignable_v<fd::AlignedBuffer<float>>);
+  EXPECT_THROW(fd::AlignedBuffer<double>(std::numeric_limits<size_t>::max() / 4), fd::Error);
+  EXPECT_THROW(fd::AlignedBuffer<double>(std::numeric_limits<size_t>::max() / 16), fd::Error);
 }
 
 TYPED_TEST(TensorTyped, Creation) {

@@ -1,51 +1,36 @@
-// Reference-counted, 64-byte-aligned element buffers shared by tensors and their views.
+// The element buffer behind a tensor and its views (shared through shared_ptr): an AlignedBuffer
+// (core/aligned_buffer.hpp) with a signed element count, as tensor shapes count.
 #pragma once
 
-#include <cstddef>
-#include <cstring>
-#include <memory>
-#include <new>
+#include <cstdint>
 
+#include "forediff/core/aligned_buffer.hpp"
 #include "forediff/core/error.hpp"
 
 namespace forediff {
-
-inline constexpr std::size_t kStorageAlignment = 64;
-
-// Tag of the constructor that leaves the elements unset.
-struct Uninitialized {};
 
 template <class T>
 class Storage {
  public:
   // Allocates `size` elements, zero-filled.
-  explicit Storage(int64_t size) : Storage(size, Uninitialized{}) {
-    std::memset(static_cast<void*>(data_), 0, bytes());
-  }
-  // Allocates `size` elements and leaves them unset: for buffers that are written in full before they
-  // are read (a large buffer's zero fill is a serial pass over memory that the writer repeats anyway).
-  // With FOREDIFF_POISON_UNINITIALIZED defined (the tests define it) every byte is set to 0xFF, so a
-  // float or double element read before it is written is NaN and shows in any comparison.
-  Storage(int64_t size, Uninitialized) : size_(size) {
-    FOREDIFF_CHECK(size >= 0, "Storage: negative size ", size);
-    data_ = static_cast<T*>(::operator new(bytes(), std::align_val_t(kStorageAlignment)));
-#ifdef FOREDIFF_POISON_UNINITIALIZED
-    std::memset(static_cast<void*>(data_), 0xFF, bytes());
-#endif
-  }
-  ~Storage() { ::operator delete(data_, std::align_val_t(kStorageAlignment)); }
+  explicit Storage(int64_t size) : buffer_(checked_count(size)) {}
+  // Allocates `size` elements and leaves them unset (poisoned with NaN bytes under
+  // FOREDIFF_POISON_UNINITIALIZED, see AlignedBuffer), for buffers written in full before they are read.
+  Storage(int64_t size, Uninitialized) : buffer_(checked_count(size), Uninitialized{}) {}
   Storage(const Storage&) = delete;
   Storage& operator=(const Storage&) = delete;
 
-  T* data() { return data_; }
-  const T* data() const { return data_; }
-  int64_t size() const { return size_; }
+  T* data() { return buffer_.data(); }
+  const T* data() const { return buffer_.data(); }
+  int64_t size() const { return static_cast<int64_t>(buffer_.size()); }
 
  private:
-  std::size_t bytes() const { return static_cast<std::size_t>(size_ > 0 ? size_ : 1) * sizeof(T); }
+  static std::size_t checked_count(int64_t size) {
+    FOREDIFF_CHECK(size >= 0, "Storage: negative size ", size);
+    return static_cast<std::size_t>(size);
+  }
 
-  T* data_ = nullptr;
-  int64_t size_ = 0;
+  AlignedBuffer<T> buffer_;
 };
 
 }  // namespace forediff

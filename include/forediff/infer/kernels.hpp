@@ -13,14 +13,11 @@
 #include <type_traits>
 #include <vector>
 
-#if defined(__linux__)
-#include <sys/mman.h>
-#endif
-
 #if defined(__AVX512F__) || defined(__AVX2__)
 #include <immintrin.h>
 #endif
 
+#include "forediff/core/aligned_buffer.hpp"
 #include "forediff/core/error.hpp"
 
 namespace forediff {
@@ -154,53 +151,9 @@ inline void quantize_int8_n(const float* x, int64_t n, float inv_scale, int8_t* 
 }
 inline float int8_inverse_scale(float scale) { return scale > 0.0f ? 1.0f / scale : 0.0f; }
 
-// A zero-filled, fixed-size buffer (the plan's arena and packed weights), 64-byte aligned. Buffers of
-// kHugePageBytes or more start on a huge-page boundary and ask Linux for transparent huge pages (a hint
-// the kernel may ignore): the weights are streamed once per step, and through 4 KiB pages that is a TLB
-// miss every 4 KiB, dear under a hypervisor's nested paging (8-10 % faster GEMMs over full-size layers,
-// docs/performance.md).
-constexpr size_t kHugePageBytes = size_t(2) << 20;
-template <class T>
-class AlignedBuffer {
- public:
-  AlignedBuffer() = default;
-  explicit AlignedBuffer(size_t n) : n_(n) {
-    if (n == 0) return;
-    const size_t bytes = n * sizeof(T);
-    align_ = bytes >= kHugePageBytes ? kHugePageBytes : 64;
-    p_ = static_cast<T*>(::operator new(bytes, std::align_val_t(align_)));
-#if defined(__linux__) && defined(MADV_HUGEPAGE)
-    if (align_ == kHugePageBytes) (void)madvise(static_cast<void*>(p_), bytes, MADV_HUGEPAGE);
-#endif
-    std::memset(static_cast<void*>(p_), 0, bytes);
-  }
-  ~AlignedBuffer() { release(); }
-  AlignedBuffer(const AlignedBuffer&) = delete;
-  AlignedBuffer& operator=(const AlignedBuffer&) = delete;
-  AlignedBuffer(AlignedBuffer&& o) noexcept : p_(o.p_), n_(o.n_), align_(o.align_) {
-    o.p_ = nullptr, o.n_ = 0;
-  }
-  AlignedBuffer& operator=(AlignedBuffer&& o) noexcept {
-    if (this != &o) {
-      release();
-      p_ = o.p_, n_ = o.n_, align_ = o.align_;
-      o.p_ = nullptr, o.n_ = 0;
-    }
-    return *this;
-  }
-  T* data() { return p_; }
-  const T* data() const { return p_; }
-  size_t size() const { return n_; }
-
- private:
-  void release() {
-    if (p_) ::operator delete(static_cast<void*>(p_), std::align_val_t(align_));
-    p_ = nullptr;
-  }
-  T* p_ = nullptr;
-  size_t n_ = 0;
-  size_t align_ = 64;
-};
+// The plan's arena and packed weights: zero-filled, 64-byte aligned, large ones on huge pages
+// (core/aligned_buffer.hpp).
+using forediff::AlignedBuffer;
 
 // Reduction lengths are padded to this many floats so the vector loops need no tail.
 constexpr int64_t kDepthAlign = 16;
