@@ -19,6 +19,7 @@
 
 #include "forediff/core/aligned_buffer.hpp"
 #include "forediff/core/error.hpp"
+#include "forediff/core/float16.hpp"
 
 namespace forediff {
 namespace infer {
@@ -77,21 +78,9 @@ inline const char* kernel_isa() {
 #endif
 }
 
-// Round-to-nearest-even float -> bfloat16 bits (NaN stays NaN, quiet). Branch-free: loops over it
-// vectorise (the AMX path rounds every activation column with it).
-inline uint16_t float_to_bf16(float f) {
-  uint32_t u;
-  std::memcpy(&u, &f, 4);
-  const uint32_t rounded = (u + 0x7fffu + ((u >> 16) & 1u)) >> 16;
-  const uint32_t quiet_nan = (u >> 16) | 0x40u;
-  return static_cast<uint16_t>((u & 0x7fffffffu) > 0x7f800000u ? quiet_nan : rounded);
-}
-inline float bf16_to_float(uint16_t h) {
-  const uint32_t u = static_cast<uint32_t>(h) << 16;
-  float f;
-  std::memcpy(&f, &u, 4);
-  return f;
-}
+// float <-> bfloat16 bits: the library's one definition (core/float16.hpp).
+using forediff::bf16_to_float;
+using forediff::float_to_bf16;
 
 // Symmetric int8 quantisation: scale = largest |value| / 127 (0 for an all-zero vector), q = x / scale
 // rounded to nearest even, within [-127, 127]; NaN values are skipped by the scale (as std::max skips

@@ -1,5 +1,5 @@
-// Element types of the file formats (safetensors names: F32, BF16, I64, ...), IEEE half and bfloat16
-// bit conversions, and the checked conversion of a little-endian byte buffer to Tensor<T> and back.
+// Element types of the file formats (safetensors names: F32, BF16, I64, ...) and the checked conversion
+// of a little-endian byte buffer to Tensor<T> and back (IEEE half and bfloat16 bits: core/float16.hpp).
 // Shared by safetensors.hpp and npy.hpp; every conversion that could lose an integer value throws.
 #pragma once
 
@@ -12,6 +12,7 @@
 #include <vector>
 
 #include "forediff/core/error.hpp"
+#include "forediff/core/float16.hpp"
 #include "forediff/core/tensor.hpp"
 
 #if defined(__BYTE_ORDER__) && defined(__ORDER_LITTLE_ENDIAN__)
@@ -109,72 +110,6 @@ constexpr DType dtype_of() {
     return DType::U8;
   else
     static_assert(sizeof(T) == 0, "dtype_of: no file dtype for this element type");
-}
-
-// ---- IEEE binary16 and bfloat16 ----
-
-inline float half_to_float(uint16_t h) {
-  const uint32_t sign = static_cast<uint32_t>(h & 0x8000u) << 16;
-  const uint32_t exp = (h >> 10) & 0x1Fu;
-  const uint32_t mant = h & 0x3FFu;
-  uint32_t bits;
-  if (exp == 0) {
-    if (mant == 0) {
-      bits = sign;
-    } else {  // subnormal: mant * 2^-24, exact in float
-      const float v = std::ldexp(static_cast<float>(mant), -24);
-      return sign ? -v : v;
-    }
-  } else if (exp == 31) {
-    bits = sign | 0x7F800000u | (mant << 13);
-  } else {
-    bits = sign | ((exp + 112u) << 23) | (mant << 13);
-  }
-  float f;
-  std::memcpy(&f, &bits, 4);
-  return f;
-}
-
-// Round to nearest, ties to even; overflow gives infinity, NaN stays a (quiet) NaN.
-inline uint16_t float_to_half(float f) {
-  uint32_t x;
-  std::memcpy(&x, &f, 4);
-  const uint16_t sign = static_cast<uint16_t>((x >> 16) & 0x8000u);
-  const uint32_t absx = x & 0x7FFFFFFFu;
-  if (absx > 0x7F800000u) return static_cast<uint16_t>(sign | 0x7E00u | ((absx >> 13) & 0x3FFu));
-  if (absx >= 0x47800000u) return static_cast<uint16_t>(sign | 0x7C00u);  // >= 2^16 (and inf)
-  const uint32_t e = absx >> 23;
-  const uint32_t mant = absx & 0x7FFFFFu;
-  if (e < 113) {                          // below 2^-14: half subnormal (h * 2^-24) or zero
-    if (absx < 0x33000000u) return sign;  // below 2^-25 rounds to zero
-    const uint32_t m = mant | 0x800000u;
-    const uint32_t shift = 126u - e;  // 14..24
-    uint32_t h = m >> shift;
-    const uint32_t rem = m & ((1u << shift) - 1u);
-    const uint32_t halfway = 1u << (shift - 1u);
-    if (rem > halfway || (rem == halfway && (h & 1u))) ++h;
-    return static_cast<uint16_t>(sign | h);
-  }
-  uint32_t h = ((e - 112u) << 10) | (mant >> 13);
-  const uint32_t rem = mant & 0x1FFFu;
-  if (rem > 0x1000u || (rem == 0x1000u && (h & 1u))) ++h;  // a carry may reach infinity, as it should
-  return static_cast<uint16_t>(sign | h);
-}
-
-inline float bf16_to_float(uint16_t b) {
-  const uint32_t bits = static_cast<uint32_t>(b) << 16;
-  float f;
-  std::memcpy(&f, &bits, 4);
-  return f;
-}
-
-// Round to nearest, ties to even (as torch's float -> bfloat16); NaN stays a quiet NaN.
-inline uint16_t float_to_bf16(float f) {
-  uint32_t x;
-  std::memcpy(&x, &f, 4);
-  if ((x & 0x7FFFFFFFu) > 0x7F800000u) return static_cast<uint16_t>((x >> 16) | 0x0040u);
-  const uint32_t rounding = 0x7FFFu + ((x >> 16) & 1u);
-  return static_cast<uint16_t>((x + rounding) >> 16);
 }
 
 // ---- checked element conversion ----
