@@ -4,6 +4,7 @@
 
 #include <cstdio>
 #include <fstream>
+#include <limits>
 #include <string>
 #include <vector>
 
@@ -50,6 +51,29 @@ TEST(Json, ErrorsNameContextKeyAndType) {
                "key 'dims[1]' must be an integer");
   expect_error([&] { json_require<int>(cfg, "absent", "model"); }, "model: missing required key 'absent'");
   expect_error([&] { json_get<int>(nlohmann::json::array(), "k", 0, "ctx"); }, "ctx: expected a JSON object");
+}
+
+// JSON numbers convert under the one policy of io/dtype.hpp, as file elements do: an integral float is
+// an integer, a non-integral one or a value outside the target's range is refused.
+TEST(Json, NumbersFollowTheConversionPolicy) {
+  const auto cfg = nlohmann::json::parse(
+      R"({"two": 2.0, "big": 9223372036854775808, "big_float": 9223372036854775808.0,
+          "edge": 9223372036854774784.0, "huge": 1e300, "neg": -1, "max": 9223372036854775807})");
+  EXPECT_EQ(json_get<int>(cfg, "two", 0, "cfg"), 2);
+  EXPECT_EQ(json_get<int64_t>(cfg, "edge", 0, "cfg"), INT64_C(9223372036854774784));
+  EXPECT_EQ(json_get<int64_t>(cfg, "max", 0, "cfg"), std::numeric_limits<int64_t>::max());
+  EXPECT_EQ(json_get<uint64_t>(cfg, "big", 0, "cfg"), uint64_t{1} << 63);
+  EXPECT_EQ(json_get<double>(cfg, "huge", 0.0, "cfg"), 1e300);
+  expect_error(
+      [&] { json_get<int64_t>(cfg, "big", 0, "cfg"); },
+      "key 'big' must be an integer in range of int64 (-9223372036854775808 to 9223372036854775807)");
+  expect_error([&] { json_get<int64_t>(cfg, "big_float", 0, "cfg"); },
+               "key 'big_float' must be an integer in range");
+  expect_error([&] { json_get<float>(cfg, "huge", 0.f, "cfg"); },
+               "key 'huge' must be a number in range of float32");
+  expect_error([&] { json_get<size_t>(cfg, "neg", 0, "cfg"); },
+               "key 'neg' must be an integer in range of uint64");
+  expect_error([&] { json_get<int>(cfg, "max", 0, "cfg"); }, "in range of int32");
 }
 
 TEST(Json, FileRoundTripAndParseErrors) {

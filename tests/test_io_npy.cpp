@@ -10,6 +10,7 @@
 #include <string>
 #include <vector>
 
+#include "conversion_policy_cases.hpp"
 #include "forediff/io/json.hpp"
 #include "forediff/io/npy.hpp"
 
@@ -81,6 +82,40 @@ TEST(Npy, ConvertsBetweenDtypesWithChecks) {
   expect_error([] { load_npy<int64_t>(golden("io_f32.npy")); }, "is not an integer");
   expect_error([] { load_npy<int32_t>(golden("io_i64.npy")); }, "does not fit");
   expect_error([] { load_npy<uint8_t>(golden("io_i8.npy")); }, "does not fit");
+}
+
+// The one conversion policy (io/dtype.hpp) on numpy-written files: .npy and .npz members alike.
+struct NpyPolicyFiles {
+  template <class T>
+  Tensor<T> read(const std::string& name) const {
+    return load_npy<T>(golden("io_policy_" + name + ".npy"));
+  }
+  std::string source(const std::string& name) const { return "io_policy_" + name + ".npy"; }
+};
+struct NpzPolicyArchive {
+  NpzFile archive = NpzFile::read(golden("io_policy.npz"));
+  template <class T>
+  Tensor<T> read(const std::string& name) const {
+    return archive.get<T>(name);
+  }
+  std::string source(const std::string& name) const { return "io_policy.npz:" + name + ".npy"; }
+};
+
+TEST(Npy, ConversionPolicyOnEveryEdgeCase) { conversion_policy::check_every_case(NpyPolicyFiles{}, "npy"); }
+
+TEST(Npz, ConversionPolicyOnEveryEdgeCase) { conversion_policy::check_every_case(NpzPolicyArchive{}, "npz"); }
+
+TEST(Npy, WritingRefusesValuesTheFileDtypeCannotHold) {
+  // save_npy writes T's own dtype, so only the narrowing writers can refuse; the reading side of one
+  // policy is above. A bool array read back from a float file must hold only 0 and 1.
+  const std::string path = temp_path("mask.npy");
+  save_npy(path, Tensor<float>::from_vector({3}, {0.f, 1.f, 0.5f}));
+  expect_error([&] { load_npy<bool>(path); }, "element 2 (0.5) is not an integer, as bool requires");
+  save_npy(path, Tensor<float>::from_vector({2}, {0.f, 1.f}));
+  const Tensor<bool> mask = load_npy<bool>(path);
+  EXPECT_FALSE(mask.data()[0]);
+  EXPECT_TRUE(mask.data()[1]);
+  std::remove(path.c_str());
 }
 
 TEST(Npy, ReadsFormatVersions2And3) {

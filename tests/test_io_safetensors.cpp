@@ -12,6 +12,7 @@
 #include <string>
 #include <vector>
 
+#include "conversion_policy_cases.hpp"
 #include "forediff/io/json.hpp"
 #include "forediff/io/npy.hpp"
 #include "forediff/io/safetensors.hpp"
@@ -109,6 +110,44 @@ TEST(Safetensors, ReadsGoldenFileOfEveryDtype) {
   expect_error([&] { f.get<int16_t>("i32"); }, "io_golden.safetensors");
   const auto all = load_safetensors<double>(golden("io_golden.safetensors"));
   EXPECT_EQ(all.size(), 10u);
+}
+
+// The one conversion policy (io/dtype.hpp) on a numpy-written file, and on the writer's narrowing.
+struct SafetensorsPolicyFile {
+  SafetensorsFile file = SafetensorsFile::read(golden("io_policy.safetensors"));
+  template <class T>
+  Tensor<T> read(const std::string& name) const {
+    return file.get<T>(name);
+  }
+  std::string source(const std::string& name) const { return "io_policy.safetensors' tensor '" + name + "'"; }
+};
+
+TEST(Safetensors, ConversionPolicyOnEveryEdgeCase) {
+  conversion_policy::check_every_case(SafetensorsPolicyFile{}, "safetensors");
+}
+
+TEST(Safetensors, WriterRefusesValuesTheDtypeCannotHold) {
+  SafetensorsWriter w;
+  const auto big = Tensor<double>::from_vector({2}, {1.0, 9223372036854775808.0});
+  expect_error([&] { w.add("big", big, DType::I64); },
+               "tensor 'big': element 1 (9223372036854775808) does not fit int64");
+  expect_error([&] { w.add("neg", Tensor<int64_t>::from_vector({1}, {-1}), DType::U8); },
+               "does not fit uint8");
+  expect_error([&] { w.add("two", Tensor<int64_t>::from_vector({1}, {2}), DType::BOOL); },
+               "does not fit bool");
+  expect_error([&] { w.add("huge", Tensor<double>::from_vector({1}, {1e300}), DType::F32); },
+               "does not fit float32");
+  // float16 and bfloat16: a finite value that would round to infinity is refused; infinity itself is not.
+  expect_error(
+      [&] {
+        w.add_f16("h", Tensor<float>::from_vector({2}, {65504.f, 65520.f}));
+      },
+      "element 1 (65520) does not fit float16 (largest finite 65504)");
+  expect_error([&] { w.add_bf16("b", Tensor<float>::from_vector({1}, {std::numeric_limits<float>::max()})); },
+               "does not fit bfloat16");
+  EXPECT_NO_THROW(w.add_f16("inf", Tensor<float>::from_vector({2}, {65519.f, INFINITY})));
+  EXPECT_NO_THROW(w.add("edge", Tensor<double>::from_vector({1}, {9223372036854774784.0}), DType::I64));
+  EXPECT_EQ(w.size(), 2u);
 }
 
 TEST(Safetensors, ReadsBf16AndMisalignedData) {

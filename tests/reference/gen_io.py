@@ -1,8 +1,8 @@
 #!/usr/bin/python3
 """Golden files for the io/ tests (test_io_npy, test_io_safetensors), written by numpy (and torch for
 bfloat16 rounding): .npy files of several dtypes and format versions, a fortran-ordered and a
-big-endian array, .npz archives (stored and deflated), safetensors files of every dtype, and the
-expected values of all of them in io_expected.json."""
+big-endian array, .npz archives (stored and deflated), safetensors files of every dtype, the
+conversion-policy cases in every format, and the expected values of all of them in io_expected.json."""
 import json
 import os
 import struct
@@ -103,6 +103,13 @@ if (8 + len(text)) % 2 == 0:
     text += b" "
 with open(path("io_bf16.safetensors"), "wb") as f:
     f.write(struct.pack("<Q", len(text)) + text + b"".join(b for *_, b in blobs))
+
+# ---- the conversion policy's edge cases (golden.conversion_policy_arrays) ----
+policy = golden.conversion_policy_arrays()
+for k, a in policy.items():
+    np.save(path(f"io_policy_{k}.npy"), a)
+np.savez(path("io_policy.npz"), **policy)
+golden.save_safetensors(path("io_policy.safetensors"), policy)
 
 # ---- half and bfloat16 rounding tables ----
 special = np.array([0.0, -0.0, 1.0, -1.0, 65504.0, 65519.0, 65520.0, 1e6, -1e6, 2.0**-24, 2.0**-25,

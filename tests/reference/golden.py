@@ -1,6 +1,7 @@
 #!/usr/bin/python3
 """Shared helpers for the golden-file generators: a minimal safetensors writer (Debian ships no
-safetensors package for Python), so each generator can save torch/numpy arrays by name."""
+safetensors package for Python), so each generator can save torch/numpy arrays by name, and the arrays
+of the conversion-policy cases that every forediff reader is tested on."""
 import json
 import os
 import struct
@@ -61,3 +62,21 @@ def load_safetensors(path):
         a, b = info["data_offsets"]
         out[name] = np.frombuffer(raw[8 + n + a:8 + n + b], dtype=rev[info["dtype"]]).reshape(info["shape"])
     return out, meta
+
+
+def conversion_policy_arrays():
+    """The values at the edges of forediff's conversion policy (include/forediff/io/dtype.hpp), one array
+    a case; gen_io.py writes them as .npy, .npz and safetensors, gen_zarr.py as a zarr group, and
+    tests/conversion_policy_cases.hpp expects every reader to refuse or accept the same elements."""
+    return {
+        "non_integral_f64": np.array([1.0, 2.5], dtype=np.float64),  # 2.5 into an integer
+        "two_pow_63_f64": np.array([2.0**63], dtype=np.float64),  # one past INT64_MAX
+        "below_two_pow_63_f64": np.array([2.0**63 - 1024, -2.0**63], dtype=np.float64),  # exact in int64
+        "two_pow_63_f32": np.array([2.0**63], dtype=np.float32),
+        "nan_f32": np.array([0.0, np.nan], dtype=np.float32),
+        "inf_f64": np.array([-np.inf], dtype=np.float64),
+        "negative_i64": np.array([3, -1], dtype=np.int64),  # into uint8 and bool
+        "int64_extremes_i64": np.array([2**63 - 1, -2**63], dtype=np.int64),
+        "huge_f64": np.array([1e300], dtype=np.float64),  # past float32's largest finite value
+        "integral_f16": np.array([3.0, -2048.0], dtype=np.float16),  # exact in int16
+    }

@@ -11,6 +11,7 @@
 #include <cerrno>
 #include <cstdint>
 #include <cstring>
+#include <limits>
 #include <string>
 #include <vector>
 
@@ -121,14 +122,21 @@ inline void write_file_atomic(const std::string& path, const std::vector<uint8_t
   write_file_atomic(path, bytes.data(), bytes.size());
 }
 
-// Reads a whole regular file into memory; `op` names the caller in error messages.
-inline std::vector<uint8_t> read_file_bytes(const std::string& path, const char* op = "read_file") {
+// Reads a whole regular file into memory; `op` names the caller in error messages. A file larger than
+// `max_bytes` is refused before anything is allocated (for formats whose parts have a known size).
+inline std::vector<uint8_t> read_file_bytes(const std::string& path, const char* op = "read_file",
+                                            uint64_t max_bytes = std::numeric_limits<uint64_t>::max()) {
   const int fd = ::open(path.c_str(), O_RDONLY | O_CLOEXEC);
   if (fd < 0) fail(op, ": cannot open '", path, "': ", detail::errno_text());
   struct stat st;
   if (::fstat(fd, &st) != 0 || !S_ISREG(st.st_mode)) {
     ::close(fd);
     fail(op, ": '", path, "' is not a regular file");
+  }
+  if (static_cast<uint64_t>(st.st_size) > max_bytes) {
+    ::close(fd);
+    fail(op, ": '", path, "' is ", static_cast<uint64_t>(st.st_size), " bytes, more than the ", max_bytes,
+         " bytes it may hold");
   }
   std::vector<uint8_t> bytes(static_cast<size_t>(st.st_size));
   size_t done = 0;

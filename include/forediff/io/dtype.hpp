@@ -1,10 +1,14 @@
-// Element types of the file formats (safetensors names: F32, BF16, I64, ...) and the checked conversion
-// of a little-endian byte buffer to Tensor<T> and back (IEEE half and bfloat16 bits: core/float16.hpp).
-// Shared by safetensors.hpp and npy.hpp; every conversion that could lose an integer value throws.
+// Element types of the file formats (DType: safetensors names F32, BF16, I64, ...; numpy typestrs
+// <f4, |u1, ... for .npy and zarr), and the library's one conversion policy for element values: every
+// value read from or written to a file (npy, npz, safetensors, zarr chunks and fill values) and every
+// number taken from JSON passes convert_element / conversion_refusal below.
 #pragma once
 
+#include <array>
+#include <charconv>
 #include <cmath>
 #include <cstdint>
+#include <cstdio>
 #include <cstring>
 #include <limits>
 #include <string>
@@ -25,68 +29,87 @@ namespace forediff {
 
 enum class DType { F64, F32, F16, BF16, I64, I32, I16, I8, U8, BOOL };
 
-// The safetensors spelling ("F32", "BF16", "BOOL", ...).
-inline const char* dtype_name(DType d) {
-  switch (d) {
-    case DType::F64:
-      return "F64";
-    case DType::F32:
-      return "F32";
-    case DType::F16:
-      return "F16";
-    case DType::BF16:
-      return "BF16";
-    case DType::I64:
-      return "I64";
-    case DType::I32:
-      return "I32";
-    case DType::I16:
-      return "I16";
-    case DType::I8:
-      return "I8";
-    case DType::U8:
-      return "U8";
-    case DType::BOOL:
-      return "BOOL";
-  }
-  return "?";
+namespace detail {
+
+struct DTypeInfo {
+  DType dtype;
+  const char* name;          // safetensors
+  const char* numpy_kind;    // numpy typestr without its byte-order character; nullptr: numpy has none
+  const char* numpy_prefix;  // the byte-order character numpy writes ('<', or '|' for single bytes)
+  const char* long_name;     // in messages
+  size_t size;
+  bool floating;
+};
+
+// One row per DType.
+inline const std::array<DTypeInfo, 10>& dtype_table() {
+  static const std::array<DTypeInfo, 10> table = {{{DType::F64, "F64", "f8", "<", "float64", 8, true},
+                                                   {DType::F32, "F32", "f4", "<", "float32", 4, true},
+                                                   {DType::F16, "F16", "f2", "<", "float16", 2, true},
+                                                   {DType::BF16, "BF16", nullptr, "", "bfloat16", 2, true},
+                                                   {DType::I64, "I64", "i8", "<", "int64", 8, false},
+                                                   {DType::I32, "I32", "i4", "<", "int32", 4, false},
+                                                   {DType::I16, "I16", "i2", "<", "int16", 2, false},
+                                                   {DType::I8, "I8", "i1", "|", "int8", 1, false},
+                                                   {DType::U8, "U8", "u1", "|", "uint8", 1, false},
+                                                   {DType::BOOL, "BOOL", "b1", "|", "bool", 1, false}}};
+  return table;
 }
+
+inline const DTypeInfo& dtype_info(DType d) {
+  for (const DTypeInfo& info : dtype_table())
+    if (info.dtype == d) return info;
+  fail("dtype: unknown DType value ", static_cast<int>(d));
+}
+
+}  // namespace detail
+
+// The safetensors spelling ("F32", "BF16", "BOOL", ...).
+inline const char* dtype_name(DType d) { return detail::dtype_info(d).name; }
+// The numpy spelling ("float32", "bfloat16", "bool", ...), used in messages.
+inline const char* dtype_long_name(DType d) { return detail::dtype_info(d).long_name; }
+inline size_t dtype_size(DType d) { return detail::dtype_info(d).size; }
+inline bool dtype_is_floating(DType d) { return detail::dtype_info(d).floating; }
 
 // Parses a safetensors dtype name; false for names this library does not know.
 inline bool parse_dtype_name(const std::string& s, DType* out) {
-  static const DType all[] = {DType::F64, DType::F32, DType::F16, DType::BF16, DType::I64,
-                              DType::I32, DType::I16, DType::I8,  DType::U8,   DType::BOOL};
-  for (DType d : all) {
-    if (s == dtype_name(d)) {
-      *out = d;
+  for (const detail::DTypeInfo& info : detail::dtype_table()) {
+    if (s == info.name) {
+      *out = info.dtype;
       return true;
     }
   }
   return false;
 }
 
-inline size_t dtype_size(DType d) {
-  switch (d) {
-    case DType::F64:
-    case DType::I64:
-      return 8;
-    case DType::F32:
-    case DType::I32:
-      return 4;
-    case DType::F16:
-    case DType::BF16:
-    case DType::I16:
-      return 2;
-    case DType::I8:
-    case DType::U8:
-    case DType::BOOL:
-      return 1;
-  }
-  return 0;
+// The numpy typestr numpy writes for `d` ("<f4", "|u1", ...), as in .npy headers and zarr's .zarray;
+// the empty string for BF16, which numpy lacks.
+inline std::string numpy_typestr(DType d) {
+  const detail::DTypeInfo& info = detail::dtype_info(d);
+  return info.numpy_kind ? std::string(info.numpy_prefix) + info.numpy_kind : std::string();
 }
 
-inline bool dtype_is_floating(DType d) {
-  return d == DType::F64 || d == DType::F32 || d == DType::F16 || d == DType::BF16;
+// The typestrs parse_numpy_typestr accepts, for messages.
+inline const char* supported_numpy_typestrs() { return "<f8 <f4 <f2 <i8 <i4 <i2 |i1 |u1 |b1"; }
+
+// True for a big-endian typestr of a multi-byte type (">f4"), which this library does not read.
+inline bool numpy_typestr_is_big_endian(const std::string& s) {
+  return s.size() >= 3 && s[0] == '>' && s.substr(1) != "i1" && s.substr(1) != "u1" && s.substr(1) != "b1";
+}
+
+// Parses a numpy typestr: a byte order ('<' little, '=' native, '|' not applicable; '>' only for single
+// bytes) and a kind from the table above. False for anything else (big-endian, complex, strings, ...).
+inline bool parse_numpy_typestr(const std::string& s, DType* out) {
+  if (s.size() < 2 || numpy_typestr_is_big_endian(s)) return false;
+  if (s[0] != '<' && s[0] != '=' && s[0] != '|' && s[0] != '>') return false;
+  const std::string kind = s.substr(1);
+  for (const detail::DTypeInfo& info : detail::dtype_table()) {
+    if (info.numpy_kind && kind == info.numpy_kind) {
+      *out = info.dtype;
+      return true;
+    }
+  }
+  return false;
 }
 
 // The natural file dtype of a C++ element type (bool maps to BOOL).
@@ -112,51 +135,167 @@ constexpr DType dtype_of() {
     static_assert(sizeof(T) == 0, "dtype_of: no file dtype for this element type");
 }
 
-// ---- checked element conversion ----
+// ---- the conversion policy ----
+//
+// A value converts to a target type when the target holds it:
+// - an integer target, and bool (the integer type of range 0..1), takes a finite, integral value inside
+//   its range. 2.5, NaN and +-inf into any integer, 2^63 into int64, -1 into uint8 and 2 into bool are
+//   refused; the largest double below 2^63 into int64 converts exactly.
+// - a floating target takes every integer and every float, rounded to nearest; NaN and +-inf stay what
+//   they are, and a finite value that would round past the target's largest finite one (1e300 into
+//   float32, 70000 into float16) is refused rather than turned into infinity.
+// Refused values are errors that name the file or key, the element and the value.
+
+enum class ConversionRefusal { kNone, kNotAnInteger, kOutOfRange };
+
+// Why `v` cannot become a T under the policy above (kNone when it can). T and S: arithmetic types.
+template <class T, class S>
+ConversionRefusal conversion_refusal(S v) {
+  static_assert(std::is_arithmetic_v<T> && std::is_arithmetic_v<S>, "conversion_refusal: arithmetic types");
+  using TL = std::numeric_limits<T>;
+  if constexpr (std::is_floating_point_v<T>) {
+    if constexpr (std::is_floating_point_v<S> && (std::numeric_limits<S>::max_exponent > TL::max_exponent)) {
+      // Values from the midpoint between T's largest finite value and the next power of two round to
+      // infinity; both are exact in the wider S.
+      const S overflow = static_cast<S>(TL::max()) + std::ldexp(S(1), TL::max_exponent - TL::digits - 1);
+      if (std::isfinite(v) && std::fabs(v) >= overflow) return ConversionRefusal::kOutOfRange;
+    }
+    return ConversionRefusal::kNone;
+  } else if constexpr (std::is_floating_point_v<S>) {
+    if (!std::isfinite(v) || v != std::trunc(v)) return ConversionRefusal::kNotAnInteger;
+    // [lo, hi) with hi = max + 1, a power of two and exact in S (for bool: 2).
+    constexpr S hi = S(2) * static_cast<S>(TL::max() / 2 + 1);
+    constexpr S lo = std::is_signed_v<T> ? -hi : S(0);
+    return v >= lo && v < hi ? ConversionRefusal::kNone : ConversionRefusal::kOutOfRange;
+  } else {
+    if constexpr (std::is_signed_v<S>) {
+      if (v < 0) {
+        if constexpr (!std::is_signed_v<T>) return ConversionRefusal::kOutOfRange;
+        return static_cast<int64_t>(v) >= static_cast<int64_t>(TL::min()) ? ConversionRefusal::kNone
+                                                                          : ConversionRefusal::kOutOfRange;
+      }
+    }
+    return static_cast<uint64_t>(v) <= static_cast<uint64_t>(TL::max()) ? ConversionRefusal::kNone
+                                                                        : ConversionRefusal::kOutOfRange;
+  }
+}
+
+// A number as a message shows it: integers (and integral floats below 2^64) in full, other floats in
+// the shortest form that reads back to the same value, "nan", "inf", "-inf".
+template <class S>
+std::string format_number(S v) {
+  if constexpr (std::is_same_v<S, bool>) {
+    return v ? "true" : "false";
+  } else if constexpr (std::is_integral_v<S>) {
+    return std::to_string(+v);
+  } else {
+    if (std::isnan(v)) return "nan";
+    if (std::isinf(v)) return v > 0 ? "inf" : "-inf";
+    char buf[64];
+    if (v == std::trunc(v) && std::fabs(v) < 18446744073709551616.0) {
+      std::snprintf(buf, sizeof(buf), "%.0f", static_cast<double>(v));
+      return buf;
+    }
+    const auto r = std::to_chars(buf, buf + sizeof(buf), v);
+    return std::string(buf, r.ptr);
+  }
+}
+
+// The type's name as messages give it: float32, int64, uint8, bool, ...
+template <class T>
+std::string arithmetic_type_name() {
+  if constexpr (std::is_same_v<T, bool>)
+    return "bool";
+  else if constexpr (std::is_floating_point_v<T>)
+    return sizeof(T) == 4 ? "float32" : sizeof(T) == 8 ? "float64" : "long double";
+  else
+    return std::string(std::is_signed_v<T> ? "int" : "uint") + std::to_string(8 * sizeof(T));
+}
+
+// The values T holds, as messages give them: "-128 to 127", "0 or 1", "largest finite 3.4028235e+38".
+template <class T>
+std::string value_range_text() {
+  if constexpr (std::is_same_v<T, bool>)
+    return "0 or 1";
+  else if constexpr (std::is_floating_point_v<T>)
+    return "largest finite " + format_number(std::numeric_limits<T>::max());
+  else
+    return format_number(std::numeric_limits<T>::min()) + " to " +
+           format_number(std::numeric_limits<T>::max());
+}
+
+// `index` of a single value that is no array element (a fill value): messages name no element.
+inline constexpr int64_t kNoElementIndex = -1;
 
 namespace detail {
 
-// Converts one value to T. Float -> integer requires a finite, integral value inside T's range;
-// integer -> narrower integer requires the value to fit. `what` names the file and tensor.
+// "<what>: element <index> (<value>) is not an integer, as int64 requires" and the like.
+[[noreturn]] inline void fail_conversion(const std::string& what, int64_t index, const std::string& value,
+                                         ConversionRefusal why, const std::string& type,
+                                         const std::string& range) {
+  const std::string subject = index == kNoElementIndex ? what : what + ": element " + std::to_string(index);
+  if (why == ConversionRefusal::kNotAnInteger)
+    fail(subject, " (", value, ") is not an integer, as ", type, " requires");
+  fail(subject, " (", value, ") does not fit ", type, " (", range, ")");
+}
+
+}  // namespace detail
+
+// `v` as a T under the conversion policy; a refused value throws an Error naming `what`, the element
+// `index` (kNoElementIndex: none) and the value.
 template <class T, class S>
 T convert_element(S v, const std::string& what, int64_t index) {
-  if constexpr (std::is_same_v<T, bool>) {
-    return v != S(0);
-  } else if constexpr (std::is_floating_point_v<T>) {
-    return static_cast<T>(v);
-  } else if constexpr (std::is_floating_point_v<S>) {
-    const double d = static_cast<double>(v);
-    const double lo = static_cast<double>(std::numeric_limits<T>::min());
-    const double hi = std::ldexp(1.0, std::numeric_limits<T>::digits);  // max + 1, exact
-    if (!(std::isfinite(d) && d == std::trunc(d) && d >= lo && d < hi))
-      fail(what, ": element ", index, " (", d, ") is not an integer that fits the requested integer type");
-    return static_cast<T>(d);
+  if constexpr (std::is_same_v<T, S>) {
+    return v;
   } else {
-    using Wide = std::conditional_t<std::is_signed_v<S>, int64_t, uint64_t>;
-    const Wide w = static_cast<Wide>(v);
-    bool ok;
-    if constexpr (std::is_signed_v<S>) {
-      ok =
-          w >= static_cast<int64_t>(std::numeric_limits<T>::min()) &&
-          (sizeof(T) == 8 && !std::is_signed_v<T> ? true
-                                                  : w <= static_cast<int64_t>(std::numeric_limits<T>::max()));
-    } else {
-      ok = w <= static_cast<uint64_t>(std::numeric_limits<T>::max());
-    }
-    if (!ok) fail(what, ": element ", index, " (", +v, ") does not fit the requested integer type");
+    const ConversionRefusal why = conversion_refusal<T>(v);
+    if (why != ConversionRefusal::kNone)
+      detail::fail_conversion(what, index, format_number(v), why, arithmetic_type_name<T>(),
+                              value_range_text<T>());
     return static_cast<T>(v);
   }
 }
 
+namespace detail {
+
+// float -> F16 / BF16 bits; a finite value that rounds to infinity there is refused, as for any target.
+inline uint16_t encode_float16(float f, DType dst, const std::string& what, int64_t index) {
+  const bool half = dst == DType::F16;
+  const uint16_t bits = half ? float_to_half(f) : float_to_bf16(f);
+  const uint16_t inf_bits = half ? 0x7C00u : 0x7F80u;
+  if (std::isfinite(f) && (bits & 0x7FFFu) == inf_bits) {
+    const float largest = half ? half_to_float(0x7BFFu) : bf16_to_float(0x7F7Fu);
+    fail_conversion(what, index, format_number(f), ConversionRefusal::kOutOfRange, dtype_long_name(dst),
+                    "largest finite " + format_number(largest));
+  }
+  return bits;
+}
+
+inline int64_t element_index(int64_t first_index, int64_t i) {
+  return first_index == kNoElementIndex ? kNoElementIndex : first_index + i;
+}
+
 template <class S, class T>
-void decode_as(const uint8_t* src, int64_t n, T* out, const std::string& what) {
+void decode_as(const uint8_t* src, int64_t n, T* out, const std::string& what, int64_t first_index) {
   if constexpr (std::is_same_v<S, T>) {
     std::memcpy(static_cast<void*>(out), src, static_cast<size_t>(n) * sizeof(T));
   } else {
     for (int64_t i = 0; i < n; ++i) {
       S v;
       std::memcpy(&v, src + i * static_cast<int64_t>(sizeof(S)), sizeof(S));
-      out[i] = convert_element<T>(v, what, i);
+      out[i] = convert_element<T>(v, what, element_index(first_index, i));
+    }
+  }
+}
+
+template <class S, class T>
+void encode_as(const T* src, int64_t n, uint8_t* out, const std::string& what, int64_t first_index) {
+  if constexpr (std::is_same_v<S, T>) {
+    std::memcpy(out, static_cast<const void*>(src), static_cast<size_t>(n) * sizeof(T));
+  } else {
+    for (int64_t i = 0; i < n; ++i) {
+      const S v = convert_element<S>(src[i], what, element_index(first_index, i));
+      std::memcpy(out + i * static_cast<int64_t>(sizeof(S)), &v, sizeof(S));
     }
   }
 }
@@ -169,37 +308,78 @@ inline uint16_t load_u16(const uint8_t* p) {
 
 }  // namespace detail
 
-// Converts `n` little-endian elements of dtype `src` (possibly misaligned) into `out`.
+// Converts `n` little-endian elements of dtype `src` (possibly misaligned) into `out`. `what` names the
+// file and array in errors; `first_index` is the index of the first element in the whole array (or
+// kNoElementIndex for a lone value).
 template <class T>
-void decode_elements(DType src, const uint8_t* bytes, int64_t n, T* out, const std::string& what) {
+void decode_elements(DType src, const uint8_t* bytes, int64_t n, T* out, const std::string& what,
+                     int64_t first_index = 0) {
+  using detail::decode_as;
   switch (src) {
     case DType::F64:
-      return detail::decode_as<double>(bytes, n, out, what);
+      return decode_as<double>(bytes, n, out, what, first_index);
     case DType::F32:
-      return detail::decode_as<float>(bytes, n, out, what);
+      return decode_as<float>(bytes, n, out, what, first_index);
     case DType::I64:
-      return detail::decode_as<int64_t>(bytes, n, out, what);
+      return decode_as<int64_t>(bytes, n, out, what, first_index);
     case DType::I32:
-      return detail::decode_as<int32_t>(bytes, n, out, what);
+      return decode_as<int32_t>(bytes, n, out, what, first_index);
     case DType::I16:
-      return detail::decode_as<int16_t>(bytes, n, out, what);
+      return decode_as<int16_t>(bytes, n, out, what, first_index);
     case DType::I8:
-      return detail::decode_as<int8_t>(bytes, n, out, what);
+      return decode_as<int8_t>(bytes, n, out, what, first_index);
     case DType::U8:
-      return detail::decode_as<uint8_t>(bytes, n, out, what);
+      return decode_as<uint8_t>(bytes, n, out, what, first_index);
     case DType::F16:
-      for (int64_t i = 0; i < n; ++i)
-        out[i] = detail::convert_element<T>(half_to_float(detail::load_u16(bytes + 2 * i)), what, i);
-      return;
     case DType::BF16:
-      for (int64_t i = 0; i < n; ++i)
-        out[i] = detail::convert_element<T>(bf16_to_float(detail::load_u16(bytes + 2 * i)), what, i);
+      for (int64_t i = 0; i < n; ++i) {
+        const uint16_t b = detail::load_u16(bytes + 2 * i);
+        const float f = src == DType::F16 ? half_to_float(b) : bf16_to_float(b);
+        out[i] = convert_element<T>(f, what, detail::element_index(first_index, i));
+      }
       return;
     case DType::BOOL:
       for (int64_t i = 0; i < n; ++i) {
         if (bytes[i] > 1)
-          fail(what, ": BOOL element ", i, " has byte value ", int(bytes[i]), " (must be 0 or 1)");
-        out[i] = static_cast<T>(bytes[i]);
+          fail(what, ": BOOL element ", detail::element_index(first_index, i), " has byte value ",
+               int(bytes[i]), " (must be 0 or 1)");
+        out[i] = convert_element<T>(bytes[i] == 1, what, detail::element_index(first_index, i));
+      }
+      return;
+  }
+  fail(what, ": unknown dtype");
+}
+
+// Converts `n` elements of `src` into little-endian elements of dtype `dst` at `out` (n *
+// dtype_size(dst) bytes). F16 and BF16 round to nearest even (double inputs are first rounded to float).
+template <class T>
+void encode_elements(DType dst, const T* src, int64_t n, uint8_t* out, const std::string& what,
+                     int64_t first_index = 0) {
+  using detail::encode_as;
+  switch (dst) {
+    case DType::F64:
+      return encode_as<double>(src, n, out, what, first_index);
+    case DType::F32:
+      return encode_as<float>(src, n, out, what, first_index);
+    case DType::I64:
+      return encode_as<int64_t>(src, n, out, what, first_index);
+    case DType::I32:
+      return encode_as<int32_t>(src, n, out, what, first_index);
+    case DType::I16:
+      return encode_as<int16_t>(src, n, out, what, first_index);
+    case DType::I8:
+      return encode_as<int8_t>(src, n, out, what, first_index);
+    case DType::U8:
+      return encode_as<uint8_t>(src, n, out, what, first_index);
+    case DType::BOOL:
+      return encode_as<bool>(src, n, out, what, first_index);
+    case DType::F16:
+    case DType::BF16:
+      for (int64_t i = 0; i < n; ++i) {
+        const int64_t index = detail::element_index(first_index, i);
+        const uint16_t b =
+            detail::encode_float16(convert_element<float>(src[i], what, index), dst, what, index);
+        std::memcpy(out + 2 * i, &b, 2);
       }
       return;
   }
@@ -213,67 +393,19 @@ Tensor<T> decode_tensor(DType src, const Shape& shape, const uint8_t* bytes, siz
   const int64_t n = shape_numel(shape);
   FOREDIFF_CHECK(static_cast<uint64_t>(n) * dtype_size(src) == nbytes, what, ": ", nbytes,
                  " bytes do not hold ", dtype_name(src), " data of shape ", to_string(shape));
-  Tensor<T> t(shape);
+  Tensor<T> t = Tensor<T>::uninitialized(shape);
   if (n > 0) decode_elements<T>(src, bytes, n, t.data(), what);
   return t;
 }
 
 // Appends the elements of `t` (any layout) converted to dtype `dst` as little-endian bytes.
-// F16 and BF16 round to nearest even (double inputs are first rounded to float).
 template <class T>
 void encode_tensor(const Tensor<T>& t, DType dst, std::vector<uint8_t>& out, const std::string& what) {
   const Tensor<T> c = t.contiguous();
   const int64_t n = c.numel();
-  const T* src = c.data();
   const size_t start = out.size();
   out.resize(start + static_cast<size_t>(n) * dtype_size(dst));
-  uint8_t* p = out.data() + start;
-  auto put = [&](auto tag) {
-    using S = decltype(tag);
-    if constexpr (std::is_same_v<S, T>) {
-      std::memcpy(p, static_cast<const void*>(src), static_cast<size_t>(n) * sizeof(T));
-    } else {
-      for (int64_t i = 0; i < n; ++i) {
-        const S v = detail::convert_element<S>(src[i], what, i);
-        std::memcpy(p + i * static_cast<int64_t>(sizeof(S)), &v, sizeof(S));
-      }
-    }
-  };
-  switch (dst) {
-    case DType::F64:
-      put(double{});
-      return;
-    case DType::F32:
-      put(float{});
-      return;
-    case DType::I64:
-      put(int64_t{});
-      return;
-    case DType::I32:
-      put(int32_t{});
-      return;
-    case DType::I16:
-      put(int16_t{});
-      return;
-    case DType::I8:
-      put(int8_t{});
-      return;
-    case DType::U8:
-      put(uint8_t{});
-      return;
-    case DType::BOOL:
-      for (int64_t i = 0; i < n; ++i) p[i] = src[i] != T(0) ? 1 : 0;
-      return;
-    case DType::F16:
-    case DType::BF16:
-      for (int64_t i = 0; i < n; ++i) {
-        const float f = static_cast<float>(src[i]);
-        const uint16_t b = dst == DType::F16 ? float_to_half(f) : float_to_bf16(f);
-        std::memcpy(p + 2 * i, &b, 2);
-      }
-      return;
-  }
-  fail(what, ": unknown dtype");
+  if (n > 0) encode_elements<T>(dst, c.data(), n, out.data() + start, what);
 }
 
 }  // namespace forediff

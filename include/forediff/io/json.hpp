@@ -1,5 +1,6 @@
-// Small helpers over nlohmann::json for configuration files: typed look-ups whose errors name the
-// context and the key, and atomic read/write of whole JSON files.
+// Small helpers over nlohmann::json for configuration files and metadata: typed look-ups whose errors
+// name the context and the key (numbers converted under the policy of io/dtype.hpp), and atomic
+// read/write of whole JSON files.
 #pragma once
 
 #include <cstdint>
@@ -12,6 +13,7 @@
 
 #include "forediff/core/error.hpp"
 #include "forediff/io/atomic_file.hpp"
+#include "forediff/io/dtype.hpp"
 
 namespace forediff {
 
@@ -31,22 +33,30 @@ T json_convert(const nlohmann::json& v, const std::string& key, const std::strin
   if constexpr (std::is_same_v<T, bool>) {
     if (!v.is_boolean()) return wrong("a boolean");
     return v.get<bool>();
-  } else if constexpr (std::is_integral_v<T>) {
-    if (v.is_number_unsigned()) {
-      const uint64_t u = v.get<uint64_t>();
-      if (u > static_cast<uint64_t>(std::numeric_limits<T>::max())) return wrong("an integer in range");
-      return static_cast<T>(u);
+  } else if constexpr (std::is_arithmetic_v<T>) {
+    // The number as nlohmann parsed it (int64, uint64 or double), then the library's conversion policy
+    // (io/dtype.hpp): 2.0 is an integer, 2.5 and out-of-range values are refused.
+    if (!v.is_number()) return wrong(std::is_integral_v<T> ? "an integer" : "a number");
+    ConversionRefusal why = ConversionRefusal::kNone;
+    T out{};
+    auto convert = [&](auto x) {
+      why = conversion_refusal<T>(x);
+      if (why == ConversionRefusal::kNone) out = static_cast<T>(x);
+    };
+    if (v.is_number_unsigned())
+      convert(v.get<uint64_t>());
+    else if (v.is_number_integer())
+      convert(v.get<int64_t>());
+    else
+      convert(v.get<double>());
+    if (why == ConversionRefusal::kNotAnInteger) return wrong("an integer");
+    if (why == ConversionRefusal::kOutOfRange) {
+      const std::string kind = std::string(std::is_integral_v<T> ? "an integer" : "a number") +
+                               " in range of " + arithmetic_type_name<T>() + " (" + value_range_text<T>() +
+                               ")";
+      return wrong(kind.c_str());
     }
-    if (!v.is_number_integer()) return wrong("an integer");
-    const int64_t i = v.get<int64_t>();
-    if (std::is_unsigned_v<T> ? i < 0
-                              : (i < static_cast<int64_t>(std::numeric_limits<T>::min()) ||
-                                 i > static_cast<int64_t>(std::numeric_limits<T>::max())))
-      return wrong("an integer in range");
-    return static_cast<T>(i);
-  } else if constexpr (std::is_floating_point_v<T>) {
-    if (!v.is_number()) return wrong("a number");
-    return v.get<T>();
+    return out;
   } else if constexpr (std::is_same_v<T, std::string>) {
     if (!v.is_string()) return wrong("a string");
     return v.get<std::string>();
@@ -92,8 +102,10 @@ inline nlohmann::json parse_json_text(const std::string& text, const std::string
   }
 }
 
-inline nlohmann::json read_json_file(const std::string& path) {
-  const std::vector<uint8_t> bytes = read_file_bytes(path, "read_json_file");
+// Reads and parses a whole JSON file; a file larger than `max_bytes` is refused before it is read.
+inline nlohmann::json read_json_file(const std::string& path,
+                                     uint64_t max_bytes = std::numeric_limits<uint64_t>::max()) {
+  const std::vector<uint8_t> bytes = read_file_bytes(path, "read_json_file", max_bytes);
   return parse_json_text(std::string(bytes.begin(), bytes.end()), path);
 }
 

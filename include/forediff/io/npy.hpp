@@ -41,33 +41,6 @@ struct NpyArray {
 
 namespace detail {
 
-// The numpy descr for a dtype ('<f4', '|u1', ...); BF16 has none.
-inline const char* npy_descr(DType d) {
-  switch (d) {
-    case DType::F64:
-      return "<f8";
-    case DType::F32:
-      return "<f4";
-    case DType::F16:
-      return "<f2";
-    case DType::I64:
-      return "<i8";
-    case DType::I32:
-      return "<i4";
-    case DType::I16:
-      return "<i2";
-    case DType::I8:
-      return "|i1";
-    case DType::U8:
-      return "|u1";
-    case DType::BOOL:
-      return "|b1";
-    case DType::BF16:
-      return nullptr;
-  }
-  return nullptr;
-}
-
 // A reader of the header's Python dict literal: {'descr': '<f4', 'fortran_order': False, 'shape': (2, 3), }
 class NpyHeaderParser {
  public:
@@ -186,21 +159,13 @@ class NpyHeaderParser {
 };
 
 inline DType npy_dtype_from_descr(const std::string& descr, const std::string& source) {
-  if (descr.size() < 2) fail("read_npy: '", source, "': bad header: descr '", descr, "'");
-  const char order = descr[0];
-  const std::string kind = descr.substr(1);
-  if (order == '>' && kind != "i1" && kind != "u1" && kind != "b1")
+  DType d;
+  if (parse_numpy_typestr(descr, &d)) return d;
+  if (numpy_typestr_is_big_endian(descr))
     fail("read_npy: '", source, "': big-endian data (descr '", descr,
          "') is not supported; convert with arr.astype(arr.dtype.newbyteorder('<'))");
-  if (order != '<' && order != '|' && order != '=' && order != '>')
-    fail("read_npy: '", source, "': bad header: descr '", descr, "'");
-  static const std::pair<const char*, DType> table[] = {
-      {"f8", DType::F64}, {"f4", DType::F32}, {"f2", DType::F16}, {"i8", DType::I64}, {"i4", DType::I32},
-      {"i2", DType::I16}, {"i1", DType::I8},  {"u1", DType::U8},  {"b1", DType::BOOL}};
-  for (const auto& e : table)
-    if (kind == e.first) return e.second;
-  fail("read_npy: '", source, "': unsupported dtype '", descr,
-       "' (supported: <f8 <f4 <f2 <i8 <i4 <i2 |i1 |u1 |b1)");
+  fail("read_npy: '", source, "': unsupported dtype '", descr, "' (supported: ", supported_numpy_typestrs(),
+       ")");
 }
 
 }  // namespace detail
@@ -270,8 +235,7 @@ template <class T>
 std::vector<uint8_t> npy_bytes(const Tensor<T>& t) {
   FOREDIFF_CHECK(t.defined(), "save_npy: tensor is undefined");
   const DType dtype = dtype_of<T>();
-  std::string dict =
-      std::string("{'descr': '") + detail::npy_descr(dtype) + "', 'fortran_order': False, 'shape': (";
+  std::string dict = "{'descr': '" + numpy_typestr(dtype) + "', 'fortran_order': False, 'shape': (";
   for (size_t i = 0; i < t.shape().size(); ++i) {
     if (i) dict += ", ";
     dict += std::to_string(t.shape()[i]);
