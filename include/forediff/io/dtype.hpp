@@ -306,6 +306,33 @@ inline uint16_t load_u16(const uint8_t* p) {
   return v;
 }
 
+// Calls f(S{}) with S the C++ type a stored element of `d` is, for the dtypes stored as a plain C++
+// number (all but F16, BF16 and BOOL); false for those three.
+template <class F>
+bool visit_plain_dtype(DType d, F&& f) {
+  switch (d) {
+    case DType::F64:
+      return f(double{}), true;
+    case DType::F32:
+      return f(float{}), true;
+    case DType::I64:
+      return f(int64_t{}), true;
+    case DType::I32:
+      return f(int32_t{}), true;
+    case DType::I16:
+      return f(int16_t{}), true;
+    case DType::I8:
+      return f(int8_t{}), true;
+    case DType::U8:
+      return f(uint8_t{}), true;
+    case DType::F16:
+    case DType::BF16:
+    case DType::BOOL:
+      return false;
+  }
+  return false;
+}
+
 }  // namespace detail
 
 // Converts `n` little-endian elements of dtype `src` (possibly misaligned) into `out`. `what` names the
@@ -314,40 +341,19 @@ inline uint16_t load_u16(const uint8_t* p) {
 template <class T>
 void decode_elements(DType src, const uint8_t* bytes, int64_t n, T* out, const std::string& what,
                      int64_t first_index = 0) {
-  using detail::decode_as;
-  switch (src) {
-    case DType::F64:
-      return decode_as<double>(bytes, n, out, what, first_index);
-    case DType::F32:
-      return decode_as<float>(bytes, n, out, what, first_index);
-    case DType::I64:
-      return decode_as<int64_t>(bytes, n, out, what, first_index);
-    case DType::I32:
-      return decode_as<int32_t>(bytes, n, out, what, first_index);
-    case DType::I16:
-      return decode_as<int16_t>(bytes, n, out, what, first_index);
-    case DType::I8:
-      return decode_as<int8_t>(bytes, n, out, what, first_index);
-    case DType::U8:
-      return decode_as<uint8_t>(bytes, n, out, what, first_index);
-    case DType::F16:
-    case DType::BF16:
-      for (int64_t i = 0; i < n; ++i) {
-        const uint16_t b = detail::load_u16(bytes + 2 * i);
-        const float f = src == DType::F16 ? half_to_float(b) : bf16_to_float(b);
-        out[i] = convert_element<T>(f, what, detail::element_index(first_index, i));
-      }
-      return;
-    case DType::BOOL:
-      for (int64_t i = 0; i < n; ++i) {
-        if (bytes[i] > 1)
-          fail(what, ": BOOL element ", detail::element_index(first_index, i), " has byte value ",
-               int(bytes[i]), " (must be 0 or 1)");
-        out[i] = convert_element<T>(bytes[i] == 1, what, detail::element_index(first_index, i));
-      }
-      return;
+  auto plain = [&](auto stored) { detail::decode_as<decltype(stored)>(bytes, n, out, what, first_index); };
+  if (detail::visit_plain_dtype(src, plain)) return;
+  for (int64_t i = 0; i < n; ++i) {
+    const int64_t index = detail::element_index(first_index, i);
+    if (src == DType::BOOL) {
+      if (bytes[i] > 1)
+        fail(what, ": BOOL element ", index, " has byte value ", int(bytes[i]), " (must be 0 or 1)");
+      out[i] = convert_element<T>(bytes[i] == 1, what, index);
+    } else {
+      const uint16_t b = detail::load_u16(bytes + 2 * i);
+      out[i] = convert_element<T>(src == DType::F16 ? half_to_float(b) : bf16_to_float(b), what, index);
+    }
   }
-  fail(what, ": unknown dtype");
 }
 
 // Converts `n` elements of `src` into little-endian elements of dtype `dst` at `out` (n *
@@ -355,35 +361,14 @@ void decode_elements(DType src, const uint8_t* bytes, int64_t n, T* out, const s
 template <class T>
 void encode_elements(DType dst, const T* src, int64_t n, uint8_t* out, const std::string& what,
                      int64_t first_index = 0) {
-  using detail::encode_as;
-  switch (dst) {
-    case DType::F64:
-      return encode_as<double>(src, n, out, what, first_index);
-    case DType::F32:
-      return encode_as<float>(src, n, out, what, first_index);
-    case DType::I64:
-      return encode_as<int64_t>(src, n, out, what, first_index);
-    case DType::I32:
-      return encode_as<int32_t>(src, n, out, what, first_index);
-    case DType::I16:
-      return encode_as<int16_t>(src, n, out, what, first_index);
-    case DType::I8:
-      return encode_as<int8_t>(src, n, out, what, first_index);
-    case DType::U8:
-      return encode_as<uint8_t>(src, n, out, what, first_index);
-    case DType::BOOL:
-      return encode_as<bool>(src, n, out, what, first_index);
-    case DType::F16:
-    case DType::BF16:
-      for (int64_t i = 0; i < n; ++i) {
-        const int64_t index = detail::element_index(first_index, i);
-        const uint16_t b =
-            detail::encode_float16(convert_element<float>(src[i], what, index), dst, what, index);
-        std::memcpy(out + 2 * i, &b, 2);
-      }
-      return;
+  auto plain = [&](auto stored) { detail::encode_as<decltype(stored)>(src, n, out, what, first_index); };
+  if (detail::visit_plain_dtype(dst, plain)) return;
+  if (dst == DType::BOOL) return detail::encode_as<bool>(src, n, out, what, first_index);
+  for (int64_t i = 0; i < n; ++i) {
+    const int64_t index = detail::element_index(first_index, i);
+    const uint16_t b = detail::encode_float16(convert_element<float>(src[i], what, index), dst, what, index);
+    std::memcpy(out + 2 * i, &b, 2);
   }
-  fail(what, ": unknown dtype");
 }
 
 // A contiguous Tensor<T> from a byte buffer holding shape_numel(shape) elements of dtype `src`.
