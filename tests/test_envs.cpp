@@ -349,10 +349,10 @@ TEST(Envs, DemonstrationsRoundTripThroughDp3Zarr) {
   const int64_t T = d.frames();
   EXPECT_EQ(pc.shape(), Shape({T, 128, 6}));
   EXPECT_EQ(pc.chunks(), Shape({100, 128, 6}));
-  EXPECT_EQ(pc.dtype(), ZarrDType::kFloat32);
+  EXPECT_EQ(pc.dtype(), DType::F32);
   EXPECT_EQ(st.shape(), Shape({T, 9}));
   EXPECT_EQ(ac.shape(), Shape({T, 4}));
-  EXPECT_EQ(ends.dtype(), ZarrDType::kInt64);
+  EXPECT_EQ(ends.dtype(), DType::I64);
   EXPECT_EQ(pc.compressor().id, "blosc");
   EXPECT_EQ(pc.compressor().cname, "zstd");
   EXPECT_EQ(pc.compressor().clevel, 3);

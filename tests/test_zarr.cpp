@@ -7,6 +7,7 @@
 #include <filesystem>
 #include <string>
 
+#include "conversion_policy_cases.hpp"
 #include "forediff/io/zarr.hpp"
 #include "zarr_test_util.hpp"
 
@@ -50,7 +51,7 @@ TEST(ZarrRead, Dp3StoreBloscMatchesPython) {
   const ZarrArray pc = root.array("data/point_cloud");
   EXPECT_EQ(pc.shape(), (Shape{250, 64, 6}));
   EXPECT_EQ(pc.chunks(), (Shape{100, 64, 6}));
-  EXPECT_EQ(pc.dtype(), ZarrDType::kFloat32);
+  EXPECT_EQ(pc.dtype(), DType::F32);
   EXPECT_EQ(pc.compressor().id, "blosc");
   EXPECT_EQ(pc.compressor().cname, "zstd");
   EXPECT_EQ(pc.compressor().clevel, 3);
@@ -105,7 +106,8 @@ TEST(ZarrRead, EveryDtypeWithPartialEdgeChunks) {
   for (const char* store : {"dtypes_raw.zarr", "dtypes_blosc.zarr"}) {
     if (std::string(store) == "dtypes_blosc.zarr" && !blosc_available()) continue;
     const ZarrGroup root = ZarrGroup::open(g(store));
-    EXPECT_EQ(root.arrays(), (std::vector<std::string>{"b1", "f4", "f8", "i4", "i8", "u1"}));
+    EXPECT_EQ(root.arrays(),
+              (std::vector<std::string>{"b1", "f2", "f4", "f8", "i1", "i2", "i4", "i8", "u1"}));
     EXPECT_EQ(root.array("f4").chunks(), (Shape{10, 2}));
     EXPECT_TRUE(tensors_equal(root.array("f4").read<float>(), load_golden<float>("dtypes/f4")));
     EXPECT_TRUE(tensors_equal(root.array("f8").read<double>(), load_golden<double>("dtypes/f8")));
@@ -113,12 +115,39 @@ TEST(ZarrRead, EveryDtypeWithPartialEdgeChunks) {
     EXPECT_TRUE(tensors_equal(root.array("i4").read<int64_t>(), load_golden<int64_t>("dtypes/i4")));
     EXPECT_TRUE(tensors_equal(root.array("u1").read<uint8_t>(), load_golden<uint8_t>("dtypes/u1")));
     EXPECT_TRUE(tensors_equal(root.array("b1").read<uint8_t>(), load_golden<uint8_t>("dtypes/b1")));
-    EXPECT_EQ(root.array("b1").dtype(), ZarrDType::kBool);
+    EXPECT_TRUE(tensors_equal(root.array("f2").read<float>(), load_golden<float>("dtypes/f2")));
+    EXPECT_TRUE(tensors_equal(root.array("i2").read<int16_t>(), load_golden<int16_t>("dtypes/i2")));
+    EXPECT_TRUE(tensors_equal(root.array("i1").read<int8_t>(), load_golden<int8_t>("dtypes/i1")));
+    EXPECT_EQ(root.array("f2").dtype(), DType::F16);
+    EXPECT_EQ(root.array("i1").dtype_string(), "|i1");
+    EXPECT_EQ(root.array("b1").dtype(), DType::BOOL);
     EXPECT_TRUE(tensors_equal(root.array("i8").read_rows<int64_t>(7, 21),
                               load_golden<int64_t>("dtypes/i8").narrow(0, 7, 14).contiguous()));
     // A value that does not fit the requested type is an error, not a silent wrap.
     expect_error([&] { root.array("i8").read<uint8_t>(); }, {"does not fit"});
   }
+}
+
+// The one conversion policy (io/dtype.hpp) on arrays python zarr wrote: the same refusals as npy,
+// npz and safetensors, with errors naming the array and the element.
+struct ZarrPolicyStore {
+  ZarrGroup root = ZarrGroup::open(g("policy.zarr"));
+  template <class T>
+  Tensor<T> read(const std::string& name) const {
+    return root.array(name).read<T>();
+  }
+  std::string source(const std::string& name) const { return "policy.zarr/" + name + "' (chunk 0)"; }
+};
+
+TEST(ZarrRead, ConversionPolicyOnEveryEdgeCase) {
+  conversion_policy::check_every_case(ZarrPolicyStore{}, "zarr");
+}
+
+TEST(ZarrRead, ConversionErrorsNameTheElementOfTheWholeArray) {
+  // dtypes/f8 holds non-integral values from element 0; a range read names the array's own index.
+  const ZarrArray f8 = ZarrArray::open(g("dtypes_raw.zarr/f8"));
+  expect_error([&] { f8.read_rows<int64_t>(12, 14); },
+               {"dtypes_raw.zarr/f8", "chunk 1.0", "element 60 (", "is not an integer, as int64 requires"});
 }
 
 TEST(ZarrRead, OtherBloscCodecsNestedKeysScalarsAndEmptyArrays) {
@@ -148,8 +177,8 @@ TEST(ZarrRead, MissingChunksReadAsFillValue) {
   EXPECT_TRUE(tensors_equal(fills.array("int").read<int64_t>(), load_golden<int64_t>("fills/int")));
   EXPECT_TRUE(tensors_equal(fills.array("none").read<float>(), load_golden<float>("fills/none")));
   EXPECT_TRUE(tensors_equal(fills.array("bool").read<uint8_t>(), load_golden<uint8_t>("fills/bool")));
-  // A NaN fill cannot become an integer, but only matters when a missing chunk is read.
-  expect_error([&] { fills.array("nan").read<int64_t>(); }, {"fill_value"});
+  // A NaN fill cannot become an integer, but only matters when a missing chunk (rows 10..19) is read.
+  expect_error([&] { fills.array("nan").read_rows<int64_t>(10, 20); }, {"fill_value", "nan", "int64"});
   EXPECT_NO_THROW(fills.array("nan").read_rows<float>(0, 10));
 }
 
@@ -169,7 +198,7 @@ class ZarrBadMetadata : public ::testing::Test {
 
 TEST_F(ZarrBadMetadata, MalformedJson) {
   zarr_test::write_text(arr_ + "/.zarray", "{\"zarr_format\": 2, \"shape\": [23, 5");
-  expect_error([&] { ZarrArray::open(arr_); }, {".zarray", "not valid JSON"});
+  expect_error([&] { ZarrArray::open(arr_); }, {".zarray", "invalid JSON"});
   zarr_test::write_text(arr_ + "/.zarray", "[1, 2]");
   expect_error([&] { ZarrArray::open(arr_); }, {".zarray", "JSON object"});
 }
@@ -200,7 +229,7 @@ TEST_F(ZarrBadMetadata, ShapeAndChunks) {
   expect_error([&] { ZarrArray::open(arr_); }, {"negative"});
   j["shape"] = {"23", 5};
   rewrite(j);
-  expect_error([&] { ZarrArray::open(arr_); }, {"integers"});
+  expect_error([&] { ZarrArray::open(arr_); }, {"'shape[0]' must be an integer"});
   j["shape"] = {int64_t{1} << 62, int64_t{1} << 10};
   rewrite(j);
   expect_error([&] { ZarrArray::open(arr_); }, {"overflow"});
@@ -211,7 +240,7 @@ TEST_F(ZarrBadMetadata, OrderDtypeFiltersCompressor) {
   j["order"] = "F";
   rewrite(j);
   expect_error([&] { ZarrArray::open(arr_); }, {"order \"F\"", "not supported"});
-  for (const char* dt : {">f4", "<f2", "<c8", "<U4", "|O"}) {
+  for (const char* dt : {">f4", "<c8", "<U4", "|O", "<u4"}) {
     j = meta_;
     j["dtype"] = dt;
     rewrite(j);
@@ -237,6 +266,46 @@ TEST_F(ZarrBadMetadata, OrderDtypeFiltersCompressor) {
   j["dimension_separator"] = "_";
   rewrite(j);
   expect_error([&] { ZarrArray::open(arr_); }, {"dimension_separator"});
+}
+
+// fill_value is one element of the stored dtype, under the same conversion policy as stored values.
+TEST(ZarrFillValue, FollowsTheConversionPolicy) {
+  ScratchDir tmp("zarr_fill");
+  auto with_fill = [&](const std::string& array, const nlohmann::json& fill) {
+    const std::string dir = tmp / array;
+    if (!std::filesystem::exists(dir)) copy_golden("dtypes_raw.zarr/" + array, tmp);
+    auto meta = nlohmann::json::parse(zarr_test::read_text(dir + "/.zarray"));
+    meta["fill_value"] = fill;
+    zarr_test::write_text(dir + "/.zarray", meta.dump());
+    return dir;
+  };
+  const auto open = [](const std::string& dir) { return ZarrArray::open(dir); };
+  std::string i8 = with_fill("i8", 2.5);
+  expect_error([&] { open(i8); }, {"i8/.zarray", "fill_value (2.5) is not an integer, as int64 requires"});
+  with_fill("i8", nlohmann::json(uint64_t{1} << 63));
+  expect_error([&] { open(i8); }, {"fill_value (9223372036854775808) does not fit int64"});
+  with_fill("i8", 9223372036854775808.0);
+  expect_error([&] { open(i8); }, {"fill_value (9223372036854775808) does not fit int64"});
+  with_fill("i8", "NaN");
+  expect_error([&] { open(i8); }, {"fill_value (nan) is not an integer"});
+  with_fill("i8", 9223372036854774784.0);  // the largest double below 2^63 is exact in int64
+  std::filesystem::remove(i8 + "/0.0");
+  EXPECT_EQ(open(i8).read_rows<int64_t>(0, 1).to_vector()[0], INT64_C(9223372036854774784));
+  with_fill("i8", -3.0);
+  EXPECT_EQ(open(i8).read_rows<double>(0, 1).to_vector()[0], -3.0);
+
+  const std::string u1 = with_fill("u1", -1);
+  expect_error([&] { open(u1); }, {"fill_value (-1) does not fit uint8 (0 to 255)"});
+  with_fill("u1", 256);
+  expect_error([&] { open(u1); }, {"fill_value (256) does not fit uint8"});
+  const std::string f4 = with_fill("f4", 1e300);
+  expect_error([&] { open(f4); }, {"fill_value (1e+300) does not fit float32"});
+  with_fill("f4", true);
+  expect_error([&] { open(f4); }, {"fill_value true is not a number"});
+  const std::string b1 = with_fill("b1", 2);
+  expect_error([&] { open(b1); }, {"fill_value (2) does not fit bool"});
+  with_fill("b1", 1);
+  EXPECT_NO_THROW(open(b1));
 }
 
 TEST(ZarrBadChunks, UncompressedChunkOfWrongSize) {
@@ -376,11 +445,11 @@ TEST(ZarrWrite, EveryDtypeUncompressedAndCompressedReadsBackInPython) {
     root.create_array("i4" + sfx, i4, opt);
     root.create_array("u1" + sfx, u1, opt);
     ZarrWriteOptions bool_opt = opt;
-    bool_opt.dtype = ZarrDType::kBool;
+    bool_opt.dtype = DType::BOOL;
     root.create_array("b1" + sfx, b1, bool_opt);
     // Stored as float32 from doubles (the value set written is what float32 holds).
     ZarrWriteOptions narrow_opt = opt;
-    narrow_opt.dtype = ZarrDType::kFloat32;
+    narrow_opt.dtype = DType::F32;
     root.create_array("f8_as_f4" + sfx, f4.to<double>(), narrow_opt);
 
     expect["arrays"]["f8" + sfx] = spec_of(f8, "<f8", {4, 3}, blosc);
@@ -447,8 +516,16 @@ TEST(ZarrWrite, OverwriteReplacesStaleChunksAndRefusesForeignFolders) {
   EXPECT_EQ(ZarrArray::open(tmp / "e").read<float>().shape(), (Shape{0, 5}));
   // Values that do not fit the stored dtype.
   ZarrWriteOptions u8 = opt;
-  u8.dtype = ZarrDType::kUInt8;
+  u8.dtype = DType::U8;
   expect_error([&] { write_zarr_array(tmp / "u", Tensor<float>::full({2}, 300.f), u8); }, {"does not fit"});
+  // ... refused before an array already there is replaced.
+  write_zarr_array(tmp / "u", Tensor<float>::full({2}, 7.f), u8);
+  expect_error(
+      [&] {
+        write_zarr_array(tmp / "u", Tensor<float>::from_vector({3}, {1.f, 2.f, 2.5f}), u8);
+      },
+      {"write_zarr_array", "element 2 (2.5) is not an integer, as uint8 requires"});
+  EXPECT_TRUE(tensors_equal(ZarrArray::open(tmp / "u").read<float>(), Tensor<float>::full({2}, 7.f)));
 }
 
 TEST(ZarrGroupApi, ListsAndValidatesMembers) {

@@ -60,6 +60,10 @@ forediff::Tensor<T> load_golden(const std::string& name) {
     decode_raw<int64_t>(bytes, values);
   else if (dtype == "<i4")
     decode_raw<int32_t>(bytes, values);
+  else if (dtype == "<i2")
+    decode_raw<int16_t>(bytes, values);
+  else if (dtype == "|i1")
+    decode_raw<int8_t>(bytes, values);
   else if (dtype == "|u1" || dtype == "|b1")
     decode_raw<uint8_t>(bytes, values);
   else

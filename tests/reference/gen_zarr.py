@@ -14,6 +14,9 @@ import numcodecs
 import numpy as np
 import zarr
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import golden  # noqa: E402
+
 out_root = os.path.join(sys.argv[1], "zarr")
 if os.path.exists(out_root):
     shutil.rmtree(out_root)
@@ -78,6 +81,9 @@ dtype_values = {
     "i4": rng.integers(-2**31, 2**31 - 1, size=(23, 5)).astype(np.int32),
     "u1": rng.integers(0, 256, size=(23, 5)).astype(np.uint8),
     "b1": rng.integers(0, 2, size=(23, 5)).astype(np.bool_),
+    "f2": rng.normal(size=(23, 5)).astype(np.float16),
+    "i2": rng.integers(-2**15, 2**15, size=(23, 5)).astype(np.int16),
+    "i1": rng.integers(-2**7, 2**7, size=(23, 5)).astype(np.int8),
 }
 for store, comp in (("dtypes_blosc.zarr", numcodecs.Blosc(cname="zstd", clevel=5, shuffle=2)),
                     ("dtypes_raw.zarr", None)):
@@ -85,7 +91,8 @@ for store, comp in (("dtypes_blosc.zarr", numcodecs.Blosc(cname="zstd", clevel=5
     for name, arr in dtype_values.items():
         root.create_dataset(name, data=arr, chunks=(10, 2), dtype=arr.dtype, compressor=comp)
 for name, arr in dtype_values.items():
-    save_bin("dtypes/" + name, arr)
+    # float16 values are compared as the float32 values numpy widens them to
+    save_bin("dtypes/" + name, arr.astype(np.float32) if arr.dtype == np.float16 else arr)
 
 # Other Blosc inner codecs DP3 users meet (zarr's default is lz4).
 misc = zarr.group(os.path.join(out_root, "misc.zarr"))
@@ -104,6 +111,11 @@ nested = zarr.open_array(os.path.join(out_root, "nested.zarr"), mode="w", shape=
                          chunks=(4, 3, 2), dtype="float32", dimension_separator="/",
                          compressor=blosc)
 nested[...] = arr3
+
+# ---- the conversion policy's edge cases (golden.conversion_policy_arrays), one array each ----
+policy_root = zarr.group(os.path.join(out_root, "policy.zarr"))
+for name, arr in golden.conversion_policy_arrays().items():
+    policy_root.create_dataset(name, data=arr, chunks=arr.shape, dtype=arr.dtype, compressor=None)
 
 # ---- missing chunks read as fill_value ----
 fills = zarr.group(os.path.join(out_root, "fills.zarr"))

@@ -1,99 +1,29 @@
 // Zarr v2 directory stores, the format of DP3's datasets: ZarrArray reads one array (all of it, or a
 // range of frames along axis 0 touching only the chunks it needs), ZarrGroup lists and creates members,
 // write_zarr_array writes an array (uncompressed or Blosc) that python zarr and DP3's loader read.
+// Built on the io/ primitives: element types and value conversion from io/dtype.hpp (so a stored value
+// that the requested type cannot hold is an error, as for npy and safetensors), files read and written
+// through io/atomic_file.hpp, metadata through io/json.hpp.
 #pragma once
 
 #include <algorithm>
-#include <cmath>
 #include <cstdint>
-#include <cstring>
 #include <filesystem>
-#include <fstream>
 #include <limits>
 #include <nlohmann/json.hpp>
 #include <optional>
 #include <string>
 #include <system_error>
-#include <type_traits>
 #include <vector>
 
 #include "forediff/core/error.hpp"
 #include "forediff/core/tensor.hpp"
 #include "forediff/io/atomic_file.hpp"
 #include "forediff/io/blosc_codec.hpp"
+#include "forediff/io/dtype.hpp"
+#include "forediff/io/json.hpp"
 
 namespace forediff {
-
-// The element types a forediff zarr store may hold (numpy's typestr in parentheses).
-enum class ZarrDType { kFloat32, kFloat64, kInt64, kInt32, kUInt8, kBool };
-
-inline const char* zarr_dtype_string(ZarrDType d) {
-  switch (d) {
-    case ZarrDType::kFloat32:
-      return "<f4";
-    case ZarrDType::kFloat64:
-      return "<f8";
-    case ZarrDType::kInt64:
-      return "<i8";
-    case ZarrDType::kInt32:
-      return "<i4";
-    case ZarrDType::kUInt8:
-      return "|u1";
-    case ZarrDType::kBool:
-      return "|b1";
-  }
-  return "?";
-}
-
-inline size_t zarr_dtype_size(ZarrDType d) {
-  switch (d) {
-    case ZarrDType::kFloat32:
-      return 4;
-    case ZarrDType::kFloat64:
-      return 8;
-    case ZarrDType::kInt64:
-      return 8;
-    case ZarrDType::kInt32:
-      return 4;
-    case ZarrDType::kUInt8:
-      return 1;
-    case ZarrDType::kBool:
-      return 1;
-  }
-  return 0;
-}
-
-inline bool zarr_dtype_is_float(ZarrDType d) { return d == ZarrDType::kFloat32 || d == ZarrDType::kFloat64; }
-
-// Parses a numpy typestr; `what` names the .zarray file for the error message.
-inline ZarrDType parse_zarr_dtype(const std::string& s, const std::string& what) {
-  if (s == "<f4") return ZarrDType::kFloat32;
-  if (s == "<f8") return ZarrDType::kFloat64;
-  if (s == "<i8") return ZarrDType::kInt64;
-  if (s == "<i4") return ZarrDType::kInt32;
-  if (s == "|u1" || s == "<u1") return ZarrDType::kUInt8;
-  if (s == "|b1" || s == "<b1") return ZarrDType::kBool;
-  fail("zarr: ", what, ": dtype '", s, "' is not supported (supported: <f4 <f8 <i8 <i4 |u1 |b1",
-       s.size() > 0 && s[0] == '>' ? "; big-endian data must be converted to little-endian first" : "", ")");
-}
-
-// The natural zarr dtype of a C++ element type (used when writing without a dtype override).
-template <class T>
-constexpr ZarrDType zarr_dtype_of() {
-  if constexpr (std::is_same_v<T, float>)
-    return ZarrDType::kFloat32;
-  else if constexpr (std::is_same_v<T, double>)
-    return ZarrDType::kFloat64;
-  else if constexpr (std::is_same_v<T, int64_t>)
-    return ZarrDType::kInt64;
-  else if constexpr (std::is_same_v<T, int32_t>)
-    return ZarrDType::kInt32;
-  else if constexpr (std::is_same_v<T, uint8_t>)
-    return ZarrDType::kUInt8;
-  else
-    static_assert(std::is_same_v<T, float>,
-                  "zarr: element type must be float, double, int64, int32 or uint8");
-}
 
 // The chunk codec. An empty id means uncompressed (JSON null). Blosc fields follow numcodecs.Blosc:
 // shuffle 0 none, 1 byte, 2 bit; blocksize 0 lets Blosc choose.
@@ -121,14 +51,7 @@ namespace detail {
 // A Blosc frame is at most its payload plus a 16-byte header (BLOSC_MAX_OVERHEAD); bounds the read.
 inline constexpr size_t kZarrBloscMaxOverhead = 16;
 // Metadata files larger than this are refused rather than parsed.
-inline constexpr uintmax_t kZarrMaxMetadataBytes = 64u << 20;
-
-inline bool host_is_little_endian() {
-  const uint16_t probe = 1;
-  unsigned char first;
-  std::memcpy(&first, &probe, 1);
-  return first == 1;
-}
+inline constexpr uint64_t kZarrMaxMetadataBytes = uint64_t{64} << 20;
 
 inline int64_t zarr_checked_mul(int64_t a, int64_t b, const std::string& what) {
   FOREDIFF_CHECK(a >= 0 && b >= 0 && (a == 0 || b <= std::numeric_limits<int64_t>::max() / a), "zarr: ", what,
@@ -136,48 +59,21 @@ inline int64_t zarr_checked_mul(int64_t a, int64_t b, const std::string& what) {
   return a * b;
 }
 
-inline std::vector<unsigned char> zarr_read_file(const std::filesystem::path& p, uintmax_t max_bytes,
-                                                 const std::string& what) {
-  std::error_code ec;
-  const uintmax_t size = std::filesystem::file_size(p, ec);
-  FOREDIFF_CHECK(!ec, "zarr: cannot read ", what, " '", p.string(), "': ", ec.message());
-  FOREDIFF_CHECK(size <= max_bytes, "zarr: ", what, " '", p.string(), "' is ", size, " bytes, more than the ",
-                 max_bytes, " bytes it can hold");
-  std::ifstream in(p, std::ios::binary);
-  FOREDIFF_CHECK(in.good(), "zarr: cannot open ", what, " '", p.string(), "'");
-  std::vector<unsigned char> bytes(static_cast<size_t>(size));
-  if (size > 0) in.read(reinterpret_cast<char*>(bytes.data()), static_cast<std::streamsize>(size));
-  FOREDIFF_CHECK(in.good() || (size == 0), "zarr: short read of ", what, " '", p.string(), "'");
-  return bytes;
+inline nlohmann::json zarr_read_json(const std::filesystem::path& p) {
+  return read_json_file(p.string(), kZarrMaxMetadataBytes);
 }
 
-// Every file of a store goes through io/atomic_file.hpp (temporary sibling, fsync, rename), so a
-// reader never sees half a chunk.
-inline void zarr_write_file_atomic(const std::filesystem::path& p, const void* data, size_t n) {
-  write_file_atomic(p.string(), data, n);
-}
-
-inline nlohmann::json zarr_read_json(const std::filesystem::path& p, const std::string& what) {
-  const std::vector<unsigned char> bytes = zarr_read_file(p, kZarrMaxMetadataBytes, what);
-  nlohmann::json j = nlohmann::json::parse(bytes.begin(), bytes.end(), nullptr, /*allow_exceptions=*/false);
-  FOREDIFF_CHECK(!j.is_discarded(), "zarr: ", what, " '", p.string(), "' is not valid JSON");
+// The user attributes of an array or group (.zattrs), or an empty object when the file is absent.
+inline nlohmann::json zarr_read_attrs(const std::string& dir) {
+  const std::filesystem::path p = std::filesystem::path(dir) / ".zattrs";
+  if (!std::filesystem::exists(p)) return nlohmann::json::object();
+  nlohmann::json j = zarr_read_json(p);
+  FOREDIFF_CHECK(j.is_object(), "zarr: '", p.string(), "' must hold a JSON object");
   return j;
 }
 
 inline void zarr_write_json(const std::filesystem::path& p, const nlohmann::json& j) {
-  const std::string text = j.dump(4) + "\n";
-  zarr_write_file_atomic(p, text.data(), text.size());
-}
-
-inline int64_t zarr_json_int(const nlohmann::json& j, const std::string& what, const char* field) {
-  FOREDIFF_CHECK(j.is_number_integer(), "zarr: ", what, ": '", field, "' must hold integers, got ", j.dump());
-  if (j.is_number_unsigned()) {
-    const uint64_t u = j.get<uint64_t>();
-    FOREDIFF_CHECK(u <= static_cast<uint64_t>(std::numeric_limits<int64_t>::max()), "zarr: ", what, ": '",
-                   field, "' value ", u, " is too large");
-    return static_cast<int64_t>(u);
-  }
-  return j.get<int64_t>();
+  write_json_file(p.string(), j, 4);
 }
 
 // A member name inside a group: relative, '/'-separated, no empty, '.' or '..' components.
@@ -193,101 +89,55 @@ inline void zarr_check_member_name(const std::string& name, const char* op) {
   }
 }
 
-// Converts one stored value to T; integer targets refuse values they cannot hold (and NaN).
-template <class T, class S>
-T zarr_convert(S v, const std::string& what) {
-  if constexpr (std::is_integral_v<T> && std::is_floating_point_v<S>) {
-    FOREDIFF_CHECK(std::isfinite(v) && v >= static_cast<S>(std::numeric_limits<T>::lowest()) &&
-                       v <= static_cast<S>(std::numeric_limits<T>::max()),
-                   "zarr: ", what, ": value ", v, " does not fit the requested integer type");
-    return static_cast<T>(v);
-  } else if constexpr (std::is_integral_v<T> && std::is_integral_v<S>) {
-    if constexpr (std::is_signed_v<S> && std::is_unsigned_v<T>) {
-      FOREDIFF_CHECK(
-          v >= 0 && static_cast<uint64_t>(v) <= static_cast<uint64_t>(std::numeric_limits<T>::max()),
-          "zarr: ", what, ": value ", static_cast<int64_t>(v), " does not fit the requested type");
-    } else if constexpr (std::is_signed_v<S> && std::is_signed_v<T>) {
-      FOREDIFF_CHECK(static_cast<int64_t>(v) >= static_cast<int64_t>(std::numeric_limits<T>::lowest()) &&
-                         static_cast<int64_t>(v) <= static_cast<int64_t>(std::numeric_limits<T>::max()),
-                     "zarr: ", what, ": value ", static_cast<int64_t>(v), " does not fit the requested type");
-    } else {
-      FOREDIFF_CHECK(static_cast<uint64_t>(v) <= static_cast<uint64_t>(std::numeric_limits<T>::max()),
-                     "zarr: ", what, ": value ", static_cast<uint64_t>(v),
-                     " does not fit the requested type");
-    }
-    return static_cast<T>(v);
+// The dtype of a .zarray: a numpy typestr.
+inline DType zarr_parse_dtype(const nlohmann::json& j, const std::string& what) {
+  FOREDIFF_CHECK(j.is_string(), "zarr: ", what, ": dtype ", j.dump(),
+                 " is not supported (structured dtypes are not; supported: ", supported_numpy_typestrs(),
+                 ")");
+  const std::string s = j.get<std::string>();
+  DType d;
+  if (!parse_numpy_typestr(s, &d))
+    fail("zarr: ", what, ": dtype '", s, "' is not supported (supported: ", supported_numpy_typestrs(),
+         numpy_typestr_is_big_endian(s) ? "; big-endian data must be converted to little-endian first" : "",
+         ")");
+  return d;
+}
+
+// zarr v2's fill_value encoded as one element of the stored dtype (what a missing chunk holds): null (read
+// as 0 here; zarr leaves such values undefined), a number, "NaN" / "Infinity" / "-Infinity" for floats,
+// true / false (or 0 / 1) for bools. A value the dtype cannot hold is an error, as for stored values.
+inline std::vector<uint8_t> zarr_fill_bytes(const nlohmann::json& f, DType dtype, const std::string& what) {
+  std::vector<uint8_t> bytes(dtype_size(dtype), 0);
+  if (f.is_null()) return bytes;
+  const std::string subject = "zarr: " + what + ": fill_value";
+  auto store = [&](auto v) { encode_elements(dtype, &v, 1, bytes.data(), subject, kNoElementIndex); };
+  if (f.is_boolean()) {
+    FOREDIFF_CHECK(dtype == DType::BOOL, subject, " ", f.dump(), " is not a number for dtype ",
+                   numpy_typestr(dtype));
+    store(f.get<bool>());
+  } else if (f.is_string()) {
+    const std::string s = f.get<std::string>();
+    FOREDIFF_CHECK(s == "NaN" || s == "Infinity" || s == "-Infinity", subject, " \"", s,
+                   "\" is not a number, \"NaN\", \"Infinity\" or \"-Infinity\"");
+    store(s == "NaN" ? std::numeric_limits<double>::quiet_NaN()
+                     : (s == "Infinity" ? 1.0 : -1.0) * std::numeric_limits<double>::infinity());
+  } else if (f.is_number_unsigned()) {
+    store(f.get<uint64_t>());
+  } else if (f.is_number_integer()) {
+    store(f.get<int64_t>());
+  } else if (f.is_number_float()) {
+    store(f.get<double>());
   } else {
-    return static_cast<T>(v);
+    fail(subject, " ", f.dump(), " is not a number");
   }
+  return bytes;
 }
 
-template <class T, class S>
-void zarr_decode_as(const unsigned char* src, T* dst, int64_t n, const std::string& what) {
-  if constexpr (std::is_same_v<T, S>) {
-    std::memcpy(dst, src, static_cast<size_t>(n) * sizeof(S));
-  } else {
-    for (int64_t i = 0; i < n; ++i) {
-      S v;
-      std::memcpy(&v, src + static_cast<size_t>(i) * sizeof(S), sizeof(S));
-      dst[i] = zarr_convert<T>(v, what);
-    }
-  }
-}
-
-// Decodes n little-endian elements of dtype dt into T.
-template <class T>
-void zarr_decode(const unsigned char* src, ZarrDType dt, T* dst, int64_t n, const std::string& what) {
-  switch (dt) {
-    case ZarrDType::kFloat32:
-      zarr_decode_as<T, float>(src, dst, n, what);
-      return;
-    case ZarrDType::kFloat64:
-      zarr_decode_as<T, double>(src, dst, n, what);
-      return;
-    case ZarrDType::kInt64:
-      zarr_decode_as<T, int64_t>(src, dst, n, what);
-      return;
-    case ZarrDType::kInt32:
-      zarr_decode_as<T, int32_t>(src, dst, n, what);
-      return;
-    case ZarrDType::kUInt8:
-      zarr_decode_as<T, uint8_t>(src, dst, n, what);
-      return;
-    case ZarrDType::kBool:
-      for (int64_t i = 0; i < n; ++i) dst[i] = static_cast<T>(src[i] != 0 ? 1 : 0);
-      return;
-  }
-}
-
-template <class T>
-void zarr_encode(const T* src, int64_t n, ZarrDType dt, unsigned char* dst, const std::string& what) {
-  auto put = [&](auto tag) {
-    using S = decltype(tag);
-    for (int64_t i = 0; i < n; ++i) {
-      const S v = zarr_convert<S>(src[i], what);
-      std::memcpy(dst + static_cast<size_t>(i) * sizeof(S), &v, sizeof(S));
-    }
-  };
-  switch (dt) {
-    case ZarrDType::kFloat32:
-      put(float{});
-      return;
-    case ZarrDType::kFloat64:
-      put(double{});
-      return;
-    case ZarrDType::kInt64:
-      put(int64_t{});
-      return;
-    case ZarrDType::kInt32:
-      put(int32_t{});
-      return;
-    case ZarrDType::kUInt8:
-      put(uint8_t{});
-      return;
-    case ZarrDType::kBool:
-      for (int64_t i = 0; i < n; ++i) dst[i] = src[i] != T(0) ? 1 : 0;
-      return;
-  }
+// The fill_value write_zarr_array records: zero in the dtype's own JSON spelling.
+inline nlohmann::json zarr_zero_fill(DType dtype) {
+  if (dtype == DType::BOOL) return false;
+  if (dtype_is_floating(dtype)) return 0.0;
+  return 0;
 }
 
 }  // namespace detail
@@ -303,8 +153,7 @@ class ZarrArray {
     const std::string what = meta_path.string();
     FOREDIFF_CHECK(std::filesystem::is_regular_file(meta_path), "ZarrArray::open: '", dir,
                    "' is not a zarr array (no .zarray file)");
-    FOREDIFF_CHECK(detail::host_is_little_endian(), "ZarrArray::open: big-endian hosts are not supported");
-    const nlohmann::json j = detail::zarr_read_json(meta_path, ".zarray");
+    const nlohmann::json j = detail::zarr_read_json(meta_path);
     a.parse_metadata(j, what);
     return a;
   }
@@ -314,24 +163,19 @@ class ZarrArray {
   const Shape& chunks() const { return chunks_; }
   int64_t dim() const { return static_cast<int64_t>(shape_.size()); }
   int64_t numel() const { return shape_numel(shape_); }
-  ZarrDType dtype() const { return dtype_; }
-  std::string dtype_string() const { return zarr_dtype_string(dtype_); }
+  DType dtype() const { return dtype_; }
+  // The numpy typestr of the .zarray ("<f4", "|u1", ...).
+  std::string dtype_string() const { return numpy_typestr(dtype_); }
   const ZarrCompressor& compressor() const { return compressor_; }
   char dimension_separator() const { return separator_; }
   // The user attributes (.zattrs), or an empty object when the file is absent.
-  nlohmann::json attrs() const {
-    const std::filesystem::path p = std::filesystem::path(dir_) / ".zattrs";
-    if (!std::filesystem::exists(p)) return nlohmann::json::object();
-    nlohmann::json j = detail::zarr_read_json(p, ".zattrs");
-    FOREDIFF_CHECK(j.is_object(), "zarr: '", p.string(), "' must hold a JSON object");
-    return j;
-  }
+  nlohmann::json attrs() const { return detail::zarr_read_attrs(dir_); }
 
   // The whole array, shape shape().
   template <class T>
   Tensor<T> read() const {
     if (shape_.empty()) {
-      Tensor<T> out(Shape{});
+      Tensor<T> out = Tensor<T>::uninitialized(Shape{});
       read_region<T>(0, 1, out.data());
       return out;
     }
@@ -349,7 +193,7 @@ class ZarrArray {
     Shape out_shape = shape_;
     out_shape[0] = end - begin;
     detail::zarr_checked_mul(shape_numel(out_shape), static_cast<int64_t>(sizeof(T)), dir_);
-    Tensor<T> out(out_shape);
+    Tensor<T> out = Tensor<T>::uninitialized(out_shape);  // read_region writes every element
     read_region<T>(begin, end, out.data());
     return out;
   }
@@ -368,24 +212,24 @@ class ZarrArray {
     FOREDIFF_CHECK(js.is_array() && jc.is_array(), "zarr: ", what, ": 'shape' and 'chunks' must be arrays");
     FOREDIFF_CHECK(js.size() == jc.size(), "zarr: ", what, ": 'shape' ", js.dump(), " and 'chunks' ",
                    jc.dump(), " differ in length");
+    const std::string context = "zarr: " + what;
     for (size_t i = 0; i < js.size(); ++i) {
-      const int64_t s = detail::zarr_json_int(js[i], what, "shape");
-      const int64_t c = detail::zarr_json_int(jc[i], what, "chunks");
+      const std::string index = "[" + std::to_string(i) + "]";
+      const int64_t s = detail::json_convert<int64_t>(js[i], "shape" + index, context);
+      const int64_t c = detail::json_convert<int64_t>(jc[i], "chunks" + index, context);
       FOREDIFF_CHECK(s >= 0, "zarr: ", what, ": negative size in 'shape' ", js.dump());
       FOREDIFF_CHECK(c >= 1, "zarr: ", what, ": 'chunks' ", jc.dump(), " must be positive");
       shape_.push_back(s);
       chunks_.push_back(c);
     }
-    FOREDIFF_CHECK(j["dtype"].is_string(), "zarr: ", what, ": dtype ", j["dtype"].dump(),
-                   " is not supported (structured dtypes are not; supported: <f4 <f8 <i8 <i4 |u1 |b1)");
-    dtype_ = parse_zarr_dtype(j["dtype"].get<std::string>(), what);
+    dtype_ = detail::zarr_parse_dtype(j["dtype"], what);
     int64_t elems = 1, chunk_elems = 1;
     for (size_t i = 0; i < shape_.size(); ++i) {
       elems = detail::zarr_checked_mul(elems, shape_[i], what);
       chunk_elems = detail::zarr_checked_mul(chunk_elems, chunks_[i], what);
     }
-    detail::zarr_checked_mul(elems, static_cast<int64_t>(zarr_dtype_size(dtype_)), what);
-    chunk_bytes_ = detail::zarr_checked_mul(chunk_elems, static_cast<int64_t>(zarr_dtype_size(dtype_)), what);
+    detail::zarr_checked_mul(elems, static_cast<int64_t>(dtype_size(dtype_)), what);
+    chunk_bytes_ = detail::zarr_checked_mul(chunk_elems, static_cast<int64_t>(dtype_size(dtype_)), what);
     FOREDIFF_CHECK(chunk_bytes_ <= (int64_t{1} << 40), "zarr: ", what, ": chunks ", to_string(chunks_),
                    " of ", chunk_bytes_, " bytes are unreasonably large");
 
@@ -415,63 +259,13 @@ class ZarrArray {
       FOREDIFF_CHECK(id == "blosc", "zarr: ", what, ": compressor '", id,
                      "' is not supported (supported: null, blosc)");
       compressor_.id = id;
-      if (jz.contains("cname") && jz["cname"].is_string()) compressor_.cname = jz["cname"].get<std::string>();
-      if (jz.contains("clevel") && jz["clevel"].is_number_integer())
-        compressor_.clevel = jz["clevel"].get<int>();
-      if (jz.contains("shuffle") && jz["shuffle"].is_number_integer())
-        compressor_.shuffle = jz["shuffle"].get<int>();
-      if (jz.contains("blocksize") && jz["blocksize"].is_number_integer())
-        compressor_.blocksize = jz["blocksize"].get<int>();
+      const std::string compressor_context = context + ": compressor";
+      compressor_.cname = json_get<std::string>(jz, "cname", compressor_.cname, compressor_context);
+      compressor_.clevel = json_get<int>(jz, "clevel", compressor_.clevel, compressor_context);
+      compressor_.shuffle = json_get<int>(jz, "shuffle", compressor_.shuffle, compressor_context);
+      compressor_.blocksize = json_get<int>(jz, "blocksize", compressor_.blocksize, compressor_context);
     }
-    parse_fill_value(j["fill_value"], what);
-  }
-
-  // zarr v2 fill values: null (missing chunks read as 0 here), numbers, "NaN" / "Infinity" /
-  // "-Infinity" for floats, true / false for bools.
-  void parse_fill_value(const nlohmann::json& f, const std::string& what) {
-    fill_double_ = 0.0;
-    fill_int_ = 0;
-    if (f.is_null()) return;
-    if (zarr_dtype_is_float(dtype_)) {
-      if (f.is_string()) {
-        const std::string s = f.get<std::string>();
-        if (s == "NaN")
-          fill_double_ = std::numeric_limits<double>::quiet_NaN();
-        else if (s == "Infinity")
-          fill_double_ = std::numeric_limits<double>::infinity();
-        else if (s == "-Infinity")
-          fill_double_ = -std::numeric_limits<double>::infinity();
-        else
-          fail("zarr: ", what, ": fill_value \"", s,
-               "\" is not a number, \"NaN\", \"Infinity\" or \"-Infinity\"");
-      } else {
-        FOREDIFF_CHECK(f.is_number(), "zarr: ", what, ": fill_value ", f.dump(), " is not a number");
-        fill_double_ = f.get<double>();
-      }
-      return;
-    }
-    if (dtype_ == ZarrDType::kBool) {
-      if (f.is_boolean()) {
-        fill_int_ = f.get<bool>() ? 1 : 0;
-        return;
-      }
-      FOREDIFF_CHECK(f.is_number_integer() && (f.get<int64_t>() == 0 || f.get<int64_t>() == 1),
-                     "zarr: ", what, ": fill_value ", f.dump(), " is not a boolean");
-      fill_int_ = f.get<int64_t>();
-      return;
-    }
-    FOREDIFF_CHECK(
-        f.is_number_integer() || (f.is_number_float() && std::floor(f.get<double>()) == f.get<double>()),
-        "zarr: ", what, ": fill_value ", f.dump(), " is not an integer for dtype ",
-        zarr_dtype_string(dtype_));
-    fill_int_ = f.is_number_integer() ? detail::zarr_json_int(f, what, "fill_value")
-                                      : static_cast<int64_t>(f.get<double>());
-    const int64_t lo = dtype_ == ZarrDType::kUInt8 ? 0 : dtype_ == ZarrDType::kInt32 ? INT32_MIN : INT64_MIN;
-    const int64_t hi = dtype_ == ZarrDType::kUInt8   ? 255
-                       : dtype_ == ZarrDType::kInt32 ? INT32_MAX
-                                                     : INT64_MAX;
-    FOREDIFF_CHECK(fill_int_ >= lo && fill_int_ <= hi, "zarr: ", what, ": fill_value ", fill_int_,
-                   " does not fit dtype ", zarr_dtype_string(dtype_));
+    fill_bytes_ = detail::zarr_fill_bytes(j["fill_value"], dtype_, what);
   }
 
   std::string chunk_key(const std::vector<int64_t>& cidx) const {
@@ -485,7 +279,7 @@ class ZarrArray {
   }
 
   // The decoded bytes of one chunk (chunk_bytes_ of them), or nullopt when its file does not exist.
-  std::optional<std::vector<unsigned char>> load_chunk(const std::string& key) const {
+  std::optional<std::vector<uint8_t>> load_chunk(const std::string& key) const {
     const std::filesystem::path p = std::filesystem::path(dir_) / key;
     const std::string what = p.string();
     std::error_code ec;
@@ -493,15 +287,21 @@ class ZarrArray {
     FOREDIFF_CHECK(std::filesystem::is_regular_file(p, ec), "zarr: chunk ", what, " is not a regular file");
     const size_t expected = static_cast<size_t>(chunk_bytes_);
     if (compressor_.is_none()) {
+      // The size is checked before the read (for the message) and after it (the file may change).
+      auto check_size = [&](uintmax_t size) {
+        FOREDIFF_CHECK(size == expected, "zarr: chunk ", what, " is ", size,
+                       " bytes but an uncompressed chunk of ", to_string(chunks_), " ", numpy_typestr(dtype_),
+                       " must be ", expected, " bytes");
+      };
       const uintmax_t size = std::filesystem::file_size(p, ec);
       FOREDIFF_CHECK(!ec, "zarr: cannot read chunk ", what);
-      FOREDIFF_CHECK(size == expected, "zarr: chunk ", what, " is ", size,
-                     " bytes but an uncompressed chunk of ", to_string(chunks_), " ",
-                     zarr_dtype_string(dtype_), " must be ", expected, " bytes");
-      return detail::zarr_read_file(p, expected, "chunk");
+      check_size(size);
+      std::vector<uint8_t> bytes = read_file_bytes(what, "zarr: chunk", expected);
+      check_size(bytes.size());
+      return bytes;
     }
-    const std::vector<unsigned char> frame =
-        detail::zarr_read_file(p, expected + detail::kZarrBloscMaxOverhead, "Blosc chunk");
+    const std::vector<uint8_t> frame =
+        read_file_bytes(what, "zarr: Blosc chunk", expected + detail::kZarrBloscMaxOverhead);
     return blosc_decompress_chunk(frame, expected, what);
   }
 
@@ -509,17 +309,22 @@ class ZarrArray {
   template <class T>
   void read_region(int64_t r0, int64_t r1, T* out) const {
     const size_t nd = shape_.size();
-    const size_t itemsize = zarr_dtype_size(dtype_);
+    const size_t itemsize = dtype_size(dtype_);
     // Converted only when a chunk is missing, so a NaN fill never stops an integer read of a full store.
     auto fill_value = [&]() -> T {
-      const std::string fill_what = dir_ + " fill_value";
-      return zarr_dtype_is_float(dtype_) ? detail::zarr_convert<T>(fill_double_, fill_what)
-                                         : detail::zarr_convert<T>(fill_int_, fill_what);
+      T fill;
+      decode_elements<T>(dtype_, fill_bytes_.data(), 1, &fill, "zarr: '" + dir_ + "': fill_value",
+                         kNoElementIndex);
+      return fill;
+    };
+    // Errors name the array, the chunk and the element's index in the whole array (C order).
+    auto chunk_what = [&](const std::string& key) {
+      return "zarr: array '" + dir_ + "' (chunk " + key + ")";
     };
     if (nd == 0) {
       const auto bytes = load_chunk("0");
       if (bytes)
-        detail::zarr_decode<T>(bytes->data(), dtype_, out, 1, dir_);
+        decode_elements<T>(dtype_, bytes->data(), 1, out, chunk_what("0"));
       else
         out[0] = fill_value();
       return;
@@ -532,6 +337,7 @@ class ZarrArray {
     Shape region = shape_;
     region[0] = r1 - r0;
     const Shape out_strides = contiguous_strides(region);
+    const Shape array_strides = contiguous_strides(shape_);
     const Shape chunk_strides = contiguous_strides(chunks_);
     std::vector<int64_t> grid_lo(nd, 0), grid_hi(nd);
     for (size_t d = 0; d < nd; ++d) grid_hi[d] = (shape_[d] + chunks_[d] - 1) / chunks_[d];
@@ -550,19 +356,20 @@ class ZarrArray {
       hi[0] = std::min(hi[0], r1);
       const std::string key = chunk_key(cidx);
       const auto bytes = load_chunk(key);
-      const std::string what = (std::filesystem::path(dir_) / key).string();
+      const std::string what = chunk_what(key);
       const T fill = bytes ? T(0) : fill_value();
       const int64_t run = hi[nd - 1] - lo[nd - 1];
       pos = lo;
       while (true) {
-        int64_t out_off = 0, chunk_off = 0;
+        int64_t out_off = 0, chunk_off = 0, array_index = 0;
         for (size_t d = 0; d < nd; ++d) {
           out_off += (pos[d] - (d == 0 ? r0 : 0)) * out_strides[d];
           chunk_off += (pos[d] - cidx[d] * chunks_[d]) * chunk_strides[d];
+          array_index += pos[d] * array_strides[d];
         }
         if (bytes) {
-          detail::zarr_decode<T>(bytes->data() + static_cast<size_t>(chunk_off) * itemsize, dtype_,
-                                 out + out_off, run, what);
+          decode_elements<T>(dtype_, bytes->data() + static_cast<size_t>(chunk_off) * itemsize, run,
+                             out + out_off, what, array_index);
         } else {
           std::fill(out + out_off, out + out_off + run, fill);
         }
@@ -585,12 +392,11 @@ class ZarrArray {
 
   std::string dir_;
   Shape shape_, chunks_;
-  ZarrDType dtype_ = ZarrDType::kFloat32;
+  DType dtype_ = DType::F32;
   ZarrCompressor compressor_;
   char separator_ = '.';
   int64_t chunk_bytes_ = 0;
-  double fill_double_ = 0.0;
-  int64_t fill_int_ = 0;
+  std::vector<uint8_t> fill_bytes_;  // one element of dtype_: what a missing chunk holds
 };
 
 // How write_zarr_array lays an array out. chunk_rows: frames per chunk along axis 0 (other axes are
@@ -598,8 +404,8 @@ class ZarrArray {
 struct ZarrWriteOptions {
   int64_t chunk_rows = 100;
   ZarrCompressor compressor = ZarrCompressor::blosc("zstd", 3, 1);
-  std::optional<ZarrDType> dtype;
-  nlohmann::json attrs;  // written to .zattrs when not null
+  std::optional<DType> dtype;  // any DType but BF16, which numpy and zarr lack
+  nlohmann::json attrs;        // written to .zattrs when not null
 };
 
 // Writes `t` as a zarr v2 array at `dir` (C order, fill_value 0, dimension_separator "."). An existing
@@ -611,8 +417,18 @@ ZarrArray write_zarr_array(const std::string& dir, const Tensor<T>& t, const Zar
   FOREDIFF_CHECK(t.defined(), "write_zarr_array: tensor for '", dir, "' is undefined");
   FOREDIFF_CHECK(opt.compressor.is_none() || opt.compressor.id == "blosc", "write_zarr_array: compressor '",
                  opt.compressor.id, "' is not supported (supported: none, blosc)");
-  const ZarrDType dt = opt.dtype ? *opt.dtype : zarr_dtype_of<T>();
+  const DType dt = opt.dtype ? *opt.dtype : dtype_of<T>();
+  FOREDIFF_CHECK(!numpy_typestr(dt).empty(), "write_zarr_array: dtype ", dtype_name(dt), " for '", dir,
+                 "' has no numpy typestr; zarr cannot store it");
   const Tensor<T> c = t.contiguous();
+  const std::string what = "write_zarr_array: '" + dir + "'";
+  if (dt != dtype_of<T>()) {
+    // A value the stored dtype cannot hold is refused before anything on disk changes.
+    constexpr int64_t kBlock = 4096;
+    std::vector<uint8_t> scratch(static_cast<size_t>(kBlock) * dtype_size(dt));
+    for (int64_t i = 0; i < c.numel(); i += kBlock)
+      encode_elements<T>(dt, c.data() + i, std::min(kBlock, c.numel() - i), scratch.data(), what, i);
+  }
   const Shape shape = c.shape();
   Shape chunks = shape;
   for (auto& s : chunks) s = std::max<int64_t>(s, 1);
@@ -638,16 +454,11 @@ ZarrArray write_zarr_array(const std::string& dir, const Tensor<T>& t, const Zar
   meta["zarr_format"] = 2;
   meta["shape"] = shape;
   meta["chunks"] = chunks;
-  meta["dtype"] = zarr_dtype_string(dt);
+  meta["dtype"] = numpy_typestr(dt);
   meta["order"] = "C";
   meta["filters"] = nullptr;
   meta["dimension_separator"] = ".";
-  if (dt == ZarrDType::kBool)
-    meta["fill_value"] = false;
-  else if (zarr_dtype_is_float(dt))
-    meta["fill_value"] = 0.0;
-  else
-    meta["fill_value"] = 0;
+  meta["fill_value"] = detail::zarr_zero_fill(dt);
   if (opt.compressor.is_none()) {
     meta["compressor"] = nullptr;
   } else {
@@ -663,27 +474,27 @@ ZarrArray write_zarr_array(const std::string& dir, const Tensor<T>& t, const Zar
     detail::zarr_write_json(root / ".zattrs", opt.attrs);
   }
 
-  const size_t itemsize = zarr_dtype_size(dt);
+  const size_t itemsize = dtype_size(dt);
   const int64_t row_elems = shape.empty() ? 1 : shape_numel(shape) / std::max<int64_t>(shape[0], 1);
   const int64_t rows = shape.empty() ? 1 : shape[0];
   const int64_t rows_per_chunk = shape.empty() ? 1 : chunks[0];
   if (shape_numel(shape) == 0) return ZarrArray::open(dir);
   const int64_t chunk_elems = rows_per_chunk * row_elems;
-  std::vector<unsigned char> raw(static_cast<size_t>(chunk_elems) * itemsize);
+  std::vector<uint8_t> raw(static_cast<size_t>(chunk_elems) * itemsize);
   std::string suffix;
   for (size_t d = 1; d < shape.size(); ++d) suffix += ".0";
   for (int64_t ci = 0; ci * rows_per_chunk < rows; ++ci) {
     const int64_t r0 = ci * rows_per_chunk;
     const int64_t n_rows = std::min(rows_per_chunk, rows - r0);
     std::fill(raw.begin(), raw.end(), 0);
-    detail::zarr_encode<T>(c.data() + r0 * row_elems, n_rows * row_elems, dt, raw.data(), dir);
+    encode_elements<T>(dt, c.data() + r0 * row_elems, n_rows * row_elems, raw.data(), what, r0 * row_elems);
     const std::string key = shape.empty() ? "0" : std::to_string(ci) + suffix;
     if (opt.compressor.is_none()) {
-      detail::zarr_write_file_atomic(root / key, raw.data(), raw.size());
+      write_file_atomic((root / key).string(), raw.data(), raw.size());
     } else {
       const auto frame = blosc_compress_chunk(raw.data(), raw.size(), itemsize, opt.compressor.cname,
                                               opt.compressor.clevel, opt.compressor.shuffle);
-      detail::zarr_write_file_atomic(root / key, frame.data(), frame.size());
+      write_file_atomic((root / key).string(), frame.data(), frame.size());
     }
   }
   return ZarrArray::open(dir);
@@ -696,7 +507,7 @@ class ZarrGroup {
     const std::filesystem::path p = std::filesystem::path(dir) / ".zgroup";
     FOREDIFF_CHECK(std::filesystem::is_regular_file(p), "ZarrGroup::open: '", dir,
                    "' is not a zarr group (no .zgroup file)");
-    const nlohmann::json j = detail::zarr_read_json(p, ".zgroup");
+    const nlohmann::json j = detail::zarr_read_json(p);
     FOREDIFF_CHECK(j.is_object() && j.contains("zarr_format") && j["zarr_format"].is_number_integer() &&
                        j["zarr_format"].get<int64_t>() == 2,
                    "zarr: '", p.string(), "': 'zarr_format' must be 2 (only zarr v2 stores are supported)");
@@ -764,13 +575,7 @@ class ZarrGroup {
     return write_zarr_array<T>((std::filesystem::path(dir_) / name).string(), t, opt);
   }
 
-  nlohmann::json attrs() const {
-    const std::filesystem::path p = std::filesystem::path(dir_) / ".zattrs";
-    if (!std::filesystem::exists(p)) return nlohmann::json::object();
-    nlohmann::json j = detail::zarr_read_json(p, ".zattrs");
-    FOREDIFF_CHECK(j.is_object(), "zarr: '", p.string(), "' must hold a JSON object");
-    return j;
-  }
+  nlohmann::json attrs() const { return detail::zarr_read_attrs(dir_); }
   void set_attrs(const nlohmann::json& attrs) const {
     FOREDIFF_CHECK(attrs.is_object(), "ZarrGroup::set_attrs: attributes must be a JSON object");
     detail::zarr_write_json(std::filesystem::path(dir_) / ".zattrs", attrs);
