@@ -13,15 +13,13 @@
 #include <type_traits>
 #include <vector>
 
-#if defined(__linux__)
-#include <sys/mman.h>
-#endif
-
 #if defined(__AVX512F__) || defined(__AVX2__)
 #include <immintrin.h>
 #endif
 
+#include "forediff/core/aligned_buffer.hpp"
 #include "forediff/core/error.hpp"
+#include "forediff/core/float16.hpp"
 
 namespace forediff {
 namespace infer {
@@ -80,21 +78,9 @@ inline const char* kernel_isa() {
 #endif
 }
 
-// Round-to-nearest-even float -> bfloat16 bits (NaN stays NaN, quiet). Branch-free: loops over it
-// vectorise (the AMX path rounds every activation column with it).
-inline uint16_t float_to_bf16(float f) {
-  uint32_t u;
-  std::memcpy(&u, &f, 4);
-  const uint32_t rounded = (u + 0x7fffu + ((u >> 16) & 1u)) >> 16;
-  const uint32_t quiet_nan = (u >> 16) | 0x40u;
-  return static_cast<uint16_t>((u & 0x7fffffffu) > 0x7f800000u ? quiet_nan : rounded);
-}
-inline float bf16_to_float(uint16_t h) {
-  const uint32_t u = static_cast<uint32_t>(h) << 16;
-  float f;
-  std::memcpy(&f, &u, 4);
-  return f;
-}
+// float <-> bfloat16 bits: the library's one definition (core/float16.hpp).
+using forediff::bf16_to_float;
+using forediff::float_to_bf16;
 
 // Symmetric int8 quantisation: scale = largest |value| / 127 (0 for an all-zero vector), q = x / scale
 // rounded to nearest even, within [-127, 127]; NaN values are skipped by the scale (as std::max skips
@@ -154,53 +140,9 @@ inline void quantize_int8_n(const float* x, int64_t n, float inv_scale, int8_t* 
 }
 inline float int8_inverse_scale(float scale) { return scale > 0.0f ? 1.0f / scale : 0.0f; }
 
-// A zero-filled, fixed-size buffer (the plan's arena and packed weights), 64-byte aligned. Buffers of
-// kHugePageBytes or more start on a huge-page boundary and ask Linux for transparent huge pages (a hint
-// the kernel may ignore): the weights are streamed once per step, and through 4 KiB pages that is a TLB
-// miss every 4 KiB, dear under a hypervisor's nested paging (8-10 % faster GEMMs over full-size layers,
-// docs/performance.md).
-constexpr size_t kHugePageBytes = size_t(2) << 20;
-template <class T>
-class AlignedBuffer {
- public:
-  AlignedBuffer() = default;
-  explicit AlignedBuffer(size_t n) : n_(n) {
-    if (n == 0) return;
-    const size_t bytes = n * sizeof(T);
-    align_ = bytes >= kHugePageBytes ? kHugePageBytes : 64;
-    p_ = static_cast<T*>(::operator new(bytes, std::align_val_t(align_)));
-#if defined(__linux__) && defined(MADV_HUGEPAGE)
-    if (align_ == kHugePageBytes) (void)madvise(static_cast<void*>(p_), bytes, MADV_HUGEPAGE);
-#endif
-    std::memset(static_cast<void*>(p_), 0, bytes);
-  }
-  ~AlignedBuffer() { release(); }
-  AlignedBuffer(const AlignedBuffer&) = delete;
-  AlignedBuffer& operator=(const AlignedBuffer&) = delete;
-  AlignedBuffer(AlignedBuffer&& o) noexcept : p_(o.p_), n_(o.n_), align_(o.align_) {
-    o.p_ = nullptr, o.n_ = 0;
-  }
-  AlignedBuffer& operator=(AlignedBuffer&& o) noexcept {
-    if (this != &o) {
-      release();
-      p_ = o.p_, n_ = o.n_, align_ = o.align_;
-      o.p_ = nullptr, o.n_ = 0;
-    }
-    return *this;
-  }
-  T* data() { return p_; }
-  const T* data() const { return p_; }
-  size_t size() const { return n_; }
-
- private:
-  void release() {
-    if (p_) ::operator delete(static_cast<void*>(p_), std::align_val_t(align_));
-    p_ = nullptr;
-  }
-  T* p_ = nullptr;
-  size_t n_ = 0;
-  size_t align_ = 64;
-};
+// The plan's arena and packed weights: zero-filled, 64-byte aligned, large ones on huge pages
+// (core/aligned_buffer.hpp).
+using forediff::AlignedBuffer;
 
 // Reduction lengths are padded to this many floats so the vector loops need no tail.
 constexpr int64_t kDepthAlign = 16;
