@@ -1,7 +1,7 @@
 // MetaWorld throughput: environment steps per second (state only, the scripted expert acting) and
 // rendered DP3 point-cloud frames per second (128x128 corner2 depth, crop, FPS to 512), for a batch of
-// environments on 1 and 2 threads. Needs forediff::metaworld and the assets folder
-// ($FOREDIFF_METAWORLD_ASSETS or the shared copy).
+// environments on 1 and 2 threads. Needs forediff::metaworld and MetaWorld's assets folder
+// ($FOREDIFF_METAWORLD_ASSETS, else the folder configured as -DFOREDIFF_METAWORLD_ASSETS).
 #include <benchmark/benchmark.h>
 
 #include <cstdlib>
@@ -15,7 +15,7 @@ namespace mw = forediff::metaworld;
 namespace {
 std::string assets() {
   const char* e = std::getenv("FOREDIFF_METAWORLD_ASSETS");
-  return e && *e ? e : std::string(FOREDIFF_BENCH_SHARED_DIR) + "/metaworld/assets_v2";
+  return e && *e ? e : std::string(FOREDIFF_CONFIGURED_METAWORLD_ASSETS);
 }
 
 // range(0): threads; the batch has 2 environments so both thread counts do the same work.

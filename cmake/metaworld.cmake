@@ -7,6 +7,11 @@
 # Debian's libmujoco-dev ships a mujoco CMake package whose imported target lists a missing
 # /usr/include/libqhull_r include folder, so the header and library are found directly instead.
 option(FOREDIFF_WITH_METAWORLD "Build the MetaWorld tasks when MuJoCo and EGL are found" ON)
+# MetaWorld's scene files (its metaworld/envs/assets_v2 folder) are not part of forediff. The tests and
+# benchmarks that need them take $FOREDIFF_METAWORLD_ASSETS when they run, else this folder, which
+# defaults to that variable's value at configure time; without either they skip, naming the reason.
+set(FOREDIFF_METAWORLD_ASSETS "$ENV{FOREDIFF_METAWORLD_ASSETS}" CACHE PATH
+    "MetaWorld's metaworld/envs/assets_v2 folder, for the tests and benchmarks that need its scenes")
 set(FOREDIFF_HAVE_METAWORLD OFF)
 if(FOREDIFF_WITH_METAWORLD)
   find_path(FOREDIFF_MUJOCO_INCLUDE_DIR mujoco/mujoco.h)
@@ -32,11 +37,8 @@ if(FOREDIFF_WITH_METAWORLD)
         endif()
       endforeach()
       if(TARGET bench_metaworld)
-        set(_shared ${CMAKE_SOURCE_DIR}/../shared)
-        if(FOREDIFF_SHARED_DIR)
-          set(_shared ${FOREDIFF_SHARED_DIR})
-        endif()
-        target_compile_definitions(bench_metaworld PRIVATE FOREDIFF_BENCH_SHARED_DIR="${_shared}")
+        target_compile_definitions(bench_metaworld PRIVATE
+                                   FOREDIFF_CONFIGURED_METAWORLD_ASSETS="${FOREDIFF_METAWORLD_ASSETS}")
       endif()
     endfunction()
     cmake_language(DEFER DIRECTORY ${CMAKE_SOURCE_DIR} CALL _forediff_metaworld_link_consumers)

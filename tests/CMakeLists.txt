@@ -3,7 +3,10 @@ include(GoogleTest)
 
 # Golden files from PyTorch/NumPy are written into this folder when the tests run (fixture below).
 set(FOREDIFF_GOLDEN_DIR ${CMAKE_CURRENT_BINARY_DIR}/golden)
-set(FOREDIFF_SHARED_DIR ${PROJECT_SOURCE_DIR}/../shared CACHE PATH "The shared/ folder with reference files")
+# Reference data the tests compare against lives in tests/data/ (its README names each file's source).
+# Scene files are not shipped: the MetaWorld tests read MetaWorld's metaworld/envs/assets_v2 folder from
+# $FOREDIFF_METAWORLD_ASSETS when they run, else from FOREDIFF_METAWORLD_ASSETS as configured
+# (cmake/metaworld.cmake), and skip with the reason when neither names one (tests/scene_files.hpp).
 
 # One executable per layer; each test becomes its own CTest entry.
 # forediff_add_test(name source... [TEST_PREFIX p]): TEST_PREFIX names the tests p<Suite>.<Test>, for
@@ -18,7 +21,7 @@ function(forediff_add_test name)
     FOREDIFF_POISON_UNINITIALIZED
     FOREDIFF_GOLDEN_DIR="${FOREDIFF_GOLDEN_DIR}"
     FOREDIFF_SOURCE_DIR="${PROJECT_SOURCE_DIR}"
-    FOREDIFF_SHARED_DIR="${FOREDIFF_SHARED_DIR}"
+    FOREDIFF_CONFIGURED_METAWORLD_ASSETS="${FOREDIFF_METAWORLD_ASSETS}"
     FOREDIFF_PYTHON="${FOREDIFF_PYTHON}"
     FOREDIFF_TOOLS_DIR="${PROJECT_BINARY_DIR}/examples")
   target_include_directories(${name} PRIVATE ${CMAKE_CURRENT_SOURCE_DIR})

@@ -7,6 +7,8 @@
 #include <filesystem>
 #include <string>
 
+#include "scene_files.hpp"
+
 namespace fs = std::filesystem;
 
 namespace {
@@ -26,8 +28,8 @@ CommandResult run(const std::string& cmd) {
 }
 
 TEST(MetaWorldDemos, StoreReadsLikeDp3Demonstrations) {
-  const std::string assets = std::string(FOREDIFF_SHARED_DIR) + "/metaworld/assets_v2";
-  if (!fs::is_directory(assets)) GTEST_SKIP() << "MetaWorld scene files not found at " << assets;
+  if (!forediff_test::have_metaworld_assets()) GTEST_SKIP() << forediff_test::metaworld_assets_missing();
+  const std::string assets = forediff_test::metaworld_assets_dir();
   const fs::path dir = fs::temp_directory_path() / ("forediff_cli_metaworld_" + std::to_string(::getpid()));
   fs::create_directories(dir);
   const std::string store = (dir / "reach.zarr").string();

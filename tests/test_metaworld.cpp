@@ -4,9 +4,7 @@
 // and the parallel batch. Skipped, with the reason, where MuJoCo or the assets folder is absent.
 #include <gtest/gtest.h>
 
-#include <cstdlib>
 #include <string>
-#include <sys/stat.h>
 
 #ifdef FOREDIFF_HAVE_METAWORLD
 #include <mujoco/mujoco.h>
@@ -17,26 +15,16 @@
 
 #include "forediff/envs/metaworld/metaworld_env.hpp"
 #include "forediff/envs/registry.hpp"
+#include "scene_files.hpp"
 
 namespace mw = forediff::metaworld;
 
 namespace {
 
-std::string assets_dir() {
-  const char* env = std::getenv("FOREDIFF_METAWORLD_ASSETS");
-  if (env && *env) return env;
-  return std::string(FOREDIFF_SHARED_DIR) + "/metaworld/assets_v2";
-}
+std::string assets_dir() { return forediff_test::metaworld_assets_dir(); }
 
-bool have_assets() {
-  struct stat st;
-  return ::stat((assets_dir() + "/sawyer_xyz").c_str(), &st) == 0;
-}
-
-#define REQUIRE_ASSETS()                                                                                  \
-  if (!have_assets()) GTEST_SKIP() << "MetaWorld assets folder " << assets_dir()                          \
-                                   << " is absent (set FOREDIFF_METAWORLD_ASSETS to a MetaWorld checkout's " \
-                                      "metaworld/envs/assets_v2)"
+#define REQUIRE_ASSETS() \
+  if (!forediff_test::have_metaworld_assets()) GTEST_SKIP() << forediff_test::metaworld_assets_missing()
 
 template <class F>
 std::string error_of(F&& f) {

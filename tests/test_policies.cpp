@@ -307,8 +307,11 @@ TEST(PolicyLoad, UnexpectedKeyNamesIt) {
 
 // ---- full-size DP3 MetaWorld: the published names and shapes load strictly into the default config
 TEST(PolicyLoad, FullSizeDp3MetaworldLoadsStrictly) {
-  std::ifstream f(std::string(FOREDIFF_SHARED_DIR) + "/reference/dp3_metaworld_state_dict_shapes.json");
-  ASSERT_TRUE(f) << "missing dp3_metaworld_state_dict_shapes.json";
+  // DP3's parameter names and shapes (tests/data/README.md names the upstream source).
+  const std::string shapes_path =
+      std::string(FOREDIFF_SOURCE_DIR) + "/tests/data/dp3_metaworld_state_dict_shapes.json";
+  std::ifstream f(shapes_path);
+  ASSERT_TRUE(f) << "cannot read " << shapes_path;
   const nlohmann::json shapes = nlohmann::json::parse(f);
   ASSERT_GT(shapes.size(), 100u);
 
