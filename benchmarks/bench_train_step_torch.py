@@ -45,7 +45,7 @@ def main():
     action = torch.rand(BATCH, H, DA, generator=gen) * 2 - 1
     policy.fit_normalizer(torch.rand(4096, 3, generator=gen) - 0.5, torch.randn(1024, DS, generator=gen),
                           torch.rand(1024, DA, generator=gen) * 2 - 1)
-    # DP3's optimiser settings (SPEC.md section 5).
+    # DP3's optimiser settings (3D-Diffusion-Policy/diffusion_policy_3d/config/dp3.yaml).
     optim = torch.optim.AdamW(policy.parameters(), lr=1e-4, betas=(0.95, 0.999), eps=1e-8, weight_decay=1e-6)
 
     def step():

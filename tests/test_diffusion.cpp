@@ -281,7 +281,8 @@ TEST(DDIM, LegacyDirectionDiffersOnlyForSamplePrediction) {
 }
 
 TEST(DDIM, LegacyUpdateFormula) {
-  // SPEC.md section 4: x_prev = sqrt(abar_prev) * clamp(x0) + sqrt(1 - abar_prev) * model_output.
+  // diffusers 0.11.1's DDIM step (scheduling_ddim.py) for prediction_type sample, eta 0:
+  // x_prev = sqrt(abar_prev) * clamp(x0) + sqrt(1 - abar_prev) * model_output.
   DDIMScheduler s(SchedulerConfig::dp3_published());
   s.set_timesteps(10);
   const auto mo = Tensor<double>::from_vector({3}, {2.0, -0.5, 0.25});

@@ -3,8 +3,9 @@
 
 Input: the .ckpt a DP3 / ForeDiffusion workspace writes, torch.save(payload, f, pickle_module=dill)
 with payload = {'cfg': the hydra/OmegaConf config, 'state_dicts': {'model', 'ema_model', 'optimizer'},
-'pickles': {...}}. Output: one safetensors file in the format of shared/reference/CHECKPOINT.md:
-every tensor under its PyTorch name as F32, and __metadata__ {format: forediff-policy/1, config: JSON}.
+'pickles': {...}}. Output: one forediff policy checkpoint (docs/checkpoint_format.md), a safetensors
+file with every tensor under its PyTorch name as F32, and __metadata__ {format: forediff-policy/1,
+config: JSON}.
 
     export_pytorch_checkpoint.py latest.ckpt policy.safetensors            # EMA weights
     export_pytorch_checkpoint.py latest.ckpt policy.safetensors --no-ema   # the trained model's weights

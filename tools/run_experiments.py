@@ -1,5 +1,6 @@
 #!/usr/bin/python3
-"""The paper's evaluation protocol in miniature (SPEC.md section 7) on the built-in task suite.
+"""The DP3 paper's evaluation protocol in miniature on the built-in task suite (the paper's: seeds 0-2,
+20 episodes every 200 epochs, the mean of the 5 best; docs/experiments.md).
 
 For every (task, variant, number of demonstrations, seed): generate expert demonstrations (once per
 task and demo count), train with a checkpoint kept every --eval-every epochs, evaluate each kept EMA

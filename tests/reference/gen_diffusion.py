@@ -101,8 +101,8 @@ def make_tables(schedule, n, beta_start, beta_end):
     else:
         raise ValueError(schedule)
     alphas = 1.0 - betas
-    # Sequential float32 product (what SPEC.md's check values are). torch 1.13's CPU cumprod
-    # accumulates in double instead; that variant is written too, for the record.
+    # Sequential float32 product (which gives the alphas_cumprod values of DP3's schedule checked in
+    # main). torch 1.13's CPU cumprod accumulates in double instead; that variant is written too.
     alphas_cumprod = torch.from_numpy(np.multiply.accumulate(alphas.numpy(), dtype=F32))
     return {"betas": betas, "betas_torch": betas_torch, "alphas": alphas, "alphas_cumprod": alphas_cumprod,
             "alphas_cumprod_torch_cumprod": torch.cumprod(alphas, dim=0)}
@@ -458,7 +458,8 @@ def gen_normalizer(root):
 def main():
     out = sys.argv[1]
     os.makedirs(out, exist_ok=True)
-    # SPEC.md section 4 check values (float32 sequential cumulative product).
+    # alphas_cumprod of DP3's schedule (squaredcos_cap_v2, 100 steps; float32 sequential cumulative
+    # product) at its ten inference timesteps.
     t = make_tables("squaredcos_cap_v2", 100, 0.0001, 0.02)
     acp = t["alphas_cumprod"].numpy()
     spec = {90: 0.0195443723, 80: 0.0851461813, 70: 0.190727443, 60: 0.326115131, 50: 0.478264421,

@@ -2,7 +2,8 @@
 """Golden zarr stores for test_zarr and test_data, written by python zarr exactly as DP3 writes its
 datasets, plus the expected arrays as raw little-endian .bin files described by expected.json
 ({"name": {"dtype": "<f4", "shape": [...]}}), an independent Python version of DP3's sequence sampler
-windows (written from SPEC.md's rules) and a numpy farthest point sampling.
+windows (written from the rules of DP3's diffusion_policy_3d/common/sampler.py) and a numpy farthest
+point sampling.
 
 Usage: gen_zarr.py OUT_DIR   (writes OUT_DIR/zarr/...)"""
 import json
@@ -124,7 +125,7 @@ for name, fill, dtype, comp in (("neg", -7.5, "float32", blosc), ("nan", float("
         save_bin("fills/" + name, expect)
 
 
-# ---- DP3's SequenceSampler windows, written independently from SPEC.md's rule ----
+# ---- DP3's SequenceSampler windows, written independently from its rule (common/sampler.py) ----
 def sampler_frames(ends, mask, horizon, pad_before, pad_after):
     """Global frame index of every window row: starts run from -pad_before to L - horizon + pad_after,
     rows outside the episode repeat its first / last frame."""

@@ -1,7 +1,9 @@
 #!/usr/bin/python3
 """An independent PyTorch twin of the zoo's whole policies (DP3, ForeDiffusion, state-only Diffusion
-Policy), written from /work/shared/reference/SPEC.md with torch 1.13 modules only. Attribute names give
-exactly the PyTorch state-dict names (obs_encoder.*, model.*, model.feature_predictor.model.{0,2,4}).
+Policy), written from the public code of DP3 (YanjieZe/3D-Diffusion-Policy at 47385d9d6f5b),
+ForeDiffusion (xwz-z/ForeDiffusion at 5c3362e6a475) and diffusers 0.11.1, with torch 1.13 modules
+only. Attribute names give exactly the PyTorch state-dict names (obs_encoder.*, model.*,
+model.feature_predictor.model.{0,2,4}).
 
 Pieces: DP3Encoder (PointNet on xyz or xyz+rgb, state MLP), ConditionalUnet1D (FiLM with plain
 scale * h + bias), the foresight predictor and its three injection layouts (early / mid / none), the

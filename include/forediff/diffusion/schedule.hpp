@@ -84,8 +84,8 @@ inline std::vector<float> betas_squaredcos_cap_v2(int64_t n, double max_beta = 0
 }
 
 // beta_start / beta_end are used by linear and scaled_linear only (squaredcos_cap_v2 ignores them,
-// as diffusers does). alphas_cumprod is the sequential float product, which is what SPEC.md's check
-// values are; torch 1.13's CPU cumprod accumulates in double and can differ by an ulp or two.
+// as diffusers does). alphas_cumprod is the sequential float product, as diffusers 0.11.1 computes it
+// for DP3's schedule; torch 1.13's CPU cumprod accumulates in double and can differ by an ulp or two.
 inline NoiseSchedule make_noise_schedule(BetaSchedule schedule, int64_t num_train_timesteps,
                                          double beta_start, double beta_end) {
   FOREDIFF_CHECK(num_train_timesteps >= 1, "make_noise_schedule: num_train_timesteps must be >= 1, got ",

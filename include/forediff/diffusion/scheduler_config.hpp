@@ -1,6 +1,7 @@
-// SchedulerConfig: the `noise_scheduler` object of a policy checkpoint (CHECKPOINT.md), shared by the
-// DDIM and DDPM schedulers, with strict JSON reading (unknown keys, unknown names and wrong types are
-// errors naming the key) and writing (every key, so a file states which update rule it was made with).
+// SchedulerConfig: the `noise_scheduler` object of a policy checkpoint (docs/checkpoint_format.md),
+// shared by the DDIM and DDPM schedulers, with strict JSON reading (unknown keys, unknown names and wrong
+// types are errors naming the key) and writing (every key, so a file states which update rule it was
+// made with).
 #pragma once
 
 #include <cmath>
@@ -65,7 +66,7 @@ inline VarianceType parse_variance_type(const std::string& s) {
        "\" (expected fixed_small, fixed_small_log or fixed_large)");
 }
 
-// Defaults are DP3's / ForeDiffusion's settings (SPEC.md section 4) except legacy_sample_direction,
+// Defaults are DP3's / ForeDiffusion's settings (config/dp3.yaml) except legacy_sample_direction,
 // which defaults to the corrected DDIM update for new training; SchedulerConfig::dp3_published()
 // reproduces the published checkpoints. Keys a scheduler type does not use (eta and
 // legacy_sample_direction for ddpm, variance_type for ddim) are kept and written but have no effect.

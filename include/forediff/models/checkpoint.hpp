@@ -1,7 +1,8 @@
-// Policy checkpoints (CHECKPOINT.md): one safetensors file with every parameter and buffer under its
-// PyTorch name, the normaliser under normalizer.params_dict.*, and metadata format=forediff-policy/1
-// plus the policy configuration as JSON. Loading is strict: every tensor the policy needs must be
-// present with its shape; extra tensors under the release's unused modules are reported, not fatal.
+// Policy checkpoints (docs/checkpoint_format.md): one safetensors file with every parameter and buffer
+// under its PyTorch name, the normaliser under normalizer.params_dict.*, and metadata
+// format=forediff-policy/1 plus the policy configuration as JSON. Loading is strict: every tensor the
+// policy needs must be present with its shape; extra tensors under the release's unused modules are
+// reported, not fatal.
 #pragma once
 
 #include <memory>

@@ -1,6 +1,6 @@
 // DP3's observation encoder (DP3Encoder): a PointNet over the point cloud (xyz, or xyz+rgb) and an
 // MLP over the robot state, concatenated into one frame feature. Names follow DP3's state dict:
-// extractor.mlp.*, extractor.final_projection.*, state_mlp.* (SPEC.md section 1).
+// extractor.mlp.*, extractor.final_projection.*, state_mlp.* (DP3's model/vision/pointnet_extractor.py).
 #pragma once
 
 #include <memory>

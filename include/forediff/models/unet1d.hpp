@@ -1,8 +1,9 @@
 // ConditionalUnet1D: Diffusion Policy's / DP3's temporal U-Net with FiLM conditioning, with DP3's
-// exact structure and parameter names (see SPEC.md section 2): plain `scale * h + bias` FiLM (not
-// 1 + scale), skips stored before downsampling, both up stages upsample, the skip of the first down
-// stage never used. Per-block condition sizes are configurable so ForeDiffusion's injection variants
-// (every block, or mid and up blocks only, get the foresight feature) are the same class.
+// exact structure and parameter names (DP3's model/diffusion/conditional_unet1d.py): plain
+// `scale * h + bias` FiLM (not 1 + scale), skips stored before downsampling, both up stages upsample,
+// the skip of the first down stage never used. Per-block condition sizes are configurable so
+// ForeDiffusion's injection variants (every block, or mid and up blocks only, get the foresight
+// feature) are the same class.
 #pragma once
 
 #include <cmath>

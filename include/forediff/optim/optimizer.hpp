@@ -48,7 +48,7 @@ const Tensor<T>& state_tensor(const OptimizerState<T>& s, const std::string& key
 }  // namespace detail
 
 struct AdamWOptions {
-  double lr = 1e-4;  // DP3's defaults (SPEC.md section 5)
+  double lr = 1e-4;  // DP3's defaults (the optimizer of DP3's config/dp3.yaml)
   double beta1 = 0.95, beta2 = 0.999;
   double eps = 1e-8;
   double weight_decay = 1e-6;

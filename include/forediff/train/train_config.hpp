@@ -1,4 +1,4 @@
-// The training configuration of CHECKPOINT.md ("Training configuration"): one JSON object with
+// The training configuration (docs/training.md, "Configuration reference"): one JSON object with
 // `policy` (the policy configuration), `training` and `data`. Every absent key takes DP3's default;
 // an unknown key or a value of the wrong type is a forediff::Error naming the key.
 #pragma once
@@ -33,8 +33,8 @@ struct TrainingOptions {
   double val_ratio = 0.02;
   std::optional<int64_t> max_train_episodes;
   int64_t checkpoint_every_epochs = 200;
-  // Also keep every periodic checkpoint as checkpoint_epoch_<E>.safetensors (for periodic evaluation,
-  // SPEC.md section 7).
+  // Also keep every periodic checkpoint as checkpoint_epoch_<E>.safetensors (for the periodic
+  // evaluation of DP3's protocol, docs/experiments.md).
   bool keep_epoch_checkpoints = false;
   // Extensions beyond DP3's yaml names:
   int64_t val_every_epochs = 1;    // DP3's training.val_every

@@ -1,7 +1,8 @@
 // The common Sawyer machinery of MetaWorld v2 (DP3's fork) on the MuJoCo 2.2.2 C API: scene loading from
 // an assets_v2 folder, the mocap weld fix, 4-D mocap end-effector actions, 5 substeps per step, the hand
 // reset ritual, the 39-value state observation, DP3's 9-value agent_pos, and MuJoCo warnings turned into
-// a flagged failed episode. Tasks (tasks.hpp) subclass SawyerEnv. Facts: shared/reference/METAWORLD.md.
+// a flagged failed episode. Tasks (tasks.hpp) subclass SawyerEnv. Reproduces mujoco_env.py and
+// sawyer_xyz/sawyer_xyz_env.py of DP3's fork (third_party/Metaworld, xwz-z/ForeDiffusion 5c3362e6a475).
 #pragma once
 
 #include <mujoco/mujoco.h>
@@ -401,7 +402,7 @@ class SawyerEnv {
   // (relpos, relquat); the same numbers in 2.2.2's first 7 slots break the weld (0% success on push).
   void reset_mocap_welds() {
     mjModel* m = scene_.model();
-    static_assert(mjNEQDATA == 11, "MuJoCo's weld eq_data layout changed; re-check METAWORLD.md section 1");
+    static_assert(mjNEQDATA == 11, "MuJoCo's weld eq_data layout changed; re-check the weld values below");
     const mjtNum weld[mjNEQDATA] = {0, 0, 0, 0, 0, 0, 1, 0, 0, 0, 1};
     for (int i = 0; i < m->neq; ++i) {
       if (m->eq_type[i] != mjEQ_WELD) continue;

@@ -1,6 +1,7 @@
 // The MetaWorld v2 tasks of DP3 / ForeDiffusion on SawyerEnv: per task the scene file, seeded reset
 // randomisation, the object readout of the 39-d obs, the success rule and MetaWorld's scripted expert
-// (Sawyer<Task>V2Policy). Numbers follow shared/reference/METAWORLD.md section 2; obs indices are
+// (Sawyer<Task>V2Policy). Numbers follow DP3's MetaWorld fork (metaworld/envs/mujoco/sawyer_xyz/v2/ and
+// metaworld/policies/ under third_party/Metaworld in xwz-z/ForeDiffusion 5c3362e6a475); obs indices are
 // hand 0..2, grip 3, object 4..6 (+quat 7..10), second object 11..13, goal 36..38.
 #pragma once
 
