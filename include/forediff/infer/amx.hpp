@@ -164,16 +164,16 @@ inline void release_tiles() { __asm__ volatile("tilerelease" ::); }
 
 // Each panel's weights are one sequential stream; every chunk step also prefetches the tile
 // kAmxPrefetchBytes ahead in it, all 16 lines (the hardware prefetcher alone keeps too few requests in
-// flight: horizon-4 levels 25 -> 28-29 GB/s in the profile, docs/performance.md; 3 KiB is no better).
+// flight for the long horizon-4 weight streams; other distances were no better, docs/perf-log.md).
 constexpr uintptr_t kAmxPrefetchBytes = 2048;
 inline void prefetch_tile_ahead(const unsigned char* tile) {
   for (uintptr_t line = 0; line < 16; ++line) detail::prefetch<3>(tile, kAmxPrefetchBytes + 64 * line);
 }
 
 // Reads one byte of each of a weight tile's 16 lines just before the tile load. With the prefetches
-// alone the tile loads streamed the weights at ~87 % of the f32 kernel's rate, while plain loads of the
-// same lines streamed like f32; these plain loads ahead of each tile load bring the horizon-4 levels to
-// f32's rate and make the whole U-Net 8-9 % faster (docs/performance.md). A volatile byte load is an
+// alone the tile loads streamed the weights more slowly than the f32 kernel, while plain loads of the
+// same lines streamed like f32; these plain loads ahead of each tile load bring the tile kernel to the
+// f32 kernel's streaming rate (docs/performance.md, "AMX tiles"). A volatile byte load is an
 // ordinary load on every x86-64 build, so no vector ISA is needed.
 inline void touch_tile(const unsigned char* tile) {
   for (int line = 0; line < 16; ++line)

@@ -100,9 +100,9 @@ inline float bf16_to_float(uint16_t h) {
 // rounded to nearest even, within [-127, 127]; NaN values are skipped by the scale (as std::max skips
 // its second operand) and quantise to -127, never undefined behaviour. quantize_int8 is the definition;
 // int8_scale and quantize_int8_n run the AVX-512 / AVX2 instructions where compiled (GCC does not
-// vectorise the max loop, whose NaN rule it must keep, and the quantising loop only in some contexts:
-// staging the 4 columns of a full-size horizon-4 GEMM took each thread 55 us, about a twentieth of the
-// GEMM, now 5 us) and give the same results bit for bit: max is exact and independent of order, the
+// vectorise the max loop, whose NaN rule it must keep, and the quantising loop only in some contexts;
+// in scalar code the staging weighed visibly against the short int8 weight stream of a batch-1 GEMM)
+// and give the same results bit for bit: max is exact and independent of order, the
 // vector max and min return their second operand for NaN as the scalar comparisons below do, and the
 // rounding is the same two float adds.
 constexpr float kInt8Round = 12582912.0f;  // 1.5 * 2^23: adding and subtracting it rounds to nearest even
@@ -157,8 +157,7 @@ inline float int8_inverse_scale(float scale) { return scale > 0.0f ? 1.0f / scal
 // A zero-filled, fixed-size buffer (the plan's arena and packed weights), 64-byte aligned. Buffers of
 // kHugePageBytes or more start on a huge-page boundary and ask Linux for transparent huge pages (a hint
 // the kernel may ignore): the weights are streamed once per step, and through 4 KiB pages that is a TLB
-// miss every 4 KiB, dear under a hypervisor's nested paging (8-10 % faster GEMMs over full-size layers,
-// docs/performance.md).
+// miss every 4 KiB, dear under a hypervisor's nested paging (docs/performance.md, "Weight layout").
 constexpr size_t kHugePageBytes = size_t(2) << 20;
 template <class T>
 class AlignedBuffer {
@@ -449,8 +448,8 @@ inline int64_t sweep_rows(int64_t n) {
 // of rows or columns over threads gives bitwise the same results.
 //
 // Each weight row is read once per GEMM, straight from memory, so its stream is prefetched
-// kPrefetchBytes ahead: more requests in flight than the hardware prefetcher keeps (about 10 % faster at
-// full size, docs/performance.md). A prefetch is a hint and never faults.
+// kPrefetchBytes ahead: more requests in flight than the hardware prefetcher keeps, which the weight
+// stream of a batch-1 GEMM needs to reach the memory bandwidth. A prefetch is a hint and never faults.
 constexpr uintptr_t kPrefetchBytes = 1024;
 // A prefetch of p + ahead bytes, with GCC's locality hint (3: into L1, 2: into L2).
 template <int kLocality, class WT>
@@ -465,8 +464,8 @@ inline void prefetch(const WT* p, uintptr_t ahead) {
 
 // The bf16 shapes with fewer rows than the compact one (mid, wide) keep few weight streams in flight, so
 // they also fetch the same position of the next row block into L2: twice the streams, and the next call
-// finds its rows in L2 (horizon 8: bf16 1.3-1.5x -> 1.5-1.6x faster than f32 in the profile,
-// docs/performance.md; f32 and the compact shapes do not gain).
+// finds its rows in L2 (the bf16 horizon-8 levels gain in the profile; f32 and the compact shapes do
+// not).
 template <class WT, int MR>
 constexpr bool kPrefetchNextBlock = std::is_same_v<WT, uint16_t> && MR < Shape<WT, Sweep::kCompact>::kMR;
 
@@ -673,8 +672,8 @@ struct GroupNormJob {
 namespace detail {
 // Sum of term(x) over a group's values in double. The fast path keeps kSumLanes partial sums (channel c
 // of a row into lane c % kSumLanes, then the lanes in a fixed order; it vectorises), where one serial
-// chain of double adds costs the add's latency per value (14 -> 4 us per thread for 4 groups of 256
-// channels x 4 positions). The reference twin sums in one chain.
+// chain of double adds costs the add's latency per value, which left the norm passes bound by latency
+// rather than by memory. The reference twin sums in one chain.
 constexpr int64_t kSumLanes = 16;
 template <bool kReference, class F>
 inline double group_sum(const GroupNormJob& j, F term) {

@@ -399,7 +399,8 @@ class SawyerEnv {
  private:
   // MetaWorld's reset_mocap_welds, in MuJoCo 2.2.2's layout: eq_data rows are mjNEQDATA = 11 wide,
   // anchor(3) relpos(3) relquat(4) torquescale(1). MetaWorld writes [0,0,0,1,0,0,0] for the 2.1 layout
-  // (relpos, relquat); the same numbers in 2.2.2's first 7 slots break the weld (0% success on push).
+  // (relpos, relquat); the same numbers in 2.2.2's first 7 slots break the weld (even the scripted
+  // expert then fails every push episode).
   void reset_mocap_welds() {
     mjModel* m = scene_.model();
     static_assert(mjNEQDATA == 11, "MuJoCo's weld eq_data layout changed; re-check the weld values below");
