@@ -12,7 +12,7 @@ Standard library only. Resumable: every finished step leaves a JSON file under -
 on the next invocation; a run interrupted in training resumes from its resume state.
 
     tools/run_experiments.py --budget quick --tasks push --variants dp3,fd-early --seeds 0,1,2 \
-        --tools /work/build-exp/examples --out /tmp/exp
+        --tools build/examples --out /tmp/exp
 """
 import argparse
 import concurrent.futures
