@@ -33,7 +33,7 @@ Setup& setup() {
   static Setup s = [] {
     Setup m;
     PolicyConfig cfg;
-    cfg.policy = PolicyKind::kForeDiffusion;
+    cfg.policy = forediff::PolicyKind::kForeDiffusion;
     cfg.down_dims = {64, 128, 256};
     cfg.validate();
     Generator gen(1);
