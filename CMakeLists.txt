@@ -7,9 +7,10 @@ if(CMAKE_SOURCE_DIR STREQUAL PROJECT_SOURCE_DIR)
   set(FOREDIFF_IS_TOP_LEVEL ON)
 endif()
 option(FOREDIFF_BUILD_TESTS "Build forediff's tests" ${FOREDIFF_IS_TOP_LEVEL})
-option(FOREDIFF_BUILD_EXAMPLES "Build forediff's example programs" ${FOREDIFF_IS_TOP_LEVEL})
+option(FOREDIFF_BUILD_TOOLS "Build forediff's command-line tools (apps/)" ${FOREDIFF_IS_TOP_LEVEL})
+option(FOREDIFF_BUILD_EXAMPLES "Build forediff's example programs (examples/)" ${FOREDIFF_IS_TOP_LEVEL})
 option(FOREDIFF_BUILD_BENCHMARKS "Build forediff's benchmarks" ${FOREDIFF_IS_TOP_LEVEL})
-option(FOREDIFF_NATIVE "Compile examples, tests and benchmarks with -march=native" OFF)
+option(FOREDIFF_NATIVE "Compile tools, examples, tests and benchmarks with -march=native" OFF)
 option(FOREDIFF_USE_OPENMP "Use OpenMP when found" ON)
 
 if(FOREDIFF_IS_TOP_LEVEL AND NOT CMAKE_BUILD_TYPE AND NOT CMAKE_CONFIGURATION_TYPES)
@@ -83,6 +84,9 @@ install(FILES ${CMAKE_CURRENT_BINARY_DIR}/forediffConfig.cmake ${CMAKE_CURRENT_B
 # Python with Debian's torch/numpy/zarr: always /usr/bin/python3, not whatever python3 is on PATH.
 set(FOREDIFF_PYTHON /usr/bin/python3 CACHE FILEPATH "Python interpreter that has torch, numpy and zarr")
 
+if(FOREDIFF_BUILD_TOOLS)
+  add_subdirectory(apps)
+endif()
 if(FOREDIFF_BUILD_EXAMPLES)
   add_subdirectory(examples)
 endif()

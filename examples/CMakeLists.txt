@@ -1,18 +1,9 @@
-# Every examples/forediff_<name>.cpp becomes the command-line tool forediff-<name>; every
-# examples/example_<name>.cpp a small program example_<name>.
-file(GLOB FOREDIFF_TOOL_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/forediff_*.cpp)
-foreach(src ${FOREDIFF_TOOL_SOURCES})
-  get_filename_component(stem ${src} NAME_WE)
-  string(REPLACE "_" "-" tool ${stem})
-  add_executable(${tool} ${src})
-  target_link_libraries(${tool} PRIVATE forediff::forediff forediff_build_flags)
-  target_include_directories(${tool} PRIVATE ${CMAKE_CURRENT_SOURCE_DIR})
-  install(TARGETS ${tool} RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})
-endforeach()
+# Every examples/example_<name>.cpp becomes a small program example_<name>. They parse their options
+# with the command-line tools' option table (apps/cli/).
 file(GLOB FOREDIFF_EXAMPLE_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/example_*.cpp)
 foreach(src ${FOREDIFF_EXAMPLE_SOURCES})
   get_filename_component(name ${src} NAME_WE)
   add_executable(${name} ${src})
   target_link_libraries(${name} PRIVATE forediff::forediff forediff_build_flags)
-  target_include_directories(${name} PRIVATE ${CMAKE_CURRENT_SOURCE_DIR})
+  target_include_directories(${name} PRIVATE ${PROJECT_SOURCE_DIR}/apps)
 endforeach()

@@ -12,7 +12,7 @@
 #include <string>
 #include <vector>
 
-#include "cli_args.hpp"
+#include "cli/options.hpp"
 #include "forediff/envs/rollout.hpp"
 #include "forediff/io/atomic_file.hpp"
 #include "forediff/models/checkpoint.hpp"

@@ -19,7 +19,7 @@ eval_episodes="${FOREDIFF_MAIN_EVAL_EPISODES:-50}"
 cmake -S "$root" -B "$build" -DCMAKE_BUILD_TYPE=Release -DFOREDIFF_NATIVE=ON -DFOREDIFF_BUILD_TESTS=OFF \
   -DFOREDIFF_BUILD_BENCHMARKS=OFF >/dev/null
 cmake --build "$build" -j"$(nproc)" --target forediff-demos forediff-train forediff-eval forediff-infer
-tools="$build/examples"
+tools="$build/apps"
 mkdir -p "$out"
 
 echo "== demonstrations: $demos expert episodes of '$task'"
@@ -29,7 +29,7 @@ echo "== training ForeDiffusion and DP3 (side by side, one thread each)"
 pids=()
 for policy in foresight dp3; do
   rm -rf "$out/$policy"
-  OMP_NUM_THREADS=1 "$tools/forediff-train" --config "$root/examples/configs/main_$policy.json" \
+  OMP_NUM_THREADS=1 "$tools/forediff-train" --config "$root/apps/configs/main_$policy.json" \
     --data "$out/$task.zarr" --out "$out/$policy" >"$out/$policy.train.txt" 2>&1 &
   pids+=($!)
 done

@@ -20,7 +20,7 @@ function(forediff_add_test name)
     FOREDIFF_SOURCE_DIR="${PROJECT_SOURCE_DIR}"
     FOREDIFF_SHARED_DIR="${FOREDIFF_SHARED_DIR}"
     FOREDIFF_PYTHON="${FOREDIFF_PYTHON}"
-    FOREDIFF_TOOLS_DIR="${PROJECT_BINARY_DIR}/examples")
+    FOREDIFF_TOOLS_DIR="${FOREDIFF_TOOLS_DIR}")
   target_include_directories(${name} PRIVATE ${CMAKE_CURRENT_SOURCE_DIR})
   gtest_discover_tests(${name} DISCOVERY_MODE PRE_TEST TEST_PREFIX "${arg_TEST_PREFIX}"
                        PROPERTIES FIXTURES_REQUIRED golden LABELS ${name})
@@ -34,19 +34,16 @@ set_tests_properties(generate_golden_files PROPERTIES FIXTURES_SETUP golden)
 file(GLOB FOREDIFF_TEST_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/test_*.cpp)
 foreach(src ${FOREDIFF_TEST_SOURCES})
   get_filename_component(name ${src} NAME_WE)
-  # Tests of the command-line tools (test_cli_*, test_envs) run the built tools from FOREDIFF_TOOLS_DIR.
-  if(name MATCHES "^test_(cli_.*|envs)$" AND NOT FOREDIFF_BUILD_EXAMPLES)
-    message(STATUS "forediff: ${name} skipped (it needs FOREDIFF_BUILD_EXAMPLES=ON)")
+  # Tests of the command-line tools (test_cli_*, test_envs) run the built tools from FOREDIFF_TOOLS_DIR
+  # and include the tools' own headers (apps/cli/).
+  if(name MATCHES "^test_(cli_.*|envs)$" AND NOT FOREDIFF_BUILD_TOOLS)
+    message(STATUS "forediff: ${name} skipped (it needs FOREDIFF_BUILD_TOOLS=ON)")
     continue()
   endif()
   forediff_add_test(${name} ${src})
   if(name MATCHES "^test_(cli_.*|envs)$")
-    file(GLOB tool_sources ${PROJECT_SOURCE_DIR}/examples/forediff_*.cpp)
-    foreach(tool_src ${tool_sources})
-      get_filename_component(stem ${tool_src} NAME_WE)
-      string(REPLACE "_" "-" tool ${stem})
-      add_dependencies(${name} ${tool})
-    endforeach()
+    add_dependencies(${name} ${FOREDIFF_TOOL_TARGETS})
+    target_include_directories(${name} PRIVATE ${PROJECT_SOURCE_DIR}/apps)
   endif()
 endforeach()
 

@@ -34,12 +34,8 @@ fs::path temp_dir(const std::string& name) {
   return p;
 }
 
-// The tools are built beside the tests: <build>/examples/forediff-<name>.
-fs::path tool_path(const std::string& name) {
-  std::error_code ec;
-  const fs::path self = fs::read_symlink("/proc/self/exe", ec);
-  return self.parent_path().parent_path() / "examples" / name;
-}
+// The command-line tools, built with the tests (FOREDIFF_TOOLS_DIR).
+fs::path tool_path(const std::string& name) { return fs::path(FOREDIFF_TOOLS_DIR) / name; }
 
 std::string run_command(const std::string& cmd, int& status) {
   std::string out;

@@ -11,7 +11,7 @@ Standard library only. Resumable: every finished step leaves a JSON file under -
 on the next invocation; a run interrupted in training resumes from its resume state.
 
     tools/run_experiments.py --budget quick --tasks push --variants dp3,fd-early --seeds 0,1,2 \
-        --tools /work/build-exp/examples --out /tmp/exp
+        --tools /work/build-exp/apps --out /tmp/exp
 """
 import argparse
 import concurrent.futures
@@ -359,8 +359,8 @@ def main():
     ap.add_argument("--eval-episodes", type=int, help="episodes per periodic evaluation (protocol: 20)")
     ap.add_argument("--final-episodes", type=int, help="episodes for the plain rate of the final policy")
     ap.add_argument("--topk", type=int, help="the protocol's k (5)")
-    ap.add_argument("--config", help="base training configuration (default examples/configs/experiments/<budget>.json)")
-    ap.add_argument("--tools", default=os.environ.get("FOREDIFF_TOOLS", "build/examples"),
+    ap.add_argument("--config", help="base training configuration (default apps/configs/experiments/<budget>.json)")
+    ap.add_argument("--tools", default=os.environ.get("FOREDIFF_TOOLS", "build/apps"),
                     help="folder with forediff-demos, forediff-train, forediff-eval")
     ap.add_argument("--out", default="experiments_out", help="work folder: data, runs, per-step JSON")
     ap.add_argument("--results", help="folder for the CSVs (default OUT/results)")
@@ -376,7 +376,7 @@ def main():
         if getattr(a, k) is None:
             setattr(a, k, b[k])
     if a.config is None:
-        a.config = os.path.join(here, "..", "examples", "configs", "experiments", b["config"])
+        a.config = os.path.join(here, "..", "apps", "configs", "experiments", b["config"])
     a.results = a.results or os.path.join(a.out, "results")
     tasks = [t for t in a.tasks.split(",") if t]
     variants = [v for v in a.variants.split(",") if v]

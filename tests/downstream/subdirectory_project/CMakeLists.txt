@@ -1,8 +1,8 @@
 cmake_minimum_required(VERSION 3.20)
 project(forediff_subdirectory_consumer LANGUAGES CXX)
 add_subdirectory(${FOREDIFF_SOURCE_DIR} forediff)
-# As a subproject forediff builds none of its own tests, examples or benchmarks.
-foreach(option FOREDIFF_BUILD_TESTS FOREDIFF_BUILD_EXAMPLES FOREDIFF_BUILD_BENCHMARKS)
+# As a subproject forediff builds none of its own tests, tools, examples or benchmarks.
+foreach(option FOREDIFF_BUILD_TESTS FOREDIFF_BUILD_TOOLS FOREDIFF_BUILD_EXAMPLES FOREDIFF_BUILD_BENCHMARKS)
   if(${option})
     message(FATAL_ERROR "${option} is ON although forediff is a subproject")
   endif()

@@ -6,7 +6,7 @@
 #include <iostream>
 #include <sstream>
 
-#include "cli_args.hpp"
+#include "cli/options.hpp"
 #include "forediff/train/trainer.hpp"
 
 namespace {

@@ -9,8 +9,8 @@
 
 #include <nlohmann/json.hpp>
 
-#include "cli_args.hpp"
-#include "task_setup.hpp"
+#include "cli/options.hpp"
+#include "cli/task_setup.hpp"
 #include "forediff/infer/plan.hpp"
 #include "forediff/envs/rollout.hpp"
 #include "forediff/models/checkpoint.hpp"

@@ -10,7 +10,7 @@
 
 #include <nlohmann/json.hpp>
 
-#include "cli_args.hpp"
+#include "cli/options.hpp"
 #include "forediff/forediff.hpp"
 #include "forediff/infer/plan.hpp"
 #include "forediff/models/checkpoint.hpp"
