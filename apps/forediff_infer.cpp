@@ -1,6 +1,7 @@
 // forediff-infer: loads a policy checkpoint, runs predict_action on an observation file and writes the
-// action file (CHECKPOINT.md). With --benchmark R it also times R calls after a warm-up and prints one
-// JSON line. Any problem: one line on stderr, exit status 2, and no output file.
+// action file (action, action_pred; metadata format forediff-actions/1). With --benchmark R it also times
+// R further calls and prints one JSON line. Errors follow the tools' contract (cli/run_tool.hpp) and leave
+// no output file.
 #include <algorithm>
 #include <chrono>
 #include <cmath>
@@ -10,25 +11,40 @@
 
 #include <nlohmann/json.hpp>
 
-#include "cli/options.hpp"
+#include "cli/median.hpp"
+#include "cli/run_tool.hpp"
+#include "cli/threads_option.hpp"
+#include "cli/weights_option.hpp"
 #include "forediff/forediff.hpp"
 #include "forediff/infer/plan.hpp"
 #include "forediff/models/checkpoint.hpp"
 
 namespace {
 
-const char* kUsage =
-    "usage: forediff-infer --checkpoint POLICY.safetensors --obs OBS.safetensors --out ACTIONS.safetensors\n"
-    "                      [--threads N] [--benchmark R] [--seed S]\n"
-    "                      [--weights zoo|f32|bf16|bf16-amx|int8-amx]\n"
-    "Runs the policy on the observations (point_cloud [B, n_obs_steps, N, C],\n"
-    "agent_pos [B, n_obs_steps, D], optional noise [B, horizon, action_dim]) and writes action and\n"
-    "action_pred. Without noise the initial sample is drawn from --seed (default 0). --benchmark R times\n"
-    "R further calls and prints JSON.\n"
-    "--weights f32 (the default) or bf16 runs the planned inference path (prepacked float32 / bfloat16\n"
-    "weights); bf16-amx also rounds the U-Net's activations to bfloat16, int8-amx quantises its weights and\n"
-    "activations to int8, and both run its GEMMs on AMX tiles (Sapphire Rapids or later); zoo runs the\n"
-    "ordinary module forward. docs/performance.md gives each mode's speed and error.\n";
+const char* kAbout =
+    "Runs the policy on the observations (point_cloud [B, n_obs_steps, N, C], agent_pos [B, n_obs_steps, D], "
+    "optional noise [B, horizon, action_dim]) and writes action and action_pred. Without noise the initial "
+    "sample is drawn from --seed.";
+
+struct Settings {
+  std::string checkpoint, obs, out;
+  int64_t threads = 0, benchmark = 0, seed = 0;
+  std::string weights = "f32";
+};
+
+void declare_options(forediff::cli::OptionTable& options, Settings& s) {
+  options.add("--checkpoint", "POLICY.safetensors", "policy checkpoint", s.checkpoint).required();
+  options.add("--obs", "OBS.safetensors", "observation file", s.obs).required();
+  options.add("--out", "ACTIONS.safetensors", "action file to write", s.out).required();
+  forediff::cli::add_threads_option(options, s.threads);
+  options
+      .add("--benchmark", "R", "also time R further calls and print one JSON line", s.benchmark,
+           forediff::cli::at_least(1))
+      .default_text("no timing");
+  options.add("--seed", "S", "seed of the initial sample when the file has no noise", s.seed,
+              forediff::cli::at_least(0));
+  forediff::cli::add_weights_option(options, s.weights);
+}
 
 using forediff::Tensor;
 
@@ -49,60 +65,39 @@ Tensor<float> read_observation(const forediff::SafetensorsFile& f, const std::st
   return t;
 }
 
-double median(std::vector<double> v) {
-  std::sort(v.begin(), v.end());
-  const size_t n = v.size();
-  return n % 2 ? v[n / 2] : 0.5 * (v[n / 2 - 1] + v[n / 2]);
-}
+int run(const Settings& s) {
+  forediff::cli::apply_threads_option(s.threads);
+  const std::optional<forediff::infer::WeightType> planned = forediff::cli::planned_weight_type(s.weights);
 
-int run(int argc, char** argv) {
-  forediff::cli::Args args(argc, argv, {"checkpoint", "obs", "out", "threads", "benchmark", "seed", "weights"}, {});
-  if (args.help()) {
-    std::fputs(kUsage, stdout);
-    return 0;
-  }
-  const std::string checkpoint = args.required("checkpoint"), obs_path = args.required("obs"),
-                    out_path = args.required("out");
-  const long long threads = args.get_int("threads", 0, 1);
-  const long long repeats = args.get_int("benchmark", 0, 1);
-  const long long seed = args.get_int("seed", 0, 0);
-  if (threads > 0) forediff::set_num_threads(static_cast<int>(threads));
-  if (args.has("weights")) {
-    const std::string w = args.get("weights", "");
-    if (w != "zoo")
-      (void)forediff::infer::parse_weight_type(w, "--weights (zoo or a weight type)");  // before loading
-  }
-
-  auto loaded = forediff::load_policy_checkpoint<float>(checkpoint);
+  auto loaded = forediff::load_policy_checkpoint<float>(s.checkpoint);
   const auto& policy = *loaded.policy;
   const auto& cfg = policy.config();
   for (const auto& name : loaded.report.ignored)
     std::fprintf(stderr, "forediff-infer: note: unused tensor '%s' in the checkpoint was ignored\n", name.c_str());
 
-  const auto obs_file = forediff::SafetensorsFile::read(obs_path);
+  const auto obs_file = forediff::SafetensorsFile::read(s.obs);
   forediff::Observation<float> obs;
   obs.agent_pos = read_observation(obs_file, "agent_pos", 3, true);
   obs.point_cloud = read_observation(obs_file, "point_cloud", 4, cfg.uses_point_cloud());
   const Tensor<float> noise = read_observation(obs_file, "noise", 3, false);
   const int64_t batch = obs.agent_pos.size(0);
-  FOREDIFF_CHECK(obs.agent_pos.size(1) == cfg.n_obs_steps, obs_path, ": agent_pos has ", obs.agent_pos.size(1),
+  FOREDIFF_CHECK(obs.agent_pos.size(1) == cfg.n_obs_steps, s.obs, ": agent_pos has ", obs.agent_pos.size(1),
                  " frames, the policy observes n_obs_steps = ", cfg.n_obs_steps);
   if (cfg.uses_point_cloud())
-    FOREDIFF_CHECK(obs.point_cloud.size(0) == batch && obs.point_cloud.size(1) == cfg.n_obs_steps, obs_path,
+    FOREDIFF_CHECK(obs.point_cloud.size(0) == batch && obs.point_cloud.size(1) == cfg.n_obs_steps, s.obs,
                    ": point_cloud ", forediff::to_string(obs.point_cloud.shape()), " must be [", batch, ", ",
                    cfg.n_obs_steps, ", N, C]");
   if (noise.defined())
-    FOREDIFF_CHECK(noise.shape() == forediff::Shape({batch, cfg.horizon, cfg.action_dim}), obs_path, ": noise ",
+    FOREDIFF_CHECK(noise.shape() == forediff::Shape({batch, cfg.horizon, cfg.action_dim}), s.obs, ": noise ",
                    forediff::to_string(noise.shape()), " must be [", batch, ", ", cfg.horizon, ", ", cfg.action_dim, "]");
 
-  forediff::Generator gen(static_cast<uint64_t>(seed));
-  const std::string weights = args.get("weights", "f32");
+  forediff::Generator gen(static_cast<uint64_t>(s.seed));
   std::unique_ptr<forediff::infer::InferencePlan> plan;
-  if (weights != "zoo") {
+  if (planned) {
     forediff::infer::PlanOptions po;
     po.batch = batch;
     po.num_points = cfg.uses_point_cloud() ? obs.point_cloud.size(2) : 0;
-    po.weights = forediff::infer::parse_weight_type(weights, "--weights");
+    po.weights = *planned;
     plan = std::make_unique<forediff::infer::InferencePlan>(policy, po);
   }
   auto predict = [&]() {
@@ -115,27 +110,27 @@ int run(int argc, char** argv) {
   forediff::SafetensorsWriter writer;
   writer.add("action", result.action);
   writer.add("action_pred", result.action_pred);
-  writer.write(out_path, {{"format", "forediff-actions/1"}});
+  writer.write(s.out, {{"format", "forediff-actions/1"}});
 
-  if (repeats > 0) {
+  if (s.benchmark > 0) {
     std::vector<double> ms;
-    for (long long r = 0; r < repeats; ++r) {
+    for (int64_t r = 0; r < s.benchmark; ++r) {
       const auto t0 = std::chrono::steady_clock::now();
       (void)predict();
       ms.push_back(std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count());
     }
-    const double med = median(ms), mn = *std::min_element(ms.begin(), ms.end());
+    const double med = forediff::cli::median(ms), mn = *std::min_element(ms.begin(), ms.end());
     const double steps = static_cast<double>(cfg.num_inference_steps);
     nlohmann::json j{{"ms_per_action_median", med},
                      {"ms_per_action_min", mn},
                      {"ms_per_step_median", med / steps},
                      {"ms_per_step_min", mn / steps},
-                     {"weights", weights},
+                     {"weights", s.weights},
                      {"batch", batch},
                      {"denoising_steps", cfg.num_inference_steps},
                      {"threads", forediff::get_num_threads()},
-                     {"repeats", repeats}};
-    std::printf("%s\n", j.dump().c_str());
+                     {"repeats", s.benchmark}};
+    forediff::cli::print_json_line(j);
   }
   return 0;
 }
@@ -143,12 +138,5 @@ int run(int argc, char** argv) {
 }  // namespace
 
 int main(int argc, char** argv) {
-  try {
-    return run(argc, argv);
-  } catch (const std::exception& e) {
-    std::string msg = e.what();
-    std::replace(msg.begin(), msg.end(), '\n', ' ');
-    std::fprintf(stderr, "forediff-infer: error: %s\n", msg.c_str());
-    return 2;
-  }
+  return forediff::cli::run_tool("forediff-infer", kAbout, argc, argv, declare_options, run);
 }

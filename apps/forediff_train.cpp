@@ -1,53 +1,66 @@
-// forediff-train: trains a DP3 / ForeDiffusion policy on a DP3 zarr dataset.
-//   forediff-train --config TRAIN.json --data DATASET.zarr --out RUN_DIR [--resume]
-// Writes RUN_DIR/checkpoint.safetensors (EMA policy, CHECKPOINT.md), RUN_DIR/resume.safetensors and
-// RUN_DIR/log.jsonl. Errors: one line on stderr, exit status 2. Ctrl-C saves a resumable state (exit 130).
-#include <fstream>
-#include <iostream>
-#include <sstream>
+// forediff-train: trains a DP3 / ForeDiffusion policy on a DP3 zarr dataset (docs/training.md). Writes
+// RUN_DIR/checkpoint.safetensors (the EMA policy), RUN_DIR/resume.safetensors and RUN_DIR/log.jsonl.
+// Errors follow the tools' contract (cli/run_tool.hpp); Ctrl-C saves a resumable state and exits 130.
+#include <unistd.h>
 
-#include "cli/options.hpp"
+#include <csignal>
+#include <string>
+
+#include <nlohmann/json.hpp>
+
+#include "cli/run_tool.hpp"
+#include "cli/threads_option.hpp"
+#include "forediff/io/json.hpp"
 #include "forediff/train/trainer.hpp"
 
 namespace {
-const char* kUsage =
-    "usage: forediff-train --config TRAIN.json --data DATASET.zarr --out RUN_DIR [--resume] [--threads N]\n"
-    "  --config   training configuration (CHECKPOINT.md; {} takes DP3's defaults)\n"
-    "  --data     DP3 zarr dataset (data/point_cloud, data/state, data/action, meta/episode_ends)\n"
-    "  --out      run folder: checkpoint.safetensors, resume.safetensors, log.jsonl\n"
-    "  --resume   continue the run in --out from resume.safetensors\n"
-    "  --threads  worker threads (default: all)\n";
+
+const char* kAbout =
+    "Trains the policy the configuration describes (docs/training.md; {} takes DP3's defaults) on the dataset "
+    "and writes checkpoint.safetensors, resume.safetensors and log.jsonl into the run folder. Ctrl-C finishes "
+    "the running step, saves a resumable state and exits with status 130.";
+
+// The process's only signal state: SIGINT sets it, the trainer polls it between steps.
+volatile std::sig_atomic_t g_interrupted = 0;
+void on_sigint(int) { g_interrupted = 1; }
+
+struct Settings {
+  std::string config, data, out;
+  bool resume = false;
+  int64_t threads = 0;
+};
+
+void declare_options(forediff::cli::OptionTable& options, Settings& s) {
+  options.add("--config", "TRAIN.json", "training configuration", s.config).required();
+  options.add("--data", "DATASET.zarr", "DP3 zarr dataset (data/point_cloud, data/state, data/action, meta/episode_ends)",
+              s.data)
+      .required();
+  options.add("--out", "RUN_DIR", "run folder: checkpoint.safetensors, resume.safetensors, log.jsonl", s.out)
+      .required();
+  options.flag("--resume", "continue the run in --out from its resume.safetensors", s.resume);
+  forediff::cli::add_threads_option(options, s.threads);
 }
 
-int main(int argc, char** argv) {
+int run(const Settings& s) {
+  nlohmann::json config_json;
   try {
-    forediff::cli::Args args(argc, argv, {"config", "data", "out", "threads"}, {"resume"});
-    if (args.help()) {
-      std::cout << kUsage;
-      return 0;
-    }
-    const std::string config_path = args.required("config");
-    std::ifstream in(config_path);
-    FOREDIFF_CHECK(in.good(), "cannot open --config '", config_path, "'");
-    std::stringstream text;
-    text << in.rdbuf();
-    nlohmann::json j;
-    try {
-      j = nlohmann::json::parse(text.str());
-    } catch (const nlohmann::json::exception& e) {
-      forediff::fail(config_path, ": not valid JSON: ", e.what());
-    }
-    forediff::TrainConfig cfg = forediff::TrainConfig::from_json(j);
-    if (args.has("threads")) forediff::set_num_threads(static_cast<int>(args.get_int("threads", 1, 1)));
-    forediff::install_train_sigint_handler();
-    forediff::Trainer trainer(cfg, args.required("data"), args.required("out"));
-    const forediff::TrainResult r = trainer.run(args.flag("resume"));
-    return r.interrupted ? 130 : 0;
-  } catch (const std::exception& e) {
-    std::string msg = e.what();
-    for (char& c : msg)
-      if (c == '\n') c = ' ';
-    std::cerr << "forediff-train: " << msg << "\n";
-    return 2;
+    config_json = forediff::read_json_file(s.config);
+  } catch (const forediff::Error& e) {
+    forediff::fail("option --config: ", e.what());
   }
+  const forediff::TrainConfig config = forediff::TrainConfig::from_json(config_json);
+  forediff::cli::apply_threads_option(s.threads);
+  forediff::TrainerOptions options;
+  // A bar redrawn in place on a terminal; plain lines into a file or a pipe.
+  options.progress = isatty(STDOUT_FILENO) ? forediff::ProgressMode::kBar : forediff::ProgressMode::kPlain;
+  options.interrupt_flag = &g_interrupted;
+  std::signal(SIGINT, on_sigint);
+  forediff::Trainer trainer(config, s.data, s.out, options);
+  return trainer.run(s.resume).interrupted ? 130 : 0;
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  return forediff::cli::run_tool("forediff-train", kAbout, argc, argv, declare_options, run);
 }

@@ -4,6 +4,7 @@
 // red (end), with open / closed gripper marked.
 //
 //   example_rollout_svg --task stack [--seed S] [--checkpoint POLICY.safetensors] --out rollout.svg
+// Its options and error contract are the command-line tools' (apps/cli/).
 #include <algorithm>
 #include <cmath>
 #include <cstdio>
@@ -12,7 +13,7 @@
 #include <string>
 #include <vector>
 
-#include "cli/options.hpp"
+#include "cli/run_tool.hpp"
 #include "forediff/envs/rollout.hpp"
 #include "forediff/io/atomic_file.hpp"
 #include "forediff/models/checkpoint.hpp"
@@ -30,22 +31,27 @@ std::string colour_at(double u) {
   return buf;
 }
 
-int run(int argc, char** argv) {
-  forediff::cli::Args args(argc, argv, {"task", "seed", "checkpoint", "out", "points"}, {});
-  if (args.help()) {
-    std::puts(
-        "usage: example_rollout_svg --task T [--seed S] [--checkpoint POLICY.safetensors] [--points P] --out "
-        "F.svg");
-    return 0;
-  }
-  const std::string task = args.required("task"), out = args.required("out");
-  const long long seed = args.get_int("seed", 0, 0), points = args.get_int("points", 512, 16);
+struct Settings {
+  std::string task, checkpoint, out;
+  int64_t seed = 0, points = 512;
+};
+
+void declare_options(forediff::cli::OptionTable& options, Settings& s) {
+  options.add("--task", "T", "a built-in task (reach, push, pick-place, ...)", s.task).required();
+  options.add("--seed", "S", "reset seed", s.seed, forediff::cli::at_least(0));
+  options.add("--checkpoint", "POLICY.safetensors", "a policy to run instead of the scripted expert", s.checkpoint);
+  options.add("--points", "P", "points per cloud", s.points, forediff::cli::at_least(16));
+  options.add("--out", "F.svg", "picture to write", s.out).required();
+}
+
+int run(const Settings& s) {
+  const std::string& task = s.task;
+  const int64_t seed = s.seed, points = s.points;
   forediff::EnvOptions eo;
   eo.num_points = points;
   auto env = forediff::make_env(task, eo);
   std::shared_ptr<forediff::DiffusionPolicy<float>> policy;
-  if (args.has("checkpoint"))
-    policy = forediff::load_policy_checkpoint<float>(args.required("checkpoint")).policy;
+  if (!s.checkpoint.empty()) policy = forediff::load_policy_checkpoint<float>(s.checkpoint).policy;
 
   forediff::EnvObservation obs = env->reset(uint64_t(seed));
   const forediff::Tensor<float> first_cloud = obs.point_cloud;
@@ -138,21 +144,15 @@ int run(int argc, char** argv) {
       << ". Path blue (start) to red (end), thick where the gripper closes; faint cloud: first "
          "frame.</text>\n</svg>\n";
   const std::string text = svg.str();
-  forediff::write_file_atomic(out, text.data(), text.size());
-  std::printf("{\"out\":\"%s\",\"steps\":%zu,\"success\":%s}\n", out.c_str(), path.size() - 1,
-              success ? "true" : "false");
+  forediff::write_file_atomic(s.out, text.data(), text.size());
+  forediff::cli::print_json_line({{"out", s.out}, {"steps", path.size() - 1}, {"success", success}});
   return 0;
 }
 
 }  // namespace
 
 int main(int argc, char** argv) {
-  try {
-    return run(argc, argv);
-  } catch (const std::exception& e) {
-    std::string msg = e.what();
-    std::replace(msg.begin(), msg.end(), '\n', ' ');
-    std::fprintf(stderr, "example_rollout_svg: error: %s\n", msg.c_str());
-    return 2;
-  }
+  return forediff::cli::run_tool("example_rollout_svg",
+                                 "Runs one episode and draws it as an SVG picture (top and side views).", argc, argv,
+                                 declare_options, run);
 }

@@ -18,25 +18,15 @@
 
 #include "forediff/infer/amx.hpp"
 #include "forediff/models/checkpoint.hpp"
+#include "tool_runner.hpp"
 
 namespace fs = std::filesystem;
 using namespace forediff;
 
 namespace {
 
-struct CommandResult {
-  int status;
-  std::string output;
-};
-
-CommandResult run_tool(const std::string& args) {
-  const std::string cmd = std::string(FOREDIFF_TOOLS_DIR) + "/forediff-infer " + args + " 2>&1";
-  FILE* pipe = popen(cmd.c_str(), "r");
-  std::string out;
-  char buf[4096];
-  while (size_t n = fread(buf, 1, sizeof buf, pipe)) out.append(buf, n);
-  const int raw = pclose(pipe);
-  return {WIFEXITED(raw) ? WEXITSTATUS(raw) : -1, out};
+forediff_test::CommandResult run_tool(const std::string& args) {
+  return forediff_test::run_command(forediff_test::tool_path("forediff-infer") + " " + args + " 2>&1");
 }
 
 class InferCli : public ::testing::Test {

@@ -7,23 +7,13 @@
 #include <filesystem>
 #include <string>
 
+#include "tool_runner.hpp"
+
 namespace fs = std::filesystem;
 
 namespace {
 
-struct CommandResult {
-  int status;
-  std::string output;
-};
-
-CommandResult run(const std::string& cmd) {
-  FILE* pipe = popen((cmd + " 2>&1").c_str(), "r");
-  std::string out;
-  char buf[4096];
-  while (size_t n = fread(buf, 1, sizeof buf, pipe)) out.append(buf, n);
-  const int raw = pclose(pipe);
-  return {WIFEXITED(raw) ? WEXITSTATUS(raw) : -1, out};
-}
+forediff_test::CommandResult run(const std::string& cmd) { return forediff_test::run_command(cmd + " 2>&1"); }
 
 TEST(MetaWorldDemos, StoreReadsLikeDp3Demonstrations) {
   const std::string assets = std::string(FOREDIFF_SHARED_DIR) + "/metaworld/assets_v2";
@@ -31,7 +21,7 @@ TEST(MetaWorldDemos, StoreReadsLikeDp3Demonstrations) {
   const fs::path dir = fs::temp_directory_path() / ("forediff_cli_metaworld_" + std::to_string(::getpid()));
   fs::create_directories(dir);
   const std::string store = (dir / "reach.zarr").string();
-  const auto demos = run(std::string(FOREDIFF_TOOLS_DIR) + "/forediff-demos --task metaworld/reach --episodes 2 "
+  const auto demos = run(forediff_test::tool_path("forediff-demos") + " --task metaworld/reach --episodes 2 "
                          "--points 128 --seed 0 --out " + store + " --assets " + assets);
   if (demos.status == 2 && demos.output.find("needs the MetaWorld component") != std::string::npos) {
     fs::remove_all(dir);
@@ -46,7 +36,7 @@ TEST(MetaWorldDemos, StoreReadsLikeDp3Demonstrations) {
 }
 
 TEST(MetaWorldDemos, UnknownTaskAndBadAssetsAreNamed) {
-  const std::string tool = std::string(FOREDIFF_TOOLS_DIR) + "/forediff-demos";
+  const std::string tool = forediff_test::tool_path("forediff-demos");
   const auto unknown = run(tool + " --task metaworld/juggle --episodes 1 --out /tmp/x.zarr --assets /tmp");
   EXPECT_EQ(unknown.status, 2) << unknown.output;
   EXPECT_NE(unknown.output.find("juggle"), std::string::npos) << unknown.output;

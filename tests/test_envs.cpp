@@ -16,6 +16,7 @@
 #include "forediff/infer/amx.hpp"
 #include "forediff/io/zarr.hpp"
 #include "forediff/models/checkpoint.hpp"
+#include "tool_runner.hpp"
 
 namespace fs = std::filesystem;
 using namespace forediff;
@@ -34,21 +35,13 @@ fs::path temp_dir(const std::string& name) {
   return p;
 }
 
-// The command-line tools, built with the tests (FOREDIFF_TOOLS_DIR).
-fs::path tool_path(const std::string& name) { return fs::path(FOREDIFF_TOOLS_DIR) / name; }
+using forediff_test::tool_path;
 
+// The command's output, its exit status in `status`.
 std::string run_command(const std::string& cmd, int& status) {
-  std::string out;
-  FILE* p = popen(cmd.c_str(), "r");
-  if (!p) {
-    status = -1;
-    return out;
-  }
-  char buf[4096];
-  while (size_t n = fread(buf, 1, sizeof(buf), p)) out.append(buf, n);
-  const int rc = pclose(p);
-  status = WIFEXITED(rc) ? WEXITSTATUS(rc) : -1;
-  return out;
+  const forediff_test::CommandResult r = forediff_test::run_command(cmd);
+  status = r.status;
+  return r.output;
 }
 
 template <class Task>

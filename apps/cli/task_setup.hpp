@@ -1,10 +1,12 @@
-// Makes a task name usable by make_env: the built-in tasks are always registered; "metaworld/<name>"
-// tasks are registered here, reading scenes from --assets or $FOREDIFF_METAWORLD_ASSETS, when forediff
-// was built with MuJoCo.
+// The task a tool runs, as forediff-demos and forediff-eval take it (--task, --noise, --assets), and
+// making its name usable by make_env: the built-in tasks are always registered; "metaworld/<name>" tasks
+// are registered here, reading scenes from --assets or $FOREDIFF_METAWORLD_ASSETS, when forediff was built
+// with MuJoCo.
 #pragma once
 
 #include <string>
 
+#include "cli/options.hpp"
 #include "forediff/envs/registry.hpp"
 #ifdef FOREDIFF_HAVE_METAWORLD
 #include "forediff/envs/metaworld/metaworld_env.hpp"
@@ -12,17 +14,34 @@
 
 namespace forediff::cli {
 
-inline void prepare_task(const std::string& task, const std::string& assets_dir) {
-  if (task.rfind("metaworld/", 0) == 0) {
+struct TaskSelection {
+  std::string task;
+  double noise_std = 0;    // Gaussian noise (metres) on the clouds' xyz
+  std::string assets_dir;  // MetaWorld scenes; empty: $FOREDIFF_METAWORLD_ASSETS
+};
+
+inline void add_task_options(OptionTable& options, TaskSelection& selection) {
+  std::string tasks;  // the registry's names, so the help lists what make_env accepts
+  for (const std::string& name : env_names()) tasks += name + ", ";
+  options.add("--task", "T", tasks + "or metaworld/<name> (MetaWorld on MuJoCo)", selection.task).required();
+  options.add("--noise", "STD", "Gaussian noise (metres) added to the clouds' xyz", selection.noise_std,
+              in_half_open_range(0, 1));
+  options.add("--assets", "METAWORLD_ASSETS_DIR",
+              "MetaWorld's metaworld/envs/assets_v2 folder, for metaworld/<name> tasks", selection.assets_dir)
+      .default_text("$FOREDIFF_METAWORLD_ASSETS");
+}
+
+// Registers what the task needs; an unknown task name fails here, before any work.
+inline void prepare_task(const TaskSelection& selection) {
+  if (selection.task.rfind("metaworld/", 0) == 0) {
 #ifdef FOREDIFF_HAVE_METAWORLD
-    metaworld::register_metaworld_envs(assets_dir);
+    metaworld::register_metaworld_envs(selection.assets_dir);
 #else
-    (void)assets_dir;
-    fail("task '", task, "' needs the MetaWorld component, which this build lacks (install libmujoco-dev and the EGL "
-         "packages with scripts/install_deps.sh and rebuild)");
+    fail("task '", selection.task, "' needs the MetaWorld component, which this build lacks (install libmujoco-dev "
+         "and the EGL packages with scripts/install_deps.sh and rebuild)");
 #endif
   }
-  env_entry(task);  // unknown task names fail here, before any work
+  env_entry(selection.task);
 }
 
 }  // namespace forediff::cli
