@@ -9,13 +9,14 @@
 #include <filesystem>
 #include <fstream>
 #include <limits>
+#include <map>
 #include <optional>
-#include <random>
+#include <set>
 
-#include "forediff/io/zarr.hpp"
 #include "forediff/models/checkpoint.hpp"
 #include "forediff/train/trainer.hpp"
 #include "scratch_dir.hpp"
+#include "synthetic_dataset.hpp"
 
 using namespace forediff;
 namespace fs = std::filesystem;
@@ -30,40 +31,10 @@ std::string temp_dir(const std::string& name) {
   return p.string();
 }
 
-// Episodes of a point moving on a circle: state [cos, sin, height], action a fixed smooth function of
-// the state, and a cloud of 48 points (xyz + rgb) around the state's position.
+// The synthetic dataset (synthetic_dataset.hpp) in this process's scratch folder.
 std::string write_dataset(const std::string& name, int episodes = 6, int length = 40) {
   const std::string dir = temp_dir(name);
-  const int64_t t_all = int64_t(episodes) * length, n = 48;
-  Tensor<float> state({t_all, 3}), action({t_all, 2}), cloud({t_all, n, 6});
-  std::vector<int64_t> ends;
-  std::mt19937 rng(7);
-  std::uniform_real_distribution<float> u(-0.15f, 0.15f);
-  std::vector<float> offsets(n * 3);
-  for (auto& o : offsets) o = u(rng);
-  int64_t f = 0;
-  for (int e = 0; e < episodes; ++e) {
-    const double phase = 1.1 * e, h = 0.4 * e / episodes;
-    for (int t = 0; t < length; ++t, ++f) {
-      const double a = 0.12 * t + phase;
-      float* s = state.data() + f * 3;
-      s[0] = float(std::cos(a)), s[1] = float(std::sin(a)), s[2] = float(h);
-      action.data()[f * 2] = float(0.8 * s[0] + s[2]);
-      action.data()[f * 2 + 1] = float(-0.6 * s[1] + 0.3 * s[0] * s[0]);
-      for (int64_t p = 0; p < n; ++p) {
-        float* q = cloud.data() + (f * n + p) * 6;
-        for (int c = 0; c < 3; ++c) q[c] = s[c] + offsets[p * 3 + c];
-        for (int c = 3; c < 6; ++c) q[c] = float(40 * c + p);
-      }
-    }
-    ends.push_back(f);
-  }
-  ZarrGroup root = ZarrGroup::create(dir);
-  ZarrGroup data = root.create_group("data"), meta = root.create_group("meta");
-  data.create_array("state", state);
-  data.create_array("action", action);
-  data.create_array("point_cloud", cloud);
-  meta.create_array("episode_ends", Tensor<int64_t>::from_vector({episodes}, ends));
+  forediff_test::write_circle_dataset(dir, episodes, length);
   return dir;
 }
 
@@ -85,6 +56,9 @@ nlohmann::json small_config(const std::string& policy, int64_t max_steps) {
 struct SingleThread : ::testing::Test {
   ThreadCountGuard guard{1};
 };
+
+volatile std::sig_atomic_t g_sigint_seen = 0;
+void on_sigint(int) { g_sigint_seen = 1; }
 
 std::vector<nlohmann::json> read_log(const std::string& path) {
   std::ifstream in(path);
@@ -144,9 +118,9 @@ TEST(TrainConfig, ErrorsNameTheKey) {
 TEST(Trainer, PreparesDatasetWithSplitAndFarthestPointSampling) {
   const std::string data = write_dataset("prep");
   TrainConfig cfg = TrainConfig::from_json(small_config("dp3", 1));
-  const PreparedDataset d = prepare_dataset(data, cfg);
-  EXPECT_EQ(cfg.policy.state_dim, 3);  // taken from the dataset
-  EXPECT_EQ(cfg.policy.action_dim, 2);
+  const PreparedDataset d = prepare_dataset(data, cfg.dataset_spec());
+  EXPECT_EQ(d.state_dim(), 3);  // taken from the dataset
+  EXPECT_EQ(d.action_dim(), 2);
   EXPECT_EQ(d.buffer["point_cloud"].shape(), (Shape{240, 32, 6}));
   EXPECT_EQ(d.n_val_episodes, 1);
   // Windows per episode: L - horizon + pad_before + pad_after + 1 = 40 - 8 + 1 + 3 + 1.
@@ -154,7 +128,7 @@ TEST(Trainer, PreparesDatasetWithSplitAndFarthestPointSampling) {
   EXPECT_EQ(d.val_windows.size(), 37u);
   cfg.policy.state_dim = 4;
   cfg.state_dim_given = true;
-  EXPECT_THROW(prepare_dataset(data, cfg), Error);
+  EXPECT_THROW(prepare_dataset(data, cfg.dataset_spec()), Error);
 }
 
 // N steps straight == N/2 steps, SIGINT, resume, N/2 steps: every tensor of the resume state bitwise.
@@ -172,16 +146,16 @@ TEST_F(SingleThread, ResumeAfterSigintIsBitIdentical) {
   EXPECT_EQ(ra.steps, 14);
   EXPECT_FALSE(ra.interrupted);
 
-  install_train_sigint_handler();
-  g_train_interrupted = 0;
+  // A program's SIGINT handler, as forediff-train installs one, sets the flag the trainer polls.
+  std::signal(SIGINT, on_sigint);
   TrainerOptions stop = quiet;
+  stop.interrupt_flag = &g_sigint_seen;
   stop.before_step = [](int64_t step, DiffusionPolicy<float>&) {
     if (step == 6) std::raise(SIGINT);
   };
   const TrainResult rb1 = Trainer(TrainConfig::from_json(j), data, b, stop).run();
   EXPECT_TRUE(rb1.interrupted);
   EXPECT_EQ(rb1.steps, 7);  // the step running when the signal came finishes, then the state is saved
-  g_train_interrupted = 0;
   std::signal(SIGINT, SIG_DFL);
   const TrainResult rb2 = Trainer(TrainConfig::from_json(j), data, b, quiet).run(/*resume=*/true);
   EXPECT_EQ(rb2.steps, 14);
@@ -202,6 +176,110 @@ TEST_F(SingleThread, ResumeAfterSigintIsBitIdentical) {
   const LoadedPolicy<float> loaded = load_policy_checkpoint<float>(a + "/checkpoint.safetensors");
   EXPECT_EQ(loaded.policy->config().policy, "foresight");
   EXPECT_THROW(Trainer(TrainConfig::from_json(j), data, temp_dir("run_c"), quiet).run(true), Error);
+}
+
+TrainerOptions quiet_options() {
+  TrainerOptions o;
+  o.progress = ProgressMode::kNone;
+  return o;
+}
+
+// A short run of `steps` steps: a small dataset (4 episodes of 24 frames), batches of 16, the run folder.
+struct ShortRun {
+  std::string data, run;
+  nlohmann::json config;
+};
+ShortRun short_run(const std::string& tag, const std::string& policy, int64_t steps) {
+  ShortRun r{write_dataset(tag + "_data", 4, 24), temp_dir(tag + "_run"), small_config(policy, steps)};
+  r.config["training"]["batch_size"] = 16;
+  return r;
+}
+
+// The resume file's layout, spelled here independently of train/resume_state.hpp (docs/training.md): a
+// change that renamed a tensor would stop the resume files already written from loading.
+TEST_F(SingleThread, ResumeFileKeepsItsLayout) {
+  const ShortRun r = short_run("layout", "foresight", 3);
+  Trainer trainer(TrainConfig::from_json(r.config), r.data, r.run, quiet_options());
+  trainer.run();
+  const SafetensorsFile f = SafetensorsFile::read(r.run + "/resume.safetensors");
+  EXPECT_EQ(f.metadata().at("format"), "forediff-train-resume/1");
+  EXPECT_EQ(nlohmann::json::parse(f.metadata().at("policy_config")), trainer.config().policy.to_json());
+  EXPECT_EQ(nlohmann::json::parse(f.metadata().at("train_config")), trainer.config().to_json());
+  auto starts = [](const std::string& name, const std::string& prefix) { return name.rfind(prefix, 0) == 0; };
+  std::map<std::string, size_t> groups;
+  std::set<std::string> singles;
+  for (const std::string& n : f.names()) {
+    const char* group = starts(n, "model.")           ? "model."
+                        : starts(n, "optim.")         ? "optim."
+                        : starts(n, "counter.optim.") ? "counter.optim."
+                        : starts(n, "ema.")           ? "ema."
+                        : starts(n, "counter.ema.")   ? "counter.ema."
+                                                      : nullptr;
+    if (!group) {
+      singles.insert(n);
+      continue;
+    }
+    ++groups[group];
+    EXPECT_EQ(f.dtype(n), starts(group, "counter.") ? DType::I64 : DType::F32) << n;
+    if (starts(group, "counter.")) {
+      EXPECT_EQ(f.shape(n), Shape{1}) << n;
+    }
+  }
+  const size_t params = trainer.policy().named_parameters().size();
+  EXPECT_EQ(groups["model."], trainer.policy().full_state_dict().size());
+  EXPECT_EQ(groups["optim."], 2 * params);  // exp_avg and exp_avg_sq
+  EXPECT_TRUE(f.contains("optim." + trainer.policy().named_parameters().front().first + ".exp_avg_sq"));
+  EXPECT_EQ(groups["counter.optim."], params);
+  EXPECT_EQ(groups["ema."], trainer.ema_policy().state_dict().size());
+  EXPECT_EQ(groups["counter.ema."], 1u);
+  EXPECT_EQ(singles, (std::set<std::string>{"counter.batch_in_epoch", "counter.epoch", "counter.step",
+                                             "rng.train.has_spare", "rng.train.s", "rng.train.spare",
+                                             "sampler.order"}));
+  EXPECT_EQ(f.shape("rng.train.s"), Shape{4});
+  EXPECT_EQ(f.dtype("rng.train.s"), DType::I64);
+  EXPECT_EQ(f.dtype("rng.train.spare"), DType::F64);
+  EXPECT_EQ(f.dtype("rng.train.has_spare"), DType::I64);
+  EXPECT_EQ(f.get<int64_t>("counter.step").to_vector(), std::vector<int64_t>{3});
+  EXPECT_EQ(f.shape("sampler.order"), Shape{int64_t(trainer.dataset().train_windows.size())});
+}
+
+// A resume file missing a counter, holding a tensor of another layout, or of another format is refused
+// with its name.
+TEST_F(SingleThread, DamagedResumeFilesAreNamed) {
+  const ShortRun r = short_run("damaged", "dp3", 2);
+  Trainer(TrainConfig::from_json(r.config), r.data, r.run, quiet_options()).run();
+  const std::string resume = r.run + "/resume.safetensors";
+  const SafetensorsFile good = SafetensorsFile::read(resume);
+  // Rewrites the resume file from the good one, leaving out `drop`, adding `extra`, with `format`.
+  auto rewrite = [&](const std::string& drop, const std::string& extra, const std::string& format) {
+    SafetensorsWriter w;
+    for (const auto& n : good.names())
+      if (n == drop) continue;
+      else if (good.dtype(n) == DType::I64) w.add(n, good.get<int64_t>(n));
+      else w.add(n, good.get<double>(n), good.dtype(n));
+    if (!extra.empty()) w.add(extra, Tensor<int64_t>::from_vector({1}, {0}));
+    auto meta = good.metadata();
+    meta["format"] = format;
+    w.write(resume, meta);
+  };
+  auto resume_error = [&]() -> std::string {
+    try {
+      Trainer(TrainConfig::from_json(r.config), r.data, r.run, quiet_options()).run(/*resume=*/true);
+    } catch (const Error& e) {
+      return e.what();
+    }
+    return "no error";
+  };
+  rewrite("counter.epoch", "", kResumeFormat);
+  EXPECT_NE(resume_error().find("missing counter 'counter.epoch'"), std::string::npos) << resume_error();
+  rewrite("", "counter.learning_rate", kResumeFormat);
+  EXPECT_NE(resume_error().find("unknown tensor 'counter.learning_rate'"), std::string::npos) << resume_error();
+  rewrite("rng.train.spare", "", kResumeFormat);
+  EXPECT_NE(resume_error().find("missing the RNG state"), std::string::npos) << resume_error();
+  rewrite("", "", "forediff-train-resume/0");
+  EXPECT_NE(resume_error().find("not a forediff resume file"), std::string::npos) << resume_error();
+  rewrite("", "", kResumeFormat);  // the same tensors again: resumes
+  EXPECT_EQ(resume_error(), "no error");
 }
 
 // Runs a small DP3 training whose options `o` make step 5 non-finite (2 steps per epoch, a checkpoint
@@ -291,10 +369,9 @@ void train_and_check(const std::string& policy, const std::string& tag) {
 
   // Held-out episode: the EMA policy's whole predicted trajectory against the truth.
   const PreparedDataset& d = trainer.dataset();
-  const PolicyConfig& pc = trainer.config().policy;
   std::vector<int64_t> idx;
   for (size_t i = 0; i < d.val_windows.size(); ++i) idx.push_back(int64_t(i));
-  const PolicyBatch<float> batch = gather_batch(d, pc, d.val_windows, idx.data(), int64_t(idx.size()));
+  const PolicyBatch<float> batch = policy_batch(gather_batch(d, d.val_windows, idx.data(), int64_t(idx.size())));
   Generator gen(11);
   SampleOptions<float> so;
   so.generator = &gen;

@@ -34,6 +34,7 @@
 #include "forediff/io/zarr.hpp"
 // data: DP3 datasets
 #include "forediff/data/point_cloud.hpp"
+#include "forediff/data/policy_dataset.hpp"
 #include "forediff/data/replay_buffer.hpp"
 #include "forediff/data/sequence_sampler.hpp"
 // diffusion: schedules and samplers

@@ -25,6 +25,11 @@ struct SequenceWindow {
   int64_t buffer_end = 0;
   int64_t sample_start = 0;
   int64_t sample_end = 0;
+
+  // The buffer frame that fills row r of the window.
+  int64_t frame(int64_t r) const {
+    return r < sample_start ? buffer_start : r >= sample_end ? buffer_end - 1 : buffer_start + (r - sample_start);
+  }
 };
 
 // DP3's create_indices. For an episode of length L the window starts run from -pad_before to
@@ -179,9 +184,7 @@ class SequenceSampler {
       const T* s = src.data();
       T* d = dst.data();
       for (int64_t r = 0; r < sequence_length_; ++r) {
-        const int64_t frame = r < w.sample_start  ? w.buffer_start
-                              : r >= w.sample_end ? w.buffer_end - 1
-                                                  : w.buffer_start + (r - w.sample_start);
+        const int64_t frame = w.frame(r);
         std::copy(s + frame * row, s + (frame + 1) * row, d + r * row);
       }
       out.emplace(k, std::move(dst));

@@ -1,4 +1,4 @@
-// The training configuration of CHECKPOINT.md ("Training configuration"): one JSON object with
+// The training configuration (docs/training.md, "Configuration reference"): one JSON object with
 // `policy` (the policy configuration), `training` and `data`. Every absent key takes DP3's default;
 // an unknown key or a value of the wrong type is a forediff::Error naming the key.
 #pragma once
@@ -10,6 +10,7 @@
 #include <nlohmann/json.hpp>
 
 #include "forediff/core/error.hpp"
+#include "forediff/data/policy_dataset.hpp"
 #include "forediff/models/policy_config.hpp"
 #include "forediff/optim/ema.hpp"
 #include "forediff/optim/lr_schedule.hpp"
@@ -33,28 +34,37 @@ struct TrainingOptions {
   double val_ratio = 0.02;
   std::optional<int64_t> max_train_episodes;
   int64_t checkpoint_every_epochs = 200;
-  // Also keep every periodic checkpoint as checkpoint_epoch_<E>.safetensors (for periodic evaluation,
-  // SPEC.md section 7).
+  // Also keep every periodic checkpoint as checkpoint_epoch_<E>.safetensors (for periodic evaluation).
   bool keep_epoch_checkpoints = false;
   // Extensions beyond DP3's yaml names:
   int64_t val_every_epochs = 1;    // DP3's training.val_every
   int64_t log_every_steps = 100;   // plain progress lines when stdout is not a terminal
 };
 
-struct DataOptions {
-  // Points per cloud after farthest point sampling. Absent: 512, or the dataset's own size when it has
-  // fewer. JSON null: the dataset's own size (no reduction).
-  std::optional<int64_t> num_points = 512;
-  std::string point_cloud_key = "point_cloud";
-  std::string state_key = "state";
-  std::string action_key = "action";
-};
-
 struct TrainConfig {
   PolicyConfig policy;
   bool action_dim_given = false, state_dim_given = false;  // otherwise taken from the dataset
   TrainingOptions training;
-  DataOptions data;
+  DataOptions data;  // data/policy_dataset.hpp
+
+  // What the trainer reads from the dataset: the `data` keys, the episode split, what the policy
+  // observes, its windows, and the widths the `policy` object names (the others come from the data).
+  DatasetSpec dataset_spec() const {
+    DatasetSpec spec;
+    spec.data = data;
+    spec.val_ratio = training.val_ratio;
+    spec.seed = training.seed;
+    spec.max_train_episodes = training.max_train_episodes;
+    spec.point_clouds = policy.uses_point_cloud();
+    spec.cloud_channels = policy.use_pc_color ? 6 : 3;
+    if (state_dim_given) spec.state_dim = policy.state_dim;
+    if (action_dim_given) spec.action_dim = policy.action_dim;
+    spec.horizon = policy.horizon;
+    spec.n_obs_steps = policy.n_obs_steps;
+    spec.n_action_steps = policy.n_action_steps;
+    spec.observation_frames = policy.observation_frames_for_training();
+    return spec;
+  }
 
   static TrainConfig from_json(const nlohmann::json& j) {
     FOREDIFF_CHECK(j.is_object(), "training config: expected a JSON object, got ", j.type_name());
