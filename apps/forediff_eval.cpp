@@ -1,0 +1,136 @@
+// forediff-eval: closed-loop evaluation of a policy checkpoint on a built-in (or registered) task, as
+// DP3's MultiStepWrapper runs it (n_obs_steps observations stacked, n_action_steps executed per call),
+// all episodes batched into one predict_action call per round. Prints one JSON line; errors follow the
+// tools' contract (cli/run_tool.hpp).
+#include <algorithm>
+#include <memory>
+#include <optional>
+#include <string>
+
+#include <nlohmann/json.hpp>
+
+#include "cli/median.hpp"
+#include "cli/run_tool.hpp"
+#include "cli/task_setup.hpp"
+#include "cli/threads_option.hpp"
+#include "cli/weights_option.hpp"
+#include "forediff/envs/rollout.hpp"
+#include "forediff/infer/plan.hpp"
+#include "forediff/models/checkpoint.hpp"
+
+namespace {
+
+const char* kAbout =
+    "Episode i resets with seed S + i. Clouds have the number of points the checkpoint's metadata names "
+    "(num_points, or data.num_points of an embedded training config), else --points. All running episodes "
+    "share one predict_action call.";
+
+struct Settings {
+  std::string checkpoint;
+  forediff::cli::TaskSelection task;
+  int64_t episodes = 20, seed = 0, threads = 0, points = 512;
+  std::string weights = "f32";
+};
+
+void declare_options(forediff::cli::OptionTable& options, Settings& s) {
+  options.add("--checkpoint", "POLICY.safetensors", "policy checkpoint", s.checkpoint).required();
+  forediff::cli::add_task_options(options, s.task);
+  options.add("--episodes", "N", "episodes to run", s.episodes, forediff::cli::at_least(1));
+  options.add("--seed", "S", "reset seed of the first episode", s.seed, forediff::cli::at_least(0));
+  forediff::cli::add_threads_option(options, s.threads);
+  options.add("--points", "P", "points per cloud where the checkpoint does not name its own", s.points,
+              forediff::cli::at_least(1));
+  forediff::cli::add_weights_option(options, s.weights);
+}
+
+// Rows [0, B) of t followed by copies of row B-1, to `batch` rows (an undefined tensor stays undefined).
+forediff::Tensor<float> pad_batch(const forediff::Tensor<float>& t, int64_t batch) {
+  if (!t.defined()) return t;
+  forediff::Shape shape = t.shape();
+  const int64_t b = shape[0];
+  shape[0] = batch;
+  forediff::Tensor<float> out(shape);
+  out.narrow(0, 0, b).copy_(t);
+  for (int64_t i = b; i < batch; ++i) out.narrow(0, i, 1).copy_(t.narrow(0, b - 1, 1));
+  return out;
+}
+
+// The cloud size the policy was trained with, where the checkpoint records it; 0 where it does not.
+int64_t checkpoint_num_points(const forediff::SafetensorsFile& f) {
+  const auto& meta = f.metadata();
+  auto as_int = [](const nlohmann::json& v) -> int64_t { return v.is_number_integer() ? v.get<int64_t>() : 0; };
+  if (auto it = meta.find("num_points"); it != meta.end()) {
+    const auto j = nlohmann::json::parse(it->second, nullptr, false);
+    if (as_int(j) > 0) return as_int(j);
+  }
+  for (const auto& [key, value] : meta) {
+    const auto j = nlohmann::json::parse(value, nullptr, false);
+    if (j.is_object() && j.contains("data") && j["data"].is_object() && j["data"].contains("num_points") &&
+        as_int(j["data"]["num_points"]) > 0)
+      return as_int(j["data"]["num_points"]);
+  }
+  return 0;
+}
+
+int run(const Settings& s) {
+  forediff::cli::apply_threads_option(s.threads);
+  const std::optional<forediff::infer::WeightType> planned = forediff::cli::planned_weight_type(s.weights);
+  forediff::cli::prepare_task(s.task);
+
+  const auto file = forediff::SafetensorsFile::read(s.checkpoint);
+  auto loaded = forediff::load_policy_checkpoint<float>(file);
+  const auto& policy = *loaded.policy;
+  const auto& cfg = policy.config();
+  forediff::EvalOptions o;
+  o.episodes = s.episodes;
+  o.seed = uint64_t(s.seed);
+  o.noise_std = s.task.noise_std;
+  const int64_t from_file = checkpoint_num_points(file);
+  o.num_points = from_file > 0 ? from_file : s.points;
+  o.cloud_channels = policy.point_cloud_channels();
+  FOREDIFF_CHECK(o.cloud_channels == 3 || o.cloud_channels == 6, s.checkpoint, ": the point-cloud normaliser has ",
+                 o.cloud_channels, " channels, expected 3 or 6");
+  // The planned inference path, built once for the full batch of episodes; while episodes finish, the
+  // batch is padded with copies of the last running one (their actions are dropped).
+  const int64_t episodes = s.episodes;
+  std::unique_ptr<forediff::infer::InferencePlan> plan;
+  forediff::ActionPredictor<float> predictor;
+  if (planned) {
+    forediff::infer::PlanOptions po;
+    po.batch = episodes;
+    po.num_points = cfg.uses_point_cloud() ? o.num_points : 0;
+    po.weights = *planned;
+    plan = std::make_unique<forediff::infer::InferencePlan>(policy, po);
+    predictor = [&plan, episodes](const forediff::Observation<float>& obs, const forediff::SampleOptions<float>& so) {
+      const int64_t b = obs.agent_pos.size(0);
+      if (b == episodes) return plan->predict(obs, so);
+      const forediff::Observation<float> padded{pad_batch(obs.point_cloud, episodes), pad_batch(obs.agent_pos, episodes)};
+      const auto& full = plan->predict(padded, so);
+      return forediff::PolicyOutput<float>{full.action.narrow(0, 0, b).contiguous(),
+                                           full.action_pred.narrow(0, 0, b).contiguous()};
+    };
+  }
+  const forediff::EvalResult r = forediff::evaluate_policy(policy, s.task.task, o, predictor);
+  const nlohmann::json j{{"task", s.task.task},
+                         {"policy", cfg.to_json().at("policy")},
+                         {"success_rate", r.success_rate},
+                         {"mean_episode_length", r.mean_episode_length},
+                         {"episodes", r.episodes},
+                         {"successes", int64_t(std::count(r.successes.begin(), r.successes.end(), 1))},
+                         {"seed", s.seed},
+                         {"num_points", o.num_points},
+                         {"n_obs_steps", cfg.n_obs_steps},
+                         {"n_action_steps", cfg.n_action_steps},
+                         {"predict_calls", int64_t(r.predict_ms.size())},
+                         {"ms_per_predict_median", forediff::cli::median(r.predict_ms)},
+                         {"threads", forediff::get_num_threads()},
+                         {"weights", s.weights}};
+  forediff::cli::print_json_line(j);
+  return 0;
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  return forediff::cli::run_tool("forediff-eval", kAbout, argc, argv, declare_options, run);
+}

@@ -1,0 +1,66 @@
+// forediff-train: trains a DP3 / ForeDiffusion policy on a DP3 zarr dataset (docs/training.md). Writes
+// RUN_DIR/checkpoint.safetensors (the EMA policy), RUN_DIR/resume.safetensors and RUN_DIR/log.jsonl.
+// Errors follow the tools' contract (cli/run_tool.hpp); Ctrl-C saves a resumable state and exits 130.
+#include <unistd.h>
+
+#include <csignal>
+#include <string>
+
+#include <nlohmann/json.hpp>
+
+#include "cli/run_tool.hpp"
+#include "cli/threads_option.hpp"
+#include "forediff/io/json.hpp"
+#include "forediff/train/trainer.hpp"
+
+namespace {
+
+const char* kAbout =
+    "Trains the policy the configuration describes (docs/training.md; {} takes DP3's defaults) on the dataset "
+    "and writes checkpoint.safetensors, resume.safetensors and log.jsonl into the run folder. Ctrl-C finishes "
+    "the running step, saves a resumable state and exits with status 130.";
+
+// The process's only signal state: SIGINT sets it, the trainer polls it between steps.
+volatile std::sig_atomic_t g_interrupted = 0;
+void on_sigint(int) { g_interrupted = 1; }
+
+struct Settings {
+  std::string config, data, out;
+  bool resume = false;
+  int64_t threads = 0;
+};
+
+void declare_options(forediff::cli::OptionTable& options, Settings& s) {
+  options.add("--config", "TRAIN.json", "training configuration", s.config).required();
+  options.add("--data", "DATASET.zarr", "DP3 zarr dataset (data/point_cloud, data/state, data/action, meta/episode_ends)",
+              s.data)
+      .required();
+  options.add("--out", "RUN_DIR", "run folder: checkpoint.safetensors, resume.safetensors, log.jsonl", s.out)
+      .required();
+  options.flag("--resume", "continue the run in --out from its resume.safetensors", s.resume);
+  forediff::cli::add_threads_option(options, s.threads);
+}
+
+int run(const Settings& s) {
+  nlohmann::json config_json;
+  try {
+    config_json = forediff::read_json_file(s.config);
+  } catch (const forediff::Error& e) {
+    forediff::fail("option --config: ", e.what());
+  }
+  const forediff::TrainConfig config = forediff::TrainConfig::from_json(config_json);
+  forediff::cli::apply_threads_option(s.threads);
+  forediff::TrainerOptions options;
+  // A bar redrawn in place on a terminal; plain lines into a file or a pipe.
+  options.progress = isatty(STDOUT_FILENO) ? forediff::ProgressMode::kBar : forediff::ProgressMode::kPlain;
+  options.interrupt_flag = &g_interrupted;
+  std::signal(SIGINT, on_sigint);
+  forediff::Trainer trainer(config, s.data, s.out, options);
+  return trainer.run(s.resume).interrupted ? 130 : 0;
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  return forediff::cli::run_tool("forediff-train", kAbout, argc, argv, declare_options, run);
+}
