@@ -257,6 +257,11 @@ TEST(AlignedBuffer, AlignsSmallBuffersToCacheLinesAndLargeOnesToHugePages) {
   EXPECT_EQ(reinterpret_cast<std::uintptr_t>(big.data()) % fd::kHugePageBytes, 0u);
   const fd::AlignedBuffer<double> just_below(large - 1);
   EXPECT_EQ(just_below.alignment(), fd::kBufferAlignment);
+  // Standard pages on request, as tensors have them.
+  const fd::AlignedBuffer<double> standard(large, fd::PageSize::kStandard);
+  EXPECT_EQ(standard.alignment(), fd::kBufferAlignment);
+  EXPECT_TRUE(aligned64(standard.data()));
+  EXPECT_TRUE(aligned64(Tensor<double>({static_cast<int64_t>(large)}).data()));
   const fd::AlignedBuffer<float> empty;
   EXPECT_EQ(empty.data(), nullptr);
   EXPECT_EQ(empty.size(), 0u);
@@ -269,10 +274,12 @@ TEST(AlignedBuffer, ZeroFillsUnlessAskedNotToAndThenPoisonsInTests) {
   for (size_t n : {size_t(5), fd::kHugePageBytes / sizeof(float) + 3}) {
     const fd::AlignedBuffer<float> zeros(n);
     const fd::AlignedBuffer<float> unset(n, fd::Uninitialized{});
+    const fd::AlignedBuffer<float> unset_standard(n, fd::Uninitialized{}, fd::PageSize::kStandard);
     const fd::AlignedBuffer<int64_t> unset_ints(n, fd::Uninitialized{});
     for (size_t i : {size_t(0), n / 2, n - 1}) {
       EXPECT_EQ(zeros.data()[i], 0.0f) << n;
       EXPECT_TRUE(std::isnan(unset.data()[i])) << n;
+      EXPECT_TRUE(std::isnan(unset_standard.data()[i])) << n;
       EXPECT_EQ(unset_ints.data()[i], -1) << n;  // every byte 0xFF
     }
   }

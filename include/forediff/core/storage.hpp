@@ -1,5 +1,5 @@
 // The element buffer behind a tensor and its views (shared through shared_ptr): an AlignedBuffer
-// (core/aligned_buffer.hpp) with a signed element count, as tensor shapes count.
+// (core/aligned_buffer.hpp) on standard pages, with a signed element count, as tensor shapes count.
 #pragma once
 
 #include <cstdint>
@@ -13,10 +13,10 @@ template <class T>
 class Storage {
  public:
   // Allocates `size` elements, zero-filled.
-  explicit Storage(int64_t size) : buffer_(checked_count(size)) {}
-  // Allocates `size` elements and leaves them unset (poisoned with NaN bytes under
-  // FOREDIFF_POISON_UNINITIALIZED, see AlignedBuffer), for buffers written in full before they are read.
-  Storage(int64_t size, Uninitialized) : buffer_(checked_count(size), Uninitialized{}) {}
+  explicit Storage(int64_t size) : buffer_(checked_count(size), PageSize::kStandard) {}
+  // Allocates `size` elements and leaves them unset (every byte 0xFF, a NaN for float and double, under
+  // FOREDIFF_POISON_UNINITIALIZED; see AlignedBuffer), for buffers written in full before they are read.
+  Storage(int64_t size, Uninitialized) : buffer_(checked_count(size), Uninitialized{}, PageSize::kStandard) {}
   Storage(const Storage&) = delete;
   Storage& operator=(const Storage&) = delete;
 
