@@ -1,7 +1,8 @@
-// Kernels of the inference plan: bfloat16 conversion, a GEMM over prepacked weight rows against a list of
-// input columns (the shape of conv1d / conv_transpose1d / linear at batch 1..8: few columns, many weight
-// bytes), the fused GroupNorm + Mish (+ FiLM, + residual) pass, row LayerNorm, and a plain reference twin
-// of every fast kernel. AVX-512F and AVX2+FMA paths are chosen at compile time; the fallback is portable.
+// Kernels of the inference plan: bfloat16 row packing (the conversion itself is core/float16.hpp), a GEMM
+// over prepacked weight rows against a list of input columns (the shape of conv1d / conv_transpose1d /
+// linear at batch 1..8: few columns, many weight bytes), the fused GroupNorm + Mish (+ FiLM, + residual)
+// pass, row LayerNorm, and a plain reference twin of every fast kernel. AVX-512F and AVX2+FMA paths are
+// chosen at compile time; the fallback is portable.
 #pragma once
 
 #include <algorithm>
