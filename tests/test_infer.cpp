@@ -51,8 +51,7 @@ using infer::PlanOptions;
 using infer::WeightType;
 
 PolicyConfig small_config(const std::string& policy, const std::string& injection = "early") {
-  PolicyConfig c;
-  c.policy = parse_policy_kind(policy);
+  PolicyConfig c = PolicyConfig::defaults_for(parse_policy_kind(policy));
   c.down_dims = {32, 64, 128};
   c.diffusion_step_embed_dim = 16;
   c.encoder_output_dim = 24;
@@ -197,6 +196,15 @@ TEST(InferPlan, ForesightEarlyMatchesZooPolicy) { check_policy(small_config("for
 TEST(InferPlan, ForesightMidMatchesZooPolicy) { check_policy(small_config("foresight", "mid"), 1); }
 TEST(InferPlan, ForesightNoInjectionMatchesZooPolicy) { check_policy(small_config("foresight", "none"), 1); }
 TEST(InferPlan, LowdimMatchesZooPolicy) { check_policy(small_config("lowdim"), 2); }
+// The flow generator plans through its sampling schedule alone: FlowPolicy's one Euler step at horizon 4
+// (with its unused var_est head), and ForeDiffusion's head on two Euler steps.
+TEST(InferPlan, FlowPolicyMatchesZooPolicy) { check_policy(small_config("flowpolicy"), 2); }
+TEST(InferPlan, ForesightOnFlowMatchesZooPolicy) {
+  PolicyConfig c = small_config("foresight", "mid");
+  c.generator = GeneratorKind::kFlow;
+  c.num_inference_steps = 2;
+  check_policy(c, 1);
+}
 
 TEST(InferPlan, VariantsMatchZooPolicy) {
   PolicyConfig c = small_config("dp3");

@@ -1,8 +1,9 @@
 // Whole-policy parity with the independent PyTorch twin (tests/reference/torch_policies.py, golden files
 // from gen_policies.py): encoder features, U-Net outputs, predict_action (legacy and corrected DDIM),
 // compute_loss and every parameter gradient, for dp3 / foresight (early, mid, none) / lowdim with prediction
-// type sample and dp3 (epsilon) / foresight (v_prediction), in float and double; plus strict loading of the
-// full-size DP3 MetaWorld state dict and its error paths.
+// type sample and dp3 (epsilon) / foresight (v_prediction), and for the flow generator (flowpolicy as
+// released and with the stop-gradient, foresight on flow: Euler sampling, consistency flow matching), in
+// float and double; plus strict loading of the full-size DP3 MetaWorld state dict and its error paths.
 #include <gtest/gtest.h>
 
 #include <algorithm>
@@ -74,6 +75,7 @@ class GoldenPolicy {
   const PolicyConfig& config() const { return config_; }
   Tensor<T> get(const std::string& name) const { return file_.get<T>(name); }
   bool has(const std::string& name) const { return file_.contains(name); }
+  const SafetensorsFile& file() const { return file_; }
   std::vector<int64_t> get_ints(const std::string& name) const {
     return file_.get<int64_t>(name).to_vector();
   }
@@ -180,9 +182,19 @@ void check_case(const std::string& name) {
     report("unet mixed timesteps (model->forward)", relative_error(out.value(), g.get("unet.out_mixed")),
            Tol<T>::single);
   }
-  // ---- predict_action, 10 DDIM steps from given noise
+  // ---- predict_action from given noise: Euler steps of the flow, or 10 DDIM steps with either direction
   const Tensor<T> noise = g.get("predict.noise");
+  const bool flow = cfg.generator == GeneratorKind::kFlow;
+  if (flow) {
+    SampleOptions<T> so;
+    so.initial_noise = &noise;
+    const PolicyOutput<T> out = policy->predict_action(obs, so);
+    report("predict_action flow action_pred", relative_error(out.action_pred, g.get("predict.flow.action_pred")),
+           Tol<T>::trajectory);
+    report("predict_action flow action", relative_error(out.action, g.get("predict.flow.action")), Tol<T>::trajectory);
+  }
   for (bool legacy : {true, false}) {
+    if (flow) break;
     auto p = legacy ? std::move(policy) : g.make_policy(false);
     SampleOptions<T> so;
     so.initial_noise = &noise;
@@ -200,10 +212,17 @@ void check_case(const std::string& name) {
     b.obs = obs;
     b.action = g.get("batch.action");
     const Tensor<T> ln = g.get("loss.noise");
-    const std::vector<int64_t> ts = g.get_ints("loss.timesteps");
     LossOptions<T> lo;
     lo.noise = &ln;
-    lo.timesteps = &ts;
+    std::vector<int64_t> ts;
+    std::vector<double> flow_times;
+    if (flow) {
+      flow_times = g.file().template get<double>("loss.flow_times").to_vector();
+      lo.flow_times = &flow_times;
+    } else {
+      ts = g.get_ints("loss.timesteps");
+      lo.timesteps = &ts;
+    }
     policy->zero_grad();
     LossTerms<T> terms = policy->compute_loss(b, lo);
     terms.loss.backward();
@@ -227,6 +246,13 @@ void check_case(const std::string& name) {
     std::string worst_name;
     size_t count = 0;
     for (const auto& [n, v] : params) {
+      if (n.rfind("model.var_est.", 0) == 0) {
+        // FlowPolicy's variance head is never evaluated: no gradient here, none (zeros) in PyTorch.
+        EXPECT_FALSE(v.grad().defined()) << n;
+        EXPECT_EQ(relative_error(g.get("grad." + n), Tensor<T>::zeros(v.value().shape())), 0.0) << n;
+        ++count;
+        continue;
+      }
       ASSERT_TRUE(v.grad().defined()) << n << " got no gradient";
       // Gradients that vanish in exact arithmetic (biases right before a norm) are compared against a
       // floor of 1e-3 of the largest gradient.
@@ -248,7 +274,8 @@ TEST_P(PolicyParity, Float) { check_case<float>(GetParam()); }
 
 INSTANTIATE_TEST_SUITE_P(Cases, PolicyParity,
                          ::testing::Values("dp3", "dp3_color", "foresight_early", "foresight_mid",
-                                           "foresight_none", "lowdim", "dp3_epsilon", "foresight_vpred"));
+                                           "foresight_none", "lowdim", "dp3_epsilon", "foresight_vpred",
+                                           "flowpolicy", "flowpolicy_sg", "foresight_flow"));
 
 // ---- loading errors name the key
 TEST(PolicyLoad, MissingKeyNamesIt) {
@@ -412,17 +439,34 @@ TEST(PolicyFamily, MembersAndTheirParts) {
   EXPECT_EQ(p.conditioning.injection, ForesightInjection::kMid);
   EXPECT_EQ(p.generator.sampler, SchedulerType::DDPM);
   EXPECT_EQ(p.generator.steps, 20);
-  EXPECT_EQ(p.objective, TrainingObjective::kDenoisingAndForesight);
+  EXPECT_EQ(p.generator.kind, GeneratorKind::kDiffusion);
+  EXPECT_EQ(p.objective, TrainingObjective::kDenoising);  // plus L_cons, for the head
   EXPECT_EQ(c.observation_frames_for_training(), c.n_obs_steps + 1);
   c.foresight.injection = ForesightInjection::kNone;
   EXPECT_FALSE(c.parts().conditioning.injects());
   EXPECT_TRUE(c.parts().conditioning.foresight_head);  // "none" keeps the head and L_cons
+  // ForeDiffusion on the flow generator: the head stays, the objective is the flow's.
+  c.generator = GeneratorKind::kFlow;
+  EXPECT_EQ(c.parts().objective, TrainingObjective::kConsistencyFlow);
+  EXPECT_TRUE(c.parts().conditioning.foresight_head);
+  // FlowPolicy: DP3's observation and conditioning, the flow generator, one step, FlowPolicy's horizon.
+  const PolicyConfig f = PolicyConfig::defaults_for(PolicyKind::kFlowPolicy);
+  p = f.parts();
+  EXPECT_EQ(p.observation, ObservationKind::kPointCloud);
+  EXPECT_FALSE(p.conditioning.foresight_head);
+  EXPECT_EQ(p.generator.kind, GeneratorKind::kFlow);
+  EXPECT_EQ(p.generator.steps, 1);
+  EXPECT_EQ(p.objective, TrainingObjective::kConsistencyFlow);
+  EXPECT_EQ(f.horizon, 4);
+  EXPECT_EQ(f.n_action_steps, 3);
+  EXPECT_EQ(f.flow.var_est_hidden_dim, 512);
+  EXPECT_NO_THROW(f.validate());
   // Names both ways, for every member.
   for (const PolicyKindInfo& k : policy_kinds()) EXPECT_EQ(parse_policy_kind(k.name), k.kind);
 }
 
 TEST(PolicyFamily, ConfigJsonIsReadableAndStrict) {
-  for (const char* name : {"lowdim", "dp3", "foresight"}) {
+  for (const char* name : {"lowdim", "dp3", "foresight", "flowpolicy"}) {
     nlohmann::json j{{"policy", name}, {"down_dims", {16, 32}}};
     if (std::string(name) == "foresight")
       j["foresight"] = {{"injection", "mid"}, {"beta_schedule", "dynamic"}};
@@ -430,6 +474,14 @@ TEST(PolicyFamily, ConfigJsonIsReadableAndStrict) {
     const nlohmann::json out = c.to_json();
     EXPECT_EQ(out.at("policy"), name);  // written as its name, not a number
     EXPECT_EQ(PolicyConfig::from_json(out).to_json(), out);
+    if (c.generator == GeneratorKind::kFlow) {
+      EXPECT_EQ(out.at("generator"), "flow");
+      EXPECT_EQ(out.at("num_inference_steps"), 1);
+      EXPECT_EQ(out.at("flow").at("var_est_hidden_dim"), 512);
+    } else {
+      EXPECT_EQ(out.count("generator"), 0u);
+      EXPECT_EQ(out.count("flow"), 0u);
+    }
     if (c.uses_foresight()) {
       EXPECT_EQ(out.at("foresight").at("injection"), "mid");
       EXPECT_EQ(out.at("foresight").at("beta_schedule"), "dynamic");
@@ -446,7 +498,23 @@ TEST(PolicyFamily, ConfigJsonIsReadableAndStrict) {
         EXPECT_NE(std::string(e.what()).find(n), std::string::npos) << j.dump() << " -> " << e.what();
     }
   };
-  expect_error({{"policy", "flowpolicy"}}, {"config.policy", "flowpolicy", "dp3", "foresight", "lowdim"});
+  expect_error({{"policy", "manicm"}}, {"config.policy", "manicm", "flowpolicy", "dp3", "foresight", "lowdim"});
+  // The flow generator: named members, a strict section, one spelling per member.
+  expect_error({{"policy", "dp3"}, {"generator", "flow"}}, {"config.generator", "flowpolicy"});
+  expect_error({{"policy", "flowpolicy"}, {"generator", "diffusion"}}, {"config.generator", "dp3"});
+  expect_error({{"policy", "foresight"}, {"generator", "consistency"}}, {"config.generator", "consistency", "flow"});
+  expect_error({{"policy", "flowpolicy"}, {"flow", {{"segments", 2}}}}, {"config.flow.segments", "unknown key"});
+  expect_error({{"policy", "flowpolicy"}, {"flow", {{"eps", 1.5}}}}, {"config.flow.eps"});
+  expect_error({{"policy", "dp3"}, {"flow", {{"eps", 0.01}}}}, {"config.flow", "flow generator"});
+  {
+    // A flow generator chosen by key samples in one step unless the config says otherwise.
+    const PolicyConfig c = PolicyConfig::from_json({{"policy", "foresight"}, {"generator", "flow"}});
+    EXPECT_EQ(c.num_inference_steps, 1);
+    EXPECT_EQ(c.flow.var_est_hidden_dim, 0);
+    EXPECT_EQ(PolicyConfig::from_json({{"policy", "foresight"}, {"generator", "flow"}, {"num_inference_steps", 4}})
+                  .num_inference_steps,
+              4);
+  }
   expect_error({{"policy", 3}}, {"config.policy"});
   expect_error({{"polcy", "dp3"}}, {"polcy", "unknown key"});
   expect_error({{"policy", "foresight"}, {"foresight", {{"injection", "late"}}}},

@@ -4,7 +4,9 @@ small config, for dp3, dp3 with colour, foresight (injection early / mid / none)
 sample, the DP3 / ForeDiffusion setting), dp3 with epsilon and foresight with v_prediction, in float32 and
 float64. Each policies_<case>_<dtype>.safetensors holds every parameter by state-dict name, the normaliser,
 the config JSON (metadata "config"), raw observations, encoder features, U-Net outputs, predict_action
-from given noise (legacy and corrected DDIM direction) and compute_loss with its parameter gradients."""
+from given noise (legacy and corrected DDIM direction) and compute_loss with its parameter gradients.
+The flow cases (flowpolicy, as released and with the stop-gradient, and foresight with the flow generator)
+hold predict_action by Euler steps and the consistency flow matching loss at given times instead."""
 import json
 import os
 import sys
@@ -20,9 +22,9 @@ FRAMES = TO + 1  # ForeDiffusion reads frame TO as its target
 
 
 def make_config(policy, injection="early", use_pc_color=False, step_dim=16, prediction_type="sample",
-                clip_sample=True):
+                clip_sample=True, horizon=H, n_action_steps=NA):
     cfg = {
-        "policy": policy, "horizon": H, "n_obs_steps": TO, "n_action_steps": NA, "action_dim": DA,
+        "policy": policy, "horizon": horizon, "n_obs_steps": TO, "n_action_steps": n_action_steps, "action_dim": DA,
         "state_dim": DS, "use_pc_color": use_pc_color, "encoder_output_dim": 64, "state_mlp_size": [64, 64],
         "down_dims": [32, 64, 128], "kernel_size": 5, "n_groups": 8, "diffusion_step_embed_dim": step_dim,
         "num_inference_steps": 10,
@@ -33,6 +35,17 @@ def make_config(policy, injection="early", use_pc_color=False, step_dim=16, pred
     }
     if policy == "foresight":
         cfg["foresight"] = {"injection": injection, "beta": 0.1, "detach_target": False}
+    return cfg
+
+
+def make_flow_config(policy, stop_gradient=False, steps=1, var_est_hidden_dim=0, horizon=4, n_action_steps=3,
+                     injection="early"):
+    """FlowPolicy's lineage: horizon 4, 3 executed steps; FlowPolicy's consistency flow matching constants."""
+    cfg = make_config(policy, injection, horizon=horizon, n_action_steps=n_action_steps)
+    cfg["generator"] = "flow"
+    cfg["num_inference_steps"] = steps
+    cfg["flow"] = {"eps": 0.01, "num_segments": 2, "boundary": 1.0, "delta": 0.01, "alpha": 1e-5,
+                   "time_scale": 99.0, "stop_gradient": stop_gradient, "var_est_hidden_dim": var_est_hidden_dim}
     return cfg
 
 
@@ -70,13 +83,17 @@ def build_case(name, cfg, seed):
                         torch.rand(B, FRAMES, N, 3, generator=gen) * 255], dim=-1)
     obs_state = torch.randn(B, FRAMES, DS, generator=gen)
     obs_state[:, :, 4] = 0.25 + 0.01 * torch.randn(B, FRAMES, generator=gen)
-    act = torch.rand(B, H, DA, generator=gen) * 2 - 1
-    traj = torch.randn(B, H, DA, generator=gen)
-    pred_noise = torch.randn(B, H, DA, generator=gen)
-    loss_noise = torch.randn(B, H, DA, generator=gen)
+    h = cfg["horizon"]
+    act = torch.rand(B, h, DA, generator=gen) * 2 - 1
+    traj = torch.randn(B, h, DA, generator=gen)
+    pred_noise = torch.randn(B, h, DA, generator=gen)
+    loss_noise = torch.randn(B, h, DA, generator=gen)
     loss_t = torch.tensor([3, 55, 97], dtype=torch.int64)
+    # flow times: an inner time, one whose r crosses its segment end (and masks the velocity term), and
+    # one whose r clamps to 1 (the jump to the data point)
+    flow_t = torch.tensor([0.3, 0.495, 0.995], dtype=torch.float64)
     return policy, dict(obs_pc=obs_pc, obs_state=obs_state, act=act, traj=traj, pred_noise=pred_noise,
-                        loss_noise=loss_noise, loss_t=loss_t)
+                        loss_noise=loss_noise, loss_t=loss_t, flow_t=flow_t)
 
 
 def write(out_dir, name, cfg, seed, dtype):
@@ -109,14 +126,26 @@ def write(out_dir, name, cfg, seed, dtype):
         t["unet.mixed_timesteps"] = torch.tensor([5, 50, 95], dtype=torch.int64)
         t["unet.out_mixed"] = policy.denoise(d["traj"], t["unet.mixed_timesteps"], g, g_hat)
     t["predict.noise"] = d["pred_noise"]
-    for legacy, tag in ((True, "legacy"), (False, "corrected")):
-        a, ap = policy.predict_action(d["obs_pc"], d["obs_state"], d["pred_noise"], legacy)
-        t[f"predict.{tag}.action"] = a
-        t[f"predict.{tag}.action_pred"] = ap
+    flow = policy.generator == "flow"
+    if flow:
+        a, ap = policy.flow_predict_action(d["obs_pc"], d["obs_state"], d["pred_noise"])
+        t["predict.flow.action"] = a
+        t["predict.flow.action_pred"] = ap
+    else:
+        for legacy, tag in ((True, "legacy"), (False, "corrected")):
+            a, ap = policy.predict_action(d["obs_pc"], d["obs_state"], d["pred_noise"], legacy)
+            t[f"predict.{tag}.action"] = a
+            t[f"predict.{tag}.action_pred"] = ap
     t["loss.noise"] = d["loss_noise"]
-    t["loss.timesteps"] = d["loss_t"]
     policy.zero_grad()
-    l_diff, l_cons, total = policy.compute_loss(d["obs_pc"], d["obs_state"], d["act"], d["loss_noise"], d["loss_t"])
+    if flow:
+        t["loss.flow_times"] = d["flow_t"]
+        l_diff, l_cons, total = policy.flow_compute_loss(d["obs_pc"], d["obs_state"], d["act"], d["loss_noise"],
+                                                         d["flow_t"])
+    else:
+        t["loss.timesteps"] = d["loss_t"]
+        l_diff, l_cons, total = policy.compute_loss(d["obs_pc"], d["obs_state"], d["act"], d["loss_noise"],
+                                                    d["loss_t"])
     total.backward()
     t["loss.diffusion"] = l_diff.detach().reshape(1)
     t["loss.consistency"] = l_cons.detach().reshape(1)
@@ -141,6 +170,11 @@ CASES = [
     # the other prediction types through a whole policy (DDIM sampling and the loss target)
     ("dp3_epsilon", make_config("dp3", prediction_type="epsilon", clip_sample=False), 17),
     ("foresight_vpred", make_config("foresight", "early", prediction_type="v_prediction"), 18),
+    # the flow generator: FlowPolicy as released (both branches differentiated, the unused var_est head),
+    # with the stop-gradient, and ForeDiffusion's foresight head on it (two Euler steps, mid injection)
+    ("flowpolicy", make_flow_config("flowpolicy", var_est_hidden_dim=32), 19),
+    ("flowpolicy_sg", make_flow_config("flowpolicy", stop_gradient=True), 20),
+    ("foresight_flow", make_flow_config("foresight", steps=2, injection="mid", horizon=8, n_action_steps=4), 21),
 ]
 
 

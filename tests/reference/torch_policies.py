@@ -137,7 +137,7 @@ class ConditionalUnet1D(nn.Module):
     and up blocks [t|G|G_hat]). With foresight_dim the module owns model.feature_predictor."""
 
     def __init__(self, input_dim, global_cond_dim, step_dim, down_dims, k, groups, injection=None,
-                 foresight_dim=None):
+                 foresight_dim=None, var_est_hidden=0):
         super().__init__()
         self.injection = injection
         self.diffusion_step_encoder = nn.Sequential(SinusoidalStepEmbedding(step_dim), nn.Linear(step_dim, 4 * step_dim),
@@ -167,6 +167,11 @@ class ConditionalUnet1D(nn.Module):
                                         nn.Conv1d(down_dims[0], input_dim, 1))
         if foresight_dim is not None:
             self.feature_predictor = FeaturePredictor(global_cond_dim, foresight_dim)
+        if var_est_hidden:
+            # FlowPolicy's variance head: saved with the model, never evaluated.
+            h = var_est_hidden
+            self.var_est = nn.Sequential(nn.Linear(input_dim, h), nn.SiLU(), nn.Linear(h, h), nn.SiLU(),
+                                         nn.Linear(h, h), nn.SiLU(), nn.Linear(h, 1))
 
     def forward(self, sample, timesteps, global_cond, foresight=None):
         """sample [B, H, Da], timesteps [B] (any dtype), global_cond [B, G], foresight [B, F]."""
@@ -290,7 +295,8 @@ class DDIM:
 
 # ---------------------------------------------------------------- policies
 class Policy(nn.Module):
-    """policy: "dp3", "foresight" (with injection early / mid / none) or "lowdim"."""
+    """policy: "dp3", "foresight" (with injection early / mid / none), "lowdim" or "flowpolicy"; the
+    generator "diffusion" (DDIM) or "flow" (FlowPolicy's consistency flow matching)."""
 
     def __init__(self, cfg):
         super().__init__()
@@ -311,8 +317,10 @@ class Policy(nn.Module):
             foresight_dim = fdim
             inj = cfg["foresight"]["injection"]
             injection = None if inj == "none" else inj
+        self.generator = cfg.get("generator", "flow" if self.policy == "flowpolicy" else "diffusion")
+        var_est = cfg["flow"].get("var_est_hidden_dim", 0) if self.generator == "flow" else 0
         self.model = ConditionalUnet1D(da, g, cfg["diffusion_step_embed_dim"], cfg["down_dims"], cfg["kernel_size"],
-                                       cfg["n_groups"], injection, foresight_dim)
+                                       cfg["n_groups"], injection, foresight_dim, var_est)
         self.normalizer = {}
 
     def fit_normalizer(self, point_cloud, agent_pos, action):
@@ -373,3 +381,50 @@ class Policy(nn.Module):
             return l_diff, torch.zeros((), dtype=l_diff.dtype), l_diff
         l_cons = F.mse_loss(g_hat, future)  # the future feature is not detached (released code)
         return l_diff, l_cons, l_diff + beta * l_cons
+
+    # ---- the flow generator (FlowPolicy), written from its description: time 0 is noise, 1 is data
+    def flow_predict_action(self, point_cloud, agent_pos, noise):
+        """Euler steps z <- z + F(z, scale * t_i) / N at t_i = i / N * (1 - eps) + eps, no clamp."""
+        fc = self.cfg["flow"]
+        n = self.cfg["num_inference_steps"]
+        with torch.no_grad():
+            g, g_hat, _ = self.condition(point_cloud, agent_pos, False)
+            z = noise.clone()
+            for i in range(n):
+                t = i / n * (1 - fc["eps"]) + fc["eps"]
+                time = torch.full((z.shape[0],), t, dtype=z.dtype) * fc["time_scale"]
+                z = z + self.denoise(z, time, g, g_hat) * (1.0 / n)
+            action_pred = unnormalize(self.normalizer["action"], z)
+            start = self.cfg["n_obs_steps"] - 1
+            return action_pred[:, start:start + self.cfg["n_action_steps"]], action_pred
+
+    def flow_compute_loss(self, point_cloud, agent_pos, action, noise, t, beta=0.1):
+        """Segment-wise consistency flow matching at times t [B]; both branches carry gradients unless
+        cfg.flow.stop_gradient."""
+        fc = self.cfg["flow"]
+        fore = self.policy == "foresight"
+        g, g_hat, future = self.condition(point_cloud, agent_pos, fore)
+        a1 = normalize(self.normalizer["action"], action)
+        a0 = noise
+        col = lambda v: v.reshape(-1, 1, 1)  # noqa: E731
+        r = torch.clamp(t + fc["delta"], max=1.0)
+        ends = torch.linspace(0, 1, fc["num_segments"] + 1, dtype=t.dtype)
+        s = ends[torch.searchsorted(ends, t, side="left").clamp(min=1)]
+        line = lambda u: col(u) * a1 + (1 - col(u)) * a0  # noqa: E731
+        xt, xr, xs = line(t), line(r), line(s)
+        vt = self.denoise(xt, t * fc["time_scale"], g, g_hat)
+        if fc["stop_gradient"]:
+            with torch.no_grad():
+                vr = self.denoise(xr, r * fc["time_scale"], g, g_hat)
+        else:
+            vr = self.denoise(xr, r * fc["time_scale"], g, g_hat)
+        ft = xt + col(s - t) * vt
+        fr = torch.where(col(r < fc["boundary"]), xr + col(s - r) * vr, xs)
+        m = ((t < fc["boundary"]) & (s - t > 1.01 * fc["delta"])).to(a1.dtype)
+        per_f = ((ft - fr) ** 2).flatten(1).mean(1)
+        per_v = (col(m) * (vt - vr) ** 2).flatten(1).mean(1)
+        l_flow = (per_f + fc["alpha"] * per_v).mean()
+        if not fore:
+            return l_flow, torch.zeros((), dtype=l_flow.dtype), l_flow
+        l_cons = F.mse_loss(g_hat, future)
+        return l_flow, l_cons, l_flow + beta * l_cons

@@ -1,6 +1,6 @@
-// The sampler a policy's scheduler config names, as the sampling loop it runs: every generator of the
-// zoo enters here, so the policy's own loop and the inference plan need no case of their own. A new
-// sampler adds its SchedulerType and one case below.
+// The diffusion sampler a policy's scheduler config names, as the sampling loop it runs (the flow
+// generator's loop is flow_matching.hpp's flow_euler_schedule). The policy's own loop and the inference
+// plan run any SamplingSchedule, so a new sampler adds its SchedulerType and one case below, nothing more.
 #pragma once
 
 #include <cstdint>

@@ -1,7 +1,8 @@
 // DiffusionPolicy: the members of the policy family (policy_family.hpp) behind one interface, assembled
 // from the config's parts: the observation encoder (none for low-dim, DP3's for point clouds), the
-// conditioning (the U-Net's condition widths, the foresight head), the generator (the sampling loop of
-// diffusion/sampling.hpp) and the training objective.
+// conditioning (the U-Net's condition widths, the foresight head), the generator (a diffusion sampler
+// from diffusion/sampling.hpp or the flow sampler of diffusion/flow_matching.hpp, as one sampling loop) and
+// the training objective.
 // Parameter names are those of the PyTorch policies: obs_encoder.*, model.* (model.feature_predictor.*
 // for ForeDiffusion); the normaliser is saved beside them under normalizer.params_dict.*.
 #pragma once
@@ -11,6 +12,7 @@
 #include <vector>
 
 #include "forediff/autograd/nn_functions.hpp"
+#include "forediff/diffusion/flow_matching.hpp"
 #include "forediff/diffusion/noising.hpp"
 #include "forediff/diffusion/sampling.hpp"
 #include "forediff/models/dp3_encoder.hpp"
@@ -50,8 +52,8 @@ struct PolicyOutput {
 template <class T>
 struct LossTerms {
   Variable<T> loss;           // L_diff + beta * L_cons, the value to back-propagate
-  T diffusion_loss = 0;       // L_diff
-  T consistency_loss = 0;     // L_cons (0 for dp3 / lowdim)
+  T diffusion_loss = 0;       // L_diff: the generator's loss (denoising MSE or consistency flow matching)
+  T consistency_loss = 0;     // L_cons (0 without a foresight head)
   double beta = 0;            // the weight applied to L_cons
 };
 
@@ -64,7 +66,8 @@ struct SampleOptions {
 template <class T>
 struct LossOptions {
   const Tensor<T>* noise = nullptr;                // [B, horizon, action_dim]
-  const std::vector<int64_t>* timesteps = nullptr; // [B]
+  const std::vector<int64_t>* timesteps = nullptr; // [B], diffusion generators
+  const std::vector<double>* flow_times = nullptr; // [B] in [0, 1], the flow generator's t
   Generator* generator = nullptr;                  // used for what is not given
   double epoch = 0;                                // for the dynamic beta schedule
 };
@@ -96,6 +99,7 @@ class DiffusionPolicy : public Module<T> {
     uo.kernel_size = config_.kernel_size;
     uo.n_groups = config_.n_groups;
     uo.cond_predict_scale = config_.cond_predict_scale;
+    if (parts.generator.kind == GeneratorKind::kFlow) uo.variance_head_hidden_dim = config_.flow.var_est_hidden_dim;
     if (cond.injects()) {
       uo.extra_cond_dim = cond.foresight_dim;
       uo.extra_cond_blocks =
@@ -222,7 +226,11 @@ class DiffusionPolicy : public Module<T> {
 
   // The generator part: the sampler and step count the config names, as a sampling loop.
   SamplingSchedule sampling_schedule() const {
-    return make_sampling_schedule(config_.noise_scheduler, config_.num_inference_steps);
+    switch (config_.generator) {
+      case GeneratorKind::kFlow: return flow_euler_schedule(config_.flow, config_.num_inference_steps);
+      case GeneratorKind::kDiffusion:
+      default: return make_sampling_schedule(config_.noise_scheduler, config_.num_inference_steps);
+    }
   }
 
   // Unnormalise a normalised trajectory and cut the executed steps n_obs_steps-1 .. +n_action_steps.
@@ -234,13 +242,17 @@ class DiffusionPolicy : public Module<T> {
   }
 
   // ---- training ----
+  // The generator's objective (denoising or consistency flow matching) plus, with a foresight head,
+  // beta * L_cons. Noise, timesteps (diffusion) or times (flow) not given in `opt` are drawn from its
+  // generator: the noise first, then one timestep or time per sample.
   LossTerms<T> compute_loss(const PolicyBatch<T>& batch, const LossOptions<T>& opt = {}) const {
     const Tensor<T>& act = batch.action;
     FOREDIFF_CHECK(act.defined() && act.dim() == 3 && act.size(1) == config_.horizon && act.size(2) == config_.action_dim,
                    "compute_loss: action ", act.defined() ? to_string(act.shape()) : "undefined", " must be [B, ",
                    config_.horizon, ", ", config_.action_dim, "]");
     const int64_t b = act.size(0);
-    const bool foresight = config_.parts().objective == TrainingObjective::kDenoisingAndForesight;
+    const PolicyParts parts = config_.parts();
+    const bool foresight = parts.conditioning.foresight_head;
     const Condition cond = encode(batch.obs, /*with_future=*/foresight);
     FOREDIFF_CHECK(cond.global_cond.size(0) == b, "compute_loss: observations have batch ", cond.global_cond.size(0),
                    ", actions ", b);
@@ -254,6 +266,41 @@ class DiffusionPolicy : public Module<T> {
       FOREDIFF_CHECK(opt.generator, "compute_loss: give noise or a generator");
       noise = Tensor<T>::randn(trajectory.shape(), *opt.generator);
     }
+    LossTerms<T> terms;
+    Variable<T> l_gen;
+    switch (parts.objective) {
+      case TrainingObjective::kConsistencyFlow: l_gen = flow_loss(trajectory, noise, cond, opt); break;
+      case TrainingObjective::kDenoising:
+      default: l_gen = denoising_loss(trajectory, noise, cond, opt); break;
+    }
+    terms.diffusion_loss = l_gen.value().item();
+    terms.loss = l_gen;
+    if (foresight) {
+      Variable<T> future = config_.foresight.detach_target ? cond.future_feature.detach() : cond.future_feature;
+      Variable<T> l_cons = mse_loss(cond.foresight, future);
+      terms.consistency_loss = l_cons.value().item();
+      terms.beta = config_.foresight.beta_at(opt.epoch);
+      if (terms.beta != 0) terms.loss = add(l_gen, mul_scalar(l_cons, static_cast<T>(terms.beta)));
+    }
+    return terms;
+  }
+
+  std::shared_ptr<Module<T>> clone() const override {
+    Generator unused(0);
+    auto c = std::make_shared<DiffusionPolicy>(config_, unused);
+    c->copy_state_from(*this);
+    c->normalizer_ = normalizer_;
+    return c;
+  }
+
+  std::shared_ptr<Dp3Encoder<T>> obs_encoder;  // null for lowdim
+  std::shared_ptr<ConditionalUnet1D<T>> model;
+
+ private:
+  // MSE between the U-Net output at the noised trajectory and the prediction type's target.
+  Variable<T> denoising_loss(const Tensor<T>& trajectory, const Tensor<T>& noise, const Condition& cond,
+                             const LossOptions<T>& opt) const {
+    const int64_t b = trajectory.size(0);
     std::vector<int64_t> timesteps;
     if (opt.timesteps) {
       FOREDIFF_CHECK(static_cast<int64_t>(opt.timesteps->size()) == b, "compute_loss: ", opt.timesteps->size(),
@@ -274,32 +321,29 @@ class DiffusionPolicy : public Module<T> {
       case PredictionType::Sample: target = trajectory; break;
       case PredictionType::VPrediction: target = get_velocity(schedule, trajectory, noise, timesteps); break;
     }
-    LossTerms<T> terms;
-    Variable<T> l_diff = mse_loss(pred, Variable<T>(target));
-    terms.diffusion_loss = l_diff.value().item();
-    terms.loss = l_diff;
-    if (foresight) {
-      Variable<T> future = config_.foresight.detach_target ? cond.future_feature.detach() : cond.future_feature;
-      Variable<T> l_cons = mse_loss(cond.foresight, future);
-      terms.consistency_loss = l_cons.value().item();
-      terms.beta = config_.foresight.beta_at(opt.epoch);
-      if (terms.beta != 0) terms.loss = add(l_diff, mul_scalar(l_cons, static_cast<T>(terms.beta)));
+    return mse_loss(pred, Variable<T>(target));
+  }
+
+  // FlowPolicy's consistency flow matching, t ~ U[eps, 1) per sample unless given.
+  Variable<T> flow_loss(const Tensor<T>& trajectory, const Tensor<T>& noise, const Condition& cond,
+                        const LossOptions<T>& opt) const {
+    const int64_t b = trajectory.size(0);
+    const FlowMatchingConfig& fc = config_.flow;
+    std::vector<double> times;
+    if (opt.flow_times) {
+      times = *opt.flow_times;
+    } else {
+      FOREDIFF_CHECK(opt.generator, "compute_loss: give flow_times or a generator");
+      for (int64_t i = 0; i < b; ++i) times.push_back(opt.generator->uniform_double() * (1.0 - fc.eps) + fc.eps);
     }
-    return terms;
+    auto velocity = [&](const Tensor<T>& x, const Tensor<T>& time, bool with_grad) {
+      if (with_grad) return denoise(Variable<T>(x), time, cond);
+      NoGradGuard no_grad;
+      return denoise(Variable<T>(x), time, cond).detach();
+    };
+    return consistency_flow_loss(fc, trajectory, noise, times, velocity).loss;
   }
 
-  std::shared_ptr<Module<T>> clone() const override {
-    Generator unused(0);
-    auto c = std::make_shared<DiffusionPolicy>(config_, unused);
-    c->copy_state_from(*this);
-    c->normalizer_ = normalizer_;
-    return c;
-  }
-
-  std::shared_ptr<Dp3Encoder<T>> obs_encoder;  // null for lowdim
-  std::shared_ptr<ConditionalUnet1D<T>> model;
-
- private:
   PolicyConfig config_;
   LinearNormalizer<T> normalizer_;
   std::shared_ptr<FeaturePredictor<T>> predictor_;

@@ -1,7 +1,8 @@
 // PolicyConfig: the `config` JSON object of a policy checkpoint (docs/checkpoint_format.md), shared by
 // every member of the policy family (policy_family.hpp). Reading is strict: unknown keys, wrong JSON
-// types and sizes that do not fit give forediff::Error naming the key. Absent keys take DP3's MetaWorld
-// settings.
+// types and sizes that do not fit give forediff::Error naming the key. Absent keys take the member's
+// defaults (PolicyConfig::defaults_for): DP3's MetaWorld settings, and for flowpolicy the FlowPolicy
+// lineage's horizon 4 and single step.
 #pragma once
 
 #include <algorithm>
@@ -12,6 +13,7 @@
 #include <nlohmann/json.hpp>
 
 #include "forediff/core/error.hpp"
+#include "forediff/diffusion/flow_matching.hpp"
 #include "forediff/diffusion/scheduler_config.hpp"
 #include "forediff/models/policy_family.hpp"
 
@@ -50,8 +52,10 @@ struct ConditioningSpec {
   bool injects() const { return foresight_head && injection != ForesightInjection::kNone; }
 };
 
-// The generator part: the sampler and its number of steps.
+// The generator part: diffusion or flow, the diffusion sampler (meaningful for diffusion only) and the
+// number of steps.
 struct GeneratorSpec {
+  GeneratorKind kind = GeneratorKind::kDiffusion;
   SchedulerType sampler = SchedulerType::DDIM;
   int64_t steps = 10;
 };
@@ -74,8 +78,26 @@ struct PolicyConfig {
   int64_t kernel_size = 5, n_groups = 8, diffusion_step_embed_dim = 128;
   bool cond_predict_scale = true;  // FiLM with scale and bias (false: additive bias only)
   int64_t num_inference_steps = 10;
-  SchedulerConfig noise_scheduler = SchedulerConfig::dp3_published();
+  GeneratorKind generator = GeneratorKind::kDiffusion;
+  SchedulerConfig noise_scheduler = SchedulerConfig::dp3_published();  // the diffusion generator's
+  FlowMatchingConfig flow;                                              // the flow generator's
   ForesightConfig foresight;
+
+  // A member's config before any key is read. flowpolicy takes FlowPolicy's flowpolicy.yaml: horizon 4
+  // and n_obs_steps 2, one Euler step, the var_est head; its n_action_steps 4 executes the 3 steps a
+  // horizon of 4 holds after the observed ones (action_pred[:, 1:5]), so 3 is what is set here.
+  static PolicyConfig defaults_for(PolicyKind kind) {
+    PolicyConfig c;
+    c.policy = kind;
+    c.generator = policy_kind_info(kind).generator;
+    if (c.generator == GeneratorKind::kFlow) c.num_inference_steps = 1;
+    if (kind == PolicyKind::kFlowPolicy) {
+      c.horizon = 4;
+      c.n_action_steps = 3;
+      c.flow.var_est_hidden_dim = 512;
+    }
+    return c;
+  }
 
   const PolicyKindInfo& kind_info() const { return policy_kind_info(policy); }
   bool uses_point_cloud() const { return kind_info().observation == ObservationKind::kPointCloud; }
@@ -89,7 +111,7 @@ struct PolicyConfig {
   // Frames an observation window needs at training time (the foresight objective also reads frame
   // n_obs_steps, the target of G_hat).
   int64_t observation_frames_for_training() const {
-    return kind_info().objective == TrainingObjective::kDenoisingAndForesight ? n_obs_steps + 1 : n_obs_steps;
+    return uses_foresight() ? n_obs_steps + 1 : n_obs_steps;
   }
 
   // The member's four parts with this config's sizes.
@@ -101,9 +123,10 @@ struct PolicyConfig {
     p.conditioning.foresight_head = k.foresight_head;
     p.conditioning.foresight_dim = k.foresight_head ? frame_feature_dim() : 0;
     p.conditioning.injection = k.foresight_head ? foresight.injection : ForesightInjection::kNone;
+    p.generator.kind = generator;
     p.generator.sampler = noise_scheduler.type;
     p.generator.steps = num_inference_steps;
-    p.objective = k.objective;
+    p.objective = objective_of(generator);
     return p;
   }
 
@@ -133,9 +156,18 @@ struct PolicyConfig {
     const int64_t multiple = int64_t(1) << (down_dims.size() - 1);
     FOREDIFF_CHECK(horizon % multiple == 0, "config.horizon: ", horizon, " must be divisible by ", multiple,
                    " (the U-Net halves it ", down_dims.size() - 1, " times)");
-    FOREDIFF_CHECK(num_inference_steps > 0 && num_inference_steps <= noise_scheduler.num_train_timesteps,
-                   "config.num_inference_steps: must lie in [1, num_train_timesteps = ", noise_scheduler.num_train_timesteps,
-                   "], got ", num_inference_steps);
+    // One spelling per member: DP3 with the flow generator is flowpolicy, and flowpolicy without it is dp3.
+    FOREDIFF_CHECK(!(policy == PolicyKind::kDp3 && generator == GeneratorKind::kFlow),
+                   "config.generator: dp3 with the flow generator is the member \"flowpolicy\"");
+    FOREDIFF_CHECK(!(policy == PolicyKind::kFlowPolicy && generator != GeneratorKind::kFlow),
+                   "config.generator: flowpolicy generates by flow; with diffusion it is the member \"dp3\"");
+    if (generator == GeneratorKind::kDiffusion)
+      FOREDIFF_CHECK(num_inference_steps > 0 && num_inference_steps <= noise_scheduler.num_train_timesteps,
+                     "config.num_inference_steps: must lie in [1, num_train_timesteps = ",
+                     noise_scheduler.num_train_timesteps, "], got ", num_inference_steps);
+    else
+      FOREDIFF_CHECK(num_inference_steps > 0, "config.num_inference_steps: must be positive, got ", num_inference_steps);
+    flow.validate();
     const auto& f = foresight;
     FOREDIFF_CHECK(std::isfinite(f.beta) && f.beta >= 0 && std::isfinite(f.beta_start) && f.beta_start > 0 &&
                        f.ramp_epochs > 0,
@@ -160,6 +192,10 @@ struct PolicyConfig {
                      {"cond_predict_scale", cond_predict_scale},
                      {"num_inference_steps", num_inference_steps},
                      {"noise_scheduler", noise_scheduler.to_json()}};
+    if (generator == GeneratorKind::kFlow) {
+      j["generator"] = generator;
+      j["flow"] = flow.to_json();
+    }
     if (uses_foresight())
       j["foresight"] = {{"injection", foresight.injection},     {"beta", foresight.beta},
                         {"beta_schedule", foresight.beta_schedule}, {"beta_start", foresight.beta_start},
@@ -169,7 +205,14 @@ struct PolicyConfig {
 
   static PolicyConfig from_json(const nlohmann::json& j) {
     FOREDIFF_CHECK(j.is_object(), "config: expected a JSON object, got ", j.type_name());
-    PolicyConfig c;
+    PolicyKind kind = PolicyKind::kDp3;
+    if (j.contains("policy")) {
+      const nlohmann::json& v = j.at("policy");
+      FOREDIFF_CHECK(v.is_string(), "config.policy: expected a string, got ", v.type_name());
+      kind = parse_policy_kind(v.get<std::string>());
+    }
+    PolicyConfig c = defaults_for(kind);
+    bool steps_given = false, flow_given = false;
     auto get_int = [](const nlohmann::json& v, const std::string& key) {
       FOREDIFF_CHECK(v.is_number_integer(), "config.", key, ": expected an integer, got ", v.type_name(), " ", v.dump());
       return v.get<int64_t>();
@@ -195,7 +238,7 @@ struct PolicyConfig {
     for (auto it = j.begin(); it != j.end(); ++it) {
       const std::string& k = it.key();
       const nlohmann::json& v = it.value();
-      if (k == "policy") c.policy = parse_policy_kind(get_string(v, k));
+      if (k == "policy") continue;  // read first: it picks the defaults
       else if (k == "horizon") c.horizon = get_int(v, k);
       else if (k == "n_obs_steps") c.n_obs_steps = get_int(v, k);
       else if (k == "n_action_steps") c.n_action_steps = get_int(v, k);
@@ -209,8 +252,10 @@ struct PolicyConfig {
       else if (k == "n_groups") c.n_groups = get_int(v, k);
       else if (k == "diffusion_step_embed_dim") c.diffusion_step_embed_dim = get_int(v, k);
       else if (k == "cond_predict_scale") c.cond_predict_scale = get_bool(v, k);
-      else if (k == "num_inference_steps") c.num_inference_steps = get_int(v, k);
+      else if (k == "num_inference_steps") c.num_inference_steps = get_int(v, k), steps_given = true;
+      else if (k == "generator") c.generator = parse_generator_kind(get_string(v, k));
       else if (k == "noise_scheduler") c.noise_scheduler = SchedulerConfig::from_json(v);
+      else if (k == "flow") c.flow = FlowMatchingConfig::from_json(v, c.flow), flow_given = true;
       else if (k == "foresight") {
         FOREDIFF_CHECK(v.is_object(), "config.foresight: expected a JSON object, got ", v.type_name());
         for (auto f = v.begin(); f != v.end(); ++f) {
@@ -228,6 +273,10 @@ struct PolicyConfig {
         fail("config.", k, ": unknown key");
       }
     }
+    // A flow generator chosen by key samples in one step unless told otherwise, as flowpolicy does.
+    if (c.generator == GeneratorKind::kFlow && !steps_given) c.num_inference_steps = 1;
+    FOREDIFF_CHECK(!flow_given || c.generator == GeneratorKind::kFlow,
+                   "config.flow: only a flow generator reads it (config.generator is \"", c.generator, "\")");
     c.validate();
     return c;
   }

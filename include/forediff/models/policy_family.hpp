@@ -2,9 +2,10 @@
 //   - an observation encoder: the robot state alone, or DP3's point-cloud encoder (plus the state MLP);
 //   - a conditioning: the global condition G, optionally with ForeDiffusion's foresight head G_hat and
 //     the residual blocks it enters;
-//   - a generator: the sampler the scheduler config names, run for num_inference_steps steps
-//     (diffusion/sampling.hpp turns it into the sampling loop);
-//   - a training objective.
+//   - a generator: a diffusion sampler (the one the scheduler config names) or FlowPolicy's flow, run for
+//     num_inference_steps steps (DiffusionPolicy::sampling_schedule turns it into the sampling loop);
+//   - a training objective, the generator's own (denoising, consistency flow matching), plus L_cons
+//     wherever there is a foresight head.
 // A config's "policy" names a member (PolicyKind); the policy, the trainer, the inference plan and the
 // tools ask for the member's parts, never for its name. A new member is a row in policy_kinds() and,
 // where it brings a new part, a case where that part is built.
@@ -21,35 +22,47 @@
 
 namespace forediff {
 
-enum class PolicyKind { kLowDim, kDp3, kForeDiffusion };
+enum class PolicyKind { kLowDim, kDp3, kForeDiffusion, kFlowPolicy };
 
 enum class ObservationKind {
   kLowDim,      // G = the n_obs_steps normalised states
   kPointCloud,  // G = DP3 encoder features (PointNet over the cloud + state MLP) of the n_obs_steps frames
 };
 
+// How actions are generated from noise: reverse diffusion with the noise_scheduler's sampler, or the
+// Euler integration of a learned velocity field (diffusion/flow_matching.hpp).
+enum class GeneratorKind { kDiffusion, kFlow };
+
+// The generator's training objective. A policy with a foresight head adds beta * MSE(G_hat, feature of
+// frame n_obs_steps) to it (ForeDiffusion's L_cons) whatever its generator.
 enum class TrainingObjective {
-  kDenoising,             // MSE between the U-Net output and the prediction type's target
-  kDenoisingAndForesight, // that plus beta * MSE(G_hat, feature of frame n_obs_steps) (ForeDiffusion's L_cons)
+  kDenoising,         // MSE between the U-Net output and the prediction type's target
+  kConsistencyFlow,   // FlowPolicy's segment-wise consistency flow matching
 };
+
+inline TrainingObjective objective_of(GeneratorKind g) {
+  return g == GeneratorKind::kFlow ? TrainingObjective::kConsistencyFlow : TrainingObjective::kDenoising;
+}
 
 struct PolicyKindInfo {
   PolicyKind kind;
   const char* name;  // the config's "policy" value
   ObservationKind observation;
   bool foresight_head;
-  TrainingObjective objective;
+  GeneratorKind generator;  // the member's default (a config's "generator" may choose another, see PolicyConfig)
   const char* summary;
 };
 
-inline const std::array<PolicyKindInfo, 3>& policy_kinds() {
-  static const std::array<PolicyKindInfo, 3> kinds{{
-      {PolicyKind::kLowDim, "lowdim", ObservationKind::kLowDim, false, TrainingObjective::kDenoising,
+inline const std::array<PolicyKindInfo, 4>& policy_kinds() {
+  static const std::array<PolicyKindInfo, 4> kinds{{
+      {PolicyKind::kLowDim, "lowdim", ObservationKind::kLowDim, false, GeneratorKind::kDiffusion,
        "Diffusion Policy on the robot state only"},
-      {PolicyKind::kDp3, "dp3", ObservationKind::kPointCloud, false, TrainingObjective::kDenoising,
+      {PolicyKind::kDp3, "dp3", ObservationKind::kPointCloud, false, GeneratorKind::kDiffusion,
        "3D Diffusion Policy (DP3)"},
-      {PolicyKind::kForeDiffusion, "foresight", ObservationKind::kPointCloud, true,
-       TrainingObjective::kDenoisingAndForesight, "ForeDiffusion: DP3 with the foresight head and the dual loss"},
+      {PolicyKind::kForeDiffusion, "foresight", ObservationKind::kPointCloud, true, GeneratorKind::kDiffusion,
+       "ForeDiffusion: DP3 with the foresight head and the dual loss"},
+      {PolicyKind::kFlowPolicy, "flowpolicy", ObservationKind::kPointCloud, false, GeneratorKind::kFlow,
+       "FlowPolicy: DP3's encoder and U-Net trained by consistency flow matching, sampled in one Euler step"},
   }};
   return kinds;
 }
@@ -131,5 +144,16 @@ inline std::ostream& operator<<(std::ostream& os, ForesightBetaSchedule s) {
   return os << foresight_beta_schedule_name(s);
 }
 inline void to_json(nlohmann::json& j, ForesightBetaSchedule s) { j = foresight_beta_schedule_name(s); }
+
+// A config's "generator".
+inline constexpr detail::EnumNames<GeneratorKind, 2> kGeneratorKindNames{
+    {{GeneratorKind::kDiffusion, "diffusion"}, {GeneratorKind::kFlow, "flow"}}};
+
+inline const char* generator_kind_name(GeneratorKind g) { return detail::name_of(kGeneratorKindNames, g); }
+inline GeneratorKind parse_generator_kind(const std::string& s, const std::string& what = "config.generator") {
+  return detail::parse_name(kGeneratorKindNames, s, what);
+}
+inline std::ostream& operator<<(std::ostream& os, GeneratorKind g) { return os << generator_kind_name(g); }
+inline void to_json(nlohmann::json& j, GeneratorKind g) { j = generator_kind_name(g); }
 
 }  // namespace forediff

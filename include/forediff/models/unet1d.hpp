@@ -179,6 +179,9 @@ struct UnetOptions {
   int64_t kernel_size = 5;
   int64_t n_groups = 8;
   bool cond_predict_scale = true;             // FiLM scale and bias (false: additive bias only)
+  // FlowPolicy's var_est MLP (Da -> h -> h -> h -> 1, SiLU between), saved in its checkpoints but never
+  // evaluated: held under "var_est" so that they load strictly. 0: none.
+  int64_t variance_head_hidden_dim = 0;
 };
 
 template <class T>
@@ -259,6 +262,17 @@ class ConditionalUnet1D : public Module<T> {
     final_conv_ = this->register_module("final_conv", std::make_shared<Sequential<T>>());
     final_block_ = final_conv_->push_back(std::make_shared<Conv1dBlock<T>>(start, start, o.kernel_size, o.n_groups, gen));
     final_out_ = final_conv_->push_back(std::make_shared<Conv1d<T>>(Conv1dLayerOptions{start, o.input_dim, 1}, gen));
+
+    if (const int64_t h = o.variance_head_hidden_dim; h > 0) {
+      auto head = this->register_module("var_est", std::make_shared<Sequential<T>>());
+      head->push_back(std::make_shared<Linear<T>>(o.input_dim, h, gen));
+      head->push_back(std::make_shared<SiLU<T>>());
+      head->push_back(std::make_shared<Linear<T>>(h, h, gen));
+      head->push_back(std::make_shared<SiLU<T>>());
+      head->push_back(std::make_shared<Linear<T>>(h, h, gen));
+      head->push_back(std::make_shared<SiLU<T>>());
+      head->push_back(std::make_shared<Linear<T>>(h, 1, gen));
+    }
   }
 
   std::string type_name() const override { return "ConditionalUnet1D"; }
