@@ -1,5 +1,5 @@
 // The PyTorch export path end to end: tests/reference/make_fake_training_checkpoint.py writes a DP3 /
-// ForeDiffusion workspace checkpoint (torch.save with dill), tools/export_pytorch_checkpoint.py turns it
+// ForeDiffusion / FlowPolicy workspace checkpoint (torch.save with dill), tools/export_pytorch_checkpoint.py turns it
 // into a forediff policy checkpoint, and the C++ side reads it: SafetensorsFile, PolicyConfig::from_json,
 // DiffusionPolicy, strict load_state_dict. The loaded tensors must equal the EMA ones (or the model's
 // with --no-ema) and the release's unused modules must be reported and left out.
@@ -96,9 +96,11 @@ void check_export(const Case& c, bool use_ema) {
   const nlohmann::json j = nlohmann::json::parse(file.metadata().at("config"));
   const PolicyConfig cfg = PolicyConfig::from_json(j);  // strict: an unknown key would throw
   EXPECT_EQ(cfg.policy, parse_policy_kind(c.policy));
-  EXPECT_EQ(cfg.horizon, 8);
+  const bool flow = c.policy == "flowpolicy";
+  // FlowPolicy: horizon 4 with n_action_steps 4 executes the 3 steps after the observed ones.
+  EXPECT_EQ(cfg.horizon, flow ? 4 : 8);
   EXPECT_EQ(cfg.n_obs_steps, 2);
-  EXPECT_EQ(cfg.n_action_steps, 4);
+  EXPECT_EQ(cfg.n_action_steps, flow ? 3 : 4);
   EXPECT_EQ(cfg.action_dim, 3);
   EXPECT_EQ(cfg.state_dim, 5);
   EXPECT_EQ(cfg.encoder_output_dim, 16);
@@ -107,15 +109,28 @@ void check_export(const Case& c, bool use_ema) {
   EXPECT_EQ(cfg.kernel_size, 3);
   EXPECT_EQ(cfg.n_groups, 4);
   EXPECT_EQ(cfg.diffusion_step_embed_dim, 8);
-  EXPECT_EQ(cfg.num_inference_steps, 10);
   EXPECT_TRUE(cfg.cond_predict_scale);
   EXPECT_FALSE(cfg.use_pc_color);
-  EXPECT_EQ(cfg.noise_scheduler.type, SchedulerType::DDIM);
-  EXPECT_EQ(cfg.noise_scheduler.num_train_timesteps, 100);
-  EXPECT_EQ(cfg.noise_scheduler.prediction_type, PredictionType::Sample);
-  EXPECT_TRUE(cfg.noise_scheduler.clip_sample);
-  EXPECT_TRUE(cfg.noise_scheduler.set_alpha_to_one);
-  EXPECT_TRUE(cfg.noise_scheduler.legacy_sample_direction);
+  if (flow) {
+    EXPECT_EQ(cfg.generator, GeneratorKind::kFlow);
+    EXPECT_EQ(cfg.num_inference_steps, 1);
+    EXPECT_DOUBLE_EQ(cfg.flow.eps, 0.01);
+    EXPECT_EQ(cfg.flow.num_segments, 2);
+    EXPECT_DOUBLE_EQ(cfg.flow.alpha, 1e-5);
+    EXPECT_FALSE(cfg.flow.stop_gradient);  // as released
+    EXPECT_EQ(cfg.flow.var_est_hidden_dim, 12);  // read from the kept var_est head
+  } else {
+    EXPECT_EQ(cfg.num_inference_steps, 10);
+    EXPECT_EQ(cfg.generator, GeneratorKind::kDiffusion);
+  }
+  if (!flow) {
+    EXPECT_EQ(cfg.noise_scheduler.type, SchedulerType::DDIM);
+    EXPECT_EQ(cfg.noise_scheduler.num_train_timesteps, 100);
+    EXPECT_EQ(cfg.noise_scheduler.prediction_type, PredictionType::Sample);
+    EXPECT_TRUE(cfg.noise_scheduler.clip_sample);
+    EXPECT_TRUE(cfg.noise_scheduler.set_alpha_to_one);
+    EXPECT_TRUE(cfg.noise_scheduler.legacy_sample_direction);
+  }
   if (c.policy == "foresight") {
     EXPECT_EQ(cfg.foresight.injection, ForesightInjection::kEarly);
   }
@@ -163,6 +178,7 @@ void check_export(const Case& c, bool use_ema) {
 
 TEST(ExportPytorchCheckpoint, Dp3PlainDictConfigEma) { check_export({"dp3", "dict"}, true); }
 TEST(ExportPytorchCheckpoint, ForeDiffusionAttributeConfigEma) { check_export({"foresight", "attr"}, true); }
+TEST(ExportPytorchCheckpoint, FlowPolicyPlainDictConfigEma) { check_export({"flowpolicy", "dict"}, true); }
 TEST(ExportPytorchCheckpoint, ForeDiffusionMappingConfigModelWeights) {
   check_export({"foresight", "mapping"}, false);
 }

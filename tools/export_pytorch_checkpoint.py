@@ -1,7 +1,7 @@
 #!/usr/bin/python3
-"""Exports a DP3 or ForeDiffusion training checkpoint to a forediff policy checkpoint.
+"""Exports a DP3, ForeDiffusion or FlowPolicy training checkpoint to a forediff policy checkpoint.
 
-Input: the .ckpt a DP3 / ForeDiffusion workspace writes, torch.save(payload, f, pickle_module=dill)
+Input: the .ckpt a DP3 / ForeDiffusion / FlowPolicy workspace writes, torch.save(payload, f, pickle_module=dill)
 with payload = {'cfg': the hydra/OmegaConf config, 'state_dicts': {'model', 'ema_model', 'optimizer'},
 'pickles': {...}}. Output: one forediff policy checkpoint (docs/checkpoint_format.md), a safetensors
 file with every tensor under its PyTorch name as F32, and __metadata__ {format: forediff-policy/1,
@@ -13,7 +13,10 @@ config: JSON}.
 The config may be an OmegaConf DictConfig (then omegaconf must be importable to unpickle it), a plain
 dict, or any object with item or attribute access; ${a.b} interpolations left in plain dicts are
 resolved against the config root. Modules the release builds but never runs (model.decs.*,
-model.pose_predictor.*) and DP3's empty `_dummy_variable` parameters are reported and dropped.
+model.pose_predictor.*) and DP3's empty `_dummy_variable` parameters are reported and dropped; FlowPolicy's
+unused model.var_est.* head is kept (the config's flow.var_est_hidden_dim records its width). FlowPolicy
+executes action_pred[:, n_obs_steps-1 : n_obs_steps-1+n_action_steps], which a horizon of 4 cuts to 3
+steps: the exported n_action_steps is the number of steps actually executed.
 Anything the C++ side needs and the checkpoint lacks is an error naming the key.
 """
 import argparse
@@ -141,10 +144,12 @@ def detect_policy(cfg, override):
     text = (target + " " + name).lower()
     if "foresight" in text or "forediffusion" in text or target.endswith(".FD"):
         return "foresight"
+    if "flowpolicy" in text or "flow_policy" in text:
+        return "flowpolicy"
     if "dp3" in text:
         return "dp3"
     raise ExportError(f"config: cannot tell the policy from cfg.policy._target_ = {target!r} and cfg.name = "
-                      f"{name!r}; pass --policy dp3 or --policy foresight")
+                      f"{name!r}; pass --policy dp3, foresight or flowpolicy")
 
 
 def first_dim(cfg, path):
@@ -172,7 +177,6 @@ def translate_config(cfg, args):
         "kernel_size": cfg.get(p + "kernel_size", kind="int"),
         "n_groups": cfg.get(p + "n_groups", kind="int"),
         "diffusion_step_embed_dim": cfg.get(p + "diffusion_step_embed_dim", kind="int"),
-        "num_inference_steps": cfg.get(p + "num_inference_steps", kind="int"),
     }
     condition_type = cfg.get(p + "condition_type", default="film", required=False, kind="str")
     if condition_type not in ("film", "add"):
@@ -186,6 +190,10 @@ def translate_config(cfg, args):
     if not cfg.get(p + "obs_as_global_cond", "obs_as_global_cond", default=True, required=False, kind="bool"):
         raise ExportError("config: obs_as_global_cond is false; forediff conditions on the global feature only")
 
+    if policy == "flowpolicy":
+        out.update(translate_flow(cfg, out))
+        return out
+    out["num_inference_steps"] = cfg.get(p + "num_inference_steps", kind="int")
     ns = p + "noise_scheduler."
     target = str(cfg.get(ns + "_target_", default="", required=False))
     if "DDPM" in target:
@@ -221,6 +229,40 @@ def translate_config(cfg, args):
             "detach_target": False,
         }
     return out
+
+
+# FlowPolicy's consistency flow matching constants: flowpolicy.py's defaults, used when the config's
+# Conditional_ConsistencyFM block is absent (it is commented out in the released flowpolicy.yaml).
+FLOW_DEFAULTS = {"eps": 1e-2, "num_segments": 2, "boundary": 1, "delta": 1e-2, "alpha": 1e-5,
+                 "num_inference_step": 1}
+
+
+def translate_flow(cfg, out):
+    """FlowPolicy's generator keys: the flow section, its step count and the executed action steps."""
+    c = "policy.Conditional_ConsistencyFM."
+    kinds = {"eps": "float", "num_segments": "int", "boundary": "float", "delta": "float", "alpha": "float",
+             "num_inference_step": "int"}
+    v = {k: cfg.get(c + k, default=d, required=False, kind=kinds[k]) for k, d in FLOW_DEFAULTS.items()}
+    executed = min(out["n_action_steps"], out["horizon"] - out["n_obs_steps"] + 1)
+    if executed < 1:
+        raise ExportError(f"config: horizon {out['horizon']} leaves no action step after {out['n_obs_steps']} "
+                          "observed ones")
+    return {
+        "n_action_steps": executed,
+        "generator": "flow",
+        "num_inference_steps": v["num_inference_step"],
+        "flow": {"eps": v["eps"], "num_segments": v["num_segments"], "boundary": float(v["boundary"]),
+                 "delta": v["delta"], "alpha": v["alpha"], "time_scale": 99.0,
+                 # flowpolicy.py differentiates both branches of the loss (no stop-gradient on v_r)
+                 "stop_gradient": False, "var_est_hidden_dim": 0},
+    }
+
+
+def record_var_est(tensors, config):
+    """The width of FlowPolicy's unused var_est head, read from its first layer (0 when absent)."""
+    w = tensors.get("model.var_est.0.weight")
+    if config["policy"] == "flowpolicy" and w is not None:
+        config["flow"]["var_est_hidden_dim"] = int(w.shape[0])
 
 
 # ---------------------------------------------------------------- tensors
@@ -352,10 +394,11 @@ def summarize(names):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("checkpoint", help="DP3 / ForeDiffusion training checkpoint (.ckpt)")
+    ap.add_argument("checkpoint", help="DP3 / ForeDiffusion / FlowPolicy training checkpoint (.ckpt)")
     ap.add_argument("output", help="policy checkpoint to write (.safetensors)")
     ap.add_argument("--no-ema", action="store_true", help="export state_dicts['model'] instead of the EMA weights")
-    ap.add_argument("--policy", choices=["dp3", "foresight"], help="override the policy detected from the config")
+    ap.add_argument("--policy", choices=["dp3", "foresight", "flowpolicy"],
+                    help="override the policy detected from the config")
     ap.add_argument("--injection", choices=["early", "mid", "none"], default="early",
                     help="ForeDiffusion: how G_hat enters the U-Net (early = the released code's layout)")
     ap.add_argument("--corrected-sampler", action="store_true",
@@ -374,6 +417,7 @@ def main(argv=None):
         config = translate_config(cfg, args)
         source, state_dict = select_weights(ckpt, not args.no_ema)
         tensors, dropped = split_tensors(state_dict)
+        record_var_est(tensors, config)
         check_tensors(tensors, config)
         write_safetensors(args.output, tensors, {"format": FORMAT, "config": json.dumps(config)})
     except ExportError as e:

@@ -40,10 +40,18 @@ VARIANTS = {
     "fd-none": {"policy": "foresight", "foresight": {"injection": "none", "beta_schedule": "fixed"}},
     "fd-dynamic": {"policy": "foresight", "foresight": {"injection": "early", "beta_schedule": "dynamic"}},
     "fd-nobeta": {"policy": "foresight", "foresight": {"injection": "early", "beta_schedule": "none"}},
+    # One-step members on FlowPolicy's horizon 4: FlowPolicy as released, with the stop-gradient, and
+    # ForeDiffusion's head and dual loss on the same flow generator.
+    "flowpolicy": {"policy": "flowpolicy"},
+    "flowpolicy-sg": {"policy": "flowpolicy", "flow": {"stop_gradient": True}},
+    "fd-flow": {"policy": "foresight", "generator": "flow", "horizon": 4, "n_action_steps": 3,
+                "foresight": {"injection": "early", "beta_schedule": "fixed"}},
 }
 VARIANT_LABELS = {
     "dp3": "DP3", "fd-early": "ForeDiff early", "fd-mid": "ForeDiff mid", "fd-none": "ForeDiff inj. none",
     "fd-dynamic": "ForeDiff beta dynamic", "fd-nobeta": "ForeDiff beta none (no L_cons)",
+    "flowpolicy": "FlowPolicy (1 step)", "flowpolicy-sg": "FlowPolicy stop-grad (1 step)",
+    "fd-flow": "ForeDiff on flow (1 step)",
 }
 
 # --budget presets; any flag given on the command line wins over its preset value.

@@ -1,11 +1,13 @@
 #!/usr/bin/python3
-"""Writes a small fake DP3 / ForeDiffusion training checkpoint, laid out as their workspaces save it:
+"""Writes a small fake DP3 / ForeDiffusion / FlowPolicy training checkpoint, laid out as their workspaces save it:
 torch.save({'cfg', 'state_dicts': {'model', 'ema_model', 'optimizer'}, 'pickles'}, f, pickle_module=dill),
 with random tensors under the real parameter names and shapes for a small config, plus what a real
 release checkpoint also carries (ForeDiffusion's unused model.decs.* / model.pose_predictor.*, DP3's
-empty _dummy_variable parameters, an AdamW state).
+empty _dummy_variable parameters, an AdamW state). FlowPolicy's config is flowpolicy.yaml's (horizon 4,
+n_action_steps 4, no noise scheduler, the Conditional_ConsistencyFM block left out) and its U-Net carries
+the var_est head, which the export keeps.
 
-    make_fake_training_checkpoint.py OUT_PREFIX [--policy dp3|foresight] [--cfg-style dict|attr|mapping]
+    make_fake_training_checkpoint.py OUT_PREFIX [--policy dp3|foresight|flowpolicy] [--cfg-style dict|attr|mapping]
 
 writes OUT_PREFIX.ckpt and, for the test to compare against, OUT_PREFIX_ema.safetensors and
 OUT_PREFIX_model.safetensors holding the tensors an export must keep (EMA and model weights).
@@ -27,6 +29,19 @@ HORIZON, N_OBS, N_ACT = 8, 2, 4
 ACTION_DIM, STATE_DIM = 3, 5
 ENC_DIM, DOWN_DIMS, KERNEL, GROUPS, DSED = 16, [16, 32], 3, 4, 8
 STATE_MLP = [64, 64]  # DP3Encoder's default; the yaml does not set it
+FLOW_HORIZON, FLOW_N_ACT, VAR_EST_HIDDEN = 4, 4, 12
+
+
+def flowpolicy_cfg():
+    cfg = dp3_cfg("dp3")
+    cfg["name"] = "train_flowpolicy"
+    cfg["horizon"], cfg["n_action_steps"] = FLOW_HORIZON, FLOW_N_ACT
+    pol = cfg["policy"]
+    pol["_target_"] = "flow_policy_3d.policy.flowpolicy.FlowPolicy"
+    pol["pointnet_type"] = "mlp"
+    for key in ("noise_scheduler", "num_inference_steps", "use_point_crop"):
+        del pol[key]
+    return cfg
 
 
 def dp3_cfg(policy):
@@ -123,6 +138,10 @@ def shapes(policy):
     conv(m + "final_conv.0.block.0", DOWN_DIMS[0], DOWN_DIMS[0], KERNEL)
     norm(m + "final_conv.0.block.1", DOWN_DIMS[0])
     conv(m + "final_conv.1", DOWN_DIMS[0], ACTION_DIM, 1)
+    if policy == "flowpolicy":
+        h = VAR_EST_HIDDEN
+        for i, (a, b) in enumerate(((ACTION_DIM, h), (h, h), (h, h), (h, 1))):
+            linear(f"{m}var_est.{2 * i}", a, b)
     if policy == "foresight":
         linear(m + "feature_predictor.model.0", global_cond, 2 * global_cond)
         linear(m + "feature_predictor.model.2", 2 * global_cond, global_cond)
@@ -147,7 +166,7 @@ def unused(policy):
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("prefix")
-    ap.add_argument("--policy", choices=["dp3", "foresight"], default="dp3")
+    ap.add_argument("--policy", choices=["dp3", "foresight", "flowpolicy"], default="dp3")
     ap.add_argument("--cfg-style", choices=["dict", "attr", "mapping"], default="dict")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--drop-cfg-key", help="dotted config key to leave out (to test the exporter's errors)")
@@ -171,7 +190,7 @@ def main():
     params[0].sum().backward()
     opt.step()
 
-    plain = dp3_cfg(args.policy)
+    plain = flowpolicy_cfg() if args.policy == "flowpolicy" else dp3_cfg(args.policy)
     if args.drop_cfg_key:
         *parents, leaf = args.drop_cfg_key.split(".")
         node = plain
