@@ -1,6 +1,8 @@
 // Latency of the planned inference path (infer/plan.hpp): one U-Net evaluation and one full
 // predict_action (encoder + 10 DDIM steps), full DP3 MetaWorld size and a small size, batch 1 and 8,
-// 1 and 2 threads, float32 and bfloat16 weights (and, where the machine has AMX tiles, bf16-amx: bfloat16
+// 1 and 2 threads; and at the one-step lineage's horizon 4 (full size, batch 1), 10-step DP3
+// ("full_h4") beside one-step FlowPolicy ("flow_h4"), so one run gives the one-step policy's cost
+// against one U-Net evaluation and against its 10-step counterpart in every weight type; float32 and bfloat16 weights (and, where the machine has AMX tiles, bf16-amx: bfloat16
 // weights and columns, and int8-amx: int8 weights and columns). Before the timings two probes
 // (machine_probes.hpp) measure the machine's limits: a bandwidth probe streams a 1 GiB buffer, an FMA probe
 // runs register-only multiply-adds; every timing reports its ratio to the bandwidth floor of its weight
@@ -46,9 +48,24 @@ double g_bandwidth = 0;      // bytes / s, from the probe
 std::map<int, double> g_fma_peak;  // FLOP / s of the FMA probe, by thread count
 std::string g_checkpoint;    // --checkpoint: the "full" model's weights (else random at DP3 MetaWorld size)
 
-PolicyConfig config_for(bool full) {
-  PolicyConfig c;  // DP3 MetaWorld defaults: down_dims 512/1024/2048, horizon 16, 10 DDIM steps
-  if (!full) c.down_dims = {64, 128, 256};
+// The benchmarked models: "small" and "full" (DP3 MetaWorld: down_dims 512/1024/2048, horizon 16, 10
+// DDIM steps), and at horizon 4 "full_h4" (DP3, 10 DDIM steps) and "flow_h4" (FlowPolicy, one Euler step).
+enum class ModelKind { kSmall, kFull, kFullH4, kFlowH4 };
+const char* model_name(ModelKind k) {
+  switch (k) {
+    case ModelKind::kSmall: return "small";
+    case ModelKind::kFull: return "full";
+    case ModelKind::kFullH4: return "full_h4";
+    case ModelKind::kFlowH4: return "flow_h4";
+  }
+  return "?";
+}
+
+PolicyConfig config_for(ModelKind k) {
+  PolicyConfig c = PolicyConfig::defaults_for(k == ModelKind::kFlowH4 ? forediff::PolicyKind::kFlowPolicy
+                                                                       : forediff::PolicyKind::kDp3);
+  if (k == ModelKind::kSmall) c.down_dims = {64, 128, 256};
+  if (k == ModelKind::kFullH4) c.horizon = 4, c.n_action_steps = 3;
   return c;
 }
 
@@ -59,13 +76,13 @@ struct Model {
   std::map<int64_t, Tensor<float>> noise;
 };
 
-Model& model(bool full) {
-  static std::map<bool, Model> models;
-  Model& m = models[full];
-  if (!m.policy && full && !g_checkpoint.empty()) {
+Model& model(ModelKind kind) {
+  static std::map<ModelKind, Model> models;
+  Model& m = models[kind];
+  if (!m.policy && kind == ModelKind::kFull && !g_checkpoint.empty()) {
     m.policy = forediff::load_policy_checkpoint<float>(g_checkpoint).policy;
   } else if (!m.policy) {
-    const PolicyConfig cfg = config_for(full);
+    const PolicyConfig cfg = config_for(kind);
     Generator gen(1);
     m.policy = std::make_shared<DiffusionPolicy<float>>(cfg, gen);  // random weights, no files
     m.policy->normalizer().fit("action", Tensor<float>::randn({64, cfg.action_dim}, gen));
@@ -98,8 +115,8 @@ InferencePlan& plan(Model& m, int64_t batch, WeightType wt) {
 }
 
 // Times are wall-clock; the counters are derived from the elapsed time in the fixture below.
-void run(benchmark::State& state, bool full, bool whole_action, int64_t batch, int threads, WeightType wt) {
-  Model& m = model(full);
+void run(benchmark::State& state, ModelKind kind, bool whole_action, int64_t batch, int threads, WeightType wt) {
+  Model& m = model(kind);
   InferencePlan& p = plan(m, batch, wt);
   p.set_threads(threads);
   forediff::SampleOptions<float> so;
@@ -129,8 +146,8 @@ void run(benchmark::State& state, bool full, bool whole_action, int64_t batch, i
     state.counters["fma_peak_ratio"] = flops / t / g_fma_peak.at(threads);
 }
 
-void run_zoo(benchmark::State& state, bool full, int64_t batch, int threads) {
-  Model& m = model(full);
+void run_zoo(benchmark::State& state, ModelKind kind, int64_t batch, int threads) {
+  Model& m = model(kind);
   make_inputs(m, batch);
   forediff::ThreadCountGuard guard(threads);
   forediff::SampleOptions<float> so;
@@ -158,7 +175,7 @@ std::vector<WeightType> weight_types() {
 // (at batch 1 the horizon of the level: 4, 8 or 16; 0 for norm and update phases), per weight type, with
 // each type's speed-up over f32.
 void print_profile(int rounds) {
-  Model& m = model(true);
+  Model& m = model(ModelKind::kFull);
   const std::vector<WeightType> types = weight_types();
   const size_t nt = types.size();
   std::vector<std::unique_ptr<InferencePlan>> plans;
@@ -237,26 +254,28 @@ int main(int argc, char** argv) {
   std::printf(
       "FMA probe (register-only %s multiply-adds, best pass): %.0f GFLOP/s with 2 threads, %.0f with 1\n",
       forediff::infer::kernel_isa(), g_fma_peak[2] * 1e-9, g_fma_peak[1] * 1e-9);
-  for (bool full : {false, true})
+  for (ModelKind kind : {ModelKind::kSmall, ModelKind::kFull, ModelKind::kFullH4, ModelKind::kFlowH4})
     for (bool whole : {false, true})
       for (int64_t batch : {1, 8})
         for (int threads : {1, 2})
           for (WeightType wt : weight_types()) {
-            const std::string name = std::string(full ? "full" : "small") + "/" + (whole ? "predict_action" : "unet") +
+            const bool horizon4 = kind == ModelKind::kFullH4 || kind == ModelKind::kFlowH4;
+            if (horizon4 && batch != 1) continue;
+            const std::string name = std::string(model_name(kind)) + "/" + (whole ? "predict_action" : "unet") +
                                      "/b" + std::to_string(batch) + "/t" + std::to_string(threads) + "/" +
                                      forediff::infer::weight_type_name(wt);
-            benchmark::RegisterBenchmark(name.c_str(), [=](benchmark::State& s) { run(s, full, whole, batch, threads, wt); })
+            benchmark::RegisterBenchmark(name.c_str(), [=](benchmark::State& s) { run(s, kind, whole, batch, threads, wt); })
                 ->Unit(benchmark::kMillisecond)
                 ->UseRealTime()
-                ->MinTime(full ? 1.0 : 0.3);
+                ->MinTime(kind == ModelKind::kSmall ? 0.3 : 1.0);
           }
   if (zoo)
-    for (bool full : {false, true})
-      benchmark::RegisterBenchmark((std::string(full ? "full" : "small") + "/zoo_predict_action/b1/t2").c_str(),
-                                   [=](benchmark::State& s) { run_zoo(s, full, 1, 2); })
+    for (ModelKind kind : {ModelKind::kSmall, ModelKind::kFull})
+      benchmark::RegisterBenchmark((std::string(model_name(kind)) + "/zoo_predict_action/b1/t2").c_str(),
+                                   [=](benchmark::State& s) { run_zoo(s, kind, 1, 2); })
           ->Unit(benchmark::kMillisecond)
           ->UseRealTime()
-          ->Iterations(full ? 1 : 3);
+          ->Iterations(kind == ModelKind::kFull ? 1 : 3);
   benchmark::RunSpecifiedBenchmarks();
   benchmark::Shutdown();
   if (profile_rounds > 0) print_profile(profile_rounds);
