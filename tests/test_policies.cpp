@@ -3,7 +3,10 @@
 // compute_loss and every parameter gradient, for dp3 / foresight (early, mid, none) / lowdim with prediction
 // type sample and dp3 (epsilon) / foresight (v_prediction), and for the flow generator (flowpolicy as
 // released and with the stop-gradient, foresight on flow: Euler sampling, consistency flow matching), in
-// float and double; plus strict loading of the full-size DP3 MetaWorld state dict and its error paths.
+// float and double; consistency distillation (manicm of a dp3 teacher, as released and with the corrected
+// solver noise; a foresight student of a foresight teacher): the loss, the student's gradients, the target
+// update and LCM sampling in 1 and 4 steps; plus strict loading of the full-size DP3 MetaWorld state dict
+// and its error paths.
 #include <gtest/gtest.h>
 
 #include <algorithm>
@@ -17,6 +20,7 @@
 #include <nlohmann/json.hpp>
 
 #include "forediff/io/safetensors.hpp"
+#include "forediff/models/consistency_distillation.hpp"
 #include "forediff/models/diffusion_policy.hpp"
 #include "forediff/nn/state_dict.hpp"
 
@@ -277,6 +281,145 @@ INSTANTIATE_TEST_SUITE_P(Cases, PolicyParity,
                                            "foresight_none", "lowdim", "dp3_epsilon", "foresight_vpred",
                                            "flowpolicy", "flowpolicy_sg", "foresight_flow"));
 
+// ---- consistency distillation against the twin (gen_policies.py's distill_* files)
+template <class T>
+StateDict<T> tensors_under(const SafetensorsFile& f, const std::string& prefix, bool strip) {
+  StateDict<T> out;
+  for (const auto& n : f.names())
+    if (n.rfind(prefix, 0) == 0) out.emplace(strip ? n.substr(prefix.size()) : n, f.get<T>(n));
+  return out;
+}
+
+template <class T>
+void check_distillation(const std::string& name) {
+  const std::string full = name + "_" + Tol<T>::tag;
+  SCOPED_TRACE(full);
+  std::cout << "distill_" << full << "\n";
+  const SafetensorsFile f = SafetensorsFile::read(std::string(FOREDIFF_GOLDEN_DIR) + "/distill_" + full + ".safetensors");
+  const PolicyConfig tc = PolicyConfig::from_json(nlohmann::json::parse(f.metadata().at("teacher_config")));
+  const PolicyConfig sc = PolicyConfig::from_json(nlohmann::json::parse(f.metadata().at("config")));
+  Generator gen(5);
+  auto teacher = std::make_shared<DiffusionPolicy<T>>(tc, gen);
+  StateDict<T> teacher_params;
+  for (const auto& n : f.names())
+    if (is_parameter_key(n) && n.rfind("student.", 0) != 0 && n.rfind("target.", 0) != 0)
+      teacher_params.emplace(n, f.get<T>(n));
+  ASSERT_TRUE(load_state_dict(*teacher, teacher_params, LoadOptions{}).ok());
+  teacher->normalizer().load_state_dict(tensors_under<T>(f, "normalizer.", false));
+
+  DiffusionPolicy<T> student(sc, gen);
+  ConsistencyDistillation<T> cd(teacher, student);
+  // The student starts as the teacher (encoder, U-Net, normaliser), and so does the target.
+  for (const auto& [n, v] : student.full_state_dict()) EXPECT_EQ(relative_error(v, f.get<T>(n)), 0.0) << n;
+  for (const auto& [n, v] : cd.target().state_dict()) EXPECT_EQ(relative_error(v, f.get<T>("model." + n)), 0.0) << n;
+  // Mid-training weights: the student's and the target's U-Nets moved apart from the teacher's.
+  ASSERT_TRUE(load_state_dict(*student.model, tensors_under<T>(f, "student.model.", true), LoadOptions{}).ok());
+  ASSERT_TRUE(load_state_dict(cd.target(), tensors_under<T>(f, "target.", true), LoadOptions{}).ok());
+
+  PolicyBatch<T> batch;
+  if (f.contains("obs.point_cloud")) batch.obs.point_cloud = f.get<T>("obs.point_cloud");
+  batch.obs.agent_pos = f.get<T>("obs.agent_pos");
+  batch.action = f.get<T>("batch.action");
+  const Tensor<T> noise = f.get<T>("loss.noise");
+  const std::vector<int64_t> index = f.get<int64_t>("loss.solver_indices").to_vector();
+  DistillationLossOptions<T> lo;
+  lo.noise = &noise;
+  lo.solver_indices = &index;
+  student.zero_grad();
+  LossTerms<T> terms = cd.loss(student, batch, lo);
+  terms.loss.backward();
+  auto scalar_err = [](double a, double e) { return std::abs(a - e) / std::max(std::abs(e), 1e-30); };
+  report("L_distill", scalar_err(terms.diffusion_loss, f.get<T>("loss.distill").data()[0]), Tol<T>::single);
+  report("loss total", scalar_err(terms.loss.value().item(), f.get<T>("loss.total").data()[0]), Tol<T>::single);
+  if (sc.uses_foresight())
+    report("L_cons", scalar_err(terms.consistency_loss, f.get<T>("loss.consistency").data()[0]), Tol<T>::single);
+  // Gradients reach the student's U-Net (and head) only: the encoder is the teacher's, frozen.
+  const auto trainable = ConsistencyDistillation<T>::trainable_parameters(student);
+  double global = 0;
+  for (const auto& [n, v] : trainable)
+    for (T x : f.get<T>("grad." + n).to_vector()) global = std::max(global, std::abs(static_cast<double>(x)));
+  ASSERT_GT(global, 0);
+  double worst = 0;
+  for (const auto& [n, v] : trainable) {
+    ASSERT_TRUE(v.grad().defined()) << n;
+    const double err = relative_error(v.grad(), f.get<T>("grad." + n), 1e-3 * global);
+    EXPECT_LE(err, Tol<T>::grad) << "gradient of " << n;
+    worst = std::max(worst, err);
+  }
+  std::cout << "  gradients: " << trainable.size() << " tensors, worst rel err " << worst << "\n";
+  for (const auto& [n, v] : student.obs_encoder->named_parameters()) EXPECT_FALSE(v.grad().defined()) << n;
+
+  // One target update: target = d target + (1 - d) student.
+  {
+    const std::string key = "final_conv.1.weight";
+    const Tensor<T> before = cd.target().state_dict().at(key).clone();
+    cd.update_target(student);
+    const Tensor<T> after = cd.target().state_dict().at(key), s = student.model->state_dict().at(key);
+    const T d = static_cast<T>(sc.consistency.target_ema_decay), one_minus = static_cast<T>(1.0 - sc.consistency.target_ema_decay);
+    for (int64_t i = 0; i < after.numel(); ++i)
+      ASSERT_EQ(after.data()[i], before.data()[i] * d + s.data()[i] * one_minus);
+  }
+
+  // LCM sampling: one step through predict_action, four through the schedule with the twin's draws.
+  const Tensor<T> start = f.get<T>("predict.noise");
+  SampleOptions<T> so;
+  so.initial_noise = &start;
+  const PolicyOutput<T> one = student.predict_action(batch.obs, so);
+  report("LCM 1 step action_pred", relative_error(one.action_pred, f.get<T>("predict.lcm1.action_pred")), Tol<T>::trajectory);
+  report("LCM 1 step action", relative_error(one.action, f.get<T>("predict.lcm1.action")), Tol<T>::trajectory);
+  const SamplingSchedule four = lcm_schedule(sc.noise_scheduler, sc.consistency, 4);
+  ASSERT_EQ(four.times, (std::vector<double>{99, 75, 49, 25}));
+  {
+    NoGradGuard ng;
+    const auto cond = student.encode(batch.obs, false);
+    Tensor<T> x = start.clone();
+    for (size_t i = 0; i < four.size(); ++i) {
+      const Tensor<T> out = student.denoise(Variable<T>(x), Tensor<T>::full({x.size(0)}, static_cast<T>(four.times[i])), cond).value();
+      const Tensor<T> z = i + 1 < four.size() ? f.get<T>("predict.lcm4.step_noise." + std::to_string(i)) : Tensor<T>();
+      x = apply_reverse_step(four.rule, four.factors[i], out, x, nullptr, z.defined() ? &z : nullptr, "test").prev_sample;
+    }
+    const PolicyOutput<T> out = student.finish(x);
+      // Between LCM steps the factors fold sqrt(abar_next) into c_out and c_skip (one float32 rounding
+    // diffusers does not make): a float32 ulp of a coefficient, above the double tolerance.
+    report("LCM 4 steps action_pred", relative_error(out.action_pred, f.get<T>("predict.lcm4.action_pred")),
+           std::max(Tol<T>::trajectory, 1e-6));
+  }
+}
+
+class DistillationParity : public ::testing::TestWithParam<std::string> {};
+TEST_P(DistillationParity, Double) { check_distillation<double>(GetParam()); }
+TEST_P(DistillationParity, Float) { check_distillation<float>(GetParam()); }
+INSTANTIATE_TEST_SUITE_P(Cases, DistillationParity, ::testing::Values("manicm", "manicm_eps", "foresight_cd"));
+
+TEST(Distillation, MismatchedTeacherIsANamedError) {
+  PolicyConfig tc = PolicyConfig::defaults_for(PolicyKind::kDp3);
+  tc.down_dims = {16, 32};
+  tc.horizon = 4;
+  tc.n_action_steps = 3;
+  Generator gen(1);
+  auto teacher = std::make_shared<DiffusionPolicy<float>>(tc, gen);
+  PolicyConfig sc = PolicyConfig::defaults_for(PolicyKind::kManiCM);
+  sc.down_dims = {16, 48};
+  DiffusionPolicy<float> student(sc, gen);
+  try {
+    ConsistencyDistillation<float> cd(teacher, student);
+    ADD_FAILURE() << "no error";
+  } catch (const Error& e) {
+    EXPECT_NE(std::string(e.what()).find("down_dims"), std::string::npos) << e.what();
+  }
+  sc.down_dims = tc.down_dims;
+  DiffusionPolicy<float> dp3_student(tc, gen);
+  EXPECT_THROW(ConsistencyDistillation<float>(teacher, dp3_student), Error);  // not a distilled member
+  DiffusionPolicy<float> ok(sc, gen);
+  EXPECT_NO_THROW(ConsistencyDistillation<float>(teacher, ok));
+  try {
+    ok.compute_loss(PolicyBatch<float>{});
+    ADD_FAILURE() << "no error";
+  } catch (const Error& e) {  // distilled members have no loss of their own
+    EXPECT_NE(std::string(e.what()).find("distillation"), std::string::npos) << e.what();
+  }
+}
+
 // ---- loading errors name the key
 TEST(PolicyLoad, MissingKeyNamesIt) {
   GoldenPolicy<double> g(golden_path("foresight_early_f64"));
@@ -498,11 +641,17 @@ TEST(PolicyFamily, ConfigJsonIsReadableAndStrict) {
         EXPECT_NE(std::string(e.what()).find(n), std::string::npos) << j.dump() << " -> " << e.what();
     }
   };
-  expect_error({{"policy", "manicm"}}, {"config.policy", "manicm", "flowpolicy", "dp3", "foresight", "lowdim"});
+  expect_error({{"policy", "sdm"}}, {"config.policy", "sdm", "manicm", "flowpolicy", "dp3", "foresight", "lowdim"});
   // The flow generator: named members, a strict section, one spelling per member.
   expect_error({{"policy", "dp3"}, {"generator", "flow"}}, {"config.generator", "flowpolicy"});
   expect_error({{"policy", "flowpolicy"}, {"generator", "diffusion"}}, {"config.generator", "dp3"});
-  expect_error({{"policy", "foresight"}, {"generator", "consistency"}}, {"config.generator", "consistency", "flow"});
+  expect_error({{"policy", "foresight"}, {"generator", "shortcut"}}, {"config.generator", "shortcut", "flow", "consistency"});
+  expect_error({{"policy", "dp3"}, {"generator", "consistency"}}, {"config.generator", "manicm"});
+  expect_error({{"policy", "manicm"}, {"generator", "flow"}}, {"config.generator", "flowpolicy"});
+  expect_error({{"policy", "manicm"}, {"consistency", {{"solver_steps", 7}}}}, {"config.consistency.solver_steps"});
+  expect_error({{"policy", "manicm"}, {"consistency", {{"solver_noise", "x0"}}}},
+               {"config.consistency.solver_noise", "model_output", "epsilon"});
+  expect_error({{"policy", "flowpolicy"}, {"consistency", {{"sigma_data", 0.5}}}}, {"config.consistency"});
   expect_error({{"policy", "flowpolicy"}, {"flow", {{"segments", 2}}}}, {"config.flow.segments", "unknown key"});
   expect_error({{"policy", "flowpolicy"}, {"flow", {{"eps", 1.5}}}}, {"config.flow.eps"});
   expect_error({{"policy", "dp3"}, {"flow", {{"eps", 0.01}}}}, {"config.flow", "flow generator"});

@@ -6,7 +6,12 @@ float64. Each policies_<case>_<dtype>.safetensors holds every parameter by state
 the config JSON (metadata "config"), raw observations, encoder features, U-Net outputs, predict_action
 from given noise (legacy and corrected DDIM direction) and compute_loss with its parameter gradients.
 The flow cases (flowpolicy, as released and with the stop-gradient, and foresight with the flow generator)
-hold predict_action by Euler steps and the consistency flow matching loss at given times instead."""
+hold predict_action by Euler steps and the consistency flow matching loss at given times instead.
+The distillation cases (distill_<case>_<dtype>.safetensors: manicm as released and with the corrected
+solver noise, and a foresight student of a foresight teacher) hold the teacher (its parameters, its
+config as metadata "teacher_config"), the student's and the target's U-Nets moved away from it (under
+student. and target.), the distillation loss at given noise and solver indices with the student's
+gradients, and LCM sampling in 1 and 4 steps (the re-noising draws included)."""
 import json
 import os
 import sys
@@ -178,6 +183,86 @@ CASES = [
 ]
 
 
+def make_consistency_config(policy, solver_noise="model_output", injection="early"):
+    cfg = make_config(policy, injection, horizon=4, n_action_steps=3)
+    cfg["generator"] = "consistency"
+    cfg["num_inference_steps"] = 1
+    cfg["consistency"] = {"solver_steps": 10, "original_inference_steps": 50, "timestep_scaling": 10.0,
+                          "sigma_data": 0.5, "target_ema_decay": 0.95, "solver_noise": solver_noise}
+    return cfg
+
+
+def perturbed_unet(unet, gen, scale):
+    """A copy of a U-Net with every parameter moved by scale * N(0, 1) * its own spread."""
+    import copy
+    out = copy.deepcopy(unet)
+    with torch.no_grad():
+        for p in out.parameters():
+            p.add_(scale * (p.std() if p.numel() > 1 else 1.0) * torch.randn(p.shape, generator=gen, dtype=p.dtype))
+    return out
+
+
+def write_distillation(out_dir, name, teacher_cfg, student_cfg, seed, dtype):
+    teacher, d = build_case(name, teacher_cfg, seed)
+    gen = torch.Generator().manual_seed(seed + 7)
+    student = tp.Policy(student_cfg)
+    student.load_state_dict(teacher.state_dict())
+    student.normalizer = teacher.normalizer
+    student.model = perturbed_unet(teacher.model, gen, 0.05)
+    target = perturbed_unet(teacher.model, gen, 0.03)
+    for m in (teacher, student, target):
+        m.to(dtype)
+    for f in teacher.normalizer.values():
+        for k in f:
+            f[k] = f[k].to(dtype)
+    d = {k: (v.to(dtype) if v.is_floating_point() else v) for k, v in d.items()}
+    fore = student_cfg["policy"] == "foresight"
+    t = dict(teacher.state_dict())
+    t.update(teacher.normalizer_state_dict())
+    for k, v in student.model.state_dict().items():
+        t["student.model." + k] = v
+    for k, v in target.state_dict().items():
+        t["target." + k] = v
+    t["obs.point_cloud"] = d["obs_pc"]
+    t["obs.agent_pos"] = d["obs_state"]
+    t["batch.action"] = d["act"]
+    index = torch.tensor([0, 4, 9], dtype=torch.int64)  # m = 0 (the boundary), an inner step, the noisiest
+    t["loss.noise"] = d["loss_noise"]
+    t["loss.solver_indices"] = index
+    student.zero_grad()
+    l_cd, l_cons, total = tp.distillation_loss(student, teacher, target, d["obs_pc"], d["obs_state"], d["act"],
+                                               d["loss_noise"], index)
+    total.backward()
+    t["loss.distill"] = l_cd.detach().reshape(1)
+    t["loss.consistency"] = l_cons.detach().reshape(1)
+    t["loss.total"] = total.detach().reshape(1)
+    for k, p in student.model.named_parameters():
+        t["grad.model." + k] = p.grad if p.grad is not None else torch.zeros_like(p)
+    t["predict.noise"] = d["pred_noise"]
+    for steps in (1, 4):
+        student.cfg = dict(student_cfg, num_inference_steps=steps)
+        z = [torch.randn(d["pred_noise"].shape, generator=gen).to(dtype) for _ in range(steps - 1)]
+        for i, zi in enumerate(z):
+            t[f"predict.lcm{steps}.step_noise.{i}"] = zi
+        a, ap = tp.lcm_predict_action(student, d["obs_pc"], d["obs_state"], d["pred_noise"], z)
+        t[f"predict.lcm{steps}.action"] = a
+        t[f"predict.lcm{steps}.action_pred"] = ap
+    student.cfg = student_cfg
+    assert fore == (teacher_cfg["policy"] == "foresight")
+    tag = "f32" if dtype == torch.float32 else "f64"
+    save_safetensors(os.path.join(out_dir, f"distill_{name}_{tag}.safetensors"), {k: v.detach() for k, v in t.items()},
+                     {"format": "forediff-distillation/1", "config": json.dumps(student_cfg),
+                      "teacher_config": json.dumps(teacher_cfg)})
+
+
+DISTILL_CASES = [
+    ("manicm", make_config("dp3", horizon=4, n_action_steps=3), make_consistency_config("manicm"), 31),
+    ("manicm_eps", make_config("dp3", horizon=4, n_action_steps=3), make_consistency_config("manicm", "epsilon"), 32),
+    ("foresight_cd", make_config("foresight", "mid", horizon=4, n_action_steps=3),
+     make_consistency_config("foresight", injection="mid"), 33),
+]
+
+
 def main():
     out_dir = sys.argv[1] if len(sys.argv) > 1 else "."
     os.makedirs(out_dir, exist_ok=True)
@@ -185,6 +270,9 @@ def main():
     for name, cfg, seed in CASES:
         for dtype in (torch.float32, torch.float64):
             write(out_dir, name, cfg, seed, dtype)
+    for name, teacher_cfg, student_cfg, seed in DISTILL_CASES:
+        for dtype in (torch.float32, torch.float64):
+            write_distillation(out_dir, name, teacher_cfg, student_cfg, seed, dtype)
 
 
 if __name__ == "__main__":

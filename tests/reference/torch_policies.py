@@ -428,3 +428,86 @@ class Policy(nn.Module):
             return l_flow, torch.zeros((), dtype=l_flow.dtype), l_flow
         l_cons = F.mse_loss(g_hat, future)
         return l_flow, l_cons, l_flow + beta * l_cons
+
+
+# ---------------------------------------------------------------- the consistency generator (ManiCM)
+# Written from its description: consistency function f = c_skip(t) x + c_out(t) F(x, t) with prediction
+# type "sample", distilled from a DDIM teacher over K solver steps, sampled by LCM.
+def consistency_scalings(cc, t):
+    """c_skip, c_out at integer timesteps t, in float32 as ManiCM and diffusers compute them."""
+    st = torch.as_tensor(t).to(torch.float32) * cc["timestep_scaling"]
+    sd = cc["sigma_data"]
+    return sd ** 2 / (st ** 2 + sd ** 2), st / torch.sqrt(st ** 2 + sd ** 2)
+
+
+def lcm_timesteps(num_train, original, steps):
+    grid = [(i + 1) * (num_train // original) - 1 for i in range(original)][::-1]
+    picks = np.floor(np.linspace(0, original, num=steps, endpoint=False)).astype(np.int64)
+    return [grid[i] for i in picks]
+
+
+def lcm_predict_action(policy, point_cloud, agent_pos, noise, step_noises):
+    """LCM from noise: x0 = clamp(F(x, t)) (clip_sample), d = c_out x0 + c_skip x, then (but after the
+    last step) x = sqrt(abar_next) d + sqrt(1 - abar_next) z with the given z's."""
+    cfg, cc = policy.cfg, policy.cfg["consistency"]
+    ns = cfg["noise_scheduler"]
+    abar = squaredcos_alphas_cumprod(ns["num_train_timesteps"])
+    ts = lcm_timesteps(ns["num_train_timesteps"], cc["original_inference_steps"], cfg["num_inference_steps"])
+    with torch.no_grad():
+        g, g_hat, _ = policy.condition(point_cloud, agent_pos, False)
+        x = noise.clone()
+        for i, t in enumerate(ts):
+            tt = torch.full((x.shape[0],), t, dtype=x.dtype)
+            x0 = policy.denoise(x, tt, g, g_hat)
+            if ns["clip_sample"]:
+                x0 = torch.clamp(x0, -1, 1)
+            c_skip, c_out = consistency_scalings(cc, t)
+            d = c_out.to(x.dtype) * x0 + c_skip.to(x.dtype) * x
+            if i + 1 < len(ts):
+                a_next = abar[ts[i + 1]]
+                x = a_next.sqrt().to(x.dtype) * d + (1 - a_next).sqrt().to(x.dtype) * step_noises[i]
+            else:
+                x = d
+        action_pred = unnormalize(policy.normalizer["action"], x)
+        start = cfg["n_obs_steps"] - 1
+        return action_pred[:, start:start + cfg["n_action_steps"]], action_pred
+
+
+def distillation_loss(student, teacher, target, point_cloud, agent_pos, action, noise, index, beta=0.1):
+    """ManiCM's loss for solver indices `index` [B]: the student at n = (k+1) T/K - 1 against the target
+    at m = max(n - T/K, 0) after the teacher's DDIM step from n to m; encoder frozen."""
+    cfg, cc = student.cfg, student.cfg["consistency"]
+    num_train = cfg["noise_scheduler"]["num_train_timesteps"]
+    stride = num_train // cc["solver_steps"]
+    fore = student.policy == "foresight"
+    with torch.no_grad():
+        g, _, future = student.condition(point_cloud, agent_pos, fore)
+    a = normalize(student.normalizer["action"], action)
+    n = (index + 1) * stride - 1
+    m = torch.clamp(n - stride, min=0)
+    abar = squaredcos_alphas_cumprod(num_train)
+    col = lambda v: v.reshape(-1, 1, 1).to(a.dtype)  # noqa: E731
+    # add_noise takes its square roots in the sample's dtype, the solver step in float32 (its tables)
+    abar_d = abar.to(a.dtype)
+    x_n = col(abar_d[n].sqrt()) * a + col((1 - abar_d[n]).sqrt()) * noise
+    with torch.no_grad():
+        t_hat = teacher.model.feature_predictor(g) if fore else None
+        x0_t = teacher.denoise(x_n, n, g, t_hat)  # prediction type "sample"
+        if cc["solver_noise"] == "model_output":
+            eps_t = x0_t  # the released solver step is given the raw output
+        else:
+            eps_t = (x_n - col(abar[n].sqrt()) * x0_t) / col((1 - abar[n]).sqrt())
+        x_m = col(abar[m].sqrt()) * x0_t + col((1 - abar[m]).sqrt()) * eps_t
+        g_hat_target = target.feature_predictor(g) if fore else None
+        out_target = target(x_m, m, g, g_hat_target if target.injection else None)
+        skip_m, cout_m = consistency_scalings(cc, m)
+        f_target = col(skip_m) * x_m + col(cout_m) * out_target
+    g_hat = student.model.feature_predictor(g) if fore else None
+    out_s = student.denoise(x_n, n, g, g_hat)
+    skip_n, cout_n = consistency_scalings(cc, n)
+    f_student = col(skip_n) * x_n + col(cout_n) * out_s
+    l_cd = F.mse_loss(f_student, f_target)
+    if not fore:
+        return l_cd, torch.zeros((), dtype=l_cd.dtype), l_cd
+    l_cons = F.mse_loss(g_hat, future)
+    return l_cd, l_cons, l_cd + beta * l_cons

@@ -12,6 +12,7 @@
 #include <vector>
 
 #include "forediff/autograd/nn_functions.hpp"
+#include "forediff/diffusion/consistency.hpp"
 #include "forediff/diffusion/flow_matching.hpp"
 #include "forediff/diffusion/noising.hpp"
 #include "forediff/diffusion/sampling.hpp"
@@ -228,6 +229,8 @@ class DiffusionPolicy : public Module<T> {
   SamplingSchedule sampling_schedule() const {
     switch (config_.generator) {
       case GeneratorKind::kFlow: return flow_euler_schedule(config_.flow, config_.num_inference_steps);
+      case GeneratorKind::kConsistency:
+        return lcm_schedule(config_.noise_scheduler, config_.consistency, config_.num_inference_steps);
       case GeneratorKind::kDiffusion:
       default: return make_sampling_schedule(config_.noise_scheduler, config_.num_inference_steps);
     }
@@ -246,6 +249,9 @@ class DiffusionPolicy : public Module<T> {
   // beta * L_cons. Noise, timesteps (diffusion) or times (flow) not given in `opt` are drawn from its
   // generator: the noise first, then one timestep or time per sample.
   LossTerms<T> compute_loss(const PolicyBatch<T>& batch, const LossOptions<T>& opt = {}) const {
+    FOREDIFF_CHECK(config_.parts().objective != TrainingObjective::kConsistencyDistillation, "compute_loss: ",
+                   policy_kind_name(config_.policy), " with the consistency generator is trained by distillation "
+                   "from a teacher (ConsistencyDistillation, models/consistency_distillation.hpp)");
     const Tensor<T>& act = batch.action;
     FOREDIFF_CHECK(act.defined() && act.dim() == 3 && act.size(1) == config_.horizon && act.size(2) == config_.action_dim,
                    "compute_loss: action ", act.defined() ? to_string(act.shape()) : "undefined", " must be [B, ",
@@ -270,6 +276,7 @@ class DiffusionPolicy : public Module<T> {
     Variable<T> l_gen;
     switch (parts.objective) {
       case TrainingObjective::kConsistencyFlow: l_gen = flow_loss(trajectory, noise, cond, opt); break;
+      case TrainingObjective::kConsistencyDistillation:  // refused above
       case TrainingObjective::kDenoising:
       default: l_gen = denoising_loss(trajectory, noise, cond, opt); break;
     }

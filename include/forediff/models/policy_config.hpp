@@ -1,7 +1,7 @@
 // PolicyConfig: the `config` JSON object of a policy checkpoint (docs/checkpoint_format.md), shared by
 // every member of the policy family (policy_family.hpp). Reading is strict: unknown keys, wrong JSON
 // types and sizes that do not fit give forediff::Error naming the key. Absent keys take the member's
-// defaults (PolicyConfig::defaults_for): DP3's MetaWorld settings, and for flowpolicy the FlowPolicy
+// defaults (PolicyConfig::defaults_for): DP3's MetaWorld settings, and for flowpolicy and manicm their
 // lineage's horizon 4 and single step.
 #pragma once
 
@@ -13,6 +13,7 @@
 #include <nlohmann/json.hpp>
 
 #include "forediff/core/error.hpp"
+#include "forediff/diffusion/consistency.hpp"
 #include "forediff/diffusion/flow_matching.hpp"
 #include "forediff/diffusion/scheduler_config.hpp"
 #include "forediff/models/policy_family.hpp"
@@ -81,21 +82,23 @@ struct PolicyConfig {
   GeneratorKind generator = GeneratorKind::kDiffusion;
   SchedulerConfig noise_scheduler = SchedulerConfig::dp3_published();  // the diffusion generator's
   FlowMatchingConfig flow;                                              // the flow generator's
+  ConsistencyConfig consistency;                                        // the consistency generator's
   ForesightConfig foresight;
 
-  // A member's config before any key is read. flowpolicy takes FlowPolicy's flowpolicy.yaml: horizon 4
-  // and n_obs_steps 2, one Euler step, the var_est head; its n_action_steps 4 executes the 3 steps a
-  // horizon of 4 holds after the observed ones (action_pred[:, 1:5]), so 3 is what is set here.
+  // A member's config before any key is read. flowpolicy and manicm take their lineage's settings
+  // (flowpolicy.yaml, dp3_cm.yaml): horizon 4 and n_obs_steps 2, one step (Euler, LCM), and for
+  // flowpolicy the var_est head. Their n_action_steps 4 executes the 3 steps a horizon of 4 holds after
+  // the observed ones (action_pred[:, 1:5]), so 3 is what is set here.
   static PolicyConfig defaults_for(PolicyKind kind) {
     PolicyConfig c;
     c.policy = kind;
     c.generator = policy_kind_info(kind).generator;
-    if (c.generator == GeneratorKind::kFlow) c.num_inference_steps = 1;
-    if (kind == PolicyKind::kFlowPolicy) {
+    if (c.generator != GeneratorKind::kDiffusion) c.num_inference_steps = 1;
+    if (kind == PolicyKind::kFlowPolicy || kind == PolicyKind::kManiCM) {
       c.horizon = 4;
       c.n_action_steps = 3;
-      c.flow.var_est_hidden_dim = 512;
     }
+    if (kind == PolicyKind::kFlowPolicy) c.flow.var_est_hidden_dim = 512;
     return c;
   }
 
@@ -156,18 +159,27 @@ struct PolicyConfig {
     const int64_t multiple = int64_t(1) << (down_dims.size() - 1);
     FOREDIFF_CHECK(horizon % multiple == 0, "config.horizon: ", horizon, " must be divisible by ", multiple,
                    " (the U-Net halves it ", down_dims.size() - 1, " times)");
-    // One spelling per member: DP3 with the flow generator is flowpolicy, and flowpolicy without it is dp3.
-    FOREDIFF_CHECK(!(policy == PolicyKind::kDp3 && generator == GeneratorKind::kFlow),
-                   "config.generator: dp3 with the flow generator is the member \"flowpolicy\"");
-    FOREDIFF_CHECK(!(policy == PolicyKind::kFlowPolicy && generator != GeneratorKind::kFlow),
-                   "config.generator: flowpolicy generates by flow; with diffusion it is the member \"dp3\"");
+    // One spelling per member: DP3 with another generator is flowpolicy or manicm, and they with DP3's
+    // diffusion are dp3.
+    for (const PolicyKindInfo& k : policy_kinds()) {
+      const bool dp3_like = k.observation == ObservationKind::kPointCloud && !k.foresight_head;
+      if (!dp3_like || k.kind == policy || generator != k.generator) continue;
+      if (policy == PolicyKind::kDp3 || policy_kind_info(policy).generator != GeneratorKind::kDiffusion)
+        fail("config.generator: ", policy_kind_name(policy), " with the ", generator_kind_name(generator),
+             " generator is the member \"", k.name, "\"");
+    }
     if (generator == GeneratorKind::kDiffusion)
       FOREDIFF_CHECK(num_inference_steps > 0 && num_inference_steps <= noise_scheduler.num_train_timesteps,
                      "config.num_inference_steps: must lie in [1, num_train_timesteps = ",
                      noise_scheduler.num_train_timesteps, "], got ", num_inference_steps);
     else
       FOREDIFF_CHECK(num_inference_steps > 0, "config.num_inference_steps: must be positive, got ", num_inference_steps);
-    flow.validate();
+    if (generator == GeneratorKind::kFlow) flow.validate();
+    if (generator == GeneratorKind::kConsistency) consistency.validate(noise_scheduler.num_train_timesteps);
+    if (generator == GeneratorKind::kConsistency)
+      FOREDIFF_CHECK(num_inference_steps <= consistency.original_inference_steps, "config.num_inference_steps: ",
+                     num_inference_steps, " LCM steps do not fit consistency.original_inference_steps = ",
+                     consistency.original_inference_steps);
     const auto& f = foresight;
     FOREDIFF_CHECK(std::isfinite(f.beta) && f.beta >= 0 && std::isfinite(f.beta_start) && f.beta_start > 0 &&
                        f.ramp_epochs > 0,
@@ -192,10 +204,9 @@ struct PolicyConfig {
                      {"cond_predict_scale", cond_predict_scale},
                      {"num_inference_steps", num_inference_steps},
                      {"noise_scheduler", noise_scheduler.to_json()}};
-    if (generator == GeneratorKind::kFlow) {
-      j["generator"] = generator;
-      j["flow"] = flow.to_json();
-    }
+    if (generator != GeneratorKind::kDiffusion) j["generator"] = generator;
+    if (generator == GeneratorKind::kFlow) j["flow"] = flow.to_json();
+    if (generator == GeneratorKind::kConsistency) j["consistency"] = consistency.to_json();
     if (uses_foresight())
       j["foresight"] = {{"injection", foresight.injection},     {"beta", foresight.beta},
                         {"beta_schedule", foresight.beta_schedule}, {"beta_start", foresight.beta_start},
@@ -212,7 +223,7 @@ struct PolicyConfig {
       kind = parse_policy_kind(v.get<std::string>());
     }
     PolicyConfig c = defaults_for(kind);
-    bool steps_given = false, flow_given = false;
+    bool steps_given = false, flow_given = false, consistency_given = false;
     auto get_int = [](const nlohmann::json& v, const std::string& key) {
       FOREDIFF_CHECK(v.is_number_integer(), "config.", key, ": expected an integer, got ", v.type_name(), " ", v.dump());
       return v.get<int64_t>();
@@ -256,6 +267,8 @@ struct PolicyConfig {
       else if (k == "generator") c.generator = parse_generator_kind(get_string(v, k));
       else if (k == "noise_scheduler") c.noise_scheduler = SchedulerConfig::from_json(v);
       else if (k == "flow") c.flow = FlowMatchingConfig::from_json(v, c.flow), flow_given = true;
+      else if (k == "consistency")
+        c.consistency = ConsistencyConfig::from_json(v, c.consistency), consistency_given = true;
       else if (k == "foresight") {
         FOREDIFF_CHECK(v.is_object(), "config.foresight: expected a JSON object, got ", v.type_name());
         for (auto f = v.begin(); f != v.end(); ++f) {
@@ -273,10 +286,14 @@ struct PolicyConfig {
         fail("config.", k, ": unknown key");
       }
     }
-    // A flow generator chosen by key samples in one step unless told otherwise, as flowpolicy does.
-    if (c.generator == GeneratorKind::kFlow && !steps_given) c.num_inference_steps = 1;
+    // A flow or consistency generator chosen by key samples in one step unless told otherwise, as
+    // flowpolicy and manicm do.
+    if (c.generator != GeneratorKind::kDiffusion && !steps_given) c.num_inference_steps = 1;
     FOREDIFF_CHECK(!flow_given || c.generator == GeneratorKind::kFlow,
                    "config.flow: only a flow generator reads it (config.generator is \"", c.generator, "\")");
+    FOREDIFF_CHECK(!consistency_given || c.generator == GeneratorKind::kConsistency,
+                   "config.consistency: only a consistency generator reads it (config.generator is \"", c.generator,
+                   "\")");
     c.validate();
     return c;
   }

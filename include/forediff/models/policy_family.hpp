@@ -2,10 +2,11 @@
 //   - an observation encoder: the robot state alone, or DP3's point-cloud encoder (plus the state MLP);
 //   - a conditioning: the global condition G, optionally with ForeDiffusion's foresight head G_hat and
 //     the residual blocks it enters;
-//   - a generator: a diffusion sampler (the one the scheduler config names) or FlowPolicy's flow, run for
-//     num_inference_steps steps (DiffusionPolicy::sampling_schedule turns it into the sampling loop);
-//   - a training objective, the generator's own (denoising, consistency flow matching), plus L_cons
-//     wherever there is a foresight head.
+//   - a generator: a diffusion sampler (the one the scheduler config names), FlowPolicy's flow or
+//     ManiCM's consistency model, run for num_inference_steps steps (DiffusionPolicy::sampling_schedule
+//     turns it into the sampling loop);
+//   - a training objective, the generator's own (denoising, consistency flow matching, consistency
+//     distillation from a teacher), plus L_cons wherever there is a foresight head.
 // A config's "policy" names a member (PolicyKind); the policy, the trainer, the inference plan and the
 // tools ask for the member's parts, never for its name. A new member is a row in policy_kinds() and,
 // where it brings a new part, a case where that part is built.
@@ -18,30 +19,38 @@
 
 #include <nlohmann/json.hpp>
 
+#include "forediff/core/enum_names.hpp"
 #include "forediff/core/error.hpp"
 
 namespace forediff {
 
-enum class PolicyKind { kLowDim, kDp3, kForeDiffusion, kFlowPolicy };
+enum class PolicyKind { kLowDim, kDp3, kForeDiffusion, kFlowPolicy, kManiCM };
 
 enum class ObservationKind {
   kLowDim,      // G = the n_obs_steps normalised states
   kPointCloud,  // G = DP3 encoder features (PointNet over the cloud + state MLP) of the n_obs_steps frames
 };
 
-// How actions are generated from noise: reverse diffusion with the noise_scheduler's sampler, or the
-// Euler integration of a learned velocity field (diffusion/flow_matching.hpp).
-enum class GeneratorKind { kDiffusion, kFlow };
+// How actions are generated from noise: reverse diffusion with the noise_scheduler's sampler, the Euler
+// integration of a learned velocity field (diffusion/flow_matching.hpp), or a consistency model on the
+// noise_scheduler's schedule, sampled by LCM (diffusion/consistency.hpp).
+enum class GeneratorKind { kDiffusion, kFlow, kConsistency };
 
 // The generator's training objective. A policy with a foresight head adds beta * MSE(G_hat, feature of
 // frame n_obs_steps) to it (ForeDiffusion's L_cons) whatever its generator.
 enum class TrainingObjective {
-  kDenoising,         // MSE between the U-Net output and the prediction type's target
-  kConsistencyFlow,   // FlowPolicy's segment-wise consistency flow matching
+  kDenoising,                 // MSE between the U-Net output and the prediction type's target
+  kConsistencyFlow,           // FlowPolicy's segment-wise consistency flow matching
+  kConsistencyDistillation,   // ManiCM's distillation of a diffusion teacher (models/consistency_distillation.hpp)
 };
 
 inline TrainingObjective objective_of(GeneratorKind g) {
-  return g == GeneratorKind::kFlow ? TrainingObjective::kConsistencyFlow : TrainingObjective::kDenoising;
+  switch (g) {
+    case GeneratorKind::kFlow: return TrainingObjective::kConsistencyFlow;
+    case GeneratorKind::kConsistency: return TrainingObjective::kConsistencyDistillation;
+    case GeneratorKind::kDiffusion:
+    default: return TrainingObjective::kDenoising;
+  }
 }
 
 struct PolicyKindInfo {
@@ -53,8 +62,8 @@ struct PolicyKindInfo {
   const char* summary;
 };
 
-inline const std::array<PolicyKindInfo, 4>& policy_kinds() {
-  static const std::array<PolicyKindInfo, 4> kinds{{
+inline const std::array<PolicyKindInfo, 5>& policy_kinds() {
+  static const std::array<PolicyKindInfo, 5> kinds{{
       {PolicyKind::kLowDim, "lowdim", ObservationKind::kLowDim, false, GeneratorKind::kDiffusion,
        "Diffusion Policy on the robot state only"},
       {PolicyKind::kDp3, "dp3", ObservationKind::kPointCloud, false, GeneratorKind::kDiffusion,
@@ -63,6 +72,8 @@ inline const std::array<PolicyKindInfo, 4>& policy_kinds() {
        "ForeDiffusion: DP3 with the foresight head and the dual loss"},
       {PolicyKind::kFlowPolicy, "flowpolicy", ObservationKind::kPointCloud, false, GeneratorKind::kFlow,
        "FlowPolicy: DP3's encoder and U-Net trained by consistency flow matching, sampled in one Euler step"},
+      {PolicyKind::kManiCM, "manicm", ObservationKind::kPointCloud, false, GeneratorKind::kConsistency,
+       "ManiCM: a DP3 teacher distilled into a consistency model, sampled in one LCM step"},
   }};
   return kinds;
 }
@@ -89,26 +100,6 @@ inline std::ostream& operator<<(std::ostream& os, PolicyKind kind) { return os <
 // Written as its name (reading goes through parse_policy_kind, which rejects unknown names).
 inline void to_json(nlohmann::json& j, PolicyKind kind) { j = policy_kind_name(kind); }
 
-namespace detail {
-// An enum's config names: name_of and parse_name over one table, so the two directions cannot disagree.
-template <class E, size_t N>
-using EnumNames = std::array<std::pair<E, const char*>, N>;
-template <class E, size_t N>
-const char* name_of(const EnumNames<E, N>& names, E value) {
-  for (const auto& [v, n] : names)
-    if (v == value) return n;
-  fail("enum value ", static_cast<int>(value), " has no name");
-}
-template <class E, size_t N>
-E parse_name(const EnumNames<E, N>& names, const std::string& s, const std::string& what) {
-  std::string known;
-  for (const auto& [v, n] : names) {
-    if (s == n) return v;
-    known += std::string(known.empty() ? "" : ", ") + n;
-  }
-  fail(what, ": unknown value \"", s, "\" (expected one of ", known, ")");
-}
-}  // namespace detail
 
 // Where ForeDiffusion's G_hat enters the U-Net: "early" (the released code: every residual block sees
 // [t | G | G_hat]), "mid" (the paper's text: down blocks [t | G], mid and up blocks [t | G | G_hat]) or
@@ -146,8 +137,8 @@ inline std::ostream& operator<<(std::ostream& os, ForesightBetaSchedule s) {
 inline void to_json(nlohmann::json& j, ForesightBetaSchedule s) { j = foresight_beta_schedule_name(s); }
 
 // A config's "generator".
-inline constexpr detail::EnumNames<GeneratorKind, 2> kGeneratorKindNames{
-    {{GeneratorKind::kDiffusion, "diffusion"}, {GeneratorKind::kFlow, "flow"}}};
+inline constexpr detail::EnumNames<GeneratorKind, 3> kGeneratorKindNames{
+    {{GeneratorKind::kDiffusion, "diffusion"}, {GeneratorKind::kFlow, "flow"}, {GeneratorKind::kConsistency, "consistency"}}};
 
 inline const char* generator_kind_name(GeneratorKind g) { return detail::name_of(kGeneratorKindNames, g); }
 inline GeneratorKind parse_generator_kind(const std::string& s, const std::string& what = "config.generator") {

@@ -29,6 +29,31 @@ inline double ema_decay(const EmaOptions& o, int64_t optimization_step) {
   return std::max(o.min_value, std::min(value, o.max_value));
 }
 
+// average = average * decay + param * (1 - decay) for every parameter of two modules of the same structure
+// (decay and 1 - decay rounded to T), then every buffer copied from `model`.
+template <class T>
+void ema_update(Module<T>& average, const Module<T>& model, double decay, const char* op) {
+  const T d = static_cast<T>(decay), one_minus = static_cast<T>(1.0 - decay);
+  const auto src = model.named_parameters();
+  auto dst = average.named_parameters();
+  FOREDIFF_CHECK(src.size() == dst.size(), op, ": the model has ", src.size(), " parameters, the average ", dst.size());
+  for (size_t i = 0; i < src.size(); ++i) {
+    FOREDIFF_CHECK(src[i].first == dst[i].first && src[i].second.shape() == dst[i].second.shape(), op,
+                   ": parameter '", src[i].first, "' ", to_string(src[i].second.shape()), " does not match '",
+                   dst[i].first, "' ", to_string(dst[i].second.shape()));
+    const Tensor<T> p = src[i].second.value().contiguous();
+    Tensor<T>& e = dst[i].second.value();
+    if (!e.is_contiguous()) e = e.contiguous();
+    T* ep = e.data();
+    const T* pp = p.data();
+    for (int64_t k = 0; k < e.numel(); ++k) ep[k] = ep[k] * d + pp[k] * one_minus;
+  }
+  auto src_buf = const_cast<Module<T>&>(model).named_buffers();
+  auto dst_buf = average.named_buffers();
+  FOREDIFF_CHECK(src_buf.size() == dst_buf.size(), op, ": buffer counts differ");
+  for (size_t i = 0; i < src_buf.size(); ++i) dst_buf[i].second->copy_(*src_buf[i].second);
+}
+
 // Holds the averaged copy (Module::clone() of the model at construction). step(model):
 //   ema = ema*decay + param*(1-decay) for every parameter (decay and 1-decay rounded to T), then
 //   every buffer copied from the model (DP3 copies non-trainable tensors instead of averaging them),
@@ -53,26 +78,7 @@ class EmaModel {
 
   void step(const M& model) {
     decay_ = ema_decay(opt_, optimization_step_);
-    const T d = static_cast<T>(decay_), one_minus = static_cast<T>(1.0 - decay_);
-    const auto src = model.named_parameters();
-    auto dst = averaged_->named_parameters();
-    FOREDIFF_CHECK(src.size() == dst.size(), "EmaModel::step: the model has ", src.size(),
-                   " parameters, the average ", dst.size());
-    for (size_t i = 0; i < src.size(); ++i) {
-      FOREDIFF_CHECK(src[i].first == dst[i].first && src[i].second.shape() == dst[i].second.shape(),
-                     "EmaModel::step: parameter '", src[i].first, "' ", to_string(src[i].second.shape()),
-                     " does not match '", dst[i].first, "' ", to_string(dst[i].second.shape()));
-      const Tensor<T> p = src[i].second.value().contiguous();
-      Tensor<T>& e = dst[i].second.value();
-      if (!e.is_contiguous()) e = e.contiguous();
-      T* ep = e.data();
-      const T* pp = p.data();
-      for (int64_t k = 0; k < e.numel(); ++k) ep[k] = ep[k] * d + pp[k] * one_minus;
-    }
-    auto src_buf = const_cast<M&>(model).named_buffers();
-    auto dst_buf = averaged_->named_buffers();
-    FOREDIFF_CHECK(src_buf.size() == dst_buf.size(), "EmaModel::step: buffer counts differ");
-    for (size_t i = 0; i < src_buf.size(); ++i) dst_buf[i].second->copy_(*src_buf[i].second);
+    ema_update<T>(*averaged_, model, decay_, "EmaModel::step");
     ++optimization_step_;
   }
 

@@ -7,6 +7,7 @@
 //   counter.optim.<name>    AdamW's counters                                                   I64 [1]
 //   ema.<name>              the EMA copy's tensors (when EMA is on)                            F32
 //   counter.ema.<name>      the EMA's counters                                                 I64 [1]
+//   target.<name>           the distillation's target U-Net (when distilling)                  F32
 //   rng.train.s             the training generator's state words                               I64 [4]
 //   rng.train.has_spare     whether it holds a spare normal draw                               I64 [1]
 //   rng.train.spare         that draw                                                          F64 [1]
@@ -37,6 +38,7 @@ struct ResumeState {
   std::map<std::string, Tensor<float>> model;
   OptimizerState<float> optimizer;
   std::optional<OptimizerState<float>> ema;
+  std::map<std::string, Tensor<float>> distill_target;  // empty unless distilling
   Generator::State train_rng;
   int64_t step = 0, epoch = 0, batch_in_epoch = 0;
   std::vector<int64_t> sampler_order;  // empty: not saved
@@ -54,6 +56,7 @@ struct ResumeState {
     v.tensors("model.", s.model);
     v.optimizer("optim.", "counter.optim.", s.optimizer);
     v.optional_optimizer("ema.", "counter.ema.", s.ema);
+    v.tensors("target.", s.distill_target);
     v.rng("rng.train.", s.train_rng);
     v.counter("counter.step", s.step);
     v.counter("counter.epoch", s.epoch);

@@ -37,6 +37,9 @@ struct TrainingOptions {
   // Also keep every periodic checkpoint as checkpoint_epoch_<E>.safetensors (for the periodic
   // evaluation of DP3's protocol, docs/experiments.md).
   bool keep_epoch_checkpoints = false;
+  // The teacher checkpoint a distilled policy (the consistency generator: manicm) learns from
+  // ("distill": {"teacher": PATH}); a relative path is taken from the working directory.
+  std::optional<std::string> distill_teacher;
   // Extensions beyond DP3's yaml names:
   int64_t val_every_epochs = 1;    // DP3's training.val_every
   int64_t log_every_steps = 100;   // plain progress lines when stdout is not a terminal
@@ -120,6 +123,7 @@ struct TrainConfig {
                       {"keep_epoch_checkpoints", t.keep_epoch_checkpoints},
                       {"val_every_epochs", t.val_every_epochs},
                       {"log_every_steps", t.log_every_steps}};
+    if (t.distill_teacher) tj["distill"] = {{"teacher", *t.distill_teacher}};
     nlohmann::json dj{{"num_points", data.num_points ? nlohmann::json(*data.num_points) : nlohmann::json()},
                       {"point_cloud_key", data.point_cloud_key},
                       {"state_key", data.state_key},
@@ -205,11 +209,12 @@ struct TrainConfig {
       else if (n == "keep_epoch_checkpoints") t.keep_epoch_checkpoints = get_bool(v, k);
       else if (n == "val_every_epochs") t.val_every_epochs = get_int(v, k, 1);
       else if (n == "log_every_steps") t.log_every_steps = get_int(v, k, 1);
+      else if (n == "distill") parse_distill(v, t);
       else
         fail("training config: ", k,
              ": unknown key (known: seed, batch_size, num_epochs, max_steps, lr, betas, eps, weight_decay, "
              "lr_scheduler, lr_warmup_steps, grad_clip_norm, ema, val_ratio, max_train_episodes, "
-             "checkpoint_every_epochs, keep_epoch_checkpoints, val_every_epochs, log_every_steps)");
+             "checkpoint_every_epochs, keep_epoch_checkpoints, val_every_epochs, log_every_steps, distill)");
     }
   }
 
@@ -234,6 +239,23 @@ struct TrainConfig {
     FOREDIFF_CHECK(t.ema.min_value >= 0 && t.ema.min_value <= t.ema.max_value && t.ema.max_value <= 1,
                    "training config: training.ema: need 0 <= min_value <= max_value <= 1, got ", t.ema.min_value,
                    " and ", t.ema.max_value);
+  }
+
+  static void parse_distill(const nlohmann::json& j, TrainingOptions& t) {
+    if (j.is_null()) {
+      t.distill_teacher.reset();
+      return;
+    }
+    check_object(j, "training.distill");
+    for (auto it = j.begin(); it != j.end(); ++it) {
+      const std::string k = "training.distill." + it.key();
+      if (it.key() == "teacher") {
+        t.distill_teacher = get_string(it.value(), k);
+        FOREDIFF_CHECK(!t.distill_teacher->empty(), "training config: ", k, ": must name a checkpoint file");
+      } else {
+        fail("training config: ", k, ": unknown key (known: teacher)");
+      }
+    }
   }
 
   static void parse_data(const nlohmann::json& j, DataOptions& d) {

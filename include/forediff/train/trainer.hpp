@@ -1,6 +1,9 @@
 // The trainer behind forediff-train: DP3's training loop (seeded shuffled mini-batches, compute_loss,
 // backward, optional gradient clipping, AdamW, LR schedule and EMA every batch) for DiffusionPolicy<float>
-// on a DP3 zarr dataset, with validation loss, atomic checkpoints and bit-identical resume. Its pieces
+// on a DP3 zarr dataset, with validation loss, atomic checkpoints and bit-identical resume. A policy with
+// the consistency generator (manicm) is distilled from the teacher checkpoint training.distill.teacher
+// names (models/consistency_distillation.hpp): the optimiser then trains its U-Net only, and the target
+// network follows after every step and is saved with the resume state. Its pieces
 // live beside it: the dataset and batches in data/policy_dataset.hpp, the resume file in
 // resume_state.hpp, the JSONL log in train_log.hpp and the progress display in progress.hpp.
 #pragma once
@@ -21,6 +24,7 @@
 #include "forediff/data/policy_dataset.hpp"
 #include "forediff/io/safetensors.hpp"
 #include "forediff/models/checkpoint.hpp"
+#include "forediff/models/consistency_distillation.hpp"
 #include "forediff/models/diffusion_policy.hpp"
 #include "forediff/optim/ema.hpp"
 #include "forediff/optim/lr_schedule.hpp"
@@ -100,10 +104,7 @@ class Trainer {
     for (int64_t s = 0; s < n; s += bs) {
       const int64_t m = std::min(bs, n - s);
       const PolicyBatch<float> b = policy_batch(gather_batch(data_, data_.val_windows, idx.data() + s, m));
-      LossOptions<float> lo;
-      lo.generator = &gen;
-      lo.epoch = static_cast<double>(epoch_);
-      total += static_cast<double>(policy_->compute_loss(b, lo).loss.value().item()) * static_cast<double>(m);
+      total += static_cast<double>(loss_of(b, gen).loss.value().item()) * static_cast<double>(m);
     }
     return total / static_cast<double>(n);
   }
@@ -118,13 +119,32 @@ class Trainer {
     cfg_.policy.validate();
     Generator init(cfg_.training.seed);
     policy_ = std::make_shared<DiffusionPolicy<float>>(cfg_.policy, init);
-    policy_->normalizer().fit("action", data_.buffer["action"]);
-    policy_->normalizer().fit("agent_pos", data_.buffer["agent_pos"]);
-    if (cfg_.policy.uses_point_cloud()) policy_->normalizer().fit("point_cloud", data_.buffer["point_cloud"]);
-    policy_->train();
     const TrainingOptions& t = cfg_.training;
-    optim_ = std::make_unique<AdamW<float>>(policy_->named_parameters(),
-                                            AdamWOptions{t.lr, t.beta1, t.beta2, t.eps, t.weight_decay});
+    const bool distilled = cfg_.policy.parts().objective == TrainingObjective::kConsistencyDistillation;
+    FOREDIFF_CHECK(!distilled || t.distill_teacher, "train: ", policy_kind_name(cfg_.policy.policy), " with the ",
+                   generator_kind_name(cfg_.policy.generator), " generator is distilled from a teacher: set "
+                   "training.distill.teacher to a dp3 or foresight checkpoint");
+    FOREDIFF_CHECK(distilled || !t.distill_teacher, "train: training.distill.teacher is read only when distilling "
+                   "(the consistency generator, e.g. policy manicm); ", policy_kind_name(cfg_.policy.policy),
+                   " trains from scratch");
+    if (distilled) {
+      std::shared_ptr<DiffusionPolicy<float>> teacher;
+      try {
+        teacher = load_policy_checkpoint<float>(*t.distill_teacher).policy;
+      } catch (const Error& e) {
+        fail("train: training.distill.teacher: ", e.what());
+      }
+      // The student takes the teacher's weights and normaliser (the teacher was trained on them).
+      distill_ = std::make_unique<ConsistencyDistillation<float>>(teacher, *policy_);
+    } else {
+      policy_->normalizer().fit("action", data_.buffer["action"]);
+      policy_->normalizer().fit("agent_pos", data_.buffer["agent_pos"]);
+      if (cfg_.policy.uses_point_cloud()) policy_->normalizer().fit("point_cloud", data_.buffer["point_cloud"]);
+    }
+    policy_->train();
+    optim_ = std::make_unique<AdamW<float>>(
+        distill_ ? ConsistencyDistillation<float>::trainable_parameters(*policy_) : policy_->named_parameters(),
+        AdamWOptions{t.lr, t.beta1, t.beta2, t.eps, t.weight_decay});
     if (t.ema_enabled) ema_ = std::make_unique<EmaModel<float, DiffusionPolicy<float>>>(*policy_, t.ema);
     const int64_t n = static_cast<int64_t>(data_.train_windows.size());
     steps_per_epoch_ = (n + t.batch_size - 1) / t.batch_size;  // DP3's loader keeps the last partial batch
@@ -147,6 +167,20 @@ class Trainer {
   }
 
   bool interrupt_requested() const { return opt_.interrupt_flag && *opt_.interrupt_flag; }
+
+  // The training objective on a batch: the policy's own loss, or the distillation's.
+  LossTerms<float> loss_of(const PolicyBatch<float>& batch, Generator& gen) const {
+    if (distill_) {
+      DistillationLossOptions<float> o;
+      o.generator = &gen;
+      o.epoch = static_cast<double>(epoch_);
+      return distill_->loss(*policy_, batch, o);
+    }
+    LossOptions<float> o;
+    o.generator = &gen;
+    o.epoch = static_cast<double>(epoch_);
+    return policy_->compute_loss(batch, o);
+  }
 
   TrainResult loop() {
     TrainResult res;
@@ -203,10 +237,7 @@ class Trainer {
     const double lr = schedule_.lr(t.lr, step_);
     optim_->set_lr(lr);
     policy_->zero_grad();
-    LossOptions<float> lo;
-    lo.generator = &train_gen_;
-    lo.epoch = static_cast<double>(epoch_);
-    LossTerms<float> terms = policy_->compute_loss(batch, lo);
+    LossTerms<float> terms = loss_of(batch, train_gen_);
     const double loss = terms.loss.value().item();
     if (!std::isfinite(loss) || !std::isfinite(terms.diffusion_loss) ||
         !std::isfinite(terms.consistency_loss))
@@ -228,6 +259,7 @@ class Trainer {
       stop_non_finite(
           detail::concat_message("the gradient norm is ", *grad_norm, " (the loss is ", loss, ")"));
     optim_->step();
+    if (distill_) distill_->update_target(*policy_);
     if (ema_) ema_->step(*policy_);
     nlohmann::json line{{"step", step_},
                         {"epoch", epoch_},
@@ -263,6 +295,7 @@ class Trainer {
     state.model = policy_->full_state_dict();
     state.optimizer = optim_->state();
     if (ema_) state.ema = ema_->state();
+    if (distill_) state.distill_target = distill_->target().state_dict();
     state.train_rng = train_gen_.state();
     state.step = step_;
     state.epoch = epoch_;
@@ -297,6 +330,7 @@ class Trainer {
       policy_->normalizer().load_state_dict(normalizer, "normalizer.");
       optim_->load_state(state.optimizer);
       if (ema_) ema_->load_state(state.ema ? *state.ema : OptimizerState<float>{});
+      if (distill_) load_state_dict(distill_->target(), state.distill_target, LoadOptions{});
     } catch (const Error& e) {
       fail(resume_path(), ": ", e.what());
     }
@@ -328,6 +362,7 @@ class Trainer {
   std::shared_ptr<DiffusionPolicy<float>> policy_;
   std::unique_ptr<AdamW<float>> optim_;
   std::unique_ptr<EmaModel<float, DiffusionPolicy<float>>> ema_;
+  std::unique_ptr<ConsistencyDistillation<float>> distill_;  // set when distilling
   LrSchedule schedule_;
   Generator train_gen_;
   std::vector<int64_t> order_;
