@@ -1,6 +1,7 @@
 // The trainer: configuration parsing and errors, bit-identical resume after SIGINT, the NaN stop, and
-// small DP3 / ForeDiffusion policies learning a synthetic zarr dataset (actions a smooth function of
-// the state) well enough to beat the mean action on held-out episodes by far.
+// small DP3 / ForeDiffusion / FlowPolicy policies learning a synthetic zarr dataset (actions a smooth
+// function of the state) well enough to beat the mean action on held-out episodes by far; ManiCM
+// distilled from a trained DP3 teacher the same way, resumed bit-identically, and its errors.
 #include <gtest/gtest.h>
 
 #include <cmath>
@@ -344,38 +345,15 @@ TEST_F(SingleThread, NonFiniteGradientStopsAndKeepsLastGoodCheckpoint) {
   }
 }
 
-// Trains a small policy and checks the loss falls and held-out actions beat the mean action by far.
-void train_and_check(const std::string& policy, const std::string& tag) {
-  const std::string data = write_dataset(tag + "_data");
-  TrainerOptions o;
-  o.progress = ProgressMode::kNone;
-  Trainer trainer(TrainConfig::from_json(small_config(policy, 300)), data, temp_dir(tag + "_run"), o);
-  const TrainResult r = trainer.run();
-  ASSERT_EQ(r.steps, 300);
-  const auto log = read_log(trainer.log_path());
-  double first = 0, last = 0;
-  int nf = 0, nl = 0;
-  for (const auto& l : log) {
-    if (!l.contains("loss")) continue;
-    const int64_t s = l["step"];
-    if (s < 5) first += l["loss"].get<double>(), ++nf;
-    if (s >= 280) last += l["loss"].get<double>(), ++nl;
-    EXPECT_TRUE(l.contains("diffusion_loss") && l.contains("consistency_loss") && l.contains("beta") &&
-                l.contains("lr"));
-  }
-  first /= nf, last /= nl;
-  EXPECT_LT(last, 0.25 * first) << policy << ": loss " << first << " -> " << last;
-  ASSERT_TRUE(r.val_loss);
-
-  // Held-out episode: the EMA policy's whole predicted trajectory against the truth.
-  const PreparedDataset& d = trainer.dataset();
+// The held-out error of a policy's whole predicted trajectory against that of the mean action.
+double heldout_error_ratio(const PreparedDataset& d, const DiffusionPolicy<float>& policy) {
   std::vector<int64_t> idx;
   for (size_t i = 0; i < d.val_windows.size(); ++i) idx.push_back(int64_t(i));
   const PolicyBatch<float> batch = policy_batch(gather_batch(d, d.val_windows, idx.data(), int64_t(idx.size())));
   Generator gen(11);
   SampleOptions<float> so;
   so.generator = &gen;
-  const PolicyOutput<float> out = trainer.ema_policy().predict_action(batch.obs, so);
+  const PolicyOutput<float> out = policy.predict_action(batch.obs, so);
   const Tensor<float>& all = d.buffer["action"];
   std::vector<double> mean(2, 0.0);
   for (int64_t f = 0; f < all.size(0); ++f)
@@ -387,11 +365,142 @@ void train_and_check(const std::string& policy, const std::string& tag) {
     err += std::pow(pred.data()[k] - truth, 2);
     base += std::pow(mean[k % 2] - truth, 2);
   }
-  EXPECT_LT(err, 0.1 * base) << policy << ": held-out MSE " << err / pred.numel() << " vs mean action "
-                             << base / pred.numel();
+  return err / base;
+}
+
+// The mean logged loss over the first 5 steps and over the last 20.
+std::pair<double, double> first_and_last_loss(const std::string& log_path, int64_t steps) {
+  double first = 0, last = 0;
+  int nf = 0, nl = 0;
+  for (const auto& l : read_log(log_path)) {
+    if (!l.contains("loss")) continue;
+    const int64_t s = l["step"];
+    if (s < 5) first += l["loss"].get<double>(), ++nf;
+    if (s >= steps - 20) last += l["loss"].get<double>(), ++nl;
+    EXPECT_TRUE(l.contains("diffusion_loss") && l.contains("consistency_loss") && l.contains("beta") &&
+                l.contains("lr"));
+  }
+  return {first / nf, last / nl};
+}
+
+// Trains a small policy and checks the loss falls and held-out actions beat the mean action by far
+// (their error below max_ratio of the mean action's).
+void train_and_check(const std::string& policy, const std::string& tag, double max_ratio = 0.1) {
+  const std::string data = write_dataset(tag + "_data");
+  TrainerOptions o;
+  o.progress = ProgressMode::kNone;
+  Trainer trainer(TrainConfig::from_json(small_config(policy, 300)), data, temp_dir(tag + "_run"), o);
+  const TrainResult r = trainer.run();
+  ASSERT_EQ(r.steps, 300);
+  const auto [first, last] = first_and_last_loss(trainer.log_path(), 300);
+  EXPECT_LT(last, 0.25 * first) << policy << ": loss " << first << " -> " << last;
+  ASSERT_TRUE(r.val_loss);
+  // Held-out episodes: the EMA policy's whole predicted trajectory against the truth.
+  const double ratio = heldout_error_ratio(trainer.dataset(), trainer.ema_policy());
+  std::cout << "  " << policy << ": held-out error " << ratio << " of the mean action's\n";
+  EXPECT_LT(ratio, max_ratio) << policy;
 }
 
 TEST_F(SingleThread, SmallDp3LearnsSyntheticTask) { train_and_check("dp3", "dp3"); }
 TEST_F(SingleThread, SmallForeDiffusionLearnsSyntheticTask) { train_and_check("foresight", "fd"); }
+// One Euler step of consistency flow matching learns this task more slowly than 10 DDIM steps: at the
+// same 300 steps its held-out error is a little above a tenth of the mean action's.
+TEST_F(SingleThread, SmallFlowPolicyLearnsSyntheticTask) { train_and_check("flowpolicy", "fp", 0.25); }
+
+// A small DP3 teacher, trained once for the distillation tests: its checkpoint path.
+const std::string& dp3_teacher(const std::string& data) {
+  static std::string path;
+  if (path.empty()) {
+    const std::string run = temp_dir("teacher_run");
+    Trainer(TrainConfig::from_json(small_config("dp3", 300)), data, run, quiet_options()).run();
+    path = run + "/checkpoint.safetensors";
+  }
+  return path;
+}
+
+nlohmann::json manicm_config(const std::string& teacher, int64_t steps) {
+  nlohmann::json j = small_config("manicm", steps);
+  j["training"]["distill"] = {{"teacher", teacher}};
+  j["training"]["ema"] = {{"enabled", false}};  // ManiCM evaluates the raw student
+  j["training"]["lr"] = 5e-4;
+  j["training"]["grad_clip_norm"] = 1.0;
+  return j;
+}
+
+TEST_F(SingleThread, ManiCMDistilsATeacherIntoOneStep) {
+  const std::string data = write_dataset("distill_data");
+  const std::string teacher = dp3_teacher(data);
+  Trainer trainer(TrainConfig::from_json(manicm_config(teacher, 200)), data, temp_dir("manicm_run"), quiet_options());
+  const TrainResult r = trainer.run();
+  ASSERT_EQ(r.steps, 200);
+  const LoadedPolicy<float> t = load_policy_checkpoint<float>(teacher);
+  const double teacher_ratio = heldout_error_ratio(trainer.dataset(), *t.policy);
+  const double student_ratio = heldout_error_ratio(trainer.dataset(), trainer.policy());
+  std::cout << "  held-out error of the mean action's: teacher (10 DDIM steps) " << teacher_ratio
+            << ", manicm student (1 LCM step) " << student_ratio << "\n";
+  EXPECT_LT(student_ratio, 0.1);
+  // The encoder is the teacher's, untouched; the U-Net moved.
+  const StateDict<float> ts = t.policy->state_dict(), ss = trainer.policy().state_dict();
+  bool unet_moved = false;
+  for (const auto& [n, v] : ss) {
+    if (n.rfind("obs_encoder.", 0) == 0) EXPECT_EQ(v.to_vector(), ts.at(n).to_vector()) << n;
+    if (n.rfind("model.", 0) == 0 && v.to_vector() != ts.at(n).to_vector()) unet_moved = true;
+  }
+  EXPECT_TRUE(unet_moved);
+  // The checkpoint is a one-step policy that loads by itself.
+  const LoadedPolicy<float> student = load_policy_checkpoint<float>(trainer.checkpoint_path());
+  EXPECT_EQ(student.policy->config().policy, PolicyKind::kManiCM);
+  EXPECT_EQ(student.policy->sampling_schedule().size(), 1u);
+}
+
+TEST_F(SingleThread, DistillationResumesBitIdentically) {
+  const std::string data = write_dataset("distill_data");
+  const std::string teacher = dp3_teacher(data);
+  const nlohmann::json j = manicm_config(teacher, 12);
+  const std::string a = temp_dir("distill_a"), b = temp_dir("distill_b");
+  Trainer(TrainConfig::from_json(j), data, a, quiet_options()).run();
+  std::signal(SIGINT, on_sigint);
+  g_sigint_seen = 0;
+  TrainerOptions stop = quiet_options();
+  stop.interrupt_flag = &g_sigint_seen;
+  stop.before_step = [](int64_t step, DiffusionPolicy<float>&) {
+    if (step == 5) std::raise(SIGINT);
+  };
+  EXPECT_TRUE(Trainer(TrainConfig::from_json(j), data, b, stop).run().interrupted);
+  std::signal(SIGINT, SIG_DFL);
+  g_sigint_seen = 0;
+  EXPECT_EQ(Trainer(TrainConfig::from_json(j), data, b, quiet_options()).run(true).steps, 12);
+  for (const char* file : {"/resume.safetensors", "/checkpoint.safetensors"}) {
+    const SafetensorsFile fa = SafetensorsFile::read(a + file), fb = SafetensorsFile::read(b + file);
+    ASSERT_EQ(fa.names(), fb.names()) << file;
+    for (const auto& n : fa.names())
+      EXPECT_EQ(0, std::memcmp(fa.raw_data(n), fb.raw_data(n), fa.entry(n).end - fa.entry(n).begin))
+          << file << ": tensor " << n << " differs";
+  }
+  EXPECT_TRUE(SafetensorsFile::read(a + "/resume.safetensors").contains("target.final_conv.1.weight"));
+}
+
+TEST_F(SingleThread, DistillationErrorsNameTheTeacher) {
+  const std::string data = write_dataset("distill_data");
+  auto expect_error = [&](const nlohmann::json& j, const std::vector<std::string>& needles) {
+    try {
+      Trainer(TrainConfig::from_json(j), data, temp_dir("distill_err"), quiet_options()).run();
+      ADD_FAILURE() << "no error";
+    } catch (const Error& e) {
+      for (const auto& n : needles) EXPECT_NE(std::string(e.what()).find(n), std::string::npos) << e.what();
+    }
+  };
+  nlohmann::json j = small_config("manicm", 5);
+  expect_error(j, {"training.distill.teacher", "manicm"});  // no teacher
+  j["training"]["distill"] = {{"teacher", temp_dir("nowhere") + "/missing.safetensors"}};
+  expect_error(j, {"training.distill.teacher", "missing.safetensors"});
+  const std::string teacher = dp3_teacher(data);
+  j["training"]["distill"] = {{"teacher", teacher}};
+  j["policy"]["down_dims"] = {16, 32, 48};  // not the teacher's U-Net
+  expect_error(j, {"down_dims", "teacher", "student"});
+  nlohmann::json dp3 = small_config("dp3", 5);
+  dp3["training"]["distill"] = {{"teacher", teacher}};
+  expect_error(dp3, {"training.distill.teacher", "dp3"});  // a teacher for a policy trained from scratch
+}
 
 }  // namespace
