@@ -199,6 +199,25 @@ TEST(InferPlan, LowdimMatchesZooPolicy) { check_policy(small_config("lowdim"), 2
 // The flow generator plans through its sampling schedule alone: FlowPolicy's one Euler step at horizon 4
 // (with its unused var_est head), and ForeDiffusion's head on two Euler steps.
 TEST(InferPlan, FlowPolicyMatchesZooPolicy) { check_policy(small_config("flowpolicy"), 2); }
+// The consistency generator: ManiCM's one LCM step, and four steps whose re-noising draws come from the
+// generator in the policy's order.
+TEST(InferPlan, ManiCMMatchesZooPolicy) { check_policy(small_config("manicm"), 2); }
+TEST(InferPlan, ManiCMFourStepsMatchZooPolicy) {
+  PolicyConfig c = small_config("manicm");
+  c.num_inference_steps = 4;
+  const Fixture f = make(c, 2, 16);
+  Generator g1(5), g2(5);
+  SampleOptions<float> so;
+  so.initial_noise = &f.noise;
+  so.generator = &g1;
+  const PolicyOutput<float> ref = f.policy->predict_action(f.obs, so);
+  PlanOptions o;
+  o.batch = 2, o.num_points = 16, o.threads = 2;
+  InferencePlan plan(*f.policy, o);
+  so.generator = &g2;
+  const auto& out = plan.predict(f.obs, so);
+  EXPECT_LE(max_abs_diff(out.action_pred, ref.action_pred) / std::max(1.0, max_abs(ref.action_pred)), kF32Tol);
+}
 TEST(InferPlan, ForesightOnFlowMatchesZooPolicy) {
   PolicyConfig c = small_config("foresight", "mid");
   c.generator = GeneratorKind::kFlow;
