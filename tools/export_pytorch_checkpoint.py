@@ -1,7 +1,7 @@
 #!/usr/bin/python3
-"""Exports a DP3, ForeDiffusion or FlowPolicy training checkpoint to a forediff policy checkpoint.
+"""Exports a DP3, ForeDiffusion, FlowPolicy or ManiCM training checkpoint to a forediff policy checkpoint.
 
-Input: the .ckpt a DP3 / ForeDiffusion / FlowPolicy workspace writes, torch.save(payload, f, pickle_module=dill)
+Input: the .ckpt a DP3 / ForeDiffusion / FlowPolicy / ManiCM workspace writes, torch.save(payload, f, pickle_module=dill)
 with payload = {'cfg': the hydra/OmegaConf config, 'state_dicts': {'model', 'ema_model', 'optimizer'},
 'pickles': {...}}. Output: one forediff policy checkpoint (docs/checkpoint_format.md), a safetensors
 file with every tensor under its PyTorch name as F32, and __metadata__ {format: forediff-policy/1,
@@ -16,7 +16,9 @@ resolved against the config root. Modules the release builds but never runs (mod
 model.pose_predictor.*) and DP3's empty `_dummy_variable` parameters are reported and dropped; FlowPolicy's
 unused model.var_est.* head is kept (the config's flow.var_est_hidden_dim records its width). FlowPolicy
 executes action_pred[:, n_obs_steps-1 : n_obs_steps-1+n_action_steps], which a horizon of 4 cuts to 3
-steps: the exported n_action_steps is the number of steps actually executed.
+steps: the exported n_action_steps is the number of steps actually executed (FlowPolicy, ManiCM). A
+ManiCM checkpoint (DP3's policy class with use_consistency_model true) exports the distilled student,
+state_dicts['model'], by default: train_cm.py never updates its ema_model.
 Anything the C++ side needs and the checkpoint lacks is an error naming the key.
 """
 import argparse
@@ -144,12 +146,14 @@ def detect_policy(cfg, override):
     text = (target + " " + name).lower()
     if "foresight" in text or "forediffusion" in text or target.endswith(".FD"):
         return "foresight"
+    if cfg.get("use_consistency_model", default=False, required=False, kind="bool"):
+        return "manicm"
     if "flowpolicy" in text or "flow_policy" in text:
         return "flowpolicy"
     if "dp3" in text:
         return "dp3"
     raise ExportError(f"config: cannot tell the policy from cfg.policy._target_ = {target!r} and cfg.name = "
-                      f"{name!r}; pass --policy dp3, foresight or flowpolicy")
+                      f"{name!r}; pass --policy dp3, foresight, flowpolicy or manicm")
 
 
 def first_dim(cfg, path):
@@ -218,6 +222,17 @@ def translate_config(cfg, args):
     if stype == "ddpm":
         sched["variance_type"] = cfg.get(ns + "variance_type", default="fixed_small", required=False, kind="str")
     out["noise_scheduler"] = sched
+    if policy == "manicm":
+        # policy/dp3.py samples the distilled student with its LCMScheduler for num_inference_timesteps steps.
+        out["generator"] = "consistency"
+        out["num_inference_steps"] = cfg.get(p + "num_inference_timesteps", default=1, required=False, kind="int")
+        out["n_action_steps"] = executed_steps(out)
+        out["consistency"] = {
+            "solver_steps": 10, "timestep_scaling": 10.0, "sigma_data": 0.5, "solver_noise": "model_output",
+            "original_inference_steps": cfg.get(p + "scheduler.original_inference_steps", default=50,
+                                                required=False, kind="int"),
+            "target_ema_decay": cfg.get("training.ema_decay", default=0.95, required=False, kind="float"),
+        }
 
     if policy == "foresight":
         out["foresight"] = {
@@ -237,18 +252,23 @@ FLOW_DEFAULTS = {"eps": 1e-2, "num_segments": 2, "boundary": 1, "delta": 1e-2, "
                  "num_inference_step": 1}
 
 
+def executed_steps(out):
+    """action_pred[:, n_obs_steps-1 : n_obs_steps-1+n_action_steps], which the horizon may cut short."""
+    executed = min(out["n_action_steps"], out["horizon"] - out["n_obs_steps"] + 1)
+    if executed < 1:
+        raise ExportError(f"config: horizon {out['horizon']} leaves no action step after {out['n_obs_steps']} "
+                          "observed ones")
+    return executed
+
+
 def translate_flow(cfg, out):
     """FlowPolicy's generator keys: the flow section, its step count and the executed action steps."""
     c = "policy.Conditional_ConsistencyFM."
     kinds = {"eps": "float", "num_segments": "int", "boundary": "float", "delta": "float", "alpha": "float",
              "num_inference_step": "int"}
     v = {k: cfg.get(c + k, default=d, required=False, kind=kinds[k]) for k, d in FLOW_DEFAULTS.items()}
-    executed = min(out["n_action_steps"], out["horizon"] - out["n_obs_steps"] + 1)
-    if executed < 1:
-        raise ExportError(f"config: horizon {out['horizon']} leaves no action step after {out['n_obs_steps']} "
-                          "observed ones")
     return {
-        "n_action_steps": executed,
+        "n_action_steps": executed_steps(out),
         "generator": "flow",
         "num_inference_steps": v["num_inference_step"],
         "flow": {"eps": v["eps"], "num_segments": v["num_segments"], "boundary": float(v["boundary"]),
@@ -394,10 +414,10 @@ def summarize(names):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("checkpoint", help="DP3 / ForeDiffusion / FlowPolicy training checkpoint (.ckpt)")
+    ap.add_argument("checkpoint", help="DP3 / ForeDiffusion / FlowPolicy / ManiCM training checkpoint (.ckpt)")
     ap.add_argument("output", help="policy checkpoint to write (.safetensors)")
     ap.add_argument("--no-ema", action="store_true", help="export state_dicts['model'] instead of the EMA weights")
-    ap.add_argument("--policy", choices=["dp3", "foresight", "flowpolicy"],
+    ap.add_argument("--policy", choices=["dp3", "foresight", "flowpolicy", "manicm"],
                     help="override the policy detected from the config")
     ap.add_argument("--injection", choices=["early", "mid", "none"], default="early",
                     help="ForeDiffusion: how G_hat enters the U-Net (early = the released code's layout)")
@@ -415,7 +435,11 @@ def main(argv=None):
             raise ExportError("config: cfg is not a mapping")
         cfg = Cfg(resolve(plain, plain))
         config = translate_config(cfg, args)
-        source, state_dict = select_weights(ckpt, not args.no_ema)
+        use_ema = not args.no_ema and config["policy"] != "manicm"
+        if config["policy"] == "manicm" and not args.no_ema:
+            print("manicm: exporting state_dicts['model'], the distilled student (train_cm.py never updates "
+                  "its ema_model)")
+        source, state_dict = select_weights(ckpt, use_ema)
         tensors, dropped = split_tensors(state_dict)
         record_var_est(tensors, config)
         check_tensors(tensors, config)

@@ -5,9 +5,10 @@ with random tensors under the real parameter names and shapes for a small config
 release checkpoint also carries (ForeDiffusion's unused model.decs.* / model.pose_predictor.*, DP3's
 empty _dummy_variable parameters, an AdamW state). FlowPolicy's config is flowpolicy.yaml's (horizon 4,
 n_action_steps 4, no noise scheduler, the Conditional_ConsistencyFM block left out) and its U-Net carries
-the var_est head, which the export keeps.
+the var_est head, which the export keeps. ManiCM's is dp3_cm.yaml's (DP3's class, horizon 4,
+use_consistency_model true, an LCMScheduler beside the DDIM one, num_inference_timesteps 1).
 
-    make_fake_training_checkpoint.py OUT_PREFIX [--policy dp3|foresight|flowpolicy] [--cfg-style dict|attr|mapping]
+    make_fake_training_checkpoint.py OUT_PREFIX [--policy dp3|foresight|flowpolicy|manicm] [--cfg-style dict|attr|mapping]
 
 writes OUT_PREFIX.ckpt and, for the test to compare against, OUT_PREFIX_ema.safetensors and
 OUT_PREFIX_model.safetensors holding the tensors an export must keep (EMA and model weights).
@@ -30,6 +31,17 @@ ACTION_DIM, STATE_DIM = 3, 5
 ENC_DIM, DOWN_DIMS, KERNEL, GROUPS, DSED = 16, [16, 32], 3, 4, 8
 STATE_MLP = [64, 64]  # DP3Encoder's default; the yaml does not set it
 FLOW_HORIZON, FLOW_N_ACT, VAR_EST_HIDDEN = 4, 4, 12
+
+
+def manicm_cfg():
+    cfg = dp3_cfg("dp3")
+    cfg["horizon"], cfg["n_action_steps"] = FLOW_HORIZON, FLOW_N_ACT
+    cfg["use_consistency_model"] = True
+    pol = cfg["policy"]
+    pol["scheduler"] = dict(pol["noise_scheduler"], _target_="diffusers.schedulers.scheduling_lcm.LCMScheduler")
+    pol["num_inference_timesteps"] = 1
+    cfg["training"]["ema_decay"] = 0.95
+    return cfg
 
 
 def flowpolicy_cfg():
@@ -166,7 +178,7 @@ def unused(policy):
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("prefix")
-    ap.add_argument("--policy", choices=["dp3", "foresight", "flowpolicy"], default="dp3")
+    ap.add_argument("--policy", choices=["dp3", "foresight", "flowpolicy", "manicm"], default="dp3")
     ap.add_argument("--cfg-style", choices=["dict", "attr", "mapping"], default="dict")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--drop-cfg-key", help="dotted config key to leave out (to test the exporter's errors)")
@@ -190,7 +202,7 @@ def main():
     params[0].sum().backward()
     opt.step()
 
-    plain = flowpolicy_cfg() if args.policy == "flowpolicy" else dp3_cfg(args.policy)
+    plain = {"flowpolicy": flowpolicy_cfg, "manicm": manicm_cfg}.get(args.policy, lambda: dp3_cfg(args.policy))()
     if args.drop_cfg_key:
         *parents, leaf = args.drop_cfg_key.split(".")
         node = plain
