@@ -8,7 +8,8 @@ checkpoint with --eval-episodes closed-loop episodes, then the final policy with
 episodes on different reset seeds. Per run: the mean of the top-5 periodic success rates (top-k when
 there are fewer periods) and the plain final rate; per (task, variant, demos): mean and std over seeds.
 
-Standard library only. Resumable: every finished step leaves a JSON file under --out and is skipped
+A distilled variant (manicm, fd-cd) first runs its teacher variant (dp3-h4, fd-h4) for the same task,
+demonstrations and seed, then distils that run's final checkpoint. Standard library only. Resumable: every finished step leaves a JSON file under --out and is skipped
 on the next invocation; a run interrupted in training resumes from its resume state.
 
     tools/run_experiments.py --budget quick --tasks push --variants dp3,fd-early --seeds 0,1,2 \
@@ -46,12 +47,25 @@ VARIANTS = {
     "flowpolicy-sg": {"policy": "flowpolicy", "flow": {"stop_gradient": True}},
     "fd-flow": {"policy": "foresight", "generator": "flow", "horizon": 4, "n_action_steps": 3,
                 "foresight": {"injection": "early", "beta_schedule": "fixed"}},
+    # The 10-step teachers at that horizon, and their one-step students distilled ManiCM's way.
+    "dp3-h4": {"policy": "dp3", "horizon": 4, "n_action_steps": 3},
+    "fd-h4": {"policy": "foresight", "horizon": 4, "n_action_steps": 3,
+              "foresight": {"injection": "early", "beta_schedule": "fixed"}},
+    "manicm": {"policy": "manicm"},
+    "fd-cd": {"policy": "foresight", "generator": "consistency", "horizon": 4, "n_action_steps": 3,
+              "foresight": {"injection": "early", "beta_schedule": "fixed"}},
 }
+# Distilled variants: their teacher variant, and what the distillation changes in "training" (ManiCM's
+# recipe: the raw student evaluated, gradient clipping at 1).
+TEACHERS = {"manicm": "dp3-h4", "fd-cd": "fd-h4"}
+DISTILL_TRAINING = {"ema": {"enabled": False}, "grad_clip_norm": 1.0}
 VARIANT_LABELS = {
     "dp3": "DP3", "fd-early": "ForeDiff early", "fd-mid": "ForeDiff mid", "fd-none": "ForeDiff inj. none",
     "fd-dynamic": "ForeDiff beta dynamic", "fd-nobeta": "ForeDiff beta none (no L_cons)",
     "flowpolicy": "FlowPolicy (1 step)", "flowpolicy-sg": "FlowPolicy stop-grad (1 step)",
     "fd-flow": "ForeDiff on flow (1 step)",
+    "dp3-h4": "DP3 horizon 4", "fd-h4": "ForeDiff early horizon 4",
+    "manicm": "ManiCM (1 step, from DP3 h4)", "fd-cd": "ForeDiff distilled (1 step, from ForeDiff h4)",
 }
 
 # --budget presets; any flag given on the command line wins over its preset value.
@@ -135,6 +149,8 @@ class Runner:
         self.env = dict(os.environ, OMP_NUM_THREADS=str(a.threads))
         self.demo_locks = {}
         self.demo_lock_guard = threading.Lock()
+        self.run_locks = {}  # one run at a time per run folder (a teacher may be asked for twice)
+        self.run_lock_guard = threading.Lock()
         self.stopped = False  # set when a tool was interrupted (Ctrl-C): start nothing new
 
     def check_stop(self):
@@ -194,8 +210,10 @@ class Runner:
     def run_dir(self, task, variant, n, seed):
         return os.path.join(self.a.out, "runs", task, f"demos{n}", variant, f"seed{seed}")
 
-    def train_config(self, variant, seed):
+    def train_config(self, variant, seed, teacher=None):
         cfg = deep_merge(self.base, {"policy": VARIANTS[variant]})
+        if teacher:
+            cfg = deep_merge(cfg, {"training": dict(DISTILL_TRAINING, distill={"teacher": teacher})})
         t = cfg.setdefault("training", {})
         t.update({"seed": seed, "num_epochs": self.a.epochs, "checkpoint_every_epochs": self.a.eval_every,
                   "keep_epoch_checkpoints": True, "val_every_epochs": self.a.eval_every})
@@ -206,7 +224,7 @@ class Runner:
             cfg["policy"]["foresight"].setdefault("ramp_epochs", max(1, round(self.a.epochs / 3)))
         return cfg
 
-    def train(self, task, variant, n, seed, data):
+    def train(self, task, variant, n, seed, data, teacher=None):
         d = self.run_dir(task, variant, n, seed)
         done = os.path.join(d, "train_done.json")
         if os.path.exists(done):
@@ -214,7 +232,7 @@ class Runner:
         self.check_stop()
         os.makedirs(d, exist_ok=True)
         cfg_path = os.path.join(d, "train.json")
-        write_json(cfg_path, self.train_config(variant, seed))
+        write_json(cfg_path, self.train_config(variant, seed, teacher))
         argv = [self.tool("forediff-train"), "--config", cfg_path, "--data", data, "--out", d,
                 "--threads", str(self.a.threads)]
         resumed = os.path.exists(os.path.join(d, "resume.safetensors"))
@@ -243,9 +261,20 @@ class Runner:
         return res
 
     def run_one(self, task, variant, n, seed):
+        d = self.run_dir(task, variant, n, seed)
+        with self.run_lock_guard:
+            lock = self.run_locks.setdefault(d, threading.Lock())
+        with lock:
+            return self.run_one_locked(task, variant, n, seed)
+
+    def run_one_locked(self, task, variant, n, seed):
         self.check_stop()
         data = self.ensure_demos(task, n)
-        info = self.train(task, variant, n, seed, data)
+        teacher = None
+        if variant in TEACHERS:
+            self.run_one(task, TEACHERS[variant], n, seed)
+            teacher = os.path.join(self.run_dir(task, TEACHERS[variant], n, seed), "checkpoint.safetensors")
+        info = self.train(task, variant, n, seed, data, teacher)
         d = self.run_dir(task, variant, n, seed)
         ev = os.path.join(d, "evals")
         os.makedirs(ev, exist_ok=True)
