@@ -24,6 +24,7 @@
 #include "forediff/diffusion/reverse_step.hpp"
 #include "forediff/diffusion/schedule.hpp"
 #include "forediff/diffusion/scheduler_config.hpp"
+#include "forediff/io/json.hpp"
 
 namespace forediff {
 
@@ -69,27 +70,20 @@ struct ConsistencyConfig {
   }
 
   static ConsistencyConfig from_json(const nlohmann::json& j, ConsistencyConfig base) {
-    FOREDIFF_CHECK(j.is_object(), "config.consistency: expected a JSON object, got ", j.type_name());
-    auto number = [](const nlohmann::json& v, const std::string& k) {
-      FOREDIFF_CHECK(v.is_number(), "config.consistency.", k, ": expected a number, got ", v.type_name());
-      return v.get<double>();
-    };
-    auto integer = [](const nlohmann::json& v, const std::string& k) {
-      FOREDIFF_CHECK(v.is_number_integer(), "config.consistency.", k, ": expected an integer, got ", v.type_name());
-      return v.get<int64_t>();
-    };
+    const std::string ctx = "config.consistency";
+    FOREDIFF_CHECK(j.is_object(), ctx, ": expected a JSON object, got ", j.type_name());
     for (auto it = j.begin(); it != j.end(); ++it) {
       const std::string& k = it.key();
       const nlohmann::json& v = it.value();
-      if (k == "solver_steps") base.solver_steps = integer(v, k);
-      else if (k == "original_inference_steps") base.original_inference_steps = integer(v, k);
-      else if (k == "timestep_scaling") base.timestep_scaling = number(v, k);
-      else if (k == "sigma_data") base.sigma_data = number(v, k);
-      else if (k == "target_ema_decay") base.target_ema_decay = number(v, k);
-      else if (k == "solver_noise") {
-        FOREDIFF_CHECK(v.is_string(), "config.consistency.solver_noise: expected a string, got ", v.type_name());
-        base.solver_noise = detail::parse_name(kSolverNoiseNames, v.get<std::string>(), "config.consistency.solver_noise");
-      } else
+      if (k == "solver_steps") base.solver_steps = detail::json_convert<int64_t>(v, k, ctx);
+      else if (k == "original_inference_steps") base.original_inference_steps = detail::json_convert<int64_t>(v, k, ctx);
+      else if (k == "timestep_scaling") base.timestep_scaling = detail::json_convert<double>(v, k, ctx);
+      else if (k == "sigma_data") base.sigma_data = detail::json_convert<double>(v, k, ctx);
+      else if (k == "target_ema_decay") base.target_ema_decay = detail::json_convert<double>(v, k, ctx);
+      else if (k == "solver_noise")
+        base.solver_noise = detail::parse_name(kSolverNoiseNames, detail::json_convert<std::string>(v, k, ctx),
+                                               ctx + ".solver_noise");
+      else
         fail("config.consistency.", k, ": unknown key (known: solver_steps, original_inference_steps, "
              "timestep_scaling, sigma_data, target_ema_decay, solver_noise)");
     }

@@ -24,6 +24,7 @@
 #include "forediff/core/error.hpp"
 #include "forediff/core/tensor.hpp"
 #include "forediff/diffusion/reverse_step.hpp"
+#include "forediff/io/json.hpp"
 
 namespace forediff {
 
@@ -65,28 +66,19 @@ struct FlowMatchingConfig {
 
   // Reads the keys present over `base` (strict: unknown keys and wrong types are named errors).
   static FlowMatchingConfig from_json(const nlohmann::json& j, FlowMatchingConfig base) {
-    FOREDIFF_CHECK(j.is_object(), "config.flow: expected a JSON object, got ", j.type_name());
-    auto number = [](const nlohmann::json& v, const std::string& k) {
-      FOREDIFF_CHECK(v.is_number(), "config.flow.", k, ": expected a number, got ", v.type_name());
-      return v.get<double>();
-    };
-    auto integer = [](const nlohmann::json& v, const std::string& k) {
-      FOREDIFF_CHECK(v.is_number_integer(), "config.flow.", k, ": expected an integer, got ", v.type_name());
-      return v.get<int64_t>();
-    };
+    const std::string ctx = "config.flow";
+    FOREDIFF_CHECK(j.is_object(), ctx, ": expected a JSON object, got ", j.type_name());
     for (auto it = j.begin(); it != j.end(); ++it) {
       const std::string& k = it.key();
       const nlohmann::json& v = it.value();
-      if (k == "eps") base.eps = number(v, k);
-      else if (k == "num_segments") base.num_segments = integer(v, k);
-      else if (k == "boundary") base.boundary = number(v, k);
-      else if (k == "delta") base.delta = number(v, k);
-      else if (k == "alpha") base.alpha = number(v, k);
-      else if (k == "time_scale") base.time_scale = number(v, k);
-      else if (k == "stop_gradient") {
-        FOREDIFF_CHECK(v.is_boolean(), "config.flow.stop_gradient: expected true or false, got ", v.type_name());
-        base.stop_gradient = v.get<bool>();
-      } else if (k == "var_est_hidden_dim") base.var_est_hidden_dim = integer(v, k);
+      if (k == "eps") base.eps = detail::json_convert<double>(v, k, ctx);
+      else if (k == "num_segments") base.num_segments = detail::json_convert<int64_t>(v, k, ctx);
+      else if (k == "boundary") base.boundary = detail::json_convert<double>(v, k, ctx);
+      else if (k == "delta") base.delta = detail::json_convert<double>(v, k, ctx);
+      else if (k == "alpha") base.alpha = detail::json_convert<double>(v, k, ctx);
+      else if (k == "time_scale") base.time_scale = detail::json_convert<double>(v, k, ctx);
+      else if (k == "stop_gradient") base.stop_gradient = detail::json_convert<bool>(v, k, ctx);
+      else if (k == "var_est_hidden_dim") base.var_est_hidden_dim = detail::json_convert<int64_t>(v, k, ctx);
       else
         fail("config.flow.", k, ": unknown key (known: eps, num_segments, boundary, delta, alpha, time_scale, "
              "stop_gradient, var_est_hidden_dim)");

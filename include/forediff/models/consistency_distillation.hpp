@@ -115,15 +115,7 @@ class ConsistencyDistillation {
     FOREDIFF_CHECK(cond.global_cond.size(0) == b, "distillation loss: observations have batch ",
                    cond.global_cond.size(0), ", actions ", b);
     const Tensor<T> a = student.normalizer().normalize(kActionField, act.contiguous());
-    Tensor<T> noise;
-    if (opt.noise) {
-      FOREDIFF_CHECK(opt.noise->shape() == a.shape(), "distillation loss: noise ", to_string(opt.noise->shape()),
-                     " must be ", to_string(a.shape()));
-      noise = opt.noise->contiguous();
-    } else {
-      FOREDIFF_CHECK(opt.generator, "distillation loss: give noise or a generator");
-      noise = Tensor<T>::randn(a.shape(), *opt.generator);
-    }
+    const Tensor<T> noise = detail::given_or_drawn_noise(opt.noise, a.shape(), opt.generator, "distillation loss");
     std::vector<int64_t> index;
     if (opt.solver_indices) {
       index = *opt.solver_indices;

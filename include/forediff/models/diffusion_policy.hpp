@@ -73,6 +73,20 @@ struct LossOptions {
   double epoch = 0;                                // for the dynamic beta schedule
 };
 
+namespace detail {
+// The training noise: `given` when set (checked against `shape`), else one standard normal draw per
+// element from `gen`.
+template <class T>
+Tensor<T> given_or_drawn_noise(const Tensor<T>* given, const Shape& shape, Generator* gen, const char* op) {
+  if (given) {
+    FOREDIFF_CHECK(given->shape() == shape, op, ": noise ", to_string(given->shape()), " must be ", to_string(shape));
+    return given->contiguous();
+  }
+  FOREDIFF_CHECK(gen, op, ": give noise or a generator");
+  return Tensor<T>::randn(shape, *gen);
+}
+}  // namespace detail
+
 template <class T>
 class DiffusionPolicy : public Module<T> {
  public:
@@ -263,15 +277,7 @@ class DiffusionPolicy : public Module<T> {
     FOREDIFF_CHECK(cond.global_cond.size(0) == b, "compute_loss: observations have batch ", cond.global_cond.size(0),
                    ", actions ", b);
     const Tensor<T> trajectory = normalizer_.normalize(kActionField, act.contiguous());
-    Tensor<T> noise;
-    if (opt.noise) {
-      FOREDIFF_CHECK(opt.noise->shape() == trajectory.shape(), "compute_loss: noise ", to_string(opt.noise->shape()),
-                     " must be ", to_string(trajectory.shape()));
-      noise = opt.noise->contiguous();
-    } else {
-      FOREDIFF_CHECK(opt.generator, "compute_loss: give noise or a generator");
-      noise = Tensor<T>::randn(trajectory.shape(), *opt.generator);
-    }
+    const Tensor<T> noise = detail::given_or_drawn_noise(opt.noise, trajectory.shape(), opt.generator, "compute_loss");
     LossTerms<T> terms;
     Variable<T> l_gen;
     switch (parts.objective) {
