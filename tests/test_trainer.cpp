@@ -407,15 +407,12 @@ TEST_F(SingleThread, SmallForeDiffusionLearnsSyntheticTask) { train_and_check("f
 // same 300 steps its held-out error is a little above a tenth of the mean action's.
 TEST_F(SingleThread, SmallFlowPolicyLearnsSyntheticTask) { train_and_check("flowpolicy", "fp", 0.25); }
 
-// A small DP3 teacher, trained once for the distillation tests: its checkpoint path.
-const std::string& dp3_teacher(const std::string& data) {
-  static std::string path;
-  if (path.empty()) {
-    const std::string run = temp_dir("teacher_run");
-    Trainer(TrainConfig::from_json(small_config("dp3", 300)), data, run, quiet_options()).run();
-    path = run + "/checkpoint.safetensors";
-  }
-  return path;
+// A small DP3 teacher trained for `steps` steps: its checkpoint path. The tests of the distillation's
+// mechanics (resume, errors) need a teacher of the right shape, not a good one.
+std::string dp3_teacher(const std::string& data, int64_t steps) {
+  const std::string run = temp_dir("teacher_run_" + std::to_string(steps));
+  Trainer(TrainConfig::from_json(small_config("dp3", steps)), data, run, quiet_options()).run();
+  return run + "/checkpoint.safetensors";
 }
 
 nlohmann::json manicm_config(const std::string& teacher, int64_t steps) {
@@ -429,7 +426,7 @@ nlohmann::json manicm_config(const std::string& teacher, int64_t steps) {
 
 TEST_F(SingleThread, ManiCMDistilsATeacherIntoOneStep) {
   const std::string data = write_dataset("distill_data");
-  const std::string teacher = dp3_teacher(data);
+  const std::string teacher = dp3_teacher(data, 300);
   Trainer trainer(TrainConfig::from_json(manicm_config(teacher, 200)), data, temp_dir("manicm_run"), quiet_options());
   const TrainResult r = trainer.run();
   ASSERT_EQ(r.steps, 200);
@@ -455,7 +452,7 @@ TEST_F(SingleThread, ManiCMDistilsATeacherIntoOneStep) {
 
 TEST_F(SingleThread, DistillationResumesBitIdentically) {
   const std::string data = write_dataset("distill_data");
-  const std::string teacher = dp3_teacher(data);
+  const std::string teacher = dp3_teacher(data, 5);
   const nlohmann::json j = manicm_config(teacher, 12);
   const std::string a = temp_dir("distill_a"), b = temp_dir("distill_b");
   Trainer(TrainConfig::from_json(j), data, a, quiet_options()).run();
@@ -494,7 +491,7 @@ TEST_F(SingleThread, DistillationErrorsNameTheTeacher) {
   expect_error(j, {"training.distill.teacher", "manicm"});  // no teacher
   j["training"]["distill"] = {{"teacher", temp_dir("nowhere") + "/missing.safetensors"}};
   expect_error(j, {"training.distill.teacher", "missing.safetensors"});
-  const std::string teacher = dp3_teacher(data);
+  const std::string teacher = dp3_teacher(data, 5);
   j["training"]["distill"] = {{"teacher", teacher}};
   j["policy"]["down_dims"] = {16, 32, 48};  // not the teacher's U-Net
   expect_error(j, {"down_dims", "teacher", "student"});
