@@ -5,7 +5,10 @@
 // released and with the stop-gradient, foresight on flow: Euler sampling, consistency flow matching), in
 // float and double; consistency distillation (manicm of a dp3 teacher, as released and with the corrected
 // solver noise; a foresight student of a foresight teacher): the loss, the student's gradients, the target
-// update and LCM sampling in 1 and 4 steps; plus strict loading of the full-size DP3 MetaWorld state dict
+// update and LCM sampling in 1 and 4 steps; SDM Policy's score distillation (as released, with x_g detached
+// in the fake-score loss, corrected): both losses, the generator's and the fake score's gradients of one
+// batch in a generator epoch and in one without, and the generator sampled in one step and by DDIM; plus
+// strict loading of the full-size DP3 MetaWorld state dict
 // and its error paths.
 #include <gtest/gtest.h>
 
@@ -22,6 +25,7 @@
 #include "forediff/io/safetensors.hpp"
 #include "forediff/models/consistency_distillation.hpp"
 #include "forediff/models/diffusion_policy.hpp"
+#include "forediff/models/score_distillation.hpp"
 #include "forediff/nn/state_dict.hpp"
 
 using namespace forediff;
@@ -418,6 +422,184 @@ TEST(Distillation, MismatchedTeacherIsANamedError) {
   } catch (const Error& e) {  // distilled members have no loss of their own
     EXPECT_NE(std::string(e.what()).find("distillation"), std::string::npos) << e.what();
   }
+}
+
+// ---- SDM Policy's score distillation against the twin (gen_policies.py's sdm_* files)
+// The worst relative error of each gradient tensor against the file's `prefix` + name, with a floor of
+// 1e-3 of the largest gradient under that prefix (a tensor of zeros in the file is compared absolutely).
+template <class T>
+double gradient_error(const SafetensorsFile& f, const std::string& prefix,
+                      const std::vector<std::pair<std::string, Tensor<T>>>& grads, double tol = Tol<T>::grad) {
+  double global = 0;
+  for (const auto& [n, g] : grads)
+    for (T x : f.get<T>(prefix + n).to_vector()) global = std::max(global, std::abs(static_cast<double>(x)));
+  double worst = 0;
+  for (const auto& [n, g] : grads) {
+    const Tensor<T> expected = f.get<T>(prefix + n);
+    const Tensor<T> actual = g.defined() ? g : Tensor<T>::zeros(expected.shape());
+    const double err = global > 0 ? relative_error(actual, expected, 1e-3 * global) : relative_error(actual, expected);
+    EXPECT_LE(err, tol) << prefix << n;
+    worst = std::max(worst, err);
+  }
+  return worst;
+}
+
+template <class T>
+std::vector<std::pair<std::string, Tensor<T>>> gradients_of(const NamedParameters<T>& params, const std::string& strip = "") {
+  std::vector<std::pair<std::string, Tensor<T>>> out;
+  for (const auto& [n, v] : params) out.emplace_back(n.substr(strip.size()), v.grad().defined() ? v.grad().clone() : Tensor<T>());
+  return out;
+}
+
+template <class T>
+void check_sdm(const std::string& name) {
+  const std::string full = name + "_" + Tol<T>::tag;
+  SCOPED_TRACE(full);
+  std::cout << "sdm_" << full << "\n";
+  const SafetensorsFile f = SafetensorsFile::read(std::string(FOREDIFF_GOLDEN_DIR) + "/sdm_" + full + ".safetensors");
+  const PolicyConfig tc = PolicyConfig::from_json(nlohmann::json::parse(f.metadata().at("teacher_config")));
+  const PolicyConfig sc = PolicyConfig::from_json(nlohmann::json::parse(f.metadata().at("config")));
+  Generator gen(5);
+  auto teacher = std::make_shared<DiffusionPolicy<T>>(tc, gen);
+  StateDict<T> teacher_params;
+  for (const auto& n : f.names())
+    if (is_parameter_key(n) && n.rfind("student.", 0) != 0 && n.rfind("fake.", 0) != 0)
+      teacher_params.emplace(n, f.get<T>(n));
+  ASSERT_TRUE(load_state_dict(*teacher, teacher_params, LoadOptions{}).ok());
+  teacher->normalizer().load_state_dict(tensors_under<T>(f, "normalizer.", false));
+
+  DiffusionPolicy<T> student(sc, gen);
+  ScoreDistillation<T> sd(teacher, student);
+  // The generator starts as the teacher (encoder, U-Net, normaliser), and so does the fake score.
+  for (const auto& [n, v] : student.full_state_dict()) EXPECT_EQ(relative_error(v, f.get<T>(n)), 0.0) << n;
+  for (const auto& [n, v] : sd.fake_score().state_dict()) EXPECT_EQ(relative_error(v, f.get<T>("model." + n)), 0.0) << n;
+  // Mid-training weights: the generator's and the fake score's U-Nets moved apart from the teacher's.
+  ASSERT_TRUE(load_state_dict(*student.model, tensors_under<T>(f, "student.model.", true), LoadOptions{}).ok());
+  ASSERT_TRUE(load_state_dict(sd.fake_score(), tensors_under<T>(f, "fake.", true), LoadOptions{}).ok());
+
+  PolicyBatch<T> batch;
+  batch.obs.point_cloud = f.get<T>("obs.point_cloud");
+  batch.obs.agent_pos = f.get<T>("obs.agent_pos");  // no action: SDM's losses read none
+  const Tensor<T> z = f.get<T>("loss.generator_noise"), eps = f.get<T>("loss.score_noise");
+  const std::vector<int64_t> index = f.get<int64_t>("loss.score_indices").to_vector();
+  auto scalar_err = [](double a, double e) { return std::abs(a - e) / std::max(std::abs(e), 1e-30); };
+  const NamedParameters<T> g_params = ScoreDistillation<T>::generator_parameters(student);
+  for (int64_t epoch : {0, 1}) {
+    SCOPED_TRACE("epoch " + std::to_string(epoch));
+    const std::string e = "epoch" + std::to_string(epoch) + ".";
+    student.zero_grad();
+    sd.fake_score().zero_grad();
+    ScoreDistillationLossOptions<T> lo;
+    lo.generator_noise = &z;
+    lo.score_noise = &eps;
+    lo.score_indices = &index;
+    lo.epoch = epoch;
+    const ScoreDistillationTerms<T> terms = sd.loss(student, batch, lo);
+    EXPECT_EQ(terms.updates_generator, epoch % sc.score_distillation.generator_every_epochs == 0);
+    // L_G is the square of g, a difference of two scores scaled by 1 / sigma_t^2 that differ by the
+    // fake-real gap only: the U-Net outputs' rounding reaches it amplified, as a gradient's does.
+    report("L_G", scalar_err(terms.generator_loss.value().item(), f.get<T>("loss." + e + "generator").data()[0]),
+           Tol<T>::grad);
+    report("L_D", scalar_err(terms.fake_score_loss.value().item(), f.get<T>("loss." + e + "fake_score").data()[0]),
+           Tol<T>::single);
+    int generator_steps = 0;
+    sd.backward(terms, student, [&] {
+      ++generator_steps;
+      // L_G's gradient is g / N through G: g's amplified rounding (above) in every entry.
+      const double worst = gradient_error<T>(f, "grad." + e + "step.", gradients_of(g_params), 5 * Tol<T>::grad);
+      std::cout << "  generator step gradients: worst rel err " << worst << "\n";
+    });
+    EXPECT_EQ(generator_steps, terms.updates_generator ? 1 : 0);
+    const double left = gradient_error<T>(f, "grad." + e + "left.", gradients_of(g_params));
+    const double fake = gradient_error<T>(f, "grad." + e + "fake.", gradients_of(sd.fake_score_parameters()));
+    std::cout << "  gradients left in the generator: worst rel err " << left << "; fake score's: " << fake << "\n";
+    for (const auto& [n, v] : student.obs_encoder->named_parameters()) EXPECT_FALSE(v.grad().defined()) << n;
+    for (const auto& [n, v] : sd.real_score().named_parameters()) EXPECT_FALSE(v.grad().defined()) << n;
+  }
+
+  // The generator sampled: one call at generator_timestep (clamped), and the released 10-step DDIM.
+  const Tensor<T> start = f.get<T>("predict.noise");
+  PolicyConfig one = sc, ddim = sc;
+  one.score_distillation.sampler = ScoreDistilledSampler::kOneStep;
+  one.num_inference_steps = 1;
+  ddim.score_distillation.sampler = ScoreDistilledSampler::kDdim;
+  ddim.num_inference_steps = 10;
+  for (const auto& [cfg, tag] : {std::pair<PolicyConfig, std::string>{one, "one_step"}, {ddim, "ddim"}}) {
+    DiffusionPolicy<T> p(cfg, gen);
+    p.copy_state_from(student);
+    p.normalizer() = student.normalizer();
+    EXPECT_EQ(p.sampling_schedule().size(), tag == "one_step" ? 1u : 10u);
+    SampleOptions<T> so;
+    so.initial_noise = &start;
+    const PolicyOutput<T> out = p.predict_action(batch.obs, so);
+    report(tag + " action_pred", relative_error(out.action_pred, f.get<T>("predict." + tag + ".action_pred")),
+           Tol<T>::trajectory);
+    report(tag + " action", relative_error(out.action, f.get<T>("predict." + tag + ".action")), Tol<T>::trajectory);
+  }
+}
+
+class SdmParity : public ::testing::TestWithParam<std::string> {};
+TEST_P(SdmParity, Double) { check_sdm<double>(GetParam()); }
+TEST_P(SdmParity, Float) { check_sdm<float>(GetParam()); }
+INSTANTIATE_TEST_SUITE_P(Cases, SdmParity, ::testing::Values("released", "detached", "corrected"));
+
+TEST(ScoreDistillation, ErrorsAreNamed) {
+  PolicyConfig tc = PolicyConfig::defaults_for(PolicyKind::kDp3);
+  tc.down_dims = {16, 32};
+  tc.horizon = 4;
+  tc.n_action_steps = 3;
+  Generator gen(1);
+  auto teacher = std::make_shared<DiffusionPolicy<float>>(tc, gen);
+  PolicyConfig sc = PolicyConfig::defaults_for(PolicyKind::kSdm);
+  EXPECT_EQ(sc.horizon, 4);
+  EXPECT_EQ(sc.n_action_steps, 3);
+  EXPECT_EQ(sc.num_inference_steps, 10);  // the released rollouts: 10 DDIM steps on the generator
+  sc.down_dims = {16, 48};
+  {
+    DiffusionPolicy<float> student(sc, gen);
+    try {
+      ScoreDistillation<float> sd(teacher, student);
+      ADD_FAILURE() << "no error";
+    } catch (const Error& e) {
+      EXPECT_NE(std::string(e.what()).find("down_dims"), std::string::npos) << e.what();
+    }
+  }
+  sc.down_dims = tc.down_dims;
+  DiffusionPolicy<float> dp3_student(tc, gen);
+  EXPECT_THROW(ScoreDistillation<float>(teacher, dp3_student), Error);  // not a score-distilled member
+  DiffusionPolicy<float> ok(sc, gen);
+  EXPECT_NO_THROW(ScoreDistillation<float>(teacher, ok));
+  try {
+    ok.compute_loss(PolicyBatch<float>{});
+    ADD_FAILURE() << "no error";
+  } catch (const Error& e) {
+    EXPECT_NE(std::string(e.what()).find("score distillation"), std::string::npos) << e.what();
+  }
+  // Config: strict keys, the one-step sampler takes one step, and the generator belongs to sdm.
+  auto expect_config_error = [](const nlohmann::json& j, const std::string& needle) {
+    try {
+      PolicyConfig::from_json(j);
+      ADD_FAILURE() << "no error for " << j.dump();
+    } catch (const Error& e) {
+      EXPECT_NE(std::string(e.what()).find(needle), std::string::npos) << e.what();
+    }
+  };
+  expect_config_error({{"policy", "sdm"}, {"score_distillation", {{"sampler", "lcm"}}}}, "score_distillation.sampler");
+  expect_config_error({{"policy", "sdm"}, {"score_distillation", {{"every", 5}}}}, "score_distillation.every");
+  expect_config_error({{"policy", "sdm"}, {"score_distillation", {{"detach_fake_score_target", 1}}}},
+                      "detach_fake_score_target");
+  expect_config_error({{"policy", "sdm"}, {"score_distillation", {{"sampler", "one_step"}}}, {"num_inference_steps", 4}},
+                      "one_step");
+  expect_config_error({{"policy", "sdm"}, {"score_distillation", {{"generator_every_epochs", 0}}}},
+                      "generator_every_epochs");
+  expect_config_error({{"policy", "dp3"}, {"score_distillation", nlohmann::json::object()}}, "score_distillation");
+  expect_config_error({{"policy", "manicm"}, {"generator", "score_distilled"}}, "sdm");
+  expect_config_error({{"policy", "sdm"}, {"generator", "diffusion"}}, "dp3");
+  expect_config_error({{"policy", "foresight"}, {"generator", "score_distilled"}}, "sdm");
+  const PolicyConfig one =
+      PolicyConfig::from_json({{"policy", "sdm"}, {"score_distillation", {{"sampler", "one_step"}}}});
+  EXPECT_EQ(one.num_inference_steps, 1);
+  EXPECT_EQ(PolicyConfig::from_json(one.to_json()).to_json(), one.to_json());
 }
 
 // ---- loading errors name the key

@@ -11,7 +11,10 @@ The distillation cases (distill_<case>_<dtype>.safetensors: manicm as released a
 solver noise, and a foresight student of a foresight teacher) hold the teacher (its parameters, its
 config as metadata "teacher_config"), the student's and the target's U-Nets moved away from it (under
 student. and target.), the distillation loss at given noise and solver indices with the student's
-gradients, and LCM sampling in 1 and 4 steps (the re-noising draws included)."""
+gradients, and LCM sampling in 1 and 4 steps (the re-noising draws included).
+The SDM cases (sdm_<case>_<dtype>.safetensors: as released, with x_g detached in the fake-score loss, and
+corrected) hold the teacher, the generator's and the fake score's U-Nets, both losses and the gradients of
+one batch in a generator epoch and in one without, and the generator sampled in one step and by DDIM."""
 import json
 import os
 import sys
@@ -263,6 +266,84 @@ DISTILL_CASES = [
 ]
 
 
+def make_sdm_config(detach=False, isolate=False, sampler="ddim"):
+    cfg = make_config("sdm", horizon=4, n_action_steps=3)
+    cfg["num_inference_steps"] = 10 if sampler == "ddim" else 1
+    cfg["score_distillation"] = {"generator_timestep": 100, "solver_steps": 10, "generator_every_epochs": 5,
+                                 "sampler": sampler, "detach_fake_score_target": detach,
+                                 "isolate_generator_gradients": isolate}
+    return cfg
+
+
+def write_sdm(out_dir, name, teacher_cfg, student_cfg, seed, dtype):
+    """SDM: the teacher (its U-Net is the real score), the generator's and the fake score's U-Nets moved
+    away from it (student.model., fake.), L_G and L_D at given noises and score indices, the gradient G's
+    step takes in a generator epoch (grad.step.), what is left in G's gradients after the batch
+    (grad.left.) and D's gradients (grad.fake.); and the generator sampled in one step and by 10-step DDIM."""
+    teacher, d = build_case(name, teacher_cfg, seed)
+    gen = torch.Generator().manual_seed(seed + 7)
+    student = tp.Policy(student_cfg)
+    student.load_state_dict(teacher.state_dict())
+    student.normalizer = teacher.normalizer
+    student.model = perturbed_unet(teacher.model, gen, 0.05)
+    fake = perturbed_unet(teacher.model, gen, 0.03)
+    score_noise = torch.randn(d["loss_noise"].shape, generator=gen)
+    for m in (teacher, student, fake):
+        m.to(dtype)
+    for f in teacher.normalizer.values():
+        for k in f:
+            f[k] = f[k].to(dtype)
+    d = {k: (v.to(dtype) if v.is_floating_point() else v) for k, v in d.items()}
+    score_noise = score_noise.to(dtype)
+    t = dict(teacher.state_dict())
+    t.update(teacher.normalizer_state_dict())
+    for k, v in student.model.state_dict().items():
+        t["student.model." + k] = v
+    for k, v in fake.state_dict().items():
+        t["fake." + k] = v
+    t["obs.point_cloud"] = d["obs_pc"]
+    t["obs.agent_pos"] = d["obs_state"]
+    index = torch.tensor([0, 4, 9], dtype=torch.int64)  # t = 9, 49, 99
+    t["loss.generator_noise"] = d["loss_noise"]
+    t["loss.score_noise"] = score_noise
+    t["loss.score_indices"] = index
+    names = [k for k, _ in student.model.named_parameters()]
+    fake_names = [k for k, _ in fake.named_parameters()]
+    for epoch in (0, 1):  # a generator epoch and one without a generator update
+        l_g, l_d, step, left, fake_grads = tp.sdm_batch_gradients(student, fake, teacher.model, d["obs_pc"],
+                                                                  d["obs_state"], d["loss_noise"], index,
+                                                                  score_noise, epoch)
+        t[f"loss.epoch{epoch}.generator"] = l_g.detach().reshape(1)
+        t[f"loss.epoch{epoch}.fake_score"] = l_d.detach().reshape(1)
+        if step is not None:
+            for k, v in zip(names, step):
+                t[f"grad.epoch{epoch}.step.model.{k}"] = v
+        for k, v in zip(names, left):
+            t[f"grad.epoch{epoch}.left.model.{k}"] = v
+        for k, v in zip(fake_names, fake_grads):
+            t[f"grad.epoch{epoch}.fake.{k}"] = v
+    t["predict.noise"] = d["pred_noise"]
+    a, ap = tp.sdm_one_step_predict_action(student, d["obs_pc"], d["obs_state"], d["pred_noise"])
+    t["predict.one_step.action"] = a
+    t["predict.one_step.action_pred"] = ap
+    a, ap = student.predict_action(d["obs_pc"], d["obs_state"], d["pred_noise"],
+                                   student_cfg["noise_scheduler"]["legacy_sample_direction"], steps=10)
+    t["predict.ddim.action"] = a
+    t["predict.ddim.action_pred"] = ap
+    tag = "f32" if dtype == torch.float32 else "f64"
+    save_safetensors(os.path.join(out_dir, f"sdm_{name}_{tag}.safetensors"), {k: v.detach() for k, v in t.items()},
+                     {"format": "forediff-sdm/1", "config": json.dumps(student_cfg),
+                      "teacher_config": json.dumps(teacher_cfg)})
+
+
+SDM_TEACHER = make_config("dp3", horizon=4, n_action_steps=3)
+SDM_CASES = [
+    ("released", SDM_TEACHER, make_sdm_config(), 41),
+    ("detached", SDM_TEACHER, make_sdm_config(detach=True), 42),  # L_D still reaches G through x_t
+    ("corrected", SDM_TEACHER, make_sdm_config(detach=True, isolate=True, sampler="one_step"), 43),
+]
+
+
 def main():
     out_dir = sys.argv[1] if len(sys.argv) > 1 else "."
     os.makedirs(out_dir, exist_ok=True)
@@ -273,6 +354,9 @@ def main():
     for name, teacher_cfg, student_cfg, seed in DISTILL_CASES:
         for dtype in (torch.float32, torch.float64):
             write_distillation(out_dir, name, teacher_cfg, student_cfg, seed, dtype)
+    for name, teacher_cfg, student_cfg, seed in SDM_CASES:
+        for dtype in (torch.float32, torch.float64):
+            write_sdm(out_dir, name, teacher_cfg, student_cfg, seed, dtype)
 
 
 if __name__ == "__main__":

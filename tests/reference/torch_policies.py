@@ -511,3 +511,74 @@ def distillation_loss(student, teacher, target, point_cloud, agent_pos, action, 
         return l_cd, torch.zeros((), dtype=l_cd.dtype), l_cd
     l_cons = F.mse_loss(g_hat, future)
     return l_cd, l_cons, l_cd + beta * l_cons
+
+
+# ---------------------------------------------------------------- the score-distilled generator (SDM Policy)
+# Written from its description: a generator G (the student's U-Net, prediction type "sample") queried at
+# one integer timestep, a trainable fake score D and the frozen teacher U-Net R as the real score.
+def sdm_losses(student, fake, real, point_cloud, agent_pos, z, index, eps):
+    """L_G and L_D for generator noise z, score indices `index` [B] and score noise eps; encoder frozen.
+    Returns (L_G, L_D)."""
+    cfg, sd = student.cfg, student.cfg["score_distillation"]
+    num_train = cfg["noise_scheduler"]["num_train_timesteps"]
+    stride = num_train // sd["solver_steps"]
+    with torch.no_grad():
+        g, _, _ = student.condition(point_cloud, agent_pos, False)
+    b = z.shape[0]
+    x_g = student.model(z, torch.full((b,), sd["generator_timestep"], dtype=torch.int64), g)
+    t = (index + 1) * stride - 1
+    abar = squaredcos_alphas_cumprod(num_train)
+    col = lambda v: v.reshape(-1, 1, 1)  # noqa: E731
+    abar_d = abar.to(z.dtype)[t]  # add_noise: abar in the sample's dtype, square roots in it
+    x_t = col(abar_d.sqrt()) * x_g + col((1 - abar_d).sqrt()) * eps
+    with torch.no_grad():
+        out_r = real(x_t, t, g)
+    isolated = sd["isolate_generator_gradients"]
+    out_d = fake(x_t.detach() if isolated else x_t, t, g)
+    alpha = col(abar[t].sqrt().to(z.dtype))  # the released alpha_schedule and sigma_schedule: float32
+    sigma = col((1 - abar[t]).sqrt().to(z.dtype))
+
+    def score(out):
+        return -(x_t - alpha * out) / sigma ** 2
+    with torch.no_grad():
+        s_r = score(out_r)
+        s_d = score(out_d)
+        grad = torch.nan_to_num((s_d - s_r) / torch.abs(s_r).mean())
+    l_g = 0.5 * F.mse_loss(x_g, (x_g - grad).detach())
+    target = x_g.detach() if (sd["detach_fake_score_target"] or isolated) else x_g
+    l_d = torch.mean((out_d - target) ** 2)
+    return l_g, l_d
+
+
+def sdm_batch_gradients(student, fake, real, point_cloud, agent_pos, z, index, eps, epoch):
+    """One batch of the released training loop without the optimiser steps: the gradient G's step takes
+    (None outside generator epochs), the gradients left in G afterwards and D's gradients. Isolated, G's
+    gradients are zeroed before L_G and L_D does not reach G."""
+    sd = student.cfg["score_distillation"]
+    for p in list(student.model.parameters()) + list(fake.parameters()):
+        p.grad = None
+    l_g, l_d = sdm_losses(student, fake, real, point_cloud, agent_pos, z, index, eps)
+    step = None
+    if epoch % sd["generator_every_epochs"] == 0:
+        l_g.backward(retain_graph=True)
+        step = [p.grad.clone() if p.grad is not None else torch.zeros_like(p) for p in student.model.parameters()]
+        student.model.zero_grad()  # as released: right after G's step, before L_D's backward
+    l_d.backward()
+    left = [p.grad.clone() if p.grad is not None else torch.zeros_like(p) for p in student.model.parameters()]
+    if sd["isolate_generator_gradients"]:
+        assert all(float(x.abs().max()) == 0 for x in left)
+    fake_grads = [p.grad.clone() for p in fake.parameters()]
+    return l_g, l_d, step, left, fake_grads
+
+
+def sdm_one_step_predict_action(policy, point_cloud, agent_pos, noise):
+    """The one-step sampler: clamp(G(z, generator_timestep)) (clip_sample), unnormalised."""
+    cfg, sd = policy.cfg, policy.cfg["score_distillation"]
+    with torch.no_grad():
+        g, _, _ = policy.condition(point_cloud, agent_pos, False)
+        x = policy.model(noise, torch.full((noise.shape[0],), sd["generator_timestep"], dtype=torch.int64), g)
+        if cfg["noise_scheduler"]["clip_sample"]:
+            x = torch.clamp(x, -1, 1)
+        action_pred = unnormalize(policy.normalizer["action"], x)
+        start = cfg["n_obs_steps"] - 1
+        return action_pred[:, start:start + cfg["n_action_steps"]], action_pred

@@ -35,6 +35,15 @@ inline constexpr detail::EnumNames<SolverNoise, 2> kSolverNoiseNames{
     {{SolverNoise::kModelOutput, "model_output"}, {SolverNoise::kEpsilon, "epsilon"}}};
 inline std::ostream& operator<<(std::ostream& os, SolverNoise n) { return os << detail::name_of(kSolverNoiseNames, n); }
 
+// The DDIM solver's timesteps (k + 1) T / K - 1 for k = 0..K-1 (ManiCM's and SDM Policy's Solver class:
+// [9, 19, ..., 99] for T = 100, K = 10).
+inline std::vector<int64_t> ddim_solver_timesteps(int64_t num_train_timesteps, int64_t solver_steps) {
+  std::vector<int64_t> out;
+  const int64_t stride = num_train_timesteps / solver_steps;
+  for (int64_t k = 1; k <= solver_steps; ++k) out.push_back(k * stride - 1);
+  return out;
+}
+
 // The `consistency` object of a policy config (ManiCM's defaults).
 struct ConsistencyConfig {
   int64_t solver_steps = 10;               // K: the DDIM solver's timesteps, T / K apart
@@ -111,10 +120,7 @@ struct ConsistencyConfig {
 
   // The solver's start timesteps (k + 1) T / K - 1 for k = 0..K-1.
   std::vector<int64_t> solver_timesteps(int64_t num_train_timesteps) const {
-    std::vector<int64_t> out;
-    const int64_t stride = num_train_timesteps / solver_steps;
-    for (int64_t k = 1; k <= solver_steps; ++k) out.push_back(k * stride - 1);
-    return out;
+    return ddim_solver_timesteps(num_train_timesteps, solver_steps);
   }
 
   // LCM's sampling timesteps: origin grid (i + 1) T / original - 1 reversed, `steps` evenly spaced picks

@@ -16,6 +16,7 @@
 #include "forediff/diffusion/flow_matching.hpp"
 #include "forediff/diffusion/noising.hpp"
 #include "forediff/diffusion/sampling.hpp"
+#include "forediff/diffusion/score_distilled.hpp"
 #include "forediff/models/dp3_encoder.hpp"
 #include "forediff/models/foresight.hpp"
 #include "forediff/models/normalizer.hpp"
@@ -231,6 +232,10 @@ class DiffusionPolicy : public Module<T> {
       case GeneratorKind::kFlow: return flow_euler_schedule(config_.flow, config_.num_inference_steps);
       case GeneratorKind::kConsistency:
         return lcm_schedule(config_.noise_scheduler, config_.consistency, config_.num_inference_steps);
+      case GeneratorKind::kScoreDistilled:
+        if (config_.score_distillation.sampler == ScoreDistilledSampler::kOneStep)
+          return one_step_generator_schedule(config_.noise_scheduler, config_.score_distillation);
+        return make_sampling_schedule(config_.noise_scheduler, config_.num_inference_steps);
       case GeneratorKind::kDiffusion:
       default: return make_sampling_schedule(config_.noise_scheduler, config_.num_inference_steps);
     }
@@ -252,6 +257,9 @@ class DiffusionPolicy : public Module<T> {
     FOREDIFF_CHECK(config_.parts().objective != TrainingObjective::kConsistencyDistillation, "compute_loss: ",
                    policy_kind_name(config_.policy), " with the consistency generator is trained by distillation "
                    "from a teacher (ConsistencyDistillation, models/consistency_distillation.hpp)");
+    FOREDIFF_CHECK(config_.parts().objective != TrainingObjective::kScoreDistillation, "compute_loss: ",
+                   policy_kind_name(config_.policy), " with the score_distilled generator is trained by score "
+                   "distillation from a teacher (ScoreDistillation, models/score_distillation.hpp)");
     const Tensor<T>& act = batch.action;
     FOREDIFF_CHECK(act.defined() && act.dim() == 3 && act.size(1) == config_.horizon && act.size(2) == config_.action_dim,
                    "compute_loss: action ", act.defined() ? to_string(act.shape()) : "undefined", " must be [B, ",
@@ -277,6 +285,7 @@ class DiffusionPolicy : public Module<T> {
     switch (parts.objective) {
       case TrainingObjective::kConsistencyFlow: l_gen = flow_loss(trajectory, noise, cond, opt); break;
       case TrainingObjective::kConsistencyDistillation:  // refused above
+      case TrainingObjective::kScoreDistillation:        // refused above
       case TrainingObjective::kDenoising:
       default: l_gen = denoising_loss(trajectory, noise, cond, opt); break;
     }

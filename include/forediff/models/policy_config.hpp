@@ -1,8 +1,8 @@
 // PolicyConfig: the `config` JSON object of a policy checkpoint (docs/checkpoint_format.md), shared by
 // every member of the policy family (policy_family.hpp). Reading is strict: unknown keys, wrong JSON
 // types and sizes that do not fit give forediff::Error naming the key. Absent keys take the member's
-// defaults (PolicyConfig::defaults_for): DP3's MetaWorld settings, and for flowpolicy and manicm their
-// lineage's horizon 4 and single step.
+// defaults (PolicyConfig::defaults_for): DP3's MetaWorld settings, and for flowpolicy, manicm and sdm
+// their lineage's horizon 4 (and one step for flowpolicy and manicm).
 #pragma once
 
 #include <algorithm>
@@ -15,6 +15,7 @@
 #include "forediff/core/error.hpp"
 #include "forediff/diffusion/consistency.hpp"
 #include "forediff/diffusion/flow_matching.hpp"
+#include "forediff/diffusion/score_distilled.hpp"
 #include "forediff/diffusion/scheduler_config.hpp"
 #include "forediff/models/policy_family.hpp"
 
@@ -83,23 +84,33 @@ struct PolicyConfig {
   SchedulerConfig noise_scheduler = SchedulerConfig::dp3_published();  // the diffusion generator's
   FlowMatchingConfig flow;                                              // the flow generator's
   ConsistencyConfig consistency;                                        // the consistency generator's
+  ScoreDistillationConfig score_distillation;                           // the score-distilled generator's
   ForesightConfig foresight;
 
-  // A member's config before any key is read. flowpolicy and manicm take their lineage's settings
-  // (flowpolicy.yaml, dp3_cm.yaml): horizon 4 and n_obs_steps 2, one step (Euler, LCM), and for
-  // flowpolicy the var_est head. Their n_action_steps 4 executes the 3 steps a horizon of 4 holds after
-  // the observed ones (action_pred[:, 1:5]), so 3 is what is set here.
+  // A member's config before any key is read. flowpolicy, manicm and sdm take their lineage's settings
+  // (flowpolicy.yaml, dp3_cm.yaml, dp3_sdm.yaml): horizon 4 and n_obs_steps 2, one step for flowpolicy
+  // (Euler) and manicm (LCM), and for flowpolicy the var_est head; sdm keeps the 10 DDIM steps its
+  // released rollouts take (score_distillation.sampler "ddim"). Their n_action_steps 4 executes the 3
+  // steps a horizon of 4 holds after the observed ones (action_pred[:, 1:5]), so 3 is what is set here.
   static PolicyConfig defaults_for(PolicyKind kind) {
     PolicyConfig c;
     c.policy = kind;
     c.generator = policy_kind_info(kind).generator;
-    if (c.generator != GeneratorKind::kDiffusion) c.num_inference_steps = 1;
-    if (kind == PolicyKind::kFlowPolicy || kind == PolicyKind::kManiCM) {
+    c.num_inference_steps = default_inference_steps(c.generator, c.score_distillation);
+    if (kind == PolicyKind::kFlowPolicy || kind == PolicyKind::kManiCM || kind == PolicyKind::kSdm) {
       c.horizon = 4;
       c.n_action_steps = 3;
     }
     if (kind == PolicyKind::kFlowPolicy) c.flow.var_est_hidden_dim = 512;
     return c;
+  }
+
+  // The steps a generator samples in unless num_inference_steps says otherwise: 10 for a diffusion
+  // sampler (and the score-distilled generator's released DDIM rollouts), 1 for the rest.
+  static int64_t default_inference_steps(GeneratorKind g, const ScoreDistillationConfig& sd) {
+    if (g == GeneratorKind::kDiffusion) return 10;
+    if (g == GeneratorKind::kScoreDistilled && sd.sampler == ScoreDistilledSampler::kDdim) return 10;
+    return 1;
   }
 
   const PolicyKindInfo& kind_info() const { return policy_kind_info(policy); }
@@ -168,7 +179,10 @@ struct PolicyConfig {
         fail("config.generator: ", policy_kind_name(policy), " with the ", generator_kind_name(generator),
              " generator is the member \"", k.name, "\"");
     }
-    if (generator == GeneratorKind::kDiffusion)
+    const bool runs_diffusion_sampler =
+        generator == GeneratorKind::kDiffusion ||
+        (generator == GeneratorKind::kScoreDistilled && score_distillation.sampler == ScoreDistilledSampler::kDdim);
+    if (runs_diffusion_sampler)
       FOREDIFF_CHECK(num_inference_steps > 0 && num_inference_steps <= noise_scheduler.num_train_timesteps,
                      "config.num_inference_steps: must lie in [1, num_train_timesteps = ",
                      noise_scheduler.num_train_timesteps, "], got ", num_inference_steps);
@@ -180,6 +194,18 @@ struct PolicyConfig {
       FOREDIFF_CHECK(num_inference_steps <= consistency.original_inference_steps, "config.num_inference_steps: ",
                      num_inference_steps, " LCM steps do not fit consistency.original_inference_steps = ",
                      consistency.original_inference_steps);
+    if (generator == GeneratorKind::kScoreDistilled) {
+      FOREDIFF_CHECK(policy == PolicyKind::kSdm, "config.generator: the score_distilled generator is the member "
+                     "\"sdm\" (DP3's encoder and U-Net); ", policy_kind_name(policy), " does not take it");
+      score_distillation.validate(noise_scheduler.num_train_timesteps);
+      FOREDIFF_CHECK(score_distillation.sampler != ScoreDistilledSampler::kOneStep || num_inference_steps == 1,
+                     "config.num_inference_steps: the one_step sampler (score_distillation.sampler) takes 1, got ",
+                     num_inference_steps);
+      // SDM's score function and its generator read every U-Net output as x0.
+      FOREDIFF_CHECK(noise_scheduler.prediction_type == PredictionType::Sample,
+                     "config.noise_scheduler.prediction_type: the score_distilled generator reads the U-Net's output "
+                     "as the clean sample; it needs \"sample\"");
+    }
     const auto& f = foresight;
     FOREDIFF_CHECK(std::isfinite(f.beta) && f.beta >= 0 && std::isfinite(f.beta_start) && f.beta_start > 0 &&
                        f.ramp_epochs > 0,
@@ -207,6 +233,7 @@ struct PolicyConfig {
     if (generator != GeneratorKind::kDiffusion) j["generator"] = generator;
     if (generator == GeneratorKind::kFlow) j["flow"] = flow.to_json();
     if (generator == GeneratorKind::kConsistency) j["consistency"] = consistency.to_json();
+    if (generator == GeneratorKind::kScoreDistilled) j["score_distillation"] = score_distillation.to_json();
     if (uses_foresight())
       j["foresight"] = {{"injection", foresight.injection},     {"beta", foresight.beta},
                         {"beta_schedule", foresight.beta_schedule}, {"beta_start", foresight.beta_start},
@@ -223,7 +250,7 @@ struct PolicyConfig {
       kind = parse_policy_kind(v.get<std::string>());
     }
     PolicyConfig c = defaults_for(kind);
-    bool steps_given = false, flow_given = false, consistency_given = false;
+    bool steps_given = false, flow_given = false, consistency_given = false, score_distillation_given = false;
     auto get_int = [](const nlohmann::json& v, const std::string& key) {
       FOREDIFF_CHECK(v.is_number_integer(), "config.", key, ": expected an integer, got ", v.type_name(), " ", v.dump());
       return v.get<int64_t>();
@@ -269,6 +296,9 @@ struct PolicyConfig {
       else if (k == "flow") c.flow = FlowMatchingConfig::from_json(v, c.flow), flow_given = true;
       else if (k == "consistency")
         c.consistency = ConsistencyConfig::from_json(v, c.consistency), consistency_given = true;
+      else if (k == "score_distillation")
+        c.score_distillation = ScoreDistillationConfig::from_json(v, c.score_distillation),
+        score_distillation_given = true;
       else if (k == "foresight") {
         FOREDIFF_CHECK(v.is_object(), "config.foresight: expected a JSON object, got ", v.type_name());
         for (auto f = v.begin(); f != v.end(); ++f) {
@@ -286,14 +316,17 @@ struct PolicyConfig {
         fail("config.", k, ": unknown key");
       }
     }
-    // A flow or consistency generator chosen by key samples in one step unless told otherwise, as
-    // flowpolicy and manicm do.
-    if (c.generator != GeneratorKind::kDiffusion && !steps_given) c.num_inference_steps = 1;
+    // Without num_inference_steps, the generator (chosen by key, or its sampler) picks the count: a flow
+    // or consistency generator samples in one step, as flowpolicy and manicm do.
+    if (!steps_given) c.num_inference_steps = default_inference_steps(c.generator, c.score_distillation);
     FOREDIFF_CHECK(!flow_given || c.generator == GeneratorKind::kFlow,
                    "config.flow: only a flow generator reads it (config.generator is \"", c.generator, "\")");
     FOREDIFF_CHECK(!consistency_given || c.generator == GeneratorKind::kConsistency,
                    "config.consistency: only a consistency generator reads it (config.generator is \"", c.generator,
                    "\")");
+    FOREDIFF_CHECK(!score_distillation_given || c.generator == GeneratorKind::kScoreDistilled,
+                   "config.score_distillation: only the score_distilled generator reads it (config.generator is \"",
+                   c.generator, "\")");
     c.validate();
     return c;
   }

@@ -2,11 +2,11 @@
 //   - an observation encoder: the robot state alone, or DP3's point-cloud encoder (plus the state MLP);
 //   - a conditioning: the global condition G, optionally with ForeDiffusion's foresight head G_hat and
 //     the residual blocks it enters;
-//   - a generator: a diffusion sampler (the one the scheduler config names), FlowPolicy's flow or
-//     ManiCM's consistency model, run for num_inference_steps steps (DiffusionPolicy::sampling_schedule
-//     turns it into the sampling loop);
+//   - a generator: a diffusion sampler (the one the scheduler config names), FlowPolicy's flow,
+//     ManiCM's consistency model or SDM Policy's score-distilled generator, run for num_inference_steps
+//     steps (DiffusionPolicy::sampling_schedule turns it into the sampling loop);
 //   - a training objective, the generator's own (denoising, consistency flow matching, consistency
-//     distillation from a teacher), plus L_cons wherever there is a foresight head.
+//     distillation or score distillation from a teacher), plus L_cons wherever there is a foresight head.
 // A config's "policy" names a member (PolicyKind); the policy, the trainer, the inference plan and the
 // tools ask for the member's parts, never for its name. A new member is a row in policy_kinds() and,
 // where it brings a new part, a case where that part is built.
@@ -24,7 +24,7 @@
 
 namespace forediff {
 
-enum class PolicyKind { kLowDim, kDp3, kForeDiffusion, kFlowPolicy, kManiCM };
+enum class PolicyKind { kLowDim, kDp3, kForeDiffusion, kFlowPolicy, kManiCM, kSdm };
 
 enum class ObservationKind {
   kLowDim,      // G = the n_obs_steps normalised states
@@ -32,9 +32,11 @@ enum class ObservationKind {
 };
 
 // How actions are generated from noise: reverse diffusion with the noise_scheduler's sampler, the Euler
-// integration of a learned velocity field (diffusion/flow_matching.hpp), or a consistency model on the
-// noise_scheduler's schedule, sampled by LCM (diffusion/consistency.hpp).
-enum class GeneratorKind { kDiffusion, kFlow, kConsistency };
+// integration of a learned velocity field (diffusion/flow_matching.hpp), a consistency model on the
+// noise_scheduler's schedule, sampled by LCM (diffusion/consistency.hpp), or SDM Policy's generator, a
+// U-Net whose output at a fixed timestep is an action sample, sampled in one call or by the
+// noise_scheduler's sampler (diffusion/score_distilled.hpp).
+enum class GeneratorKind { kDiffusion, kFlow, kConsistency, kScoreDistilled };
 
 // The generator's training objective. A policy with a foresight head adds beta * MSE(G_hat, feature of
 // frame n_obs_steps) to it (ForeDiffusion's L_cons) whatever its generator.
@@ -42,12 +44,14 @@ enum class TrainingObjective {
   kDenoising,                 // MSE between the U-Net output and the prediction type's target
   kConsistencyFlow,           // FlowPolicy's segment-wise consistency flow matching
   kConsistencyDistillation,   // ManiCM's distillation of a diffusion teacher (models/consistency_distillation.hpp)
+  kScoreDistillation,         // SDM Policy's score and distribution matching (models/score_distillation.hpp)
 };
 
 inline TrainingObjective objective_of(GeneratorKind g) {
   switch (g) {
     case GeneratorKind::kFlow: return TrainingObjective::kConsistencyFlow;
     case GeneratorKind::kConsistency: return TrainingObjective::kConsistencyDistillation;
+    case GeneratorKind::kScoreDistilled: return TrainingObjective::kScoreDistillation;
     case GeneratorKind::kDiffusion:
     default: return TrainingObjective::kDenoising;
   }
@@ -62,8 +66,8 @@ struct PolicyKindInfo {
   const char* summary;
 };
 
-inline const std::array<PolicyKindInfo, 5>& policy_kinds() {
-  static const std::array<PolicyKindInfo, 5> kinds{{
+inline const std::array<PolicyKindInfo, 6>& policy_kinds() {
+  static const std::array<PolicyKindInfo, 6> kinds{{
       {PolicyKind::kLowDim, "lowdim", ObservationKind::kLowDim, false, GeneratorKind::kDiffusion,
        "Diffusion Policy on the robot state only"},
       {PolicyKind::kDp3, "dp3", ObservationKind::kPointCloud, false, GeneratorKind::kDiffusion,
@@ -74,6 +78,8 @@ inline const std::array<PolicyKindInfo, 5>& policy_kinds() {
        "FlowPolicy: DP3's encoder and U-Net trained by consistency flow matching, sampled in one Euler step"},
       {PolicyKind::kManiCM, "manicm", ObservationKind::kPointCloud, false, GeneratorKind::kConsistency,
        "ManiCM: a DP3 teacher distilled into a consistency model, sampled in one LCM step"},
+      {PolicyKind::kSdm, "sdm", ObservationKind::kPointCloud, false, GeneratorKind::kScoreDistilled,
+       "SDM Policy: a DP3 teacher distilled by score and distribution matching into a one-call generator"},
   }};
   return kinds;
 }
@@ -137,8 +143,10 @@ inline std::ostream& operator<<(std::ostream& os, ForesightBetaSchedule s) {
 inline void to_json(nlohmann::json& j, ForesightBetaSchedule s) { j = foresight_beta_schedule_name(s); }
 
 // A config's "generator".
-inline constexpr detail::EnumNames<GeneratorKind, 3> kGeneratorKindNames{
-    {{GeneratorKind::kDiffusion, "diffusion"}, {GeneratorKind::kFlow, "flow"}, {GeneratorKind::kConsistency, "consistency"}}};
+inline constexpr detail::EnumNames<GeneratorKind, 4> kGeneratorKindNames{{{GeneratorKind::kDiffusion, "diffusion"},
+                                                                         {GeneratorKind::kFlow, "flow"},
+                                                                         {GeneratorKind::kConsistency, "consistency"},
+                                                                         {GeneratorKind::kScoreDistilled, "score_distilled"}}};
 
 inline const char* generator_kind_name(GeneratorKind g) { return detail::name_of(kGeneratorKindNames, g); }
 inline GeneratorKind parse_generator_kind(const std::string& s, const std::string& what = "config.generator") {
