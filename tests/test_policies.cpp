@@ -823,7 +823,7 @@ TEST(PolicyFamily, ConfigJsonIsReadableAndStrict) {
         EXPECT_NE(std::string(e.what()).find(n), std::string::npos) << j.dump() << " -> " << e.what();
     }
   };
-  expect_error({{"policy", "sdm"}}, {"config.policy", "sdm", "manicm", "flowpolicy", "dp3", "foresight", "lowdim"});
+  expect_error({{"policy", "mp1"}}, {"config.policy", "mp1", "sdm", "manicm", "flowpolicy", "dp3", "foresight", "lowdim"});
   // The flow generator: named members, a strict section, one spelling per member.
   expect_error({{"policy", "dp3"}, {"generator", "flow"}}, {"config.generator", "flowpolicy"});
   expect_error({{"policy", "flowpolicy"}, {"generator", "diffusion"}}, {"config.generator", "dp3"});

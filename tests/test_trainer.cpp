@@ -1,7 +1,9 @@
 // The trainer: configuration parsing and errors, bit-identical resume after SIGINT, the NaN stop, and
 // small DP3 / ForeDiffusion / FlowPolicy policies learning a synthetic zarr dataset (actions a smooth
 // function of the state) well enough to beat the mean action on held-out episodes by far; ManiCM
-// distilled from a trained DP3 teacher the same way, resumed bit-identically, and its errors.
+// distilled from a trained DP3 teacher the same way, resumed bit-identically, and its errors; SDM Policy
+// score-distilled from the same teacher, and resumed bit-identically with its fake score, its optimiser
+// and the gradients its generator carries between steps.
 #include <gtest/gtest.h>
 
 #include <cmath>
@@ -480,6 +482,109 @@ TEST_F(SingleThread, DistillationResumesBitIdentically) {
   EXPECT_TRUE(SafetensorsFile::read(a + "/resume.safetensors").contains("target.final_conv.1.weight"));
 }
 
+nlohmann::json sdm_config(const std::string& teacher, int64_t steps) {
+  nlohmann::json j = manicm_config(teacher, steps);  // ManiCM's recipe: the raw generator, clipping at 1
+  j["policy"]["policy"] = "sdm";
+  j["policy"]["score_distillation"] = {{"sampler", "one_step"}};
+  return j;
+}
+
+// Distils with the gradient switches as released, or with both corrections.
+void sdm_distils(bool corrected) {
+  const std::string data = write_dataset("distill_data");
+  const std::string teacher = dp3_teacher(data);
+  nlohmann::json j = sdm_config(teacher, 200);
+  j["policy"]["score_distillation"]["detach_fake_score_target"] = corrected;
+  j["policy"]["score_distillation"]["isolate_generator_gradients"] = corrected;
+  Trainer trainer(TrainConfig::from_json(j), data, temp_dir(corrected ? "sdm_corrected_run" : "sdm_run"), quiet_options());
+  const TrainResult r = trainer.run();
+  ASSERT_EQ(r.steps, 200);
+  const LoadedPolicy<float> t = load_policy_checkpoint<float>(teacher);
+  const double teacher_ratio = heldout_error_ratio(trainer.dataset(), *t.policy);
+  const double student_ratio = heldout_error_ratio(trainer.dataset(), trainer.policy());
+  // The generator before distillation: the teacher's U-Net called once at the generator timestep.
+  Generator unused(0);
+  DiffusionPolicy<float> undistilled(trainer.policy().config(), unused);
+  undistilled.copy_state_from(*t.policy);
+  undistilled.normalizer() = t.policy->normalizer();
+  const double undistilled_ratio = heldout_error_ratio(trainer.dataset(), undistilled);
+  std::cout << "  held-out error of the mean action's: teacher (10 DDIM steps) " << teacher_ratio
+            << ", its U-Net in one call " << undistilled_ratio << ", sdm generator (1 call, "
+            << (corrected ? "corrected" : "as released") << ") " << student_ratio << "\n";
+  // The measured run is well below this (see docs/zoo.md); the margin leaves room for other compilers.
+  EXPECT_LT(student_ratio, 0.05);
+  // The generator stepped in generator epochs only; the fake score every batch; both LRs every batch.
+  const int64_t every = trainer.policy().config().score_distillation.generator_every_epochs;
+  int64_t generator_steps = 0;
+  for (const auto& l : read_log(trainer.log_path())) {
+    if (!l.contains("fake_score_loss")) continue;
+    EXPECT_EQ(l["generator_update"].get<bool>(), l["epoch"].get<int64_t>() % every == 0);
+    EXPECT_EQ(l.contains("grad_norm"), l["generator_update"].get<bool>());
+    EXPECT_TRUE(l.contains("fake_score_grad_norm") && l.contains("fake_score_lr"));
+    generator_steps += l["generator_update"].get<bool>();
+  }
+  EXPECT_GT(generator_steps, 0);
+  // The encoder is the teacher's, untouched; the generator moved.
+  const StateDict<float> ts = t.policy->state_dict(), ss = trainer.policy().state_dict();
+  bool unet_moved = false;
+  for (const auto& [n, v] : ss) {
+    if (n.rfind("obs_encoder.", 0) == 0) EXPECT_EQ(v.to_vector(), ts.at(n).to_vector()) << n;
+    if (n.rfind("model.", 0) == 0 && v.to_vector() != ts.at(n).to_vector()) unet_moved = true;
+  }
+  EXPECT_TRUE(unet_moved);
+  // The checkpoint is a one-call policy that loads by itself.
+  const LoadedPolicy<float> student = load_policy_checkpoint<float>(trainer.checkpoint_path());
+  EXPECT_EQ(student.policy->config().policy, PolicyKind::kSdm);
+  EXPECT_EQ(student.policy->sampling_schedule().size(), 1u);
+}
+
+TEST_F(SingleThread, SdmDistilsATeacherIntoOneStep) { sdm_distils(false); }
+TEST_F(SingleThread, SdmCorrectedDistilsATeacherIntoOneStep) { sdm_distils(true); }
+
+// As released (the generator carrying the fake-score loss's gradients between its steps), interrupted in
+// an epoch without generator updates and resumed into one with them.
+TEST_F(SingleThread, SdmResumesBitIdentically) {
+  const std::string data = write_dataset("distill_data");
+  const std::string teacher = dp3_teacher(data);
+  nlohmann::json j = sdm_config(teacher, 0);
+  j["policy"]["score_distillation"]["generator_every_epochs"] = 2;
+  j["training"]["distill"]["fake_score_lr"] = 1e-3;
+  const std::string a = temp_dir("sdm_a"), b = temp_dir("sdm_b");
+  int64_t per_epoch = 0;
+  {
+    j["training"]["max_steps"] = 1;
+    Trainer probe(TrainConfig::from_json(j), data, temp_dir("sdm_probe"), quiet_options());
+    probe.run();
+    const int64_t windows = static_cast<int64_t>(probe.dataset().train_windows.size());
+    per_epoch = (windows + 31) / 32;
+  }
+  const int64_t stop_at = per_epoch + per_epoch / 2;  // inside epoch 1: no generator step
+  j["training"]["max_steps"] = 2 * per_epoch + 2;     // into epoch 2: the generator steps again
+  Trainer(TrainConfig::from_json(j), data, a, quiet_options()).run();
+  std::signal(SIGINT, on_sigint);
+  g_sigint_seen = 0;
+  TrainerOptions stop = quiet_options();
+  stop.interrupt_flag = &g_sigint_seen;
+  stop.before_step = [stop_at](int64_t step, DiffusionPolicy<float>&) {
+    if (step == stop_at) std::raise(SIGINT);
+  };
+  EXPECT_TRUE(Trainer(TrainConfig::from_json(j), data, b, stop).run().interrupted);
+  std::signal(SIGINT, SIG_DFL);
+  g_sigint_seen = 0;
+  const SafetensorsFile paused = SafetensorsFile::read(b + "/resume.safetensors");
+  EXPECT_TRUE(paused.contains("carried_grad.model.final_conv.1.weight"));
+  EXPECT_TRUE(paused.contains("fake.final_conv.1.weight"));
+  EXPECT_TRUE(paused.contains("fake_optim.final_conv.1.weight.exp_avg"));
+  EXPECT_EQ(Trainer(TrainConfig::from_json(j), data, b, quiet_options()).run(true).steps, 2 * per_epoch + 2);
+  for (const char* file : {"/resume.safetensors", "/checkpoint.safetensors"}) {
+    const SafetensorsFile fa = SafetensorsFile::read(a + file), fb = SafetensorsFile::read(b + file);
+    ASSERT_EQ(fa.names(), fb.names()) << file;
+    for (const auto& n : fa.names())
+      EXPECT_EQ(0, std::memcmp(fa.raw_data(n), fb.raw_data(n), fa.entry(n).end - fa.entry(n).begin))
+          << file << ": tensor " << n << " differs";
+  }
+}
+
 TEST_F(SingleThread, DistillationErrorsNameTheTeacher) {
   const std::string data = write_dataset("distill_data");
   auto expect_error = [&](const nlohmann::json& j, const std::vector<std::string>& needles) {
@@ -501,6 +606,12 @@ TEST_F(SingleThread, DistillationErrorsNameTheTeacher) {
   nlohmann::json dp3 = small_config("dp3", 5);
   dp3["training"]["distill"] = {{"teacher", teacher}};
   expect_error(dp3, {"training.distill.teacher", "dp3"});  // a teacher for a policy trained from scratch
+  nlohmann::json sdm = sdm_config(teacher, 5);
+  sdm["training"].erase("distill");
+  expect_error(sdm, {"training.distill.teacher", "sdm"});  // no teacher
+  nlohmann::json fake_lr = manicm_config(teacher, 5);
+  fake_lr["training"]["distill"]["fake_score_lr"] = 1e-4;
+  expect_error(fake_lr, {"training.distill.fake_score_lr", "manicm"});  // no fake score to train
 }
 
 }  // namespace

@@ -7,7 +7,12 @@
 //   counter.optim.<name>    AdamW's counters                                                   I64 [1]
 //   ema.<name>              the EMA copy's tensors (when EMA is on)                            F32
 //   counter.ema.<name>      the EMA's counters                                                 I64 [1]
-//   target.<name>           the distillation's target U-Net (when distilling)                  F32
+//   target.<name>           the consistency distillation's target U-Net (manicm)               F32
+//   fake.<name>             the score distillation's fake-score U-Net (sdm)                    F32
+//   fake_optim.<name>       its AdamW's tensors                                                F32
+//   counter.fake_optim.<name>  its AdamW's counters                                            I64 [1]
+//   carried_grad.<name>     what the generator's gradients hold between its steps (sdm as      F32
+//                           released: the fake-score loss's gradients since the last step)
 //   rng.train.s             the training generator's state words                               I64 [4]
 //   rng.train.has_spare     whether it holds a spare normal draw                               I64 [1]
 //   rng.train.spare         that draw                                                          F64 [1]
@@ -38,7 +43,10 @@ struct ResumeState {
   std::map<std::string, Tensor<float>> model;
   OptimizerState<float> optimizer;
   std::optional<OptimizerState<float>> ema;
-  std::map<std::string, Tensor<float>> distill_target;  // empty unless distilling
+  std::map<std::string, Tensor<float>> distill_target;  // empty unless distilling (manicm)
+  std::map<std::string, Tensor<float>> fake_score;      // empty unless score-distilling (sdm)
+  std::optional<OptimizerState<float>> fake_score_optimizer;
+  std::map<std::string, Tensor<float>> carried_grad;    // the generator's gradients with a value (sdm)
   Generator::State train_rng;
   int64_t step = 0, epoch = 0, batch_in_epoch = 0;
   std::vector<int64_t> sampler_order;  // empty: not saved
@@ -57,6 +65,9 @@ struct ResumeState {
     v.optimizer("optim.", "counter.optim.", s.optimizer);
     v.optional_optimizer("ema.", "counter.ema.", s.ema);
     v.tensors("target.", s.distill_target);
+    v.tensors("fake.", s.fake_score);
+    v.optional_optimizer("fake_optim.", "counter.fake_optim.", s.fake_score_optimizer);
+    v.tensors("carried_grad.", s.carried_grad);
     v.rng("rng.train.", s.train_rng);
     v.counter("counter.step", s.step);
     v.counter("counter.epoch", s.epoch);

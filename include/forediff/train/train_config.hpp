@@ -40,6 +40,10 @@ struct TrainingOptions {
   // The teacher checkpoint a distilled policy (the consistency generator: manicm) learns from
   // ("distill": {"teacher": PATH}); a relative path is taken from the working directory.
   std::optional<std::string> distill_teacher;
+  // Score distillation (sdm) trains a fake-score U-Net beside the generator, with its own AdamW (betas,
+  // eps and weight decay as above) and its own LR schedule of the same shape: this is its base LR
+  // ("distill": {"fake_score_lr": LR}; absent: lr, as SDM's config sets both).
+  std::optional<double> distill_fake_score_lr;
   // Extensions beyond DP3's yaml names:
   int64_t val_every_epochs = 1;    // DP3's training.val_every
   int64_t log_every_steps = 100;   // plain progress lines when stdout is not a terminal
@@ -124,6 +128,7 @@ struct TrainConfig {
                       {"val_every_epochs", t.val_every_epochs},
                       {"log_every_steps", t.log_every_steps}};
     if (t.distill_teacher) tj["distill"] = {{"teacher", *t.distill_teacher}};
+    if (t.distill_fake_score_lr) tj["distill"]["fake_score_lr"] = *t.distill_fake_score_lr;
     nlohmann::json dj{{"num_points", data.num_points ? nlohmann::json(*data.num_points) : nlohmann::json()},
                       {"point_cloud_key", data.point_cloud_key},
                       {"state_key", data.state_key},
@@ -244,6 +249,7 @@ struct TrainConfig {
   static void parse_distill(const nlohmann::json& j, TrainingOptions& t) {
     if (j.is_null()) {
       t.distill_teacher.reset();
+      t.distill_fake_score_lr.reset();
       return;
     }
     check_object(j, "training.distill");
@@ -252,8 +258,12 @@ struct TrainConfig {
       if (it.key() == "teacher") {
         t.distill_teacher = get_string(it.value(), k);
         FOREDIFF_CHECK(!t.distill_teacher->empty(), "training config: ", k, ": must name a checkpoint file");
+      } else if (it.key() == "fake_score_lr") {
+        t.distill_fake_score_lr = get_number(it.value(), k);
+        FOREDIFF_CHECK(*t.distill_fake_score_lr > 0, "training config: ", k, ": must be > 0, got ",
+                       *t.distill_fake_score_lr);
       } else {
-        fail("training config: ", k, ": unknown key (known: teacher)");
+        fail("training config: ", k, ": unknown key (known: teacher, fake_score_lr)");
       }
     }
   }

@@ -3,7 +3,10 @@
 // on a DP3 zarr dataset, with validation loss, atomic checkpoints and bit-identical resume. A policy with
 // the consistency generator (manicm) is distilled from the teacher checkpoint training.distill.teacher
 // names (models/consistency_distillation.hpp): the optimiser then trains its U-Net only, and the target
-// network follows after every step and is saved with the resume state. Its pieces
+// network follows after every step and is saved with the resume state. A policy with the score-distilled
+// generator (sdm) is distilled from its teacher by score_train_step (models/score_distillation.hpp): a
+// second optimiser trains the fake score, and the resume state holds it, its optimiser and the gradients
+// the generator carries between its steps. Its pieces
 // live beside it: the dataset and batches in data/policy_dataset.hpp, the resume file in
 // resume_state.hpp, the JSONL log in train_log.hpp and the progress display in progress.hpp.
 #pragma once
@@ -26,6 +29,7 @@
 #include "forediff/models/checkpoint.hpp"
 #include "forediff/models/consistency_distillation.hpp"
 #include "forediff/models/diffusion_policy.hpp"
+#include "forediff/models/score_distillation.hpp"
 #include "forediff/optim/ema.hpp"
 #include "forediff/optim/lr_schedule.hpp"
 #include "forediff/optim/optimizer.hpp"
@@ -45,7 +49,8 @@ struct TrainerOptions {
   // Called before each optimiser step with its 0-based index (monitoring and fault-injection tests).
   std::function<void(int64_t step, DiffusionPolicy<float>& policy)> before_step;
   // Called once the step's gradients are computed, before they are clipped, checked and applied (to
-  // inspect or log them; fault-injection tests).
+  // inspect or log them; fault-injection tests). Score distillation calls it before the generator's
+  // steps only.
   std::function<void(int64_t step, DiffusionPolicy<float>& policy)> after_backward;
 };
 
@@ -120,13 +125,18 @@ class Trainer {
     Generator init(cfg_.training.seed);
     policy_ = std::make_shared<DiffusionPolicy<float>>(cfg_.policy, init);
     const TrainingOptions& t = cfg_.training;
-    const bool distilled = cfg_.policy.parts().objective == TrainingObjective::kConsistencyDistillation;
+    const TrainingObjective objective = cfg_.policy.parts().objective;
+    const bool score_distilled = objective == TrainingObjective::kScoreDistillation;
+    const bool distilled = objective == TrainingObjective::kConsistencyDistillation || score_distilled;
     FOREDIFF_CHECK(!distilled || t.distill_teacher, "train: ", policy_kind_name(cfg_.policy.policy), " with the ",
                    generator_kind_name(cfg_.policy.generator), " generator is distilled from a teacher: set "
                    "training.distill.teacher to a dp3 or foresight checkpoint");
     FOREDIFF_CHECK(distilled || !t.distill_teacher, "train: training.distill.teacher is read only when distilling "
-                   "(the consistency generator, e.g. policy manicm); ", policy_kind_name(cfg_.policy.policy),
-                   " trains from scratch");
+                   "(the consistency or score_distilled generator, e.g. policy manicm or sdm); ",
+                   policy_kind_name(cfg_.policy.policy), " trains from scratch");
+    FOREDIFF_CHECK(score_distilled || !t.distill_fake_score_lr, "train: training.distill.fake_score_lr is read "
+                   "only by score distillation (policy sdm); ", policy_kind_name(cfg_.policy.policy),
+                   " has no fake score");
     if (distilled) {
       std::shared_ptr<DiffusionPolicy<float>> teacher;
       try {
@@ -135,7 +145,10 @@ class Trainer {
         fail("train: training.distill.teacher: ", e.what());
       }
       // The student takes the teacher's weights and normaliser (the teacher was trained on them).
-      distill_ = std::make_unique<ConsistencyDistillation<float>>(teacher, *policy_);
+      if (score_distilled)
+        score_ = std::make_unique<ScoreDistillation<float>>(teacher, *policy_);
+      else
+        distill_ = std::make_unique<ConsistencyDistillation<float>>(teacher, *policy_);
     } else {
       policy_->normalizer().fit("action", data_.buffer["action"]);
       policy_->normalizer().fit("agent_pos", data_.buffer["agent_pos"]);
@@ -143,8 +156,14 @@ class Trainer {
     }
     policy_->train();
     optim_ = std::make_unique<AdamW<float>>(
-        distill_ ? ConsistencyDistillation<float>::trainable_parameters(*policy_) : policy_->named_parameters(),
+        distill_  ? ConsistencyDistillation<float>::trainable_parameters(*policy_)
+        : score_ ? ScoreDistillation<float>::generator_parameters(*policy_)
+                 : policy_->named_parameters(),
         AdamWOptions{t.lr, t.beta1, t.beta2, t.eps, t.weight_decay});
+    if (score_)
+      fake_optim_ = std::make_unique<AdamW<float>>(
+          score_->fake_score_parameters(),
+          AdamWOptions{fake_score_lr(), t.beta1, t.beta2, t.eps, t.weight_decay});
     if (t.ema_enabled) ema_ = std::make_unique<EmaModel<float, DiffusionPolicy<float>>>(*policy_, t.ema);
     const int64_t n = static_cast<int64_t>(data_.train_windows.size());
     steps_per_epoch_ = (n + t.batch_size - 1) / t.batch_size;  // DP3's loader keeps the last partial batch
@@ -168,8 +187,20 @@ class Trainer {
 
   bool interrupt_requested() const { return opt_.interrupt_flag && *opt_.interrupt_flag; }
 
-  // The training objective on a batch: the policy's own loss, or the distillation's.
+  double fake_score_lr() const { return cfg_.training.distill_fake_score_lr.value_or(cfg_.training.lr); }
+
+  // The training objective on a batch: the policy's own loss, or the distillation's (for score
+  // distillation, the generator's loss L_G).
   LossTerms<float> loss_of(const PolicyBatch<float>& batch, Generator& gen) const {
+    if (score_) {
+      ScoreDistillationLossOptions<float> o;
+      o.generator = &gen;
+      o.epoch = epoch_;
+      LossTerms<float> terms;
+      terms.loss = score_->loss(*policy_, batch, o).generator_loss;
+      terms.diffusion_loss = terms.loss.value().item();
+      return terms;
+    }
     if (distill_) {
       DistillationLossOptions<float> o;
       o.generator = &gen;
@@ -231,6 +262,7 @@ class Trainer {
   }
 
   double train_step(const int64_t* idx, int64_t m) {
+    if (score_) return score_train_step(idx, m);
     const TrainingOptions& t = cfg_.training;
     if (opt_.before_step) opt_.before_step(step_, *policy_);
     const PolicyBatch<float> batch = policy_batch(gather_batch(data_, data_.train_windows, idx, m));
@@ -244,21 +276,7 @@ class Trainer {
       stop_non_finite(detail::concat_message("the loss is ", loss));
     terms.loss.backward();
     if (opt_.after_backward) opt_.after_backward(step_, *policy_);
-    // A finite loss can still have a non-finite gradient (an overflow in backward); applied, it would turn
-    // the weights, the EMA and the next checkpoint into NaN. Clipping computes the norm anyway, which is
-    // NaN or infinite then; without clipping one pass over the gradients checks them.
-    auto params = optim_->parameters();
-    std::optional<double> grad_norm;
-    if (t.grad_clip_norm) grad_norm = clip_grad_norm_(params, *t.grad_clip_norm);
-    const bool norm_ok = grad_norm && std::isfinite(*grad_norm);
-    const std::string bad = norm_ok ? std::string() : first_nonfinite_gradient(params);
-    if (!bad.empty())
-      stop_non_finite(
-          detail::concat_message("the gradient of ", bad, " is not finite (the loss is ", loss, ")"));
-    if (grad_norm && !norm_ok)  // the norm overflowed with every gradient finite
-      stop_non_finite(
-          detail::concat_message("the gradient norm is ", *grad_norm, " (the loss is ", loss, ")"));
-    optim_->step();
+    const std::optional<double> grad_norm = clip_check_and_step(*optim_, loss, "");
     if (distill_) distill_->update_target(*policy_);
     if (ema_) ema_->step(*policy_);
     nlohmann::json line{{"step", step_},
@@ -276,6 +294,73 @@ class Trainer {
                     static_cast<double>(terms.diffusion_loss), static_cast<double>(terms.consistency_loss),
                     terms.beta, lr});
     return loss;
+  }
+
+  // Clips (training.grad_clip_norm), checks and applies an optimiser's gradients; returns their norm
+  // before clipping when clipping. `network` prefixes the parameter's name in errors.
+  std::optional<double> clip_check_and_step(AdamW<float>& optim, double loss, const std::string& network) {
+    // A finite loss can still have a non-finite gradient (an overflow in backward); applied, it would turn
+    // the weights, the EMA and the next checkpoint into NaN. Clipping computes the norm anyway, which is
+    // NaN or infinite then; without clipping one pass over the gradients checks them.
+    auto params = optim.parameters();
+    std::optional<double> grad_norm;
+    if (cfg_.training.grad_clip_norm) grad_norm = clip_grad_norm_(params, *cfg_.training.grad_clip_norm);
+    const bool norm_ok = grad_norm && std::isfinite(*grad_norm);
+    const std::string bad = norm_ok ? std::string() : first_nonfinite_gradient(params);
+    if (!bad.empty())
+      stop_non_finite(
+          detail::concat_message("the gradient of ", network, bad, " is not finite (the loss is ", loss, ")"));
+    if (grad_norm && !norm_ok)  // the norm overflowed with every gradient finite
+      stop_non_finite(detail::concat_message("the gradient norm", network.empty() ? "" : " of ", network, " is ",
+                                             *grad_norm, " (the loss is ", loss, ")"));
+    optim.step();
+    return grad_norm;
+  }
+
+  // SDM's step (models/score_distillation.hpp): both losses from one forward; in generator epochs the
+  // generator's step (with what, as released, the fake-score loss left in its gradients since its last
+  // step); the fake score's step every batch. Both LR schedules advance every batch, as released,
+  // whether or not the generator steps. The generator's gradients are not zeroed here: they carry over.
+  double score_train_step(const int64_t* idx, int64_t m) {
+    const TrainingOptions& t = cfg_.training;
+    if (opt_.before_step) opt_.before_step(step_, *policy_);
+    const PolicyBatch<float> batch = policy_batch(gather_batch(data_, data_.train_windows, idx, m));
+    const double lr = schedule_.lr(t.lr, step_), fake_lr = schedule_.lr(fake_score_lr(), step_);
+    optim_->set_lr(lr);
+    fake_optim_->set_lr(fake_lr);
+    score_->fake_score().zero_grad();
+    ScoreDistillationLossOptions<float> o;
+    o.generator = &train_gen_;
+    o.epoch = epoch_;
+    const ScoreDistillationTerms<float> terms = score_->loss(*policy_, batch, o);
+    const double generator_loss = terms.generator_loss.value().item();
+    const double fake_loss = terms.fake_score_loss.value().item();
+    if (!std::isfinite(generator_loss) || !std::isfinite(fake_loss))
+      stop_non_finite(detail::concat_message("the generator loss is ", generator_loss, " and the fake-score loss ",
+                                             fake_loss));
+    std::optional<double> grad_norm;
+    score_->backward(terms, *policy_, [&] {
+      if (opt_.after_backward) opt_.after_backward(step_, *policy_);
+      grad_norm = clip_check_and_step(*optim_, generator_loss, "");
+    });
+    const std::optional<double> fake_norm = clip_check_and_step(*fake_optim_, fake_loss, "the fake score's ");
+    if (ema_) ema_->step(*policy_);
+    nlohmann::json line{{"step", step_},
+                        {"epoch", epoch_},
+                        {"loss", generator_loss},
+                        {"generator_loss", generator_loss},
+                        {"fake_score_loss", fake_loss},
+                        {"generator_update", terms.updates_generator},
+                        {"lr", lr},
+                        {"fake_score_lr", fake_lr}};
+    if (grad_norm) line["grad_norm"] = *grad_norm;
+    if (fake_norm) line["fake_score_grad_norm"] = *fake_norm;
+    if (ema_) line["ema_decay"] = ema_->decay();
+    log_.write(line);
+    ++step_;
+    // The progress line's "diff" is the fake score's (diffusion) loss.
+    progress_.step({step_, epoch_, generator_loss, fake_loss, 0.0, 0.0, lr});
+    return generator_loss;
   }
 
   // Ends a run whose step went non-finite, before anything of that step is applied or written, so the last
@@ -296,6 +381,12 @@ class Trainer {
     state.optimizer = optim_->state();
     if (ema_) state.ema = ema_->state();
     if (distill_) state.distill_target = distill_->target().state_dict();
+    if (score_) {
+      state.fake_score = score_->fake_score().state_dict();
+      state.fake_score_optimizer = fake_optim_->state();
+      for (const auto& [n, p] : optim_->parameters())
+        if (p.grad().defined()) state.carried_grad.emplace(n, p.grad().contiguous().clone());
+    }
     state.train_rng = train_gen_.state();
     state.step = step_;
     state.epoch = epoch_;
@@ -331,6 +422,11 @@ class Trainer {
       optim_->load_state(state.optimizer);
       if (ema_) ema_->load_state(state.ema ? *state.ema : OptimizerState<float>{});
       if (distill_) load_state_dict(distill_->target(), state.distill_target, LoadOptions{});
+      if (score_) {
+        load_state_dict(score_->fake_score(), state.fake_score, LoadOptions{});
+        fake_optim_->load_state(state.fake_score_optimizer ? *state.fake_score_optimizer : OptimizerState<float>{});
+        load_carried_gradients(state.carried_grad);
+      }
     } catch (const Error& e) {
       fail(resume_path(), ": ", e.what());
     }
@@ -353,6 +449,22 @@ class Trainer {
     last_saved_step_ = step_;
   }
 
+  // The generator's gradients as saved (those without an entry had none).
+  void load_carried_gradients(const std::map<std::string, Tensor<float>>& saved) {
+    size_t used = 0;
+    for (const auto& [n, p] : optim_->parameters()) {
+      Variable<float> param = p;
+      param.zero_grad();
+      const auto it = saved.find(n);
+      if (it == saved.end()) continue;
+      FOREDIFF_CHECK(it->second.shape() == param.value().shape(), "carried_grad.", n, " has shape ",
+                     to_string(it->second.shape()), ", the parameter ", to_string(param.value().shape()));
+      param.grad() = it->second.contiguous().clone();
+      ++used;
+    }
+    FOREDIFF_CHECK(used == saved.size(), "carried_grad holds gradients of parameters the generator does not have");
+  }
+
   TrainConfig cfg_;
   std::string data_dir_, run_dir_;
   TrainerOptions opt_;
@@ -362,7 +474,9 @@ class Trainer {
   std::shared_ptr<DiffusionPolicy<float>> policy_;
   std::unique_ptr<AdamW<float>> optim_;
   std::unique_ptr<EmaModel<float, DiffusionPolicy<float>>> ema_;
-  std::unique_ptr<ConsistencyDistillation<float>> distill_;  // set when distilling
+  std::unique_ptr<ConsistencyDistillation<float>> distill_;  // set when distilling (manicm)
+  std::unique_ptr<ScoreDistillation<float>> score_;          // set when score-distilling (sdm)
+  std::unique_ptr<AdamW<float>> fake_optim_;                 // the fake score's, with score_
   LrSchedule schedule_;
   Generator train_gen_;
   std::vector<int64_t> order_;
