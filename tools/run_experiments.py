@@ -8,7 +8,7 @@ checkpoint with --eval-episodes closed-loop episodes, then the final policy with
 episodes on different reset seeds. Per run: the mean of the top-5 periodic success rates (top-k when
 there are fewer periods) and the plain final rate; per (task, variant, demos): mean and std over seeds.
 
-A distilled variant (manicm, fd-cd) first runs its teacher variant (dp3-h4, fd-h4) for the same task,
+A distilled variant (manicm, sdm, sdm-ddim, fd-cd) first runs its teacher variant (dp3-h4, fd-h4) for the same task,
 demonstrations and seed, then distils that run's final checkpoint. Standard library only. Resumable: every finished step leaves a JSON file under --out and is skipped
 on the next invocation; a run interrupted in training resumes from its resume state.
 
@@ -52,12 +52,16 @@ VARIANTS = {
     "fd-h4": {"policy": "foresight", "horizon": 4, "n_action_steps": 3,
               "foresight": {"injection": "early", "beta_schedule": "fixed"}},
     "manicm": {"policy": "manicm"},
+    # SDM Policy score-distilled from dp3-h4: the one-call generator, and the shipped config's 10-step
+    # DDIM rollouts on it.
+    "sdm": {"policy": "sdm", "score_distillation": {"sampler": "one_step"}},
+    "sdm-ddim": {"policy": "sdm"},
     "fd-cd": {"policy": "foresight", "generator": "consistency", "horizon": 4, "n_action_steps": 3,
               "foresight": {"injection": "early", "beta_schedule": "fixed"}},
 }
 # Distilled variants: their teacher variant, and what the distillation changes in "training" (ManiCM's
 # recipe: the raw student evaluated, gradient clipping at 1).
-TEACHERS = {"manicm": "dp3-h4", "fd-cd": "fd-h4"}
+TEACHERS = {"manicm": "dp3-h4", "sdm": "dp3-h4", "sdm-ddim": "dp3-h4", "fd-cd": "fd-h4"}
 DISTILL_TRAINING = {"ema": {"enabled": False}, "grad_clip_norm": 1.0}
 VARIANT_LABELS = {
     "dp3": "DP3", "fd-early": "ForeDiff early", "fd-mid": "ForeDiff mid", "fd-none": "ForeDiff inj. none",
@@ -65,7 +69,8 @@ VARIANT_LABELS = {
     "flowpolicy": "FlowPolicy (1 step)", "flowpolicy-sg": "FlowPolicy stop-grad (1 step)",
     "fd-flow": "ForeDiff on flow (1 step)",
     "dp3-h4": "DP3 horizon 4", "fd-h4": "ForeDiff early horizon 4",
-    "manicm": "ManiCM (1 step, from DP3 h4)", "fd-cd": "ForeDiff distilled (1 step, from ForeDiff h4)",
+    "manicm": "ManiCM (1 step, from DP3 h4)", "sdm": "SDM (1 step, from DP3 h4)",
+    "sdm-ddim": "SDM as shipped (10 DDIM steps, from DP3 h4)", "fd-cd": "ForeDiff distilled (1 step, from ForeDiff h4)",
 }
 
 # --budget presets; any flag given on the command line wins over its preset value.
