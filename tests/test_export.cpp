@@ -1,5 +1,5 @@
 // The PyTorch export path end to end: tests/reference/make_fake_training_checkpoint.py writes a DP3 /
-// ForeDiffusion / FlowPolicy / ManiCM workspace checkpoint (torch.save with dill), tools/export_pytorch_checkpoint.py turns it
+// ForeDiffusion / FlowPolicy / ManiCM / SDM workspace checkpoint (torch.save with dill), tools/export_pytorch_checkpoint.py turns it
 // into a forediff policy checkpoint, and the C++ side reads it: SafetensorsFile, PolicyConfig::from_json,
 // DiffusionPolicy, strict load_state_dict. The loaded tensors must equal the EMA ones (or the model's
 // with --no-ema) and the release's unused modules must be reported and left out.
@@ -96,11 +96,12 @@ void check_export(const Case& c, bool use_ema) {
   const nlohmann::json j = nlohmann::json::parse(file.metadata().at("config"));
   const PolicyConfig cfg = PolicyConfig::from_json(j);  // strict: an unknown key would throw
   EXPECT_EQ(cfg.policy, parse_policy_kind(c.policy));
-  const bool flow = c.policy == "flowpolicy", manicm = c.policy == "manicm";
-  // FlowPolicy and ManiCM: horizon 4 with n_action_steps 4 executes the 3 steps after the observed ones.
-  EXPECT_EQ(cfg.horizon, flow || manicm ? 4 : 8);
+  const bool flow = c.policy == "flowpolicy", sdm = c.policy == "sdm";
+  const bool distilled = c.policy == "manicm" || sdm;  // their students: state_dicts['model']
+  // FlowPolicy, ManiCM and SDM: horizon 4 with n_action_steps 4 executes the 3 steps after the observed ones.
+  EXPECT_EQ(cfg.horizon, flow || distilled ? 4 : 8);
   EXPECT_EQ(cfg.n_obs_steps, 2);
-  EXPECT_EQ(cfg.n_action_steps, flow || manicm ? 3 : 4);
+  EXPECT_EQ(cfg.n_action_steps, flow || distilled ? 3 : 4);
   EXPECT_EQ(cfg.action_dim, 3);
   EXPECT_EQ(cfg.state_dim, 5);
   EXPECT_EQ(cfg.encoder_output_dim, 16);
@@ -119,11 +120,18 @@ void check_export(const Case& c, bool use_ema) {
     EXPECT_DOUBLE_EQ(cfg.flow.alpha, 1e-5);
     EXPECT_FALSE(cfg.flow.stop_gradient);  // as released
     EXPECT_EQ(cfg.flow.var_est_hidden_dim, 12);  // read from the kept var_est head
-  } else if (manicm) {
-    EXPECT_EQ(cfg.generator, GeneratorKind::kConsistency);
-    EXPECT_EQ(cfg.num_inference_steps, 1);  // num_inference_timesteps, the LCM steps
-    EXPECT_EQ(cfg.consistency.original_inference_steps, 50);
-    EXPECT_EQ(cfg.consistency.solver_noise, SolverNoise::kModelOutput);
+  } else if (distilled) {
+    if (sdm) {
+      EXPECT_EQ(cfg.generator, GeneratorKind::kScoreDistilled);
+      EXPECT_EQ(cfg.num_inference_steps, 1);  // one generator call
+      EXPECT_EQ(cfg.score_distillation.generator_timestep, 100);
+      EXPECT_EQ(cfg.score_distillation.sampler, ScoreDistilledSampler::kOneStep);
+    } else {
+      EXPECT_EQ(cfg.generator, GeneratorKind::kConsistency);
+      EXPECT_EQ(cfg.num_inference_steps, 1);  // num_inference_timesteps, the LCM steps
+      EXPECT_EQ(cfg.consistency.original_inference_steps, 50);
+      EXPECT_EQ(cfg.consistency.solver_noise, SolverNoise::kModelOutput);
+    }
     // The student is state_dicts['model'], exported so without --no-ema too.
     std::string log2;
     const std::string out2 = prefix + "_default.policy.safetensors";
@@ -191,6 +199,7 @@ TEST(ExportPytorchCheckpoint, Dp3PlainDictConfigEma) { check_export({"dp3", "dic
 TEST(ExportPytorchCheckpoint, ForeDiffusionAttributeConfigEma) { check_export({"foresight", "attr"}, true); }
 TEST(ExportPytorchCheckpoint, FlowPolicyPlainDictConfigEma) { check_export({"flowpolicy", "dict"}, true); }
 TEST(ExportPytorchCheckpoint, ManiCMAttributeConfigStudentWeights) { check_export({"manicm", "attr"}, false); }
+TEST(ExportPytorchCheckpoint, SdmPlainDictConfigGeneratorWeights) { check_export({"sdm", "dict"}, false); }
 TEST(ExportPytorchCheckpoint, ForeDiffusionMappingConfigModelWeights) {
   check_export({"foresight", "mapping"}, false);
 }

@@ -219,14 +219,14 @@ TEST(InferPlan, ManiCMFourStepsMatchZooPolicy) {
   EXPECT_LE(max_abs_diff(out.action_pred, ref.action_pred) / std::max(1.0, max_abs(ref.action_pred)), kF32Tol);
 }
 // The score-distilled generator: SDM's one call at the generator timestep (one past the training range,
-// clamped), and its released 10-step DDIM rollout.
-TEST(InferPlan, SdmOneStepMatchesZooPolicy) {
+// clamped, the default), and its shipped 10-step DDIM rollout.
+TEST(InferPlan, SdmOneStepMatchesZooPolicy) { check_policy(small_config("sdm"), 2); }
+TEST(InferPlan, SdmReleasedDdimMatchesZooPolicy) {
   PolicyConfig c = small_config("sdm");
-  c.score_distillation.sampler = ScoreDistilledSampler::kOneStep;
-  c.num_inference_steps = 1;
-  check_policy(c, 2);
+  c.score_distillation.sampler = ScoreDistilledSampler::kDdim;
+  c.num_inference_steps = 10;
+  check_policy(c, 1);
 }
-TEST(InferPlan, SdmReleasedDdimMatchesZooPolicy) { check_policy(small_config("sdm"), 1); }
 TEST(InferPlan, ForesightOnFlowMatchesZooPolicy) {
   PolicyConfig c = small_config("foresight", "mid");
   c.generator = GeneratorKind::kFlow;

@@ -553,7 +553,7 @@ TEST(ScoreDistillation, ErrorsAreNamed) {
   PolicyConfig sc = PolicyConfig::defaults_for(PolicyKind::kSdm);
   EXPECT_EQ(sc.horizon, 4);
   EXPECT_EQ(sc.n_action_steps, 3);
-  EXPECT_EQ(sc.num_inference_steps, 10);  // the released rollouts: 10 DDIM steps on the generator
+  EXPECT_EQ(sc.num_inference_steps, 1);  // one generator call (the shipped 10-step rollout is the switch)
   sc.down_dims = {16, 48};
   {
     DiffusionPolicy<float> student(sc, gen);

@@ -1,7 +1,8 @@
 #!/usr/bin/python3
-"""Exports a DP3, ForeDiffusion, FlowPolicy or ManiCM training checkpoint to a forediff policy checkpoint.
+"""Exports a DP3, ForeDiffusion, FlowPolicy, ManiCM or SDM Policy training checkpoint to a forediff policy
+checkpoint.
 
-Input: the .ckpt a DP3 / ForeDiffusion / FlowPolicy / ManiCM workspace writes, torch.save(payload, f, pickle_module=dill)
+Input: the .ckpt a DP3 / ForeDiffusion / FlowPolicy / ManiCM / SDM workspace writes, torch.save(payload, f, pickle_module=dill)
 with payload = {'cfg': the hydra/OmegaConf config, 'state_dicts': {'model', 'ema_model', 'optimizer'},
 'pickles': {...}}. Output: one forediff policy checkpoint (docs/checkpoint_format.md), a safetensors
 file with every tensor under its PyTorch name as F32, and __metadata__ {format: forediff-policy/1,
@@ -18,7 +19,9 @@ unused model.var_est.* head is kept (the config's flow.var_est_hidden_dim record
 executes action_pred[:, n_obs_steps-1 : n_obs_steps-1+n_action_steps], which a horizon of 4 cuts to 3
 steps: the exported n_action_steps is the number of steps actually executed (FlowPolicy, ManiCM). A
 ManiCM checkpoint (DP3's policy class with use_consistency_model true) exports the distilled student,
-state_dicts['model'], by default: train_cm.py never updates its ema_model.
+state_dicts['model'], by default: train_cm.py never updates its ema_model. So does an SDM checkpoint
+(a config with optimizer_generator): its model holds the generator; it exports with the one-step sampler
+(--sdm-sampler ddim writes the shipped config's 10-step DDIM rollouts instead).
 Anything the C++ side needs and the checkpoint lacks is an error naming the key.
 """
 import argparse
@@ -146,6 +149,8 @@ def detect_policy(cfg, override):
     text = (target + " " + name).lower()
     if "foresight" in text or "forediffusion" in text or target.endswith(".FD"):
         return "foresight"
+    if cfg.get("optimizer_generator", default=None, required=False) is not None:
+        return "sdm"
     if cfg.get("use_consistency_model", default=False, required=False, kind="bool"):
         return "manicm"
     if "flowpolicy" in text or "flow_policy" in text:
@@ -153,7 +158,7 @@ def detect_policy(cfg, override):
     if "dp3" in text:
         return "dp3"
     raise ExportError(f"config: cannot tell the policy from cfg.policy._target_ = {target!r} and cfg.name = "
-                      f"{name!r}; pass --policy dp3, foresight, flowpolicy or manicm")
+                      f"{name!r}; pass --policy dp3, foresight, flowpolicy, manicm or sdm")
 
 
 def first_dim(cfg, path):
@@ -222,6 +227,16 @@ def translate_config(cfg, args):
     if stype == "ddpm":
         sched["variance_type"] = cfg.get(ns + "variance_type", default="fixed_small", required=False, kind="str")
     out["noise_scheduler"] = sched
+    if policy == "sdm":
+        # train_sdm.py queries the generator at the timestep num_train_timesteps; its rollouts run the DDIM.
+        one_step = args.sdm_sampler == "one_step"
+        out["generator"] = "score_distilled"
+        out["num_inference_steps"] = 1 if one_step else out["num_inference_steps"]
+        out["n_action_steps"] = executed_steps(out)
+        out["score_distillation"] = {
+            "generator_timestep": sched["num_train_timesteps"], "solver_steps": 10, "generator_every_epochs": 5,
+            "sampler": args.sdm_sampler, "detach_fake_score_target": False, "isolate_generator_gradients": False,
+        }
     if policy == "manicm":
         # policy/dp3.py samples the distilled student with its LCMScheduler for num_inference_timesteps steps.
         out["generator"] = "consistency"
@@ -414,10 +429,12 @@ def summarize(names):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("checkpoint", help="DP3 / ForeDiffusion / FlowPolicy / ManiCM training checkpoint (.ckpt)")
+    ap.add_argument("checkpoint", help="DP3 / ForeDiffusion / FlowPolicy / ManiCM / SDM training checkpoint (.ckpt)")
     ap.add_argument("output", help="policy checkpoint to write (.safetensors)")
     ap.add_argument("--no-ema", action="store_true", help="export state_dicts['model'] instead of the EMA weights")
-    ap.add_argument("--policy", choices=["dp3", "foresight", "flowpolicy", "manicm"],
+    ap.add_argument("--sdm-sampler", choices=["one_step", "ddim"], default="one_step",
+                    help="SDM: one generator call (the published policy) or the shipped config's DDIM rollouts")
+    ap.add_argument("--policy", choices=["dp3", "foresight", "flowpolicy", "manicm", "sdm"],
                     help="override the policy detected from the config")
     ap.add_argument("--injection", choices=["early", "mid", "none"], default="early",
                     help="ForeDiffusion: how G_hat enters the U-Net (early = the released code's layout)")
@@ -435,10 +452,11 @@ def main(argv=None):
             raise ExportError("config: cfg is not a mapping")
         cfg = Cfg(resolve(plain, plain))
         config = translate_config(cfg, args)
-        use_ema = not args.no_ema and config["policy"] != "manicm"
-        if config["policy"] == "manicm" and not args.no_ema:
-            print("manicm: exporting state_dicts['model'], the distilled student (train_cm.py never updates "
-                  "its ema_model)")
+        distilled = config["policy"] in ("manicm", "sdm")
+        use_ema = not args.no_ema and not distilled
+        if distilled and not args.no_ema:
+            print(f"{config['policy']}: exporting state_dicts['model'], the distilled student (the distillation "
+                  "scripts never update its ema_model)")
         source, state_dict = select_weights(ckpt, use_ema)
         tensors, dropped = split_tensors(state_dict)
         record_var_est(tensors, config)

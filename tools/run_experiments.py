@@ -55,7 +55,7 @@ VARIANTS = {
     # SDM Policy score-distilled from dp3-h4: the one-call generator, and the shipped config's 10-step
     # DDIM rollouts on it.
     "sdm": {"policy": "sdm", "score_distillation": {"sampler": "one_step"}},
-    "sdm-ddim": {"policy": "sdm"},
+    "sdm-ddim": {"policy": "sdm", "score_distillation": {"sampler": "ddim"}},
     "fd-cd": {"policy": "foresight", "generator": "consistency", "horizon": 4, "n_action_steps": 3,
               "foresight": {"injection": "early", "beta_schedule": "fixed"}},
 }

@@ -6,9 +6,11 @@ release checkpoint also carries (ForeDiffusion's unused model.decs.* / model.pos
 empty _dummy_variable parameters, an AdamW state). FlowPolicy's config is flowpolicy.yaml's (horizon 4,
 n_action_steps 4, no noise scheduler, the Conditional_ConsistencyFM block left out) and its U-Net carries
 the var_est head, which the export keeps. ManiCM's is dp3_cm.yaml's (DP3's class, horizon 4,
-use_consistency_model true, an LCMScheduler beside the DDIM one, num_inference_timesteps 1).
+use_consistency_model true, an LCMScheduler beside the DDIM one, num_inference_timesteps 1); SDM's is
+dp3_sdm.yaml's (the same with use_consistency_model false and two optimisers, optimizer_generator and
+optimizer_dynamic_unet).
 
-    make_fake_training_checkpoint.py OUT_PREFIX [--policy dp3|foresight|flowpolicy|manicm] [--cfg-style dict|attr|mapping]
+    make_fake_training_checkpoint.py OUT_PREFIX [--policy dp3|foresight|flowpolicy|manicm|sdm] [--cfg-style dict|attr|mapping]
 
 writes OUT_PREFIX.ckpt and, for the test to compare against, OUT_PREFIX_ema.safetensors and
 OUT_PREFIX_model.safetensors holding the tensors an export must keep (EMA and model weights).
@@ -41,6 +43,15 @@ def manicm_cfg():
     pol["scheduler"] = dict(pol["noise_scheduler"], _target_="diffusers.schedulers.scheduling_lcm.LCMScheduler")
     pol["num_inference_timesteps"] = 1
     cfg["training"]["ema_decay"] = 0.95
+    return cfg
+
+
+def sdm_cfg():
+    cfg = manicm_cfg()
+    cfg["use_consistency_model"] = False
+    adamw = {"_target_": "torch.optim.AdamW", "lr": 5.0e-5, "betas": [0.95, 0.999], "eps": 1.0e-8,
+             "weight_decay": 1.0e-6}
+    cfg["optimizer_generator"], cfg["optimizer_dynamic_unet"] = dict(adamw), dict(adamw)
     return cfg
 
 
@@ -178,7 +189,7 @@ def unused(policy):
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("prefix")
-    ap.add_argument("--policy", choices=["dp3", "foresight", "flowpolicy", "manicm"], default="dp3")
+    ap.add_argument("--policy", choices=["dp3", "foresight", "flowpolicy", "manicm", "sdm"], default="dp3")
     ap.add_argument("--cfg-style", choices=["dict", "attr", "mapping"], default="dict")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--drop-cfg-key", help="dotted config key to leave out (to test the exporter's errors)")
@@ -202,7 +213,8 @@ def main():
     params[0].sum().backward()
     opt.step()
 
-    plain = {"flowpolicy": flowpolicy_cfg, "manicm": manicm_cfg}.get(args.policy, lambda: dp3_cfg(args.policy))()
+    plain = {"flowpolicy": flowpolicy_cfg, "manicm": manicm_cfg, "sdm": sdm_cfg}.get(
+        args.policy, lambda: dp3_cfg(args.policy))()
     if args.drop_cfg_key:
         *parents, leaf = args.drop_cfg_key.split(".")
         node = plain

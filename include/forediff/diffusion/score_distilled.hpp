@@ -4,11 +4,11 @@
 // sample x0. Its training, score distillation from a diffusion teacher, is models/score_distillation.hpp.
 //
 // Two samplers, a named switch (score_distillation.sampler):
-//   "ddim"      as released: dp3_sdm.yaml sets use_consistency_model false, so the rollouts during and
-//               after training run the noise_scheduler's DDIM on G for num_inference_steps steps, as for
-//               the teacher;
-//   "one_step"  the one-step policy the paper describes: a = clamp(G(z, generator_timestep)) (the clamp
-//               is clip_sample's), one U-Net call.
+//   "one_step"  (default) the one-step policy the paper describes: a = clamp(G(z, generator_timestep))
+//               (the clamp is clip_sample's), one U-Net call;
+//   "ddim"      the shipped config's rollouts: dp3_sdm.yaml sets use_consistency_model false, so the
+//               rollouts during and after training run the noise_scheduler's DDIM on G for
+//               num_inference_steps steps, as for the teacher.
 #pragma once
 
 #include <cmath>
@@ -35,12 +35,13 @@ inline std::ostream& operator<<(std::ostream& os, ScoreDistilledSampler s) {
 }
 
 // The `score_distillation` object of a policy config (SDM Policy's defaults; the two gradient switches
-// are false as released, see models/score_distillation.hpp for what they change).
+// are false as released, see models/score_distillation.hpp for what they change; the sampler is the
+// one-step policy SDM is published as, the shipped 10-step rollout its switch).
 struct ScoreDistillationConfig {
   int64_t generator_timestep = 100;     // the timestep G is queried at, in training and by "one_step"
   int64_t solver_steps = 10;            // K: the score timesteps are the DDIM solver's (k + 1) T / K - 1
   int64_t generator_every_epochs = 5;   // G is updated in the epochs e with e % this == 0
-  ScoreDistilledSampler sampler = ScoreDistilledSampler::kDdim;  // as released
+  ScoreDistilledSampler sampler = ScoreDistilledSampler::kOneStep;  // "ddim": the shipped rollouts
   bool detach_fake_score_target = false;     // x_g detached in the fake-score loss L_D
   bool isolate_generator_gradients = false;  // G's step takes L_G's gradient alone (L_D never reaches G)
 

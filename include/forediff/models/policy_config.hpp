@@ -89,8 +89,8 @@ struct PolicyConfig {
 
   // A member's config before any key is read. flowpolicy, manicm and sdm take their lineage's settings
   // (flowpolicy.yaml, dp3_cm.yaml, dp3_sdm.yaml): horizon 4 and n_obs_steps 2, one step for flowpolicy
-  // (Euler) and manicm (LCM), and for flowpolicy the var_est head; sdm keeps the 10 DDIM steps its
-  // released rollouts take (score_distillation.sampler "ddim"). Their n_action_steps 4 executes the 3
+  // (Euler), manicm (LCM) and sdm (one generator call; its shipped 10-step DDIM rollouts are
+  // score_distillation.sampler "ddim"), and for flowpolicy the var_est head. Their n_action_steps 4 executes the 3
   // steps a horizon of 4 holds after the observed ones (action_pred[:, 1:5]), so 3 is what is set here.
   static PolicyConfig defaults_for(PolicyKind kind) {
     PolicyConfig c;
