@@ -294,22 +294,31 @@ StateDict<T> tensors_under(const SafetensorsFile& f, const std::string& prefix, 
   return out;
 }
 
+// The teacher of a distillation golden file: its config (metadata "teacher_config"), its parameters (the
+// plain names; those under "student." and `second_network` belong to the other networks) and normaliser.
+template <class T>
+std::shared_ptr<DiffusionPolicy<T>> golden_teacher(const SafetensorsFile& f, const std::string& second_network) {
+  const PolicyConfig tc = PolicyConfig::from_json(nlohmann::json::parse(f.metadata().at("teacher_config")));
+  Generator gen(5);
+  auto teacher = std::make_shared<DiffusionPolicy<T>>(tc, gen);
+  StateDict<T> params;
+  for (const auto& n : f.names())
+    if (is_parameter_key(n) && n.rfind("student.", 0) != 0 && n.rfind(second_network, 0) != 0)
+      params.emplace(n, f.get<T>(n));
+  EXPECT_TRUE(load_state_dict(*teacher, params, LoadOptions{}).ok());
+  teacher->normalizer().load_state_dict(tensors_under<T>(f, "normalizer.", false));
+  return teacher;
+}
+
 template <class T>
 void check_distillation(const std::string& name) {
   const std::string full = name + "_" + Tol<T>::tag;
   SCOPED_TRACE(full);
   std::cout << "distill_" << full << "\n";
   const SafetensorsFile f = SafetensorsFile::read(std::string(FOREDIFF_GOLDEN_DIR) + "/distill_" + full + ".safetensors");
-  const PolicyConfig tc = PolicyConfig::from_json(nlohmann::json::parse(f.metadata().at("teacher_config")));
   const PolicyConfig sc = PolicyConfig::from_json(nlohmann::json::parse(f.metadata().at("config")));
   Generator gen(5);
-  auto teacher = std::make_shared<DiffusionPolicy<T>>(tc, gen);
-  StateDict<T> teacher_params;
-  for (const auto& n : f.names())
-    if (is_parameter_key(n) && n.rfind("student.", 0) != 0 && n.rfind("target.", 0) != 0)
-      teacher_params.emplace(n, f.get<T>(n));
-  ASSERT_TRUE(load_state_dict(*teacher, teacher_params, LoadOptions{}).ok());
-  teacher->normalizer().load_state_dict(tensors_under<T>(f, "normalizer.", false));
+  const auto teacher = golden_teacher<T>(f, "target.");
 
   DiffusionPolicy<T> student(sc, gen);
   ConsistencyDistillation<T> cd(teacher, student);
@@ -457,16 +466,9 @@ void check_sdm(const std::string& name) {
   SCOPED_TRACE(full);
   std::cout << "sdm_" << full << "\n";
   const SafetensorsFile f = SafetensorsFile::read(std::string(FOREDIFF_GOLDEN_DIR) + "/sdm_" + full + ".safetensors");
-  const PolicyConfig tc = PolicyConfig::from_json(nlohmann::json::parse(f.metadata().at("teacher_config")));
   const PolicyConfig sc = PolicyConfig::from_json(nlohmann::json::parse(f.metadata().at("config")));
   Generator gen(5);
-  auto teacher = std::make_shared<DiffusionPolicy<T>>(tc, gen);
-  StateDict<T> teacher_params;
-  for (const auto& n : f.names())
-    if (is_parameter_key(n) && n.rfind("student.", 0) != 0 && n.rfind("fake.", 0) != 0)
-      teacher_params.emplace(n, f.get<T>(n));
-  ASSERT_TRUE(load_state_dict(*teacher, teacher_params, LoadOptions{}).ok());
-  teacher->normalizer().load_state_dict(tensors_under<T>(f, "normalizer.", false));
+  const auto teacher = golden_teacher<T>(f, "fake.");
 
   DiffusionPolicy<T> student(sc, gen);
   ScoreDistillation<T> sd(teacher, student);
