@@ -442,7 +442,9 @@ TEST_F(SingleThread, ManiCMDistilsATeacherIntoOneStep) {
   const StateDict<float> ts = t.policy->state_dict(), ss = trainer.policy().state_dict();
   bool unet_moved = false;
   for (const auto& [n, v] : ss) {
-    if (n.rfind("obs_encoder.", 0) == 0) EXPECT_EQ(v.to_vector(), ts.at(n).to_vector()) << n;
+    if (n.rfind("obs_encoder.", 0) == 0) {
+      EXPECT_EQ(v.to_vector(), ts.at(n).to_vector()) << n;
+    }
     if (n.rfind("model.", 0) == 0 && v.to_vector() != ts.at(n).to_vector()) unet_moved = true;
   }
   EXPECT_TRUE(unet_moved);
@@ -489,7 +491,7 @@ nlohmann::json sdm_config(const std::string& teacher, int64_t steps) {
 // Distils with the gradient switches as released, or with both corrections.
 void sdm_distils(bool corrected) {
   const std::string data = write_dataset("distill_data");
-  const std::string teacher = dp3_teacher(data);
+  const std::string teacher = dp3_teacher(data, 300);
   nlohmann::json j = sdm_config(teacher, 200);
   j["policy"]["score_distillation"]["detach_fake_score_target"] = corrected;
   j["policy"]["score_distillation"]["isolate_generator_gradients"] = corrected;
@@ -525,7 +527,9 @@ void sdm_distils(bool corrected) {
   const StateDict<float> ts = t.policy->state_dict(), ss = trainer.policy().state_dict();
   bool unet_moved = false;
   for (const auto& [n, v] : ss) {
-    if (n.rfind("obs_encoder.", 0) == 0) EXPECT_EQ(v.to_vector(), ts.at(n).to_vector()) << n;
+    if (n.rfind("obs_encoder.", 0) == 0) {
+      EXPECT_EQ(v.to_vector(), ts.at(n).to_vector()) << n;
+    }
     if (n.rfind("model.", 0) == 0 && v.to_vector() != ts.at(n).to_vector()) unet_moved = true;
   }
   EXPECT_TRUE(unet_moved);
@@ -542,7 +546,7 @@ TEST_F(SingleThread, SdmCorrectedDistilsATeacherIntoOneStep) { sdm_distils(true)
 // an epoch without generator updates and resumed into one with them.
 TEST_F(SingleThread, SdmResumesBitIdentically) {
   const std::string data = write_dataset("distill_data");
-  const std::string teacher = dp3_teacher(data);
+  const std::string teacher = dp3_teacher(data, 5);
   nlohmann::json j = sdm_config(teacher, 0);
   j["policy"]["score_distillation"]["generator_every_epochs"] = 2;
   j["training"]["distill"]["fake_score_lr"] = 1e-3;
