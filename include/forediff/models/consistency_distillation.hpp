@@ -52,6 +52,21 @@ inline std::string first_architecture_difference(const PolicyConfig& teacher, co
     return "noise_scheduler's training schedule (num_train_timesteps, beta_schedule, beta_start, beta_end)";
   return "";
 }
+
+// What both distillations do first: check that the student can learn from a diffusion teacher of the
+// same network, then give it the teacher's encoder, U-Net (with its foresight head) and normaliser.
+template <class T>
+void adopt_teacher(const DiffusionPolicy<T>& teacher, DiffusionPolicy<T>& student, const char* op) {
+  const PolicyConfig& tc = teacher.config();
+  FOREDIFF_CHECK(tc.generator == GeneratorKind::kDiffusion, op, ": the teacher must be a diffusion policy (dp3 or "
+                 "foresight), got ", policy_kind_name(tc.policy), " with the ", generator_kind_name(tc.generator),
+                 " generator");
+  const std::string diff = first_architecture_difference(tc, student.config());
+  FOREDIFF_CHECK(diff.empty(), op, ": the student's config differs from the teacher's in ", diff);
+  if (student.obs_encoder) student.obs_encoder->copy_state_from(*teacher.obs_encoder);
+  student.model->copy_state_from(*teacher.model);
+  student.normalizer() = teacher.normalizer();
+}
 }  // namespace detail
 
 template <class T>
@@ -62,19 +77,11 @@ class ConsistencyDistillation {
   ConsistencyDistillation(std::shared_ptr<const DiffusionPolicy<T>> teacher, DiffusionPolicy<T>& student)
       : teacher_(std::move(teacher)) {
     FOREDIFF_CHECK(teacher_ != nullptr, "consistency distillation: no teacher");
-    const PolicyConfig& tc = teacher_->config();
     const PolicyConfig& sc = student.config();
     FOREDIFF_CHECK(sc.parts().objective == TrainingObjective::kConsistencyDistillation,
                    "consistency distillation: the student (", policy_kind_name(sc.policy), ", generator ",
                    generator_kind_name(sc.generator), ") is not distilled; use the consistency generator (manicm)");
-    FOREDIFF_CHECK(tc.generator == GeneratorKind::kDiffusion, "consistency distillation: the teacher must be a "
-                   "diffusion policy (dp3 or foresight), got ", policy_kind_name(tc.policy), " with the ",
-                   generator_kind_name(tc.generator), " generator");
-    const std::string diff = detail::first_architecture_difference(tc, sc);
-    FOREDIFF_CHECK(diff.empty(), "consistency distillation: the student's config differs from the teacher's in ", diff);
-    if (student.obs_encoder) student.obs_encoder->copy_state_from(*teacher_->obs_encoder);
-    student.model->copy_state_from(*teacher_->model);
-    student.normalizer() = teacher_->normalizer();
+    detail::adopt_teacher(*teacher_, student, "consistency distillation");
     target_ = std::dynamic_pointer_cast<ConditionalUnet1D<T>>(student.model->clone());
     FOREDIFF_CHECK(target_ != nullptr, "consistency distillation: the student's U-Net did not clone");
     target_->train(false);
@@ -116,18 +123,8 @@ class ConsistencyDistillation {
                    cond.global_cond.size(0), ", actions ", b);
     const Tensor<T> a = student.normalizer().normalize(kActionField, act.contiguous());
     const Tensor<T> noise = detail::given_or_drawn_noise(opt.noise, a.shape(), opt.generator, "distillation loss");
-    std::vector<int64_t> index;
-    if (opt.solver_indices) {
-      index = *opt.solver_indices;
-      FOREDIFF_CHECK(static_cast<int64_t>(index.size()) == b, "distillation loss: ", index.size(),
-                     " solver indices for a batch of ", b);
-      for (int64_t k : index)
-        FOREDIFF_CHECK(k >= 0 && k < cc.solver_steps, "distillation loss: solver index ", k, " outside [0, ",
-                       cc.solver_steps, ")");
-    } else {
-      FOREDIFF_CHECK(opt.generator, "distillation loss: give solver_indices or a generator");
-      for (int64_t i = 0; i < b; ++i) index.push_back(opt.generator->randint(0, cc.solver_steps));
-    }
+    const std::vector<int64_t> index = detail::given_or_drawn_indices(opt.solver_indices, b, cc.solver_steps,
+                                                                      opt.generator, "distillation loss", "solver_indices");
     const int64_t train_steps = cfg.noise_scheduler.num_train_timesteps, stride = train_steps / cc.solver_steps;
     const std::vector<int64_t> solver = cc.solver_timesteps(train_steps);
     std::vector<int64_t> start(static_cast<size_t>(b)), end(static_cast<size_t>(b));

@@ -75,16 +75,34 @@ struct LossOptions {
 };
 
 namespace detail {
-// The training noise: `given` when set (checked against `shape`), else one standard normal draw per
-// element from `gen`.
+// Training noise: `given` when set (checked against `shape`), else one standard normal draw per element
+// from `gen`. `what` names it in errors.
 template <class T>
-Tensor<T> given_or_drawn_noise(const Tensor<T>* given, const Shape& shape, Generator* gen, const char* op) {
+Tensor<T> given_or_drawn_noise(const Tensor<T>* given, const Shape& shape, Generator* gen, const char* op,
+                               const char* what = "noise") {
   if (given) {
-    FOREDIFF_CHECK(given->shape() == shape, op, ": noise ", to_string(given->shape()), " must be ", to_string(shape));
+    FOREDIFF_CHECK(given->shape() == shape, op, ": ", what, " ", to_string(given->shape()), " must be ",
+                   to_string(shape));
     return given->contiguous();
   }
-  FOREDIFF_CHECK(gen, op, ": give noise or a generator");
+  FOREDIFF_CHECK(gen, op, ": give ", what, " or a generator");
   return Tensor<T>::randn(shape, *gen);
+}
+
+// One index in [0, count) per sample: `given` when set (checked), else drawn from `gen`.
+inline std::vector<int64_t> given_or_drawn_indices(const std::vector<int64_t>* given, int64_t batch, int64_t count,
+                                                   Generator* gen, const char* op, const char* what) {
+  if (given) {
+    FOREDIFF_CHECK(static_cast<int64_t>(given->size()) == batch, op, ": ", given->size(), " ", what,
+                   " for a batch of ", batch);
+    for (int64_t k : *given)
+      FOREDIFF_CHECK(k >= 0 && k < count, op, ": ", what, " ", k, " outside [0, ", count, ")");
+    return *given;
+  }
+  FOREDIFF_CHECK(gen, op, ": give ", what, " or a generator");
+  std::vector<int64_t> out;
+  for (int64_t i = 0; i < batch; ++i) out.push_back(gen->randint(0, count));
+  return out;
 }
 }  // namespace detail
 

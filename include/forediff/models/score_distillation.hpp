@@ -67,17 +67,10 @@ class ScoreDistillation {
     FOREDIFF_CHECK(sc.parts().objective == TrainingObjective::kScoreDistillation, "score distillation: the student (",
                    policy_kind_name(sc.policy), ", generator ", generator_kind_name(sc.generator),
                    ") is not score-distilled; use the score_distilled generator (sdm)");
-    FOREDIFF_CHECK(tc.generator == GeneratorKind::kDiffusion, "score distillation: the teacher must be a diffusion "
-                   "policy (dp3), got ", policy_kind_name(tc.policy), " with the ", generator_kind_name(tc.generator),
-                   " generator");
     FOREDIFF_CHECK(tc.noise_scheduler.prediction_type == PredictionType::Sample,
                    "score distillation: the teacher's noise_scheduler.prediction_type must be \"sample\" (its output is "
                    "read as x0 by the score function)");
-    const std::string diff = detail::first_architecture_difference(tc, sc);
-    FOREDIFF_CHECK(diff.empty(), "score distillation: the student's config differs from the teacher's in ", diff);
-    if (student.obs_encoder) student.obs_encoder->copy_state_from(*teacher_->obs_encoder);
-    student.model->copy_state_from(*teacher_->model);
-    student.normalizer() = teacher_->normalizer();
+    detail::adopt_teacher(*teacher_, student, "score distillation");
     fake_ = std::dynamic_pointer_cast<ConditionalUnet1D<T>>(teacher_->model->clone());
     FOREDIFF_CHECK(fake_ != nullptr, "score distillation: the teacher's U-Net did not clone");
   }
@@ -106,20 +99,11 @@ class ScoreDistillation {
     }
     const int64_t b = cond.global_cond.size(0);
     const Shape shape{b, cfg.horizon, cfg.action_dim};
-    const Tensor<T> z = given_or_drawn(opt.generator_noise, shape, opt.generator, "generator_noise");
-    std::vector<int64_t> index;
-    if (opt.score_indices) {
-      index = *opt.score_indices;
-      FOREDIFF_CHECK(static_cast<int64_t>(index.size()) == b, "score distillation loss: ", index.size(),
-                     " score indices for a batch of ", b);
-      for (int64_t k : index)
-        FOREDIFF_CHECK(k >= 0 && k < sd.solver_steps, "score distillation loss: score index ", k, " outside [0, ",
-                       sd.solver_steps, ")");
-    } else {
-      FOREDIFF_CHECK(opt.generator, "score distillation loss: give score_indices or a generator");
-      for (int64_t i = 0; i < b; ++i) index.push_back(opt.generator->randint(0, sd.solver_steps));
-    }
-    const Tensor<T> eps = given_or_drawn(opt.score_noise, shape, opt.generator, "score_noise");
+    const char* op = "score distillation loss";
+    const Tensor<T> z = detail::given_or_drawn_noise(opt.generator_noise, shape, opt.generator, op, "generator_noise");
+    const std::vector<int64_t> index =
+        detail::given_or_drawn_indices(opt.score_indices, b, sd.solver_steps, opt.generator, op, "score_indices");
+    const Tensor<T> eps = detail::given_or_drawn_noise(opt.score_noise, shape, opt.generator, op, "score_noise");
     const std::vector<int64_t> solver = sd.score_timesteps(cfg.noise_scheduler.num_train_timesteps);
     std::vector<int64_t> ts(static_cast<size_t>(b));
     for (int64_t i = 0; i < b; ++i) ts[static_cast<size_t>(i)] = solver[static_cast<size_t>(index[i])];
@@ -194,16 +178,6 @@ class ScoreDistillation {
   }
 
  private:
-  static Tensor<T> given_or_drawn(const Tensor<T>* given, const Shape& shape, Generator* gen, const char* what) {
-    if (given) {
-      FOREDIFF_CHECK(given->shape() == shape, "score distillation loss: ", what, " ", to_string(given->shape()),
-                     " must be ", to_string(shape));
-      return given->contiguous();
-    }
-    FOREDIFF_CHECK(gen, "score distillation loss: give ", what, " or a generator");
-    return Tensor<T>::randn(shape, *gen);
-  }
-
   // g = nan_to_num((s_D - s_R) / mean|s_R|) with s_N = -(x_t - alpha_t out_N) / sigma_t^2; alpha_t and
   // sigma_t are float32 square roots of the schedule, as the released alpha_schedule and sigma_schedule.
   static Tensor<T> normalised_score_difference(const NoiseSchedule& schedule, const std::vector<int64_t>& ts,
