@@ -59,12 +59,20 @@ forediff::Tensor<float> pad_batch(const forediff::Tensor<float>& t, int64_t batc
 int64_t checkpoint_num_points(const forediff::SafetensorsFile& f) {
   const auto& meta = f.metadata();
   auto as_int = [](const nlohmann::json& v) -> int64_t { return v.is_number_integer() ? v.get<int64_t>() : 0; };
+  // A metadata value that is not JSON (or is refused by the parser) records no cloud size.
+  auto parse_or_null = [](const std::string& text) {
+    try {
+      return forediff::parse_json_text(text, "metadata");
+    } catch (const forediff::Error&) {
+      return nlohmann::json();
+    }
+  };
   if (auto it = meta.find("num_points"); it != meta.end()) {
-    const auto j = nlohmann::json::parse(it->second, nullptr, false);
+    const auto j = parse_or_null(it->second);
     if (as_int(j) > 0) return as_int(j);
   }
   for (const auto& [key, value] : meta) {
-    const auto j = nlohmann::json::parse(value, nullptr, false);
+    const auto j = parse_or_null(value);
     if (j.is_object() && j.contains("data") && j["data"].is_object() && j["data"].contains("num_points") &&
         as_int(j["data"]["num_points"]) > 0)
       return as_int(j["data"]["num_points"]);

@@ -58,10 +58,7 @@ Tensor<float> read_observation(const forediff::SafetensorsFile& f, const std::st
   Tensor<float> t = f.get<float>(name);
   FOREDIFF_CHECK(t.dim() == rank, f.source(), ": '", name, "' has shape ", forediff::to_string(t.shape()), ", expected ",
                  rank, " dimensions");
-  const float* p = t.data();
-  for (int64_t i = 0; i < t.numel(); ++i)
-    FOREDIFF_CHECK(std::isfinite(p[i]), f.source(), ": '", name, "' holds a non-finite value (", p[i], ") at flat index ",
-                   i);
+  forediff::check_finite(t, f.source() + ": '" + name + "'");
   return t;
 }
 
@@ -107,6 +104,9 @@ int run(const Settings& s) {
     return plan ? plan->predict(obs, so) : policy.predict_action(obs, so);
   };
   const auto result = predict();
+  // A non-finite action is never written: a robot reading the file would execute it.
+  forediff::check_finite(result.action, s.checkpoint + ": the policy's action");
+  forediff::check_finite(result.action_pred, s.checkpoint + ": the policy's action_pred");
   forediff::SafetensorsWriter writer;
   writer.add("action", result.action);
   writer.add("action_pred", result.action_pred);

@@ -2,6 +2,7 @@
 // action file it writes (compared with predict_action in-process), its benchmark line, and its error
 // contract (one line, exit status 2, no output file).
 #include <gtest/gtest.h>
+#include <sys/stat.h>
 
 #include <algorithm>
 #include <cmath>
@@ -165,6 +166,41 @@ TEST_F(InferCli, BadFilesAndConfigsAreRejected) {
   w.write(path("policy.safetensors"), {{"format", kPolicyFormat}, {"config", cfg.dump()}});
   write_obs("obs.safetensors", point_cloud_, agent_pos_, noise_);
   expect_error("obs.safetensors", "mystery_key");
+}
+
+// A FIFO (or any file that is not a regular one) is refused at once: opening it for reading once
+// waited for a writer that never came.
+TEST_F(InferCli, AFifoIsRefusedWithoutBlocking) {
+  write_obs("obs.safetensors", point_cloud_, agent_pos_, noise_);
+  ASSERT_EQ(::mkfifo(path("fifo").c_str(), 0644), 0);
+  const auto r = forediff_test::run_command("timeout 60 " + forediff_test::tool_path("forediff-infer") +
+                                            " --checkpoint " + path("fifo") + " --obs " + path("obs.safetensors") +
+                                            " --out " + path("out.safetensors") + " 2>&1");
+  EXPECT_EQ(r.status, 2) << r.output;
+  EXPECT_NE(r.output.find("is not a regular file"), std::string::npos) << r.output;
+  EXPECT_FALSE(fs::exists(path("out.safetensors")));
+}
+
+// Changed weight bytes fail the checkpoint's checksum: exit 2, no actions written.
+TEST_F(InferCli, CorruptWeightsAreRejected) {
+  std::vector<uint8_t> bytes = read_file_bytes(path("policy.safetensors"));
+  for (size_t i = bytes.size() - 400; i < bytes.size() - 100; ++i) bytes[i] = 0xFF;
+  write_file_atomic(path("policy.safetensors"), bytes);
+  write_obs("obs.safetensors", point_cloud_, agent_pos_, noise_);
+  expect_error("obs.safetensors", "corrupt");
+}
+
+// Actions that are not finite (here: finite weights whose action scale divides to infinity) are an
+// error, never an action file a robot could execute.
+TEST_F(InferCli, NonFiniteActionsAreNeverWritten) {
+  SafetensorsWriter w;
+  for (auto [name, t] : policy_->full_state_dict()) {
+    if (name == "normalizer.params_dict.action.scale") t = Tensor<float>::full(t.shape(), 1e-44f);
+    w.add(name, t);
+  }
+  w.write(path("policy.safetensors"), {{"format", kPolicyFormat}, {"config", config_.to_json().dump()}});
+  write_obs("obs.safetensors", point_cloud_, agent_pos_, noise_);
+  expect_error("obs.safetensors", "the policy's action");
 }
 
 TEST_F(InferCli, UsageErrors) {

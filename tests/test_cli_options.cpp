@@ -7,6 +7,7 @@
 #include <algorithm>
 #include <sstream>
 #include <string>
+#include <utility>
 #include <vector>
 
 #include "cli/median.hpp"
@@ -152,7 +153,7 @@ const std::vector<ToolContract> kTools{
      {"--config", "--data", "--out", "--resume", "--threads"},
      "--config",
      "--config c --data d --out o --threads 0",
-     "option --threads must be at least 1, got 0"},
+     "option --threads must be from 1 to 1024, got 0"},
     {"forediff-demos",
      {"--task", "--episodes", "--points", "--out", "--seed", "--noise", "--assets", "--no-frame-records"},
      "--task",
@@ -199,6 +200,21 @@ TEST(ToolOptions, UnknownOptionMissingOptionAndBadValueExitTwo) {
     expect_one_error_line(run_stderr(c.tool, "--bogus 1"), c.tool, "unknown option --bogus");
     expect_one_error_line(run_stderr(c.tool, ""), c.tool, "missing required option " + c.first_required);
     expect_one_error_line(run_stderr(c.tool, c.bad_value), c.tool, c.bad_value_error);
+  }
+}
+
+// A thread count outside what the library can start is refused, not wrapped: 2^32 once became 0
+// ("all cores") on its way to int, and a value beyond int64 once ran with the default.
+TEST(ToolOptions, ThreadCountsOutOfRangeAreRefused) {
+  const std::vector<std::pair<std::string, std::string>> tools{{"forediff-infer", "--checkpoint c --obs o --out a"},
+                                                               {"forediff-train", "--config c --data d --out o"},
+                                                               {"forediff-eval", "--checkpoint c --task reach"}};
+  for (const auto& [tool, rest] : tools) {
+    SCOPED_TRACE(tool);
+    expect_one_error_line(run_stderr(tool, rest + " --threads 4294967296"), tool,
+                          "option --threads must be from 1 to 1024, got 4294967296");
+    expect_one_error_line(run_stderr(tool, rest + " --threads 99999999999999999999"), tool,
+                          "option --threads expects an integer, got '99999999999999999999'");
   }
 }
 

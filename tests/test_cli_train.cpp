@@ -89,6 +89,54 @@ TEST(TrainCli, ConfigurationErrorsAreOneLine) {
       << r.output;
 }
 
+// A config nested 100000 deep (a few hundred KB) is refused while it is parsed; its error message once
+// printed the value recursively and overflowed the stack.
+TEST(TrainCli, DeeplyNestedConfigIsRefused) {
+  const forediff_test::ScratchDir dir("cli_train_deep");
+  forediff_test::write_circle_dataset(dir / "data.zarr", 4, 24);
+  { std::ofstream(dir / "deep.json") << "{\"training\": {\"lr\": " << std::string(100000, '[') << std::string(100000, ']') << "}}"; }
+  const auto r = forediff_test::run_command(kTool + " --config " + (dir / "deep.json") + " --data " + (dir / "data.zarr") +
+                                            " --out " + (dir / "run") + " 2>&1 >/dev/null");
+  EXPECT_EQ(r.status, 2) << r.output;
+  EXPECT_NE(r.output.find("nested deeper than"), std::string::npos) << r.output;
+}
+
+// One trainer per run folder: a second one on the same --out is refused, naming the first, and the
+// folder is free again once the first has exited (here by SIGKILL, which no handler sees).
+TEST(TrainCli, ASecondTrainerOnTheSameRunFolderIsRefused) {
+  const forediff_test::ScratchDir dir("cli_train_lock");
+  const std::string data = dir / "data.zarr", run = dir / "run";
+  forediff_test::write_circle_dataset(data, 4, 24);
+  const std::string long_run = write_config(dir, "long.json", small_config(1000000));
+  const pid_t pid = fork();
+  ASSERT_GE(pid, 0);
+  if (pid == 0) {
+    const int fd = ::open((dir / "first.txt").c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
+    ::dup2(fd, STDOUT_FILENO);
+    ::dup2(fd, STDERR_FILENO);
+    ::execl(kTool.c_str(), kTool.c_str(), "--config", long_run.c_str(), "--data", data.c_str(), "--out", run.c_str(),
+            "--threads", "1", static_cast<char*>(nullptr));
+    ::_exit(127);
+  }
+  const auto deadline = std::chrono::steady_clock::now() + std::chrono::minutes(5);
+  while (count_lines(run + "/log.jsonl") < 2 && std::chrono::steady_clock::now() < deadline)
+    std::this_thread::sleep_for(std::chrono::milliseconds(50));
+  nlohmann::json other = small_config(5);
+  other["training"]["seed"] = 2;
+  const std::string second = write_config(dir, "second.json", other);
+  const auto refused = forediff_test::run_command(kTool + " --config " + second + " --data " + data + " --out " + run +
+                                                  " --threads 1 2>&1 >/dev/null");
+  EXPECT_EQ(refused.status, 2) << refused.output;
+  EXPECT_NE(refused.output.find("is in use by another process (train pid " + std::to_string(pid)), std::string::npos)
+      << refused.output;
+  ASSERT_EQ(::kill(pid, SIGKILL), 0);
+  int raw = 0;
+  ASSERT_EQ(::waitpid(pid, &raw, 0), pid);
+  const auto after = forediff_test::run_command(kTool + " --config " + second + " --data " + data + " --out " + run +
+                                                " --threads 1 2>&1");
+  EXPECT_EQ(after.status, 0) << after.output;
+}
+
 TEST(TrainCli, SigintSavesAResumableStateAndResumeFinishes) {
   const forediff_test::ScratchDir dir("cli_train_sigint");
   const std::string data = dir / "data.zarr", run = dir / "run", output = dir / "train.txt";

@@ -87,3 +87,48 @@ TEST(Json, FileRoundTripAndParseErrors) {
   std::remove(path.c_str());
   expect_error([] { read_json_file("/nonexistent/config.json"); }, "/nonexistent/config.json");
 }
+
+// Untrusted documents are parsed with a nesting limit, checked while parsing: a value nested 100000
+// deep (a few hundred KB) is refused before it exists, so no recursive walk of it can overflow the stack.
+TEST(Json, NestingDeeperThanTheLimitIsRefusedWhileParsing) {
+  auto nested = [](int depth, const std::string& open, const std::string& close) {
+    std::string s;
+    for (int i = 0; i < depth; ++i) s += open;
+    s += "1";
+    for (int i = 0; i < depth; ++i) s += close;
+    return s;
+  };
+  EXPECT_NO_THROW(parse_json_text(nested(kJsonMaxDepth, "[", "]"), "doc"));
+  expect_error([&] { parse_json_text(nested(kJsonMaxDepth + 1, "[", "]"), "doc"); },
+               "doc: JSON nested deeper than 64 levels is refused");
+  expect_error([&] { parse_json_text(nested(100000, "[", "]"), "doc"); }, "nested deeper");
+  expect_error([&] { parse_json_text(nested(100000, "{\"k\":", "}"), "doc"); }, "nested deeper");
+  const std::string path = ::testing::TempDir() + "/forediff_io_json_deep_" + std::to_string(::getpid()) + ".json";
+  std::ofstream(path) << "{\"lr\": " << nested(100000, "[", "]") << "}";
+  expect_error([&] { read_json_file(path); }, path);
+  std::remove(path.c_str());
+}
+
+TEST(Json, DuplicateKeysAreRefused) {
+  expect_error([] { parse_json_text(R"({"lr": 1, "lr": 2})", "train.json"); }, "train.json: duplicate key 'lr'");
+  expect_error([] { parse_json_text(R"({"a": {"b": 1, "b": 1}})", "doc"); }, "duplicate key 'b'");
+  EXPECT_NO_THROW(parse_json_text(R"({"a": {"b": 1}, "c": {"b": 1}})", "doc"));
+}
+
+// Error messages quote values through json_excerpt, which is bounded in length and never recurses.
+TEST(Json, ExcerptsAreShortAndSafeForAnyValue) {
+  EXPECT_EQ(json_excerpt(nlohmann::json(2.5)), "2.5");
+  EXPECT_EQ(json_excerpt(nlohmann::json::parse("[1,2,3]")), "[1,2,3]");
+  EXPECT_EQ(json_excerpt(nlohmann::json::parse(R"([{"id":"delta"}])")), R"([{"id":"delta"}])");
+  EXPECT_EQ(json_excerpt(nlohmann::json(std::vector<int>(1000, 1))), "an array of 1000 elements");
+  EXPECT_EQ(json_excerpt(nlohmann::json::parse("[[[[[[[[[[1]]]]]]]]]]")), "an array of 1 elements");
+  EXPECT_LE(json_excerpt(nlohmann::json(std::string(100000, 'x'))).size(), 70u);
+  nlohmann::json deep = nlohmann::json::array();
+  nlohmann::json* inner = &deep;
+  for (int i = 0; i < 100000; ++i) {
+    inner->push_back(nlohmann::json::array());
+    inner = &inner->back();
+  }
+  EXPECT_EQ(json_excerpt(deep), "an array of 1 elements");
+  expect_error([] { json_get<double>(nlohmann::json{{"k", "x"}}, "k", 0.0, "cfg"); }, "got string \"x\"");
+}

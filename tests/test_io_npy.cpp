@@ -291,6 +291,9 @@ TEST(Npy, RejectsMalformedFiles) {
       "overflows");
   bad(header_of("{'descr': '<f4', 'fortran_order': False, 'shape': (4294967296, 4294967296), }\n"),
       "more elements than int64");
+  // No elements, but strides that overflow int64 (found by fuzzing): refused like any unindexable shape.
+  bad(header_of("{'descr': '<f4', 'fortran_order': False, 'shape': (0, 4444444444, 4444444444), }\n"),
+      "overflows int64");
   bad(header_of("not a dict"), "bad header");
   expect_error([] { read_npy("/nonexistent/dir/x.npy"); }, "/nonexistent/dir/x.npy");
 }

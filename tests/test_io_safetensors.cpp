@@ -275,6 +275,7 @@ TEST(Safetensors, SaveSafetensorsMapAndPythonReadsIt) {
   const std::string script = temp_path("check.py");
   std::ofstream(script) << "import sys\nsys.path.insert(0, sys.argv[2])\nimport golden\n"
                            "t, meta = golden.load_safetensors(sys.argv[1])\n"
+                           "assert meta.pop('forediff.data_crc32'), meta\n"
                            "assert meta == {'k': 'v'}, meta\n"
                            "assert t['a.bias'].tolist() == [0.5, -1.0], t['a.bias']\n"
                            "assert t['b.weight'].shape == (3, 2)\n";
@@ -302,9 +303,9 @@ TEST(Safetensors, RejectsMalformedFiles) {
       {"huge_header_length", make_file(ok_header, 8, uint64_t(1) << 40), "limit"},
       {"header_length_max", make_file(ok_header, 8, UINT64_MAX - 1), "limit"},
       {"zero_header_length", make_file("", 8, 0), "JSON object"},
-      {"bad_json", make_file(R"({"a":{"dtype":"F32",)", 0), "not valid JSON"},
-      {"bad_json_trailing", make_file(ok_header + "}", 8), "not valid JSON"},
-      {"invalid_utf8", make_file("{\"\xff\":{}}", 0), "not valid JSON"},
+      {"bad_json", make_file(R"({"a":{"dtype":"F32",)", 0), "invalid JSON"},
+      {"bad_json_trailing", make_file(ok_header + "}", 8), "invalid JSON"},
+      {"invalid_utf8", make_file("{\"\xff\":{}}", 0), "invalid JSON"},
       {"non_object_json", make_file("[1,2,3]", 0), "JSON object"},
       {"entry_not_object", make_file(R"({"a":[1]})", 0), "entry must be an object"},
       {"missing_field", make_file(R"({"a":{"dtype":"F32","shape":[2]}})", 8), "needs the fields"},
@@ -370,6 +371,18 @@ TEST(Safetensors, RejectsMalformedFiles) {
       {"metadata_not_object", make_file(R"({"__metadata__":"x"})", 0), "__metadata__ must be an object"},
       {"bool_byte_not_0_1", make_file(R"({"a":{"dtype":"BOOL","shape":[8],"data_offsets":[0,8]}})", 8),
        "BOOL"},
+      // A shape nested 100000 deep: refused while parsing (its error message once dumped it recursively).
+      {"deeply_nested_shape",
+       make_file(R"({"a":{"dtype":"F32","shape":)" + std::string(100000, '[') + std::string(100000, ']') +
+                     R"(,"data_offsets":[0,0]}})",
+                 0),
+       "nested deeper than"},
+      // Zero elements, but strides that overflow int64.
+      {"zero_size_shape_with_overflowing_strides",
+       make_file(R"({"a":{"dtype":"F32","shape":[0,4444444444,4444444444],"data_offsets":[0,0]}})", 0),
+       "overflows"},
+      {"checksum_malformed", make_file(R"({"__metadata__":{"forediff.data_crc32":"xyz"}})", 0),
+       "must be 8 lowercase hex digits"},
   };
   for (const MalformedCase& c : cases) {
     SCOPED_TRACE(c.name);
@@ -394,6 +407,41 @@ TEST(Safetensors, RejectsMalformedFiles) {
   expect_error([&] { SafetensorsFile::read(path); }, path);
   std::remove(path.c_str());
   expect_error([] { SafetensorsFile::read("/nonexistent/x.safetensors"); }, "/nonexistent/x.safetensors");
+}
+
+// Every file the writer writes records the CRC-32 of its data (zlib's, which the Python check below
+// recomputes); the reader verifies it, so changed weight bytes are an error rather than other weights.
+TEST(Safetensors, ChecksumIsRecordedAndVerified) {
+  SafetensorsWriter w;
+  w.add("w", Tensor<float>::arange(0, 64, 1).reshape({8, 8}));
+  w.add("b", Tensor<double>::ones({3}));
+  const std::string path = temp_path("crc.safetensors");
+  w.write(path, {{"format", "pt"}});
+  const SafetensorsFile f = SafetensorsFile::read(path);
+  ASSERT_EQ(f.metadata().count(kSafetensorsChecksumKey), 1u);
+  EXPECT_EQ(f.metadata().at("format"), "pt");
+  const std::string script = temp_path("crc.py");
+  std::ofstream(script) << "import json, struct, sys, zlib\n"
+                           "b = open(sys.argv[1], 'rb').read()\n"
+                           "n = struct.unpack('<Q', b[:8])[0]\n"
+                           "meta = json.loads(b[8:8 + n])['__metadata__']\n"
+                           "assert meta['forediff.data_crc32'] == '%08x' % zlib.crc32(b[8 + n:]), meta\n";
+  const std::string cmd = std::string(FOREDIFF_PYTHON) + " " + script + " " + path;
+  EXPECT_EQ(std::system(cmd.c_str()), 0) << cmd;
+  std::remove(script.c_str());
+
+  std::vector<uint8_t> bytes = read_file_bytes(path);
+  bytes[bytes.size() - 5] ^= 0x01;  // one bit of the last tensor
+  expect_error([&] { SafetensorsFile::parse(bytes, "flipped.safetensors"); },
+               "the data's CRC-32 is");
+  expect_error([&] { SafetensorsFile::parse(bytes, "flipped.safetensors"); }, "corrupt");
+  // A record copied from another file's metadata is replaced by the writer's own.
+  w.write(path, {{kSafetensorsChecksumKey, "00000000"}});
+  EXPECT_EQ(SafetensorsFile::read(path).metadata().at(kSafetensorsChecksumKey), f.metadata().at(kSafetensorsChecksumKey));
+  // Files without the record (other writers) are read as they are.
+  EXPECT_NO_THROW(SafetensorsFile::parse(make_file(R"({"a":{"dtype":"U8","shape":[2],"data_offsets":[0,2]}})", 2),
+                                         "foreign.safetensors"));
+  std::remove(path.c_str());
 }
 
 TEST(Safetensors, AcceptsEdgeCasesTheFormatAllows) {

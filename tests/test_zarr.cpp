@@ -8,6 +8,7 @@
 #include <string>
 
 #include "conversion_policy_cases.hpp"
+#include "forediff/data/replay_buffer.hpp"
 #include "forediff/io/zarr.hpp"
 #include "zarr_test_util.hpp"
 
@@ -168,18 +169,90 @@ TEST(ZarrRead, OtherBloscCodecsNestedKeysScalarsAndEmptyArrays) {
   EXPECT_EQ(empty.shape(), (Shape{0, 4}));
 }
 
-TEST(ZarrRead, MissingChunksReadAsFillValue) {
+// Asked for, missing chunks read as fill_value exactly as python zarr reads them.
+TEST(ZarrRead, MissingChunksReadAsFillValueWhenAskedFor) {
   skip_without_blosc();
   const ZarrGroup fills = ZarrGroup::open(g("fills.zarr"));
-  EXPECT_TRUE(tensors_equal(fills.array("neg").read<float>(), load_golden<float>("fills/neg")));
-  EXPECT_TRUE(tensors_equal(fills.array("nan").read<float>(), load_golden<float>("fills/nan")));
-  EXPECT_TRUE(tensors_equal(fills.array("inf").read<double>(), load_golden<double>("fills/inf")));
-  EXPECT_TRUE(tensors_equal(fills.array("int").read<int64_t>(), load_golden<int64_t>("fills/int")));
-  EXPECT_TRUE(tensors_equal(fills.array("none").read<float>(), load_golden<float>("fills/none")));
-  EXPECT_TRUE(tensors_equal(fills.array("bool").read<uint8_t>(), load_golden<uint8_t>("fills/bool")));
+  const ZarrMissingChunks fill = ZarrMissingChunks::kFillValue;
+  EXPECT_TRUE(tensors_equal(fills.array("neg").read<float>(fill), load_golden<float>("fills/neg")));
+  EXPECT_TRUE(tensors_equal(fills.array("nan").read<float>(fill), load_golden<float>("fills/nan")));
+  EXPECT_TRUE(tensors_equal(fills.array("inf").read<double>(fill), load_golden<double>("fills/inf")));
+  EXPECT_TRUE(tensors_equal(fills.array("int").read<int64_t>(fill), load_golden<int64_t>("fills/int")));
+  EXPECT_TRUE(tensors_equal(fills.array("none").read<float>(fill), load_golden<float>("fills/none")));
+  EXPECT_TRUE(tensors_equal(fills.array("bool").read<uint8_t>(fill), load_golden<uint8_t>("fills/bool")));
   // A NaN fill cannot become an integer, but only matters when a missing chunk (rows 10..19) is read.
-  expect_error([&] { fills.array("nan").read_rows<int64_t>(10, 20); }, {"fill_value", "nan", "int64"});
-  EXPECT_NO_THROW(fills.array("nan").read_rows<float>(0, 10));
+  expect_error([&] { fills.array("nan").read_rows<int64_t>(10, 20, fill); }, {"fill_value", "nan", "int64"});
+  EXPECT_NO_THROW(fills.array("nan").read_rows<float>(0, 10, fill));
+}
+
+// By default a missing chunk is an error naming it: a deleted chunk must not become zeros that a
+// trainer learns from.
+TEST(ZarrRead, MissingChunksAreAnErrorByDefault) {
+  skip_without_blosc();
+  const ZarrGroup fills = ZarrGroup::open(g("fills.zarr"));
+  expect_error([&] { fills.array("neg").read<float>(); }, {"fills.zarr/neg", "is missing", "kFillValue"});
+  expect_error([&] { fills.array("nan").read_rows<float>(10, 20); }, {"chunk 1", "is missing"});
+  EXPECT_NO_THROW(fills.array("nan").read_rows<float>(0, 10));  // only the chunk that exists
+
+  ScratchDir tmp("zarr_missing");
+  const std::string store = tmp / "store.zarr";
+  ZarrGroup root = ZarrGroup::create(store);
+  ZarrWriteOptions o;
+  o.chunk_rows = 4;
+  root.create_group("data").create_array("action", Tensor<float>::ones({12, 2}), o);
+  root.create_group("meta").create_array("episode_ends", Tensor<int64_t>::from_vector({1}, {12}));
+  std::filesystem::remove(store + "/data/action/1.0");
+  expect_error([&] { ReplayBuffer<float>::load(store, {"action"}); }, {"data/action", "chunk 1.0 is missing"});
+  const auto rb = ReplayBuffer<float>::load(store, {"action"}, "meta/episode_ends", ZarrMissingChunks::kFillValue);
+  EXPECT_EQ(rb["action"].at({5, 1}), 0.f);
+  EXPECT_EQ(rb["action"].at({9, 1}), 1.f);
+}
+
+// Allocation follows what the store can supply, not what its metadata claims: the limits are checked and
+// every chunk is found before the output exists.
+TEST(ZarrRead, MetadataCannotMakeAReadAllocateWithoutBound) {
+  ScratchDir tmp("zarr_alloc");
+  auto array_with = [&](const std::string& name, const nlohmann::json& shape, const nlohmann::json& chunks,
+                        const std::string& dtype) {
+    const std::string dir = tmp / name;
+    std::filesystem::create_directories(dir);
+    zarr_test::write_text(dir + "/.zarray", nlohmann::json{{"zarr_format", 2},
+                                                           {"shape", shape},
+                                                           {"chunks", chunks},
+                                                           {"dtype", dtype},
+                                                           {"compressor", nullptr},
+                                                           {"fill_value", 0},
+                                                           {"order", "C"},
+                                                           {"filters", nullptr}}
+                                                .dump());
+    return dir;
+  };
+  // 2^36 float32 elements (256 GiB) and no chunk at all.
+  const std::string huge = array_with("huge", {int64_t{1} << 36}, {int64_t{1} << 20}, "<f4");
+  expect_error([&] { ZarrArray::open(huge).read<float>(); }, {"needs 274877906944 bytes", "kZarrMaxReadBytes"});
+  expect_error([&] { ZarrArray::open(huge).read_rows<float>(0, 1 << 22); }, {"chunk 0 is missing"});
+  expect_error([&] { ZarrArray::open(huge).read<float>(ZarrMissingChunks::kFillValue); }, {"kZarrMaxReadBytes"});
+  // A chunk of 2 GiB is above the per-chunk limit, whatever its file (a tiny Blosc frame claiming it).
+  expect_error([&] { ZarrArray::open(array_with("big_chunk", {int64_t{1} << 29}, {int64_t{1} << 29}, "<f4")); },
+               {"larger than the limit", "kZarrMaxChunkBytes"});
+  // The chunk grid of a shape near INT64_MAX is formed without overflow.
+  const std::string edge =
+      array_with("edge", {std::numeric_limits<int64_t>::max()}, {int64_t{1} << 20}, "|u1");
+  expect_error([&] { ZarrArray::open(edge).read_rows<uint8_t>(0, 1); }, {"chunk 0 is missing"});
+  zarr_test::write_text(edge + "/0", std::string(size_t{1} << 20, '\x07'));
+  EXPECT_EQ(ZarrArray::open(edge).read_rows<uint8_t>(0, 1).to_vector(), std::vector<uint8_t>{7});
+  const int64_t last = std::numeric_limits<int64_t>::max();
+  expect_error([&] { ZarrArray::open(edge).read_rows<uint8_t>(last - 1, last); }, {"is missing"});
+  expect_error([&] { ZarrArray::open(array_with("wide", {std::numeric_limits<int64_t>::max()}, {int64_t{1} << 20}, "<f8")); },
+               {"overflows int64"});
+}
+
+TEST(ZarrRead, DeeplyNestedMetadataIsRefused) {
+  ScratchDir tmp("zarr_deep");
+  const std::string arr = copy_golden("dtypes_raw.zarr/f4", tmp);
+  zarr_test::write_text(arr + "/.zarray", "{\"zarr_format\": 2, \"shape\": " + std::string(100000, '[') +
+                                              std::string(100000, ']') + "}");
+  expect_error([&] { ZarrArray::open(arr); }, {".zarray", "nested deeper than"});
 }
 
 // ---- damaged metadata ----
@@ -290,9 +363,10 @@ TEST(ZarrFillValue, FollowsTheConversionPolicy) {
   expect_error([&] { open(i8); }, {"fill_value (nan) is not an integer"});
   with_fill("i8", 9223372036854774784.0);  // the largest double below 2^63 is exact in int64
   std::filesystem::remove(i8 + "/0.0");
-  EXPECT_EQ(open(i8).read_rows<int64_t>(0, 1).to_vector()[0], INT64_C(9223372036854774784));
+  const ZarrMissingChunks fill = ZarrMissingChunks::kFillValue;
+  EXPECT_EQ(open(i8).read_rows<int64_t>(0, 1, fill).to_vector()[0], INT64_C(9223372036854774784));
   with_fill("i8", -3.0);
-  EXPECT_EQ(open(i8).read_rows<double>(0, 1).to_vector()[0], -3.0);
+  EXPECT_EQ(open(i8).read_rows<double>(0, 1, fill).to_vector()[0], -3.0);
 
   const std::string u1 = with_fill("u1", -1);
   expect_error([&] { open(u1); }, {"fill_value (-1) does not fit uint8 (0 to 255)"});

@@ -31,6 +31,7 @@ import re
 import struct
 import sys
 import tempfile
+import zlib
 
 FORMAT = "forediff-policy/1"
 # Tensors under these prefixes belong to modules the released ForeDiffusion code builds but never calls.
@@ -378,7 +379,11 @@ def write_safetensors(path, tensors, metadata):
         header[name] = {"dtype": "F32", "shape": list(tensors[name].shape), "data_offsets": [offset, offset + len(data)]}
         blobs.append(data)
         offset += len(data)
-    header["__metadata__"] = metadata
+    # forediff's integrity record: the CRC-32 of the data buffer, which the loader verifies.
+    crc = 0
+    for b in blobs:
+        crc = zlib.crc32(b, crc)
+    header["__metadata__"] = dict(metadata, **{"forediff.data_crc32": f"{crc:08x}"})
     text = json.dumps(header, separators=(",", ":")).encode()
     text += b" " * ((8 - len(text) % 8) % 8)
     folder = os.path.dirname(os.path.abspath(path))

@@ -38,6 +38,14 @@ inline Check<int64_t> at_least(int64_t min_value) {
   };
 }
 
+// Integers from `min_value` to `max_value`, both included.
+inline Check<int64_t> in_range(int64_t min_value, int64_t max_value) {
+  return [min_value, max_value](const int64_t& v, const std::string& option) {
+    FOREDIFF_CHECK(v >= min_value && v <= max_value, "option ", option, " must be from ", min_value, " to ",
+                   max_value, ", got ", v);
+  };
+}
+
 // Numbers in [lo, hi).
 inline Check<double> in_half_open_range(double lo, double hi) {
   return [lo, hi](const double& v, const std::string& option) {

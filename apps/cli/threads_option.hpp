@@ -10,7 +10,7 @@ namespace forediff::cli {
 
 // `threads` stays 0 when the option is absent: forediff's default (OMP_NUM_THREADS, else every core).
 inline void add_threads_option(OptionTable& options, int64_t& threads) {
-  options.add("--threads", "N", "worker threads", threads, at_least(1)).default_text("all");
+  options.add("--threads", "N", "worker threads", threads, in_range(1, kMaxThreads)).default_text("all");
 }
 
 inline void apply_threads_option(int64_t threads) {

@@ -2,7 +2,10 @@
 #pragma once
 
 // core: tensors, shapes, errors, threading, random numbers
+#include "forediff/core/allocation_budget.hpp"
+#include "forediff/core/checked_arithmetic.hpp"
 #include "forediff/core/error.hpp"
+#include "forediff/core/finite.hpp"
 #include "forediff/core/rng.hpp"
 #include "forediff/core/shape.hpp"
 #include "forediff/core/tensor.hpp"
@@ -28,6 +31,8 @@
 #include "forediff/nn/module.hpp"
 #include "forediff/nn/state_dict.hpp"
 // io: safetensors, npy/npz, JSON, zarr
+#include "forediff/io/checksum.hpp"
+#include "forediff/io/directory_lock.hpp"
 #include "forediff/io/json.hpp"
 #include "forediff/io/npy.hpp"
 #include "forediff/io/safetensors.hpp"

@@ -19,6 +19,7 @@
 #include <sys/mman.h>
 #endif
 
+#include "forediff/core/allocation_budget.hpp"
 #include "forediff/core/error.hpp"
 
 namespace forediff {
@@ -53,6 +54,7 @@ class AlignedBuffer {
     FOREDIFF_CHECK(n <= std::numeric_limits<std::size_t>::max() / sizeof(T), "AlignedBuffer: ", n,
                    " elements of ", sizeof(T), " bytes overflow the address space");
     const std::size_t bytes = allocated_bytes();
+    AllocationBudget::charge(bytes);
     const bool huge = pages == PageSize::kHugeWhenLarge && bytes >= kHugePageBytes;
     alignment_ = huge ? kHugePageBytes : kBufferAlignment;
     try {

@@ -27,7 +27,7 @@ E parse_name(const EnumNames<E, N>& names, const std::string& s, const std::stri
     if (s == n) return v;
     known += std::string(known.empty() ? "" : ", ") + n;
   }
-  fail(what, ": unknown value \"", s, "\" (expected one of ", known, ")");
+  fail(what, ": unknown value \"", s.substr(0, 64), s.size() > 64 ? "...\"" : "\"", " (expected one of ", known, ")");
 }
 }  // namespace detail
 

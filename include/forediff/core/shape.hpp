@@ -22,18 +22,23 @@ inline std::string to_string(const Shape& shape) {
   return s + "]";
 }
 
-// Number of elements; throws on negative sizes or overflow of int64 (untrusted shapes from files).
+// Number of elements; throws on negative sizes and on shapes int64 cannot index (untrusted shapes from
+// files). A shape is indexable when the product of its sizes, zeros counted as one, fits int64: that
+// product bounds every stride (contiguous_strides), so a zero-element shape such as [0, 2^33, 2^33] is
+// refused too, rather than given strides that overflow.
 inline int64_t shape_numel(const Shape& shape) {
   int64_t n = 1;
+  int64_t extent = 1;
   for (int64_t d : shape) {
     FOREDIFF_CHECK(d >= 0, "shape ", to_string(shape), " has a negative size");
-    if (d != 0 && n > std::numeric_limits<int64_t>::max() / d)
-      fail("shape ", to_string(shape), " has more elements than int64 can count");
+    if (__builtin_mul_overflow(extent, d > 0 ? d : 1, &extent))
+      fail("shape ", to_string(shape), " overflows int64: it has more elements than int64 can index");
     n *= d;
   }
   return n;
 }
 
+// Row-major strides of a shape that shape_numel accepts.
 inline Shape contiguous_strides(const Shape& shape) {
   Shape strides(shape.size());
   int64_t s = 1;

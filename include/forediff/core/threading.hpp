@@ -5,6 +5,8 @@
 #include <algorithm>
 #include <cstdint>
 
+#include "forediff/core/error.hpp"
+
 #ifdef _OPENMP
 #include <omp.h>
 #endif
@@ -32,8 +34,15 @@ inline int get_num_threads() {
 #endif
 }
 
+// The most threads set_num_threads accepts: more than any machine forediff runs on has cores, and few
+// enough that a mistyped count cannot ask OpenMP for a team it cannot start.
+inline constexpr int kMaxThreads = 1024;
+
 // Sets the thread count for forediff's kernels; n <= 0 restores OpenMP's default.
-inline void set_num_threads(int n) { detail::thread_setting() = std::max(0, n); }
+inline void set_num_threads(int n) {
+  FOREDIFF_CHECK(n <= kMaxThreads, "set_num_threads: ", n, " threads is more than the limit of ", kMaxThreads);
+  detail::thread_setting() = std::max(0, n);
+}
 
 // Sets the thread count for a scope and restores the previous setting on exit.
 class ThreadCountGuard {

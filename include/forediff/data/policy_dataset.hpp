@@ -28,6 +28,9 @@ struct DataOptions {
   std::string point_cloud_key = "point_cloud";
   std::string state_key = "state";
   std::string action_key = "action";
+  // A chunk file of the store that does not exist: an error, or read as the array's fill_value
+  // (io/zarr.hpp says when a store legitimately lacks chunks).
+  ZarrMissingChunks missing_chunks = ZarrMissingChunks::kError;
 };
 
 // What prepare_dataset reads, how it splits the episodes and cuts the windows.
@@ -71,7 +74,7 @@ inline PreparedDataset prepare_dataset(const std::string& store, const DatasetSp
   const bool clouds = spec.point_clouds;
   std::vector<std::string> read{keys.state_key, keys.action_key};
   if (clouds) read.push_back(keys.point_cloud_key);
-  ReplayBuffer<float> raw = ReplayBuffer<float>::load(store, read);
+  ReplayBuffer<float> raw = ReplayBuffer<float>::load(store, read, "meta/episode_ends", keys.missing_chunks);
   FOREDIFF_CHECK(raw.n_episodes() > 0 && raw.n_frames() > 0, "train: dataset '", store, "' has no frames");
   auto rows = [&](const std::string& key, const char* role, const std::optional<int64_t>& width,
                   const char* width_name) {

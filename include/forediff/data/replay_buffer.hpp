@@ -20,10 +20,12 @@ class ReplayBuffer {
   ReplayBuffer() = default;
 
   // Loads data/<key> for every key (empty: every array under data/) and the int64 episode ends.
-  // Arrays are converted to T (DP3 trains on float32 point clouds, states and actions).
+  // Arrays are converted to T (DP3 trains on float32 point clouds, states and actions). `missing` says
+  // what a chunk file that does not exist is (io/zarr.hpp): an error by default.
   static ReplayBuffer load(const std::string& store_dir,
                            const std::vector<std::string>& keys = {"point_cloud", "state", "action"},
-                           const std::string& episode_ends_path = "meta/episode_ends") {
+                           const std::string& episode_ends_path = "meta/episode_ends",
+                           ZarrMissingChunks missing = ZarrMissingChunks::kError) {
     const ZarrGroup root = ZarrGroup::open(store_dir);
     FOREDIFF_CHECK(root.has_group("data"), "ReplayBuffer::load: '", store_dir,
                    "' has no 'data' group (a DP3 dataset holds data/<key> arrays and meta/episode_ends)");
@@ -34,12 +36,12 @@ class ReplayBuffer {
     const ZarrArray ends_arr = root.array(episode_ends_path);
     FOREDIFF_CHECK(ends_arr.dim() == 1, "ReplayBuffer::load: '", episode_ends_path,
                    "' must be 1-D, has shape ", to_string(ends_arr.shape()));
-    const Tensor<int64_t> ends = ends_arr.read<int64_t>();
+    const Tensor<int64_t> ends = ends_arr.read<int64_t>(missing);
     std::map<std::string, Tensor<T>> arrays;
     for (const auto& k : names) {
       FOREDIFF_CHECK(data.has_array(k), "ReplayBuffer::load: '", store_dir, "/data' has no array '", k,
                      "' (it has: ", join(data.arrays()), ")");
-      arrays[k] = data.array(k).template read<T>();
+      arrays[k] = data.array(k).template read<T>(missing);
     }
     return from_tensors(std::move(arrays), ends.to_vector(), store_dir);
   }

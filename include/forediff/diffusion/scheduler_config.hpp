@@ -10,7 +10,9 @@
 
 #include <nlohmann/json.hpp>
 
+#include "forediff/core/checked_arithmetic.hpp"
 #include "forediff/core/error.hpp"
+#include "forediff/io/json.hpp"
 #include "forediff/diffusion/schedule.hpp"
 
 namespace forediff {
@@ -98,6 +100,7 @@ struct SchedulerConfig {
   void validate() const {
     FOREDIFF_CHECK(num_train_timesteps >= 1, "noise_scheduler.num_train_timesteps: must be >= 1, got ",
                    num_train_timesteps);
+    check_config_size(num_train_timesteps, "noise_scheduler.num_train_timesteps");
     FOREDIFF_CHECK(std::isfinite(beta_start) && std::isfinite(beta_end) && beta_start > 0 && beta_end > 0 &&
                        beta_start < 1 && beta_end < 1,
                    "noise_scheduler.beta_start/beta_end: must lie in (0, 1), got ", beta_start, " and ",
@@ -134,22 +137,22 @@ struct SchedulerConfig {
       const nlohmann::json& v = it.value();
       auto want_string = [&]() -> std::string {
         FOREDIFF_CHECK(v.is_string(), "noise_scheduler.", key, ": expected a string, got ", v.type_name(),
-                       " ", v.dump());
+                       " ", json_excerpt(v));
         return v.get<std::string>();
       };
       auto want_bool = [&]() {
         FOREDIFF_CHECK(v.is_boolean(), "noise_scheduler.", key, ": expected true or false, got ",
-                       v.type_name(), " ", v.dump());
+                       v.type_name(), " ", json_excerpt(v));
         return v.get<bool>();
       };
       auto want_int = [&]() {
         FOREDIFF_CHECK(v.is_number_integer(), "noise_scheduler.", key, ": expected an integer, got ",
-                       v.type_name(), " ", v.dump());
+                       v.type_name(), " ", json_excerpt(v));
         return v.get<int64_t>();
       };
       auto want_number = [&]() {
         FOREDIFF_CHECK(v.is_number(), "noise_scheduler.", key, ": expected a number, got ", v.type_name(),
-                       " ", v.dump());
+                       " ", json_excerpt(v));
         return v.get<double>();
       };
       if (key == "type") {

@@ -21,6 +21,7 @@
 
 #include "forediff/core/enum_names.hpp"
 #include "forediff/core/error.hpp"
+#include "forediff/io/json.hpp"
 #include "forediff/diffusion/consistency.hpp"
 #include "forediff/diffusion/reverse_step.hpp"
 #include "forediff/diffusion/scheduler_config.hpp"
@@ -70,11 +71,11 @@ struct ScoreDistillationConfig {
     const std::string where = "config.score_distillation";
     FOREDIFF_CHECK(j.is_object(), where, ": expected a JSON object, got ", j.type_name());
     auto integer = [&](const nlohmann::json& v, const std::string& k) {
-      FOREDIFF_CHECK(v.is_number_integer(), where, ".", k, ": expected an integer, got ", v.type_name(), " ", v.dump());
+      FOREDIFF_CHECK(v.is_number_integer(), where, ".", k, ": expected an integer, got ", v.type_name(), " ", json_excerpt(v));
       return v.get<int64_t>();
     };
     auto boolean = [&](const nlohmann::json& v, const std::string& k) {
-      FOREDIFF_CHECK(v.is_boolean(), where, ".", k, ": expected true or false, got ", v.type_name(), " ", v.dump());
+      FOREDIFF_CHECK(v.is_boolean(), where, ".", k, ": expected true or false, got ", v.type_name(), " ", json_excerpt(v));
       return v.get<bool>();
     };
     for (auto it = j.begin(); it != j.end(); ++it) {

@@ -16,6 +16,7 @@
 #include <nlohmann/json.hpp>
 
 #include "forediff/core/error.hpp"
+#include "forediff/core/finite.hpp"
 #include "forediff/core/tensor.hpp"
 #include "forediff/core/threading.hpp"
 #include "forediff/envs/registry.hpp"
@@ -263,6 +264,7 @@ EvalResult evaluate_policy(const DiffusionPolicy<T>& policy, const std::string& 
         std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count());
     res.predict_batch.push_back(B);
     const Tensor<T> act = out.action.contiguous();
+    check_finite(act, "evaluate_policy: the policy's action");
     std::vector<std::exception_ptr> errors(static_cast<size_t>(B));
     // Episodes are independent: step them in parallel (results do not depend on the thread count).
     parallel_for_chunks(B, 1, [&](int64_t lo, int64_t hi) {

@@ -126,7 +126,9 @@ inline void write_file_atomic(const std::string& path, const std::vector<uint8_t
 // `max_bytes` is refused before anything is allocated (for formats whose parts have a known size).
 inline std::vector<uint8_t> read_file_bytes(const std::string& path, const char* op = "read_file",
                                             uint64_t max_bytes = std::numeric_limits<uint64_t>::max()) {
-  const int fd = ::open(path.c_str(), O_RDONLY | O_CLOEXEC);
+  // O_NONBLOCK: opening a FIFO (or a device) for reading would otherwise wait for a writer before the
+  // check below could refuse it; on a regular file the flag has no effect.
+  const int fd = ::open(path.c_str(), O_RDONLY | O_CLOEXEC | O_NONBLOCK);
   if (fd < 0) fail(op, ": cannot open '", path, "': ", detail::errno_text());
   struct stat st;
   if (::fstat(fd, &st) != 0 || !S_ISREG(st.st_mode)) {

@@ -278,7 +278,8 @@ inline int64_t element_index(int64_t first_index, int64_t i) {
 template <class S, class T>
 void decode_as(const uint8_t* src, int64_t n, T* out, const std::string& what, int64_t first_index) {
   if constexpr (std::is_same_v<S, T>) {
-    std::memcpy(static_cast<void*>(out), src, static_cast<size_t>(n) * sizeof(T));
+    // memcpy's pointers must be valid even for 0 bytes; an empty tensor's may be null.
+    if (n > 0) std::memcpy(static_cast<void*>(out), src, static_cast<size_t>(n) * sizeof(T));
   } else {
     for (int64_t i = 0; i < n; ++i) {
       S v;
@@ -291,7 +292,7 @@ void decode_as(const uint8_t* src, int64_t n, T* out, const std::string& what, i
 template <class S, class T>
 void encode_as(const T* src, int64_t n, uint8_t* out, const std::string& what, int64_t first_index) {
   if constexpr (std::is_same_v<S, T>) {
-    std::memcpy(out, static_cast<const void*>(src), static_cast<size_t>(n) * sizeof(T));
+    if (n > 0) std::memcpy(out, static_cast<const void*>(src), static_cast<size_t>(n) * sizeof(T));
   } else {
     for (int64_t i = 0; i < n; ++i) {
       const S v = convert_element<S>(src[i], what, element_index(first_index, i));

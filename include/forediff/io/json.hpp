@@ -1,12 +1,15 @@
-// Small helpers over nlohmann::json for configuration files and metadata: typed look-ups whose errors
-// name the context and the key (numbers converted under the policy of io/dtype.hpp), and atomic
-// read/write of whole JSON files.
+// Small helpers over nlohmann::json for configuration files and metadata: the one parser for untrusted
+// JSON (nesting depth and duplicate keys checked while parsing), bounded excerpts of values for error
+// messages, typed look-ups whose errors name the context and the key (numbers converted under the policy
+// of io/dtype.hpp), and atomic read/write of whole JSON files.
 #pragma once
 
 #include <cstdint>
 #include <limits>
+#include <set>
 #include <string>
 #include <type_traits>
+#include <utility>
 #include <vector>
 
 #include <nlohmann/json.hpp>
@@ -16,6 +19,70 @@
 #include "forediff/io/dtype.hpp"
 
 namespace forediff {
+
+// The deepest nesting of arrays and objects parse_json_text accepts. Every document forediff reads (configs,
+// checkpoint metadata, safetensors headers, zarr metadata) is a few levels deep; the limit keeps every
+// later recursive walk of a parsed value (dump, comparison, copy) far from the stack's end.
+inline constexpr int kJsonMaxDepth = 64;
+
+// A short, bounded description of a JSON value for error messages: a small value (a few levels, a few
+// hundred elements) as JSON cut after a few dozen characters, a larger one by its kind and size. The size
+// is measured without recursion and only a small value is dumped, so a value built in code with any
+// nesting is safe to describe.
+inline std::string json_excerpt(const nlohmann::json& v) {
+  constexpr size_t kMaxChars = 64, kMaxNodes = 256, kMaxDepth = 8;
+  std::vector<std::pair<const nlohmann::json*, size_t>> pending{{&v, 0}};
+  size_t nodes = 0;
+  bool small = true;
+  while (small && !pending.empty()) {
+    const auto [node, depth] = pending.back();
+    pending.pop_back();
+    small = ++nodes <= kMaxNodes && depth <= kMaxDepth;
+    if (small && node->is_structured())
+      for (const auto& child : *node) pending.emplace_back(&child, depth + 1);
+  }
+  std::string text;
+  if (small) {
+    text = v.dump(-1, ' ', false, nlohmann::json::error_handler_t::replace);
+  } else {
+    text = std::string(v.is_array() ? "an array of " : "an object of ") + std::to_string(v.size()) +
+           (v.is_array() ? " elements" : " keys");
+  }
+  if (text.size() > kMaxChars) text = text.substr(0, kMaxChars) + "...";
+  return text;
+}
+
+// Parses an untrusted JSON document held in [begin, end). Refused with an error starting "<what>: ": text
+// that is not JSON, nesting deeper than kJsonMaxDepth (refused as soon as the parser reaches it, before
+// the deep value exists), and a key repeated within one object (nlohmann would keep the last silently).
+template <class InputIt>
+nlohmann::json parse_json_text(InputIt begin, InputIt end, const std::string& what) {
+  std::vector<std::set<std::string>> open_objects;
+  auto check = [&](int depth, nlohmann::json::parse_event_t event, nlohmann::json& parsed) {
+    using E = nlohmann::json::parse_event_t;
+    if (event == E::object_start || event == E::array_start) {
+      FOREDIFF_CHECK(depth < kJsonMaxDepth, what, ": JSON nested deeper than ", kJsonMaxDepth,
+                     " levels is refused");
+      if (event == E::object_start) open_objects.emplace_back();
+    } else if (event == E::object_end) {
+      if (!open_objects.empty()) open_objects.pop_back();
+    } else if (event == E::key && !open_objects.empty()) {
+      const std::string key = parsed.get<std::string>();
+      FOREDIFF_CHECK(open_objects.back().insert(key).second, what, ": duplicate key '",
+                     key.substr(0, 64), key.size() > 64 ? "...'" : "'");
+    }
+    return true;
+  };
+  try {
+    return nlohmann::json::parse(begin, end, check);
+  } catch (const nlohmann::json::exception& e) {
+    fail(what, ": invalid JSON: ", e.what());
+  }
+}
+
+inline nlohmann::json parse_json_text(const std::string& text, const std::string& what) {
+  return parse_json_text(text.begin(), text.end(), what);
+}
 
 namespace detail {
 template <class T>
@@ -28,7 +95,7 @@ template <class T>
 T json_convert(const nlohmann::json& v, const std::string& key, const std::string& context) {
   auto wrong = [&](const char* kind) -> T {
     fail(context, ": key '", key, "' must be ", kind, ", got ", v.type_name(), v.is_primitive() ? " " : "",
-         v.is_primitive() ? v.dump() : "");
+         v.is_primitive() ? json_excerpt(v) : "");
   };
   if constexpr (std::is_same_v<T, bool>) {
     if (!v.is_boolean()) return wrong("a boolean");
@@ -94,19 +161,11 @@ T json_require(const nlohmann::json& obj, const std::string& key, const std::str
   return detail::json_convert<T>(*it, key, context);
 }
 
-inline nlohmann::json parse_json_text(const std::string& text, const std::string& source) {
-  try {
-    return nlohmann::json::parse(text);
-  } catch (const nlohmann::json::exception& e) {
-    fail("read_json_file: '", source, "': invalid JSON: ", e.what());
-  }
-}
-
 // Reads and parses a whole JSON file; a file larger than `max_bytes` is refused before it is read.
 inline nlohmann::json read_json_file(const std::string& path,
                                      uint64_t max_bytes = std::numeric_limits<uint64_t>::max()) {
   const std::vector<uint8_t> bytes = read_file_bytes(path, "read_json_file", max_bytes);
-  return parse_json_text(std::string(bytes.begin(), bytes.end()), path);
+  return parse_json_text(bytes.begin(), bytes.end(), "read_json_file: '" + path + "'");
 }
 
 // Writes `j` atomically, pretty-printed with `indent` spaces (negative: compact), ending in a newline.

@@ -5,9 +5,10 @@
 
 #include <algorithm>
 #include <cstdint>
+#include <cstdio>
+#include <cstring>
 #include <map>
 #include <memory>
-#include <set>
 #include <string>
 #include <utility>
 #include <vector>
@@ -17,12 +18,27 @@
 #include "forediff/core/error.hpp"
 #include "forediff/core/tensor.hpp"
 #include "forediff/io/atomic_file.hpp"
+#include "forediff/io/checksum.hpp"
 #include "forediff/io/dtype.hpp"
+#include "forediff/io/json.hpp"
 
 namespace forediff {
 
 // Headers longer than this are rejected before any allocation (the reference implementation's limit).
 inline constexpr uint64_t kSafetensorsMaxHeaderBytes = 100000000;
+
+// The __metadata__ key of the integrity record every file SafetensorsWriter writes: the CRC-32 (io/checksum.hpp)
+// of the whole data buffer as 8 lowercase hex digits. SafetensorsFile verifies it wherever it is present;
+// other safetensors readers ignore it (metadata is free-form text).
+inline constexpr const char* kSafetensorsChecksumKey = "forediff.data_crc32";
+
+namespace detail {
+inline std::string crc32_hex(uint32_t crc) {
+  char text[9];
+  std::snprintf(text, sizeof text, "%08x", crc);
+  return text;
+}
+}  // namespace detail
 
 // One tensor's record: dtype and shape as stored, and where its bytes lie in the data buffer.
 struct SafetensorsEntry {
@@ -121,28 +137,12 @@ class SafetensorsFile {
     data_start_ = 8 + static_cast<size_t>(n);
     const uint64_t buffer_size = b.size() - data_start_;
 
-    // nlohmann keeps the last of duplicate keys silently; a parser callback sees every key first.
-    std::vector<std::set<std::string>> open_objects;
-    std::string duplicate;
-    auto callback = [&](int /*depth*/, nlohmann::json::parse_event_t event, nlohmann::json& parsed) {
-      using E = nlohmann::json::parse_event_t;
-      if (event == E::object_start) {
-        open_objects.emplace_back();
-      } else if (event == E::object_end) {
-        if (!open_objects.empty()) open_objects.pop_back();
-      } else if (event == E::key && !open_objects.empty() && duplicate.empty()) {
-        const std::string key = parsed.get<std::string>();
-        if (!open_objects.back().insert(key).second) duplicate = key;
-      }
-      return true;
-    };
     nlohmann::json header;
     try {
-      header = nlohmann::json::parse(b.begin() + 8, b.begin() + 8 + static_cast<std::ptrdiff_t>(n), callback);
-    } catch (const nlohmann::json::exception& e) {
-      bad(std::string("header is not valid JSON: ") + e.what());
+      header = parse_json_text(b.begin() + 8, b.begin() + 8 + static_cast<std::ptrdiff_t>(n), "header");
+    } catch (const Error& e) {
+      bad(e.what());
     }
-    if (!duplicate.empty()) bad("header has a duplicate key '" + duplicate + "'");
     if (!header.is_object()) bad(std::string("header must be a JSON object, got ") + header.type_name());
 
     std::vector<const SafetensorsEntry*> order;
@@ -177,22 +177,22 @@ class SafetensorsFile {
             "' (supported: F64 F32 F16 BF16 I64 I32 I16 I8 U8 BOOL)");
       const nlohmann::json& sh = v["shape"];
       if (!sh.is_array()) bad(where + "shape must be an array of non-negative integers");
-      // Element count and byte size computed in uint64 with overflow checks (shape is untrusted).
-      uint64_t numel = 1;
-      bool overflow = false;
       for (const auto& d : sh) {
         uint64_t dim;
-        if (!as_u64(d, &dim)) bad(where + "shape entries must be non-negative integers, got " + d.dump());
+        if (!as_u64(d, &dim)) bad(where + "shape entries must be non-negative integers, got " + json_excerpt(d));
         if (dim > static_cast<uint64_t>(std::numeric_limits<int64_t>::max()))
-          bad(where + "shape entry " + d.dump() + " overflows int64");
+          bad(where + "shape entry " + json_excerpt(d) + " overflows int64");
         e.shape.push_back(static_cast<int64_t>(dim));
-        if (dim != 0 && numel > static_cast<uint64_t>(std::numeric_limits<int64_t>::max()) / dim)
-          overflow = true;
-        numel *= dim;
       }
-      if (std::find(e.shape.begin(), e.shape.end(), 0) != e.shape.end()) overflow = false;
-      if (overflow || numel > std::numeric_limits<uint64_t>::max() / dtype_size(e.dtype))
-        bad(where + "shape " + sh.dump() + " overflows: its element count does not fit in int64");
+      // The shape's rule is the tensors' own (core/shape.hpp): countable and indexable in int64.
+      uint64_t numel = 0;
+      try {
+        numel = static_cast<uint64_t>(shape_numel(e.shape));
+      } catch (const Error&) {
+        bad(where + "shape " + json_excerpt(sh) + " overflows: it cannot be indexed in int64");
+      }
+      if (numel > std::numeric_limits<uint64_t>::max() / dtype_size(e.dtype))
+        bad(where + "shape " + json_excerpt(sh) + " overflows: its byte size does not fit in uint64");
       const nlohmann::json& off = v["data_offsets"];
       if (!off.is_array() || off.size() != 2 || !as_u64(off[0], &e.begin) || !as_u64(off[1], &e.end))
         bad(where + "data_offsets must be an array of two non-negative integers");
@@ -235,6 +235,22 @@ class SafetensorsFile {
     if (expected != buffer_size)
       bad("the tensors cover " + std::to_string(expected) + " bytes but the data buffer holds " +
           std::to_string(buffer_size) + " (gap or trailing bytes at the end)");
+    verify_checksum(buffer_size);
+  }
+
+  void verify_checksum(uint64_t buffer_size) const {
+    const auto it = metadata_.find(kSafetensorsChecksumKey);
+    if (it == metadata_.end()) return;
+    const std::string& recorded = it->second;
+    const bool well_formed = recorded.size() == 8 && recorded.find_first_not_of("0123456789abcdef") == std::string::npos;
+    if (!well_formed)
+      bad(std::string("__metadata__ '") + kSafetensorsChecksumKey + "' must be 8 lowercase hex digits, got '" +
+          recorded.substr(0, 64) + "'");
+    const std::string actual =
+        detail::crc32_hex(crc32(bytes_->data() + data_start_, static_cast<size_t>(buffer_size)));
+    if (actual != recorded)
+      bad("the data's CRC-32 is " + actual + " but the header records " + recorded +
+          ": the tensor data is corrupt (changed after it was written)");
   }
 
   std::string source_;
@@ -278,6 +294,8 @@ class SafetensorsWriter {
   size_t size() const { return entries_.size(); }
 
   // The header bytes: JSON padded with spaces to a multiple of 8, preceded by its little-endian length.
+  // __metadata__ holds `metadata` and the data's checksum (kSafetensorsChecksumKey), which replaces an
+  // entry of that name in `metadata` (one copied from a file read earlier).
   std::string header_bytes(const std::map<std::string, std::string>& metadata = {}) const {
     nlohmann::json h = nlohmann::json::object();
     uint64_t offset = 0;
@@ -288,7 +306,11 @@ class SafetensorsWriter {
                      {"data_offsets", {offset, end}}};
       offset = end;
     }
-    if (!metadata.empty()) h["__metadata__"] = metadata;
+    std::map<std::string, std::string> with_checksum = metadata;  // a copied record is replaced
+    uint32_t crc = 0;
+    for (const auto& kv : entries_) crc = crc32(kv.second.bytes.data(), kv.second.bytes.size(), crc);
+    with_checksum[kSafetensorsChecksumKey] = detail::crc32_hex(crc);
+    h["__metadata__"] = with_checksum;
     std::string text = h.dump();
     text.append((8 - text.size() % 8) % 8, ' ');
     const uint64_t n = text.size();

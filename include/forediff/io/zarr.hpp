@@ -16,6 +16,8 @@
 #include <system_error>
 #include <vector>
 
+#include "forediff/core/checked_arithmetic.hpp"
+#include "forediff/core/enum_names.hpp"
 #include "forediff/core/error.hpp"
 #include "forediff/core/tensor.hpp"
 #include "forediff/io/atomic_file.hpp"
@@ -46,18 +48,26 @@ struct ZarrCompressor {
   bool is_none() const { return id.empty(); }
 };
 
+// What a read does where a chunk file the region needs does not exist. zarr itself reads such a chunk as
+// fill_value, and zarr-python (2.11 and later, write_empty_chunks=False) leaves out chunks that hold only
+// fill_value; but a chunk deleted or never copied reads the same way, so forediff asks: kError (the
+// default) refuses the read naming the first missing chunk, kFillValue reads it as fill_value.
+enum class ZarrMissingChunks { kError, kFillValue };
+inline constexpr detail::EnumNames<ZarrMissingChunks, 2> kZarrMissingChunksNames{
+    {{ZarrMissingChunks::kError, "error"}, {ZarrMissingChunks::kFillValue, "fill_value"}}};
+
+// The most bytes (as elements of the read's type) one read allocates, and the most decoded bytes one
+// chunk may have: limits of what a store's metadata can make a reader ask for. A larger array is read in
+// parts (ZarrArray::read_rows).
+inline constexpr uint64_t kZarrMaxReadBytes = uint64_t{16} << 30;
+inline constexpr uint64_t kZarrMaxChunkBytes = uint64_t{1} << 30;
+
 namespace detail {
 
 // A Blosc frame is at most its payload plus a 16-byte header (BLOSC_MAX_OVERHEAD); bounds the read.
 inline constexpr size_t kZarrBloscMaxOverhead = 16;
 // Metadata files larger than this are refused rather than parsed.
 inline constexpr uint64_t kZarrMaxMetadataBytes = uint64_t{64} << 20;
-
-inline int64_t zarr_checked_mul(int64_t a, int64_t b, const std::string& what) {
-  FOREDIFF_CHECK(a >= 0 && b >= 0 && (a == 0 || b <= std::numeric_limits<int64_t>::max() / a), "zarr: ", what,
-                 ": size overflows 64 bits (", a, " * ", b, ")");
-  return a * b;
-}
 
 inline nlohmann::json zarr_read_json(const std::filesystem::path& p) {
   return read_json_file(p.string(), kZarrMaxMetadataBytes);
@@ -91,7 +101,7 @@ inline void zarr_check_member_name(const std::string& name, const char* op) {
 
 // The dtype of a .zarray: a numpy typestr.
 inline DType zarr_parse_dtype(const nlohmann::json& j, const std::string& what) {
-  FOREDIFF_CHECK(j.is_string(), "zarr: ", what, ": dtype ", j.dump(),
+  FOREDIFF_CHECK(j.is_string(), "zarr: ", what, ": dtype ", json_excerpt(j),
                  " is not supported (structured dtypes are not; supported: ", supported_numpy_typestrs(),
                  ")");
   const std::string s = j.get<std::string>();
@@ -112,7 +122,7 @@ inline std::vector<uint8_t> zarr_fill_bytes(const nlohmann::json& f, DType dtype
   const std::string subject = "zarr: " + what + ": fill_value";
   auto store = [&](auto v) { encode_elements(dtype, &v, 1, bytes.data(), subject, kNoElementIndex); };
   if (f.is_boolean()) {
-    FOREDIFF_CHECK(dtype == DType::BOOL, subject, " ", f.dump(), " is not a number for dtype ",
+    FOREDIFF_CHECK(dtype == DType::BOOL, subject, " ", json_excerpt(f), " is not a number for dtype ",
                    numpy_typestr(dtype));
     store(f.get<bool>());
   } else if (f.is_string()) {
@@ -128,7 +138,7 @@ inline std::vector<uint8_t> zarr_fill_bytes(const nlohmann::json& f, DType dtype
   } else if (f.is_number_float()) {
     store(f.get<double>());
   } else {
-    fail(subject, " ", f.dump(), " is not a number");
+    fail(subject, " ", json_excerpt(f), " is not a number");
   }
   return bytes;
 }
@@ -173,26 +183,32 @@ class ZarrArray {
 
   // The whole array, shape shape().
   template <class T>
-  Tensor<T> read() const {
+  Tensor<T> read(ZarrMissingChunks missing = ZarrMissingChunks::kError) const {
     if (shape_.empty()) {
+      check_chunks_present(0, 1, missing);
       Tensor<T> out = Tensor<T>::uninitialized(Shape{});
       read_region<T>(0, 1, out.data());
       return out;
     }
-    return read_rows<T>(0, shape_[0]);
+    return read_rows<T>(0, shape_[0], missing);
   }
 
   // Frames [begin, end) along axis 0, shape [end-begin, shape()[1:]...]; reads only the chunks that
-  // overlap the range.
+  // overlap the range. Before anything is allocated, the read is checked against kZarrMaxReadBytes and
+  // (under kError) every chunk it needs is checked to exist.
   template <class T>
-  Tensor<T> read_rows(int64_t begin, int64_t end) const {
+  Tensor<T> read_rows(int64_t begin, int64_t end, ZarrMissingChunks missing = ZarrMissingChunks::kError) const {
     FOREDIFF_CHECK(!shape_.empty(), "ZarrArray::read_rows: '", dir_, "' is 0-dimensional; use read()");
     FOREDIFF_CHECK(0 <= begin && begin <= end && end <= shape_[0], "ZarrArray::read_rows: rows [", begin,
                    ", ", end, ") are outside [0, ", shape_[0], "] of '", dir_, "' (shape ", to_string(shape_),
                    ")");
     Shape out_shape = shape_;
     out_shape[0] = end - begin;
-    detail::zarr_checked_mul(shape_numel(out_shape), static_cast<int64_t>(sizeof(T)), dir_);
+    const int64_t bytes = checked_mul(shape_numel(out_shape), static_cast<int64_t>(sizeof(T)), "zarr: " + dir_);
+    FOREDIFF_CHECK(static_cast<uint64_t>(bytes) <= kZarrMaxReadBytes, "zarr: '", dir_, "': reading rows [", begin,
+                   ", ", end, ") of shape ", to_string(shape_), " needs ", bytes, " bytes, more than the limit of ",
+                   kZarrMaxReadBytes, " bytes per read (kZarrMaxReadBytes); read fewer rows at a time");
+    check_chunks_present(begin, end, missing);
     Tensor<T> out = Tensor<T>::uninitialized(out_shape);  // read_region writes every element
     read_region<T>(begin, end, out.data());
     return out;
@@ -210,28 +226,31 @@ class ZarrArray {
     const auto& js = j["shape"];
     const auto& jc = j["chunks"];
     FOREDIFF_CHECK(js.is_array() && jc.is_array(), "zarr: ", what, ": 'shape' and 'chunks' must be arrays");
-    FOREDIFF_CHECK(js.size() == jc.size(), "zarr: ", what, ": 'shape' ", js.dump(), " and 'chunks' ",
-                   jc.dump(), " differ in length");
+    FOREDIFF_CHECK(js.size() == jc.size(), "zarr: ", what, ": 'shape' ", json_excerpt(js), " and 'chunks' ",
+                   json_excerpt(jc), " differ in length");
     const std::string context = "zarr: " + what;
     for (size_t i = 0; i < js.size(); ++i) {
       const std::string index = "[" + std::to_string(i) + "]";
       const int64_t s = detail::json_convert<int64_t>(js[i], "shape" + index, context);
       const int64_t c = detail::json_convert<int64_t>(jc[i], "chunks" + index, context);
-      FOREDIFF_CHECK(s >= 0, "zarr: ", what, ": negative size in 'shape' ", js.dump());
-      FOREDIFF_CHECK(c >= 1, "zarr: ", what, ": 'chunks' ", jc.dump(), " must be positive");
+      FOREDIFF_CHECK(s >= 0, "zarr: ", what, ": negative size in 'shape' ", json_excerpt(js));
+      FOREDIFF_CHECK(c >= 1, "zarr: ", what, ": 'chunks' ", json_excerpt(jc), " must be positive");
       shape_.push_back(s);
       chunks_.push_back(c);
     }
     dtype_ = detail::zarr_parse_dtype(j["dtype"], what);
-    int64_t elems = 1, chunk_elems = 1;
-    for (size_t i = 0; i < shape_.size(); ++i) {
-      elems = detail::zarr_checked_mul(elems, shape_[i], what);
-      chunk_elems = detail::zarr_checked_mul(chunk_elems, chunks_[i], what);
+    // Sizes, strides and the chunk grid of an accepted array all fit int64: shape_numel bounds the strides
+    // of the shape and of a chunk, and ceil_div forms grid sizes without overflow.
+    const int64_t itemsize = static_cast<int64_t>(dtype_size(dtype_));
+    try {
+      checked_mul(shape_numel(shape_), itemsize, "the array's size in bytes");
+      chunk_bytes_ = checked_mul(shape_numel(chunks_), itemsize, "a chunk's size in bytes");
+    } catch (const Error& e) {
+      fail(context, ": ", e.what());
     }
-    detail::zarr_checked_mul(elems, static_cast<int64_t>(dtype_size(dtype_)), what);
-    chunk_bytes_ = detail::zarr_checked_mul(chunk_elems, static_cast<int64_t>(dtype_size(dtype_)), what);
-    FOREDIFF_CHECK(chunk_bytes_ <= (int64_t{1} << 40), "zarr: ", what, ": chunks ", to_string(chunks_),
-                   " of ", chunk_bytes_, " bytes are unreasonably large");
+    FOREDIFF_CHECK(static_cast<uint64_t>(chunk_bytes_) <= kZarrMaxChunkBytes, "zarr: ", what, ": chunks ",
+                   to_string(chunks_), " of ", chunk_bytes_, " bytes are larger than the limit of ", kZarrMaxChunkBytes,
+                   " bytes per chunk (kZarrMaxChunkBytes)");
 
     FOREDIFF_CHECK(j["order"].is_string(), "zarr: ", what, ": 'order' must be \"C\" or \"F\"");
     const std::string order = j["order"].get<std::string>();
@@ -241,20 +260,20 @@ class ZarrArray {
     FOREDIFF_CHECK(order == "C", "zarr: ", what, ": unknown order \"", order, "\"");
 
     const auto& jf = j["filters"];
-    FOREDIFF_CHECK(jf.is_null() || (jf.is_array() && jf.empty()), "zarr: ", what, ": filters ", jf.dump(),
+    FOREDIFF_CHECK(jf.is_null() || (jf.is_array() && jf.empty()), "zarr: ", what, ": filters ", json_excerpt(jf),
                    " are not supported (only null); rewrite the array without filters");
 
     if (j.contains("dimension_separator") && !j["dimension_separator"].is_null()) {
       const auto& jd = j["dimension_separator"];
       FOREDIFF_CHECK(jd.is_string() && (jd.get<std::string>() == "." || jd.get<std::string>() == "/"),
-                     "zarr: ", what, ": dimension_separator ", jd.dump(), " must be \".\" or \"/\"");
+                     "zarr: ", what, ": dimension_separator ", json_excerpt(jd), " must be \".\" or \"/\"");
       separator_ = jd.get<std::string>()[0];
     }
 
     const auto& jz = j["compressor"];
     if (!jz.is_null()) {
       FOREDIFF_CHECK(jz.is_object() && jz.contains("id") && jz["id"].is_string(), "zarr: ", what,
-                     ": 'compressor' must be null or an object with a string 'id', got ", jz.dump());
+                     ": 'compressor' must be null or an object with a string 'id', got ", json_excerpt(jz));
       const std::string id = jz["id"].get<std::string>();
       FOREDIFF_CHECK(id == "blosc", "zarr: ", what, ": compressor '", id,
                      "' is not supported (supported: null, blosc)");
@@ -339,18 +358,14 @@ class ZarrArray {
     const Shape out_strides = contiguous_strides(region);
     const Shape array_strides = contiguous_strides(shape_);
     const Shape chunk_strides = contiguous_strides(chunks_);
-    std::vector<int64_t> grid_lo(nd, 0), grid_hi(nd);
-    for (size_t d = 0; d < nd; ++d) grid_hi[d] = (shape_[d] + chunks_[d] - 1) / chunks_[d];
-    grid_lo[0] = r0 / chunks_[0];
-    grid_hi[0] = (r1 + chunks_[0] - 1) / chunks_[0];
-
-    std::vector<int64_t> cidx = grid_lo;
+    const ChunkGrid grid = chunk_grid(r0, r1);
+    std::vector<int64_t> cidx = grid.lo;
     std::vector<int64_t> lo(nd), hi(nd), pos(nd);
     while (true) {
       // The part of this chunk inside the region, in array coordinates.
       for (size_t d = 0; d < nd; ++d) {
         lo[d] = cidx[d] * chunks_[d];
-        hi[d] = std::min(lo[d] + chunks_[d], shape_[d]);
+        hi[d] = chunk_end(d, lo[d]);
       }
       lo[0] = std::max(lo[0], r0);
       hi[0] = std::min(hi[0], r1);
@@ -381,12 +396,54 @@ class ZarrArray {
         }
         if (d < 0) break;
       }
-      int64_t d = static_cast<int64_t>(nd) - 1;
-      for (; d >= 0; --d) {
-        if (++cidx[d] < grid_hi[d]) break;
-        cidx[d] = grid_lo[d];
-      }
-      if (d < 0) break;
+      if (!next_chunk(grid, cidx)) break;
+    }
+  }
+
+  // The chunk indices [lo, hi) per axis that rows [r0, r1) of the whole array touch (r0 < r1).
+  struct ChunkGrid {
+    std::vector<int64_t> lo, hi;
+  };
+  ChunkGrid chunk_grid(int64_t r0, int64_t r1) const {
+    const size_t nd = shape_.size();
+    ChunkGrid g{std::vector<int64_t>(nd, 0), std::vector<int64_t>(nd)};
+    for (size_t d = 0; d < nd; ++d) g.hi[d] = ceil_div(shape_[d], chunks_[d], "zarr: " + dir_ + ": chunk grid");
+    g.lo[0] = r0 / chunks_[0];
+    g.hi[0] = ceil_div(r1, chunks_[0], "zarr: " + dir_ + ": chunk grid");
+    return g;
+  }
+  // Advances `cidx` through the grid odometer style; false after the last chunk.
+  static bool next_chunk(const ChunkGrid& g, std::vector<int64_t>& cidx) {
+    for (int64_t d = static_cast<int64_t>(cidx.size()) - 1; d >= 0; --d) {
+      if (++cidx[d] < g.hi[d]) return true;
+      cidx[d] = g.lo[d];
+    }
+    return false;
+  }
+  // One past the last index along axis d of the chunk that starts at `start` (< shape_[d]).
+  int64_t chunk_end(size_t d, int64_t start) const {
+    return shape_[d] - start <= chunks_[d] ? shape_[d] : start + chunks_[d];
+  }
+
+  // Under kError, refuses a read of rows [r0, r1) when a chunk file it needs does not exist.
+  void check_chunks_present(int64_t r0, int64_t r1, ZarrMissingChunks missing) const {
+    if (missing == ZarrMissingChunks::kFillValue || r1 <= r0) return;
+    for (int64_t s : shape_)
+      if (s == 0) return;
+    std::vector<int64_t> cidx;
+    ChunkGrid grid;
+    if (!shape_.empty()) {
+      grid = chunk_grid(r0, r1);
+      cidx = grid.lo;
+    }
+    while (true) {
+      const std::string key = chunk_key(cidx);
+      std::error_code ec;
+      FOREDIFF_CHECK(std::filesystem::exists(std::filesystem::path(dir_) / key, ec), "zarr: array '", dir_,
+                     "': chunk ", key, " is missing (a deleted or never copied chunk reads as fill_value; where "
+                     "the store was written without its fill-only chunks, read it with missing chunks as fill "
+                     "values: ZarrMissingChunks::kFillValue, the training config's data.missing_chunks)");
+      if (shape_.empty() || !next_chunk(grid, cidx)) return;
     }
   }
 

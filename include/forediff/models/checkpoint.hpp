@@ -11,6 +11,9 @@
 
 #include <nlohmann/json.hpp>
 
+#include "forediff/core/allocation_budget.hpp"
+#include "forediff/core/finite.hpp"
+#include "forediff/io/json.hpp"
 #include "forediff/io/safetensors.hpp"
 #include "forediff/models/diffusion_policy.hpp"
 #include "forediff/nn/state_dict.hpp"
@@ -39,14 +42,8 @@ inline PolicyConfig read_policy_config(const SafetensorsFile& file) {
                  "' (expected ", kPolicyFormat, ")");
   auto cfg = meta.find("config");
   FOREDIFF_CHECK(cfg != meta.end(), file.source(), ": checkpoint has no 'config' metadata");
-  nlohmann::json j;
   try {
-    j = nlohmann::json::parse(cfg->second);
-  } catch (const nlohmann::json::exception& e) {
-    fail(file.source(), ": the 'config' metadata is not valid JSON: ", e.what());
-  }
-  try {
-    return PolicyConfig::from_json(j);
+    return PolicyConfig::from_json(parse_json_text(cfg->second, "the 'config' metadata"));
   } catch (const Error& e) {
     fail(file.source(), ": ", e.what());
   }
@@ -58,10 +55,37 @@ struct LoadedPolicy {
   LoadStateDictReport report;  // `ignored` lists unused release modules found in the file
 };
 
-// Builds the policy its config describes and loads every tensor (converted to T).
+// Building a checkpoint's policy may allocate at most kCheckpointBuildFactor times the bytes of the
+// tensors the file holds (as elements of T), plus kCheckpointBuildAllowanceBytes for buffers and
+// initialisation: the parameters, their initial values and the decoded tensors fit in that, and a config
+// that names a larger model than its file can fill is refused before the memory is asked for.
+inline constexpr uint64_t kCheckpointBuildFactor = 4;
+inline constexpr uint64_t kCheckpointBuildAllowanceBytes = uint64_t{64} << 20;
+
+// One tensor of a policy file as T; a weight that is NaN or infinite is an error (a corrupt file, or a
+// training run that diverged), never a policy that acts on it.
+template <class T>
+Tensor<T> checkpoint_tensor(const SafetensorsFile& file, const std::string& name) {
+  Tensor<T> t = file.get<T>(name);
+  check_finite(t, file.source() + ": tensor '" + name + "'");
+  return t;
+}
+
+// The build budget of `file` for element type T (see above).
+template <class T>
+uint64_t checkpoint_build_budget(const SafetensorsFile& file) {
+  uint64_t elements = 0;
+  for (const auto& name : file.names()) elements += static_cast<uint64_t>(shape_numel(file.shape(name)));
+  return kCheckpointBuildFactor * elements * sizeof(T) + kCheckpointBuildAllowanceBytes;
+}
+
+// Builds the policy its config describes and loads every tensor (converted to T), within the build
+// budget above.
 template <class T>
 LoadedPolicy<T> load_policy_checkpoint(const SafetensorsFile& file) {
   const PolicyConfig config = read_policy_config(file);
+  AllocationBudget budget(checkpoint_build_budget<T>(file),
+                          file.source() + ": the model its config describes is larger than the file's tensors");
   Generator unused(0);
   LoadedPolicy<T> out;
   out.policy = std::make_shared<DiffusionPolicy<T>>(config, unused);
@@ -69,7 +93,7 @@ LoadedPolicy<T> load_policy_checkpoint(const SafetensorsFile& file) {
   for (const auto& name : file.names())
     if (name.rfind("normalizer.", 0) != 0) src.names.push_back(name);
   src.shape = [&file](const std::string& n) { return file.shape(n); };
-  src.get = [&file](const std::string& n) { return file.get<T>(n); };
+  src.get = [&file](const std::string& n) { return checkpoint_tensor<T>(file, n); };
   LoadOptions opt;
   opt.ignore_prefixes = unused_release_prefixes();
   opt.ignore_suffixes = unused_release_suffixes();
@@ -80,7 +104,7 @@ LoadedPolicy<T> load_policy_checkpoint(const SafetensorsFile& file) {
   }
   StateDict<T> norm;
   for (const auto& name : file.names())
-    if (name.rfind("normalizer.", 0) == 0) norm.emplace(name, file.get<T>(name));
+    if (name.rfind("normalizer.", 0) == 0) norm.emplace(name, checkpoint_tensor<T>(file, name));
   std::vector<std::string> required{kActionField, kAgentPosField};
   if (config.uses_point_cloud()) required.push_back(kPointCloudField);
   try {

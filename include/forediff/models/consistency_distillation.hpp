@@ -20,6 +20,7 @@
 #include <string>
 #include <vector>
 
+#include "forediff/io/json.hpp"
 #include "forediff/models/diffusion_policy.hpp"
 #include "forediff/optim/ema.hpp"
 
@@ -45,7 +46,8 @@ inline std::string first_architecture_difference(const PolicyConfig& teacher, co
   for (const char* key : {"horizon", "n_obs_steps", "action_dim", "state_dim", "use_pc_color", "encoder_output_dim",
                           "state_mlp_size", "down_dims", "kernel_size", "n_groups", "diffusion_step_embed_dim",
                           "cond_predict_scale"})
-    if (a.at(key) != b.at(key)) return std::string(key) + " (teacher " + a.at(key).dump() + ", student " + b.at(key).dump() + ")";
+    if (a.at(key) != b.at(key))
+      return std::string(key) + " (teacher " + json_excerpt(a.at(key)) + ", student " + json_excerpt(b.at(key)) + ")";
   const SchedulerConfig &ts = teacher.noise_scheduler, &ss = student.noise_scheduler;
   if (ts.num_train_timesteps != ss.num_train_timesteps || ts.beta_schedule != ss.beta_schedule ||
       ts.beta_start != ss.beta_start || ts.beta_end != ss.beta_end)

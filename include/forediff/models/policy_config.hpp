@@ -7,12 +7,16 @@
 
 #include <algorithm>
 #include <cmath>
+#include <initializer_list>
 #include <string>
+#include <utility>
 #include <vector>
 
 #include <nlohmann/json.hpp>
 
+#include "forediff/core/checked_arithmetic.hpp"
 #include "forediff/core/error.hpp"
+#include "forediff/io/json.hpp"
 #include "forediff/diffusion/consistency.hpp"
 #include "forediff/diffusion/flow_matching.hpp"
 #include "forediff/diffusion/score_distilled.hpp"
@@ -118,14 +122,17 @@ struct PolicyConfig {
   // ForeDiffusion always has the future-view predictor (and L_cons); injection "none" only keeps G_hat
   // out of the U-Net, which is the paper's "no injection" ablation.
   bool uses_foresight() const { return kind_info().foresight_head; }
-  int64_t frame_feature_dim() const { return encoder_output_dim + state_mlp_size.back(); }
+  int64_t frame_feature_dim() const {
+    return checked_add(encoder_output_dim, state_mlp_size.back(), "config: encoder_output_dim + state_mlp_size[-1]");
+  }
   int64_t global_cond_dim() const {
-    return uses_point_cloud() ? n_obs_steps * frame_feature_dim() : n_obs_steps * state_dim;
+    return uses_point_cloud() ? checked_mul(n_obs_steps, frame_feature_dim(), "config: the global condition's width")
+                              : checked_mul(n_obs_steps, state_dim, "config: the global condition's width");
   }
   // Frames an observation window needs at training time (the foresight objective also reads frame
   // n_obs_steps, the target of G_hat).
   int64_t observation_frames_for_training() const {
-    return uses_foresight() ? n_obs_steps + 1 : n_obs_steps;
+    return uses_foresight() ? checked_add(n_obs_steps, 1, "config.n_obs_steps") : n_obs_steps;
   }
 
   // The member's four parts with this config's sizes.
@@ -146,6 +153,22 @@ struct PolicyConfig {
 
   void validate() const {
     (void)kind_info();  // a PolicyKind outside the family (only by a cast) is an error
+    // Every size within kMaxConfigSize first, so that the arithmetic below and the model's own cannot
+    // overflow.
+    for (const auto& [key, value] : std::initializer_list<std::pair<const char*, int64_t>>{
+             {"config.horizon", horizon},
+             {"config.n_obs_steps", n_obs_steps},
+             {"config.n_action_steps", n_action_steps},
+             {"config.action_dim", action_dim},
+             {"config.state_dim", state_dim},
+             {"config.encoder_output_dim", encoder_output_dim},
+             {"config.kernel_size", kernel_size},
+             {"config.n_groups", n_groups},
+             {"config.diffusion_step_embed_dim", diffusion_step_embed_dim},
+             {"config.num_inference_steps", num_inference_steps}})
+      check_config_size(value, key);
+    for (int64_t s : state_mlp_size) check_config_size(s, "config.state_mlp_size");
+    for (int64_t d : down_dims) check_config_size(d, "config.down_dims");
     FOREDIFF_CHECK(horizon > 0 && n_obs_steps > 0 && n_action_steps > 0, "config.horizon/n_obs_steps/n_action_steps: ",
                    "must be positive, got ", horizon, ", ", n_obs_steps, ", ", n_action_steps);
     FOREDIFF_CHECK(n_obs_steps - 1 + n_action_steps <= horizon, "config.n_action_steps: executing steps ",
@@ -167,7 +190,7 @@ struct PolicyConfig {
                    kernel_size);
     FOREDIFF_CHECK(diffusion_step_embed_dim >= 4 && diffusion_step_embed_dim % 2 == 0,
                    "config.diffusion_step_embed_dim: must be even and >= 4, got ", diffusion_step_embed_dim);
-    const int64_t multiple = int64_t(1) << (down_dims.size() - 1);
+    const int64_t multiple = checked_pow2(static_cast<int64_t>(down_dims.size()) - 1, "config.down_dims: its length");
     FOREDIFF_CHECK(horizon % multiple == 0, "config.horizon: ", horizon, " must be divisible by ", multiple,
                    " (the U-Net halves it ", down_dims.size() - 1, " times)");
     // One spelling per member: DP3 with another generator is flowpolicy or manicm, and they with DP3's
@@ -252,23 +275,23 @@ struct PolicyConfig {
     PolicyConfig c = defaults_for(kind);
     bool steps_given = false, flow_given = false, consistency_given = false, score_distillation_given = false;
     auto get_int = [](const nlohmann::json& v, const std::string& key) {
-      FOREDIFF_CHECK(v.is_number_integer(), "config.", key, ": expected an integer, got ", v.type_name(), " ", v.dump());
+      FOREDIFF_CHECK(v.is_number_integer(), "config.", key, ": expected an integer, got ", v.type_name(), " ", json_excerpt(v));
       return v.get<int64_t>();
     };
     auto get_bool = [](const nlohmann::json& v, const std::string& key) {
-      FOREDIFF_CHECK(v.is_boolean(), "config.", key, ": expected true or false, got ", v.type_name(), " ", v.dump());
+      FOREDIFF_CHECK(v.is_boolean(), "config.", key, ": expected true or false, got ", v.type_name(), " ", json_excerpt(v));
       return v.get<bool>();
     };
     auto get_number = [](const nlohmann::json& v, const std::string& key) {
-      FOREDIFF_CHECK(v.is_number(), "config.", key, ": expected a number, got ", v.type_name(), " ", v.dump());
+      FOREDIFF_CHECK(v.is_number(), "config.", key, ": expected a number, got ", v.type_name(), " ", json_excerpt(v));
       return v.get<double>();
     };
     auto get_string = [](const nlohmann::json& v, const std::string& key) {
-      FOREDIFF_CHECK(v.is_string(), "config.", key, ": expected a string, got ", v.type_name(), " ", v.dump());
+      FOREDIFF_CHECK(v.is_string(), "config.", key, ": expected a string, got ", v.type_name(), " ", json_excerpt(v));
       return v.get<std::string>();
     };
     auto get_int_list = [&](const nlohmann::json& v, const std::string& key) {
-      FOREDIFF_CHECK(v.is_array(), "config.", key, ": expected a list of integers, got ", v.type_name(), " ", v.dump());
+      FOREDIFF_CHECK(v.is_array(), "config.", key, ": expected a list of integers, got ", v.type_name(), " ", json_excerpt(v));
       std::vector<int64_t> out;
       for (const auto& e : v) out.push_back(get_int(e, key));
       return out;

@@ -10,6 +10,7 @@
 #include <nlohmann/json.hpp>
 
 #include "forediff/core/error.hpp"
+#include "forediff/io/json.hpp"
 #include "forediff/data/policy_dataset.hpp"
 #include "forediff/models/policy_config.hpp"
 #include "forediff/optim/ema.hpp"
@@ -132,22 +133,23 @@ struct TrainConfig {
     nlohmann::json dj{{"num_points", data.num_points ? nlohmann::json(*data.num_points) : nlohmann::json()},
                       {"point_cloud_key", data.point_cloud_key},
                       {"state_key", data.state_key},
-                      {"action_key", data.action_key}};
+                      {"action_key", data.action_key},
+                      {"missing_chunks", detail::name_of(kZarrMissingChunksNames, data.missing_chunks)}};
     return {{"policy", policy.to_json()}, {"training", tj}, {"data", dj}};
   }
 
  private:
   static int64_t get_int(const nlohmann::json& v, const std::string& key, int64_t min_value) {
     FOREDIFF_CHECK(v.is_number_integer(), "training config: ", key, ": expected an integer, got ", v.type_name(), " ",
-                   v.dump());
+                   json_excerpt(v));
     const int64_t x = v.get<int64_t>();
     FOREDIFF_CHECK(x >= min_value, "training config: ", key, ": must be >= ", min_value, ", got ", x);
     return x;
   }
   static double get_number(const nlohmann::json& v, const std::string& key) {
-    FOREDIFF_CHECK(v.is_number(), "training config: ", key, ": expected a number, got ", v.type_name(), " ", v.dump());
+    FOREDIFF_CHECK(v.is_number(), "training config: ", key, ": expected a number, got ", v.type_name(), " ", json_excerpt(v));
     const double x = v.get<double>();
-    FOREDIFF_CHECK(std::isfinite(x), "training config: ", key, ": must be finite, got ", v.dump());
+    FOREDIFF_CHECK(std::isfinite(x), "training config: ", key, ": must be finite, got ", json_excerpt(v));
     return x;
   }
   static double get_nonneg(const nlohmann::json& v, const std::string& key) {
@@ -157,12 +159,12 @@ struct TrainConfig {
   }
   static bool get_bool(const nlohmann::json& v, const std::string& key) {
     FOREDIFF_CHECK(v.is_boolean(), "training config: ", key, ": expected true or false, got ", v.type_name(), " ",
-                   v.dump());
+                   json_excerpt(v));
     return v.get<bool>();
   }
   static std::string get_string(const nlohmann::json& v, const std::string& key) {
     FOREDIFF_CHECK(v.is_string(), "training config: ", key, ": expected a string, got ", v.type_name(), " ",
-                   v.dump());
+                   json_excerpt(v));
     return v.get<std::string>();
   }
   static void check_object(const nlohmann::json& v, const std::string& key) {
@@ -182,11 +184,11 @@ struct TrainConfig {
       else if (n == "lr") t.lr = get_nonneg(v, k);
       else if (n == "betas") {
         FOREDIFF_CHECK(v.is_array() && v.size() == 2, "training config: ", k, ": expected [beta1, beta2], got ",
-                       v.dump());
+                       json_excerpt(v));
         t.beta1 = get_number(v[0], k + "[0]");
         t.beta2 = get_number(v[1], k + "[1]");
         FOREDIFF_CHECK(t.beta1 >= 0 && t.beta1 < 1 && t.beta2 >= 0 && t.beta2 < 1, "training config: ", k,
-                       ": each beta must be in [0, 1), got ", v.dump());
+                       ": each beta must be in [0, 1), got ", json_excerpt(v));
       } else if (n == "eps") t.eps = get_nonneg(v, k);
       else if (n == "weight_decay") t.weight_decay = get_nonneg(v, k);
       else if (n == "lr_scheduler") {
@@ -278,7 +280,9 @@ struct TrainConfig {
       else if (n == "point_cloud_key") d.point_cloud_key = get_string(v, k);
       else if (n == "state_key") d.state_key = get_string(v, k);
       else if (n == "action_key") d.action_key = get_string(v, k);
-      else fail("training config: ", k, ": unknown key (known: num_points, point_cloud_key, state_key, action_key)");
+      else if (n == "missing_chunks") d.missing_chunks = detail::parse_name(kZarrMissingChunksNames, get_string(v, k), "training config: " + k);
+      else fail("training config: ", k,
+                ": unknown key (known: num_points, point_cloud_key, state_key, action_key, missing_chunks)");
     }
   }
 };

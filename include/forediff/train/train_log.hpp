@@ -12,6 +12,7 @@
 
 #include "forediff/core/error.hpp"
 #include "forediff/io/atomic_file.hpp"
+#include "forediff/io/json.hpp"
 
 namespace forediff {
 
@@ -27,12 +28,12 @@ class TrainLog {
       std::string line;
       while (std::getline(in, line)) {
         try {
-          const auto j = nlohmann::json::parse(line);
+          const auto j = parse_json_text(line, "log line");
           if (j.contains("step") && j["step"].is_number_integer()) {
             const int64_t s = j["step"].get<int64_t>();
             if (j.contains("val_loss") ? s > *resumed_step : s >= *resumed_step) continue;
           }
-        } catch (const nlohmann::json::exception&) {
+        } catch (const Error&) {
           continue;
         }
         kept += line + "\n";

@@ -25,6 +25,8 @@
 #include <nlohmann/json.hpp>
 
 #include "forediff/data/policy_dataset.hpp"
+#include "forediff/io/directory_lock.hpp"
+#include "forediff/io/json.hpp"
 #include "forediff/io/safetensors.hpp"
 #include "forediff/models/checkpoint.hpp"
 #include "forediff/models/consistency_distillation.hpp"
@@ -90,7 +92,11 @@ class Trainer {
   const PreparedDataset& dataset() const { return data_; }
   const TrainConfig& config() const { return cfg_; }
 
+  // Trains in run_dir, which one trainer at a time may use: a second one is refused, naming the first
+  // (io/directory_lock.hpp).
   TrainResult run(bool resume = false) {
+    std::filesystem::create_directories(run_dir_);
+    const DirectoryLock lock(run_dir_, "train");
     setup();
     if (resume) load_resume();
     log_.open(log_path(), resume ? std::optional<int64_t>(step_) : std::nullopt);
@@ -116,7 +122,6 @@ class Trainer {
 
  private:
   void setup() {
-    std::filesystem::create_directories(run_dir_);
     data_ = prepare_dataset(data_dir_, cfg_.dataset_spec());
     // prepare_dataset checked the widths the configuration names; the others come from the data.
     cfg_.policy.state_dim = data_.state_dim();
@@ -409,7 +414,8 @@ class Trainer {
   void load_resume() {
     FOREDIFF_CHECK(std::filesystem::exists(resume_path()), "train: --resume: no resume state '", resume_path(), "'");
     const ResumeState state = ResumeState::read(SafetensorsFile::read(resume_path()));
-    FOREDIFF_CHECK(nlohmann::json::parse(state.policy_config, nullptr, false) == cfg_.policy.to_json(),
+    FOREDIFF_CHECK(parse_json_text(state.policy_config, "train: --resume: the policy configuration") ==
+                       cfg_.policy.to_json(),
                    "train: --resume: the policy configuration differs from the one the run in '", run_dir_,
                    "' was started with: ", state.policy_config);
     try {
