@@ -187,7 +187,7 @@ class ZarrArray {
     if (shape_.empty()) {
       check_chunks_present(0, 1, missing);
       Tensor<T> out = Tensor<T>::uninitialized(Shape{});
-      read_region<T>(0, 1, out.data());
+      read_region<T>(0, 1, out.data(), missing);
       return out;
     }
     return read_rows<T>(0, shape_[0], missing);
@@ -210,7 +210,7 @@ class ZarrArray {
                    kZarrMaxReadBytes, " bytes per read (kZarrMaxReadBytes); read fewer rows at a time");
     check_chunks_present(begin, end, missing);
     Tensor<T> out = Tensor<T>::uninitialized(out_shape);  // read_region writes every element
-    read_region<T>(begin, end, out.data());
+    read_region<T>(begin, end, out.data(), missing);
     return out;
   }
 
@@ -326,7 +326,8 @@ class ZarrArray {
 
   // Reads rows [r0, r1) of every axis-0 chunk overlapping them into `out` (C order, full other axes).
   template <class T>
-  void read_region(int64_t r0, int64_t r1, T* out) const {
+  // A chunk missing at read time (deleted after check_chunks_present) is refused too under kError.
+  void read_region(int64_t r0, int64_t r1, T* out, ZarrMissingChunks missing) const {
     const size_t nd = shape_.size();
     const size_t itemsize = dtype_size(dtype_);
     // Converted only when a chunk is missing, so a NaN fill never stops an integer read of a full store.
@@ -342,6 +343,7 @@ class ZarrArray {
     };
     if (nd == 0) {
       const auto bytes = load_chunk("0");
+      if (!bytes && missing == ZarrMissingChunks::kError) fail_missing_chunk("0");
       if (bytes)
         decode_elements<T>(dtype_, bytes->data(), 1, out, chunk_what("0"));
       else
@@ -371,6 +373,7 @@ class ZarrArray {
       hi[0] = std::min(hi[0], r1);
       const std::string key = chunk_key(cidx);
       const auto bytes = load_chunk(key);
+      if (!bytes && missing == ZarrMissingChunks::kError) fail_missing_chunk(key);
       const std::string what = chunk_what(key);
       const T fill = bytes ? T(0) : fill_value();
       const int64_t run = hi[nd - 1] - lo[nd - 1];
@@ -439,12 +442,15 @@ class ZarrArray {
     while (true) {
       const std::string key = chunk_key(cidx);
       std::error_code ec;
-      FOREDIFF_CHECK(std::filesystem::exists(std::filesystem::path(dir_) / key, ec), "zarr: array '", dir_,
-                     "': chunk ", key, " is missing (a deleted or never copied chunk reads as fill_value; where "
-                     "the store was written without its fill-only chunks, read it with missing chunks as fill "
-                     "values: ZarrMissingChunks::kFillValue, the training config's data.missing_chunks)");
+      if (!std::filesystem::exists(std::filesystem::path(dir_) / key, ec)) fail_missing_chunk(key);
       if (shape_.empty() || !next_chunk(grid, cidx)) return;
     }
+  }
+  [[noreturn]] void fail_missing_chunk(const std::string& key) const {
+    fail("zarr: array '", dir_, "': chunk ", key,
+         " is missing (a deleted or never copied chunk would read as fill_value; where the store was written "
+         "without its fill-only chunks, read it with missing chunks as fill values: "
+         "ZarrMissingChunks::kFillValue, the training config's data.missing_chunks)");
   }
 
   std::string dir_;
