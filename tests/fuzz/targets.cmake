@@ -1,0 +1,3 @@
+# The fuzz targets: tests/fuzz/fuzz_<name>.cpp for each name. Read by tests/fuzz/CMakeLists.txt, which
+# builds them, and by cmake/fuzzers.cmake, which runs them in CTest.
+set(FOREDIFF_FUZZ_TARGETS safetensors npy npz zarr json_config checkpoint)
