@@ -10,6 +10,9 @@ option(FOREDIFF_BUILD_TESTS "Build forediff's tests" ${FOREDIFF_IS_TOP_LEVEL})
 option(FOREDIFF_BUILD_TOOLS "Build forediff's command-line tools (apps/)" ${FOREDIFF_IS_TOP_LEVEL})
 option(FOREDIFF_BUILD_EXAMPLES "Build forediff's example programs (examples/)" ${FOREDIFF_IS_TOP_LEVEL})
 option(FOREDIFF_BUILD_BENCHMARKS "Build forediff's benchmarks" ${FOREDIFF_IS_TOP_LEVEL})
+# The libFuzzer targets (tests/fuzz/) are built with their own clang when one links -fsanitize=fuzzer,
+# and skipped with a message otherwise (cmake/fuzzers.cmake); they need FOREDIFF_BUILD_TESTS.
+option(FOREDIFF_BUILD_FUZZERS "Build the libFuzzer targets and run each briefly in CTest" ${FOREDIFF_IS_TOP_LEVEL})
 option(FOREDIFF_NATIVE "Compile tools, examples, tests and benchmarks with -march=native" OFF)
 option(FOREDIFF_USE_OPENMP "Use OpenMP when found" ON)
 

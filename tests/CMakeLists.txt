@@ -83,3 +83,4 @@ endif()
 
 add_subdirectory(downstream)
 add_subdirectory(no_openmp)
+include(${PROJECT_SOURCE_DIR}/cmake/fuzzers.cmake)
