@@ -8,6 +8,8 @@ packages=(
   libeigen3-dev nlohmann-json3-dev zlib1g-dev libblosc-dev
   libgtest-dev libgmock-dev libbenchmark-dev
   python3-torch python3-numpy python3-zarr python3-dill
+  # the fuzz targets (libFuzzer) and the sanitized test build
+  clang-14 libclang-rt-14-dev
   # MetaWorld tasks: MuJoCo 2.2.2 and EGL with Mesa's software renderer (offscreen, no display)
   libmujoco-dev libegl-dev libegl1 libegl-mesa0 libgl1-mesa-dri libgles2
 )

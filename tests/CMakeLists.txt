@@ -1,8 +1,9 @@
 find_package(GTest REQUIRED)
 include(GoogleTest)
 
-# Golden files from PyTorch/NumPy are written into this folder when the tests run (fixture below).
-set(FOREDIFF_GOLDEN_DIR ${CMAKE_CURRENT_BINARY_DIR}/golden)
+# Golden files from PyTorch/NumPy are written into this folder when the tests run (fixture below). A
+# second build may read another build's folder instead (scripts/run_sanitized_tests.sh does).
+set(FOREDIFF_GOLDEN_DIR ${CMAKE_CURRENT_BINARY_DIR}/golden CACHE PATH "Folder of the golden files the tests compare against")
 # Reference data the tests compare against lives in tests/data/ (its README names each file's source).
 # Scene files are not shipped: the MetaWorld tests read MetaWorld's metaworld/envs/assets_v2 folder from
 # $FOREDIFF_METAWORLD_ASSETS when they run, else from FOREDIFF_METAWORLD_ASSETS as configured
