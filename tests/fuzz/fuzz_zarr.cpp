@@ -2,6 +2,7 @@
 // bytes of its first chunk (all-zero chunk index; no NUL means the chunk is absent). Each input is
 // written into a per-process scratch directory and read through ZarrArray::open, one frame with
 // read_rows and the whole array with read, as float and as int64.
+#include <algorithm>
 #include <cstdint>
 #include <filesystem>
 #include <fstream>
@@ -69,19 +70,35 @@ void write_seeds(const std::string& dir) {
     lz4.compressor = ZarrCompressor::blosc("lz4", 5, 2);
     write_seed(dir, "i4_blosc_lz4", encode_array(Tensor<int32_t>::from_vector({3}, {-5, 0, 5}), lz4));
   }
-  // Several chunks along axis 0, of which the input holds the first: the others read as fill_value.
+  // Several chunks along axis 0, of which the input holds the first: the others are missing.
   ZarrWriteOptions split = raw;
   split.chunk_rows = 2;
   write_seed(dir, "f4_split_raw", encode_array(Tensor<float>::randn({5, 2}, gen), split));
 }
 
-// Reads the array as `T`: one frame (the chunk grid at its origin), then everything.
+// Reads a file is allowed to ask for: the reader's own limits (kZarrMaxChunkBytes, kZarrMaxReadBytes) admit
+// chunks and reads far above the fuzzer's memory cap, which a few bytes of metadata can legitimately ask
+// for (a large array of fill values, a small Blosc frame of zeros). Those are skipped here; the limits
+// themselves are unit-tested (test_zarr).
+constexpr uint64_t kLegitimateBytes = uint64_t{64} << 20;
+
+// Reads the array as `T`: one frame (the chunk grid at its origin), then everything; with missing chunks
+// refused (the default) and read as fill_value.
 template <class T>
 void read_as(const forediff::ZarrArray& a) {
-  try {
-    if (a.dim() > 0) a.read_rows<T>(0, std::min<int64_t>(a.shape()[0], 1));
-    a.read<T>();
-  } catch (const forediff::Error&) {
+  const uint64_t item = std::max(sizeof(T), forediff::dtype_size(a.dtype()));
+  const uint64_t chunk_bytes = static_cast<uint64_t>(forediff::shape_numel(a.chunks())) * item;
+  const uint64_t frame_rows = a.dim() > 0 ? static_cast<uint64_t>(std::min<int64_t>(a.shape()[0], 1)) : 1;
+  const uint64_t row_elems = a.dim() > 0 && a.shape()[0] > 0 ? static_cast<uint64_t>(a.numel() / a.shape()[0]) : 1;
+  if (chunk_bytes > kLegitimateBytes) return;
+  for (const forediff::ZarrMissingChunks missing :
+       {forediff::ZarrMissingChunks::kError, forediff::ZarrMissingChunks::kFillValue}) {
+    try {
+      if (a.dim() > 0 && frame_rows * row_elems <= kLegitimateBytes / item)
+        a.read_rows<T>(0, static_cast<int64_t>(frame_rows), missing);
+      if (static_cast<uint64_t>(a.numel()) <= kLegitimateBytes / item) a.read<T>(missing);
+    } catch (const forediff::Error&) {
+    }
   }
 }
 
