@@ -50,8 +50,12 @@ foreach(name ${FOREDIFF_FUZZ_TARGETS})
   # New inputs go into corpus/<name> (kept between runs), the seeds are only read; a crashing input is
   # written to crashes/<name>-crash-<sha1>.
   file(MAKE_DIRECTORY ${fuzz_build}/corpus/${name} ${fuzz_build}/crashes)
+  set(dict "")
+  if(name IN_LIST FOREDIFF_FUZZ_JSON_TARGETS)
+    set(dict -dict=${CMAKE_CURRENT_SOURCE_DIR}/fuzz/json.dict)
+  endif()
   add_test(NAME fuzz_${name}
-    COMMAND ${fuzz_build}/fuzz_${name} -max_total_time=${FOREDIFF_FUZZ_SECONDS} ${FOREDIFF_FUZZ_OPTIONS}
+    COMMAND ${fuzz_build}/fuzz_${name} -max_total_time=${FOREDIFF_FUZZ_SECONDS} ${FOREDIFF_FUZZ_OPTIONS} ${dict}
             -print_final_stats=1 -artifact_prefix=${fuzz_build}/crashes/${name}-
             ${fuzz_build}/corpus/${name} ${fuzz_build}/seeds/${name})
   set_tests_properties(fuzz_${name} PROPERTIES LABELS fuzz TIMEOUT 300)

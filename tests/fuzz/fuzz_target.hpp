@@ -87,3 +87,7 @@ inline const std::filesystem::path& scratch_dir() {
 }
 
 }  // namespace forediff_fuzz
+
+// UndefinedBehaviorSanitizer prints the stack of each report unless UBSAN_OPTIONS says otherwise (it
+// prints only the source line by default). Defined here once for the one source file of each target.
+extern "C" const char* __ubsan_default_options() { return "print_stacktrace=1"; }
