@@ -64,6 +64,26 @@ size_t count_lines(const std::string& path) {
 
 const std::string kTool = forediff_test::tool_path("forediff-train");
 
+// Starts forediff-train in the background (stdout and stderr into `output`) and returns its pid once
+// training has started, i.e. the log holds `log_lines` lines (or after five minutes); -1 if fork fails.
+pid_t start_training(const std::string& config, const std::string& data, const std::string& run,
+                     const std::string& output, size_t log_lines) {
+  const pid_t pid = fork();
+  if (pid == 0) {
+    const int fd = ::open(output.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
+    ::dup2(fd, STDOUT_FILENO);
+    ::dup2(fd, STDERR_FILENO);
+    ::execl(kTool.c_str(), kTool.c_str(), "--config", config.c_str(), "--data", data.c_str(), "--out", run.c_str(),
+            "--threads", "1", static_cast<char*>(nullptr));
+    ::_exit(127);
+  }
+  if (pid < 0) return pid;
+  const auto deadline = std::chrono::steady_clock::now() + std::chrono::minutes(5);
+  while (count_lines(run + "/log.jsonl") < log_lines && std::chrono::steady_clock::now() < deadline)
+    std::this_thread::sleep_for(std::chrono::milliseconds(50));
+  return pid;
+}
+
 TEST(TrainCli, ConfigurationErrorsAreOneLine) {
   const forediff_test::ScratchDir dir("cli_train_config");
   forediff_test::write_circle_dataset(dir / "data.zarr", 4, 24);
@@ -108,19 +128,8 @@ TEST(TrainCli, ASecondTrainerOnTheSameRunFolderIsRefused) {
   const std::string data = dir / "data.zarr", run = dir / "run";
   forediff_test::write_circle_dataset(data, 4, 24);
   const std::string long_run = write_config(dir, "long.json", small_config(1000000));
-  const pid_t pid = fork();
+  const pid_t pid = start_training(long_run, data, run, dir / "first.txt", 2);
   ASSERT_GE(pid, 0);
-  if (pid == 0) {
-    const int fd = ::open((dir / "first.txt").c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
-    ::dup2(fd, STDOUT_FILENO);
-    ::dup2(fd, STDERR_FILENO);
-    ::execl(kTool.c_str(), kTool.c_str(), "--config", long_run.c_str(), "--data", data.c_str(), "--out", run.c_str(),
-            "--threads", "1", static_cast<char*>(nullptr));
-    ::_exit(127);
-  }
-  const auto deadline = std::chrono::steady_clock::now() + std::chrono::minutes(5);
-  while (count_lines(run + "/log.jsonl") < 2 && std::chrono::steady_clock::now() < deadline)
-    std::this_thread::sleep_for(std::chrono::milliseconds(50));
   nlohmann::json other = small_config(5);
   other["training"]["seed"] = 2;
   const std::string second = write_config(dir, "second.json", other);
@@ -142,20 +151,8 @@ TEST(TrainCli, SigintSavesAResumableStateAndResumeFinishes) {
   const std::string data = dir / "data.zarr", run = dir / "run", output = dir / "train.txt";
   forediff_test::write_circle_dataset(data, 4, 24);
   const std::string long_run = write_config(dir, "long.json", small_config(1000000));
-  const pid_t pid = fork();
+  const pid_t pid = start_training(long_run, data, run, output, 3);
   ASSERT_GE(pid, 0);
-  if (pid == 0) {
-    const int fd = ::open(output.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
-    ::dup2(fd, STDOUT_FILENO);
-    ::dup2(fd, STDERR_FILENO);
-    ::execl(kTool.c_str(), kTool.c_str(), "--config", long_run.c_str(), "--data", data.c_str(), "--out", run.c_str(),
-            "--threads", "1", static_cast<char*>(nullptr));
-    ::_exit(127);
-  }
-  // Training has started once the log holds step lines.
-  const auto deadline = std::chrono::steady_clock::now() + std::chrono::minutes(5);
-  while (count_lines(run + "/log.jsonl") < 3 && std::chrono::steady_clock::now() < deadline)
-    std::this_thread::sleep_for(std::chrono::milliseconds(50));
   ASSERT_EQ(::kill(pid, SIGINT), 0);
   int raw = 0;
   ASSERT_EQ(::waitpid(pid, &raw, 0), pid);
