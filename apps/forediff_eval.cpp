@@ -21,15 +21,19 @@
 namespace {
 
 const char* kAbout =
-    "Episode i resets with seed S + i. Clouds have the number of points the checkpoint's metadata names "
-    "(num_points, or data.num_points of an embedded training config), else --points. All running episodes "
-    "share one predict_action call.";
+    "Episode i resets with seed S + i, on an environment that has run i episodes (DP3's runner reuses one), "
+    "and succeeds as DP3's runner counts it: the success rule holds in one of the last n_obs_steps steps of an "
+    "executed chunk. Clouds have --points points, else the checkpoint's eval_num_points, else the task's "
+    "evaluation size (MetaWorld: DP3's 512), else the checkpoint's training size. All running episodes share "
+    "one predict_action call.";
 
 struct Settings {
   std::string checkpoint;
   forediff::cli::TaskSelection task;
-  int64_t episodes = 20, seed = 0, threads = 0, points = 512;
+  int64_t episodes = 20, seed = 0, threads = 0, points = 0;  // points 0: not given
   std::string weights = "f32";
+  std::string success_counting = "last_observed_steps";
+  bool fresh_environments = false;
 };
 
 void declare_options(forediff::cli::OptionTable& options, Settings& s) {
@@ -38,8 +42,15 @@ void declare_options(forediff::cli::OptionTable& options, Settings& s) {
   options.add("--episodes", "N", "episodes to run", s.episodes, forediff::cli::at_least(1));
   options.add("--seed", "S", "reset seed of the first episode", s.seed, forediff::cli::at_least(0));
   forediff::cli::add_threads_option(options, s.threads);
-  options.add("--points", "P", "points per cloud where the checkpoint does not name its own", s.points,
-              forediff::cli::at_least(1));
+  options.add("--points", "P", "points per cloud", s.points, forediff::cli::at_least(1))
+      .default_text("eval_num_points of the checkpoint, the task's evaluation size, the training size");
+  options.add("--success-counting", "RULE",
+              "last_observed_steps (DP3's runner: the last n_obs_steps steps of each executed chunk) or any_step",
+              s.success_counting);
+  options.flag("--fresh-environments",
+               "run every episode on a new environment (DP3's runner reuses one: MetaWorld reach's goal grid "
+               "advances per episode)",
+               s.fresh_environments);
   forediff::cli::add_weights_option(options, s.weights);
 }
 
@@ -55,35 +66,53 @@ forediff::Tensor<float> pad_batch(const forediff::Tensor<float>& t, int64_t batc
   return out;
 }
 
-// The cloud size the policy was trained with, where the checkpoint records it; 0 where it does not.
-int64_t checkpoint_num_points(const forediff::SafetensorsFile& f) {
+// An integer metadata value of the checkpoint (0 where it is absent or not a positive integer).
+int64_t metadata_count(const forediff::SafetensorsFile& f, const std::string& key) {
   const auto& meta = f.metadata();
-  auto as_int = [](const nlohmann::json& v) -> int64_t { return v.is_number_integer() ? v.get<int64_t>() : 0; };
-  // A metadata value that is not JSON (or is refused by the parser) records no cloud size.
-  auto parse_or_null = [](const std::string& text) {
-    try {
-      return forediff::parse_json_text(text, "metadata");
-    } catch (const forediff::Error&) {
-      return nlohmann::json();
-    }
-  };
-  if (auto it = meta.find("num_points"); it != meta.end()) {
-    const auto j = parse_or_null(it->second);
-    if (as_int(j) > 0) return as_int(j);
+  const auto it = meta.find(key);
+  if (it == meta.end()) return 0;
+  try {
+    const nlohmann::json j = forediff::parse_json_text(it->second, "metadata");
+    return j.is_number_integer() && j.get<int64_t>() > 0 ? j.get<int64_t>() : 0;
+  } catch (const forediff::Error&) {
+    return 0;  // a value that is not JSON records no count
   }
-  for (const auto& [key, value] : meta) {
-    const auto j = parse_or_null(value);
+}
+
+// The cloud size the policy was trained on, where the checkpoint records it (train_num_points; files
+// of earlier versions: num_points, or data.num_points of an embedded training config); 0 where not.
+int64_t checkpoint_train_points(const forediff::SafetensorsFile& f) {
+  if (const int64_t n = metadata_count(f, "train_num_points")) return n;
+  if (const int64_t n = metadata_count(f, "num_points")) return n;
+  for (const auto& [key, value] : f.metadata()) {
+    nlohmann::json j;
+    try {
+      j = forediff::parse_json_text(value, "metadata");
+    } catch (const forediff::Error&) {
+      continue;
+    }
     if (j.is_object() && j.contains("data") && j["data"].is_object() && j["data"].contains("num_points") &&
-        as_int(j["data"]["num_points"]) > 0)
-      return as_int(j["data"]["num_points"]);
+        j["data"]["num_points"].is_number_integer() && j["data"]["num_points"].get<int64_t>() > 0)
+      return j["data"]["num_points"].get<int64_t>();
   }
   return 0;
+}
+
+// The evaluation cloud size, in the order kAbout states.
+int64_t evaluation_points(const Settings& s, const forediff::SafetensorsFile& f) {
+  if (s.points > 0) return s.points;
+  if (const int64_t n = metadata_count(f, "eval_num_points")) return n;
+  if (const auto n = forediff::env_entry(s.task.task).evaluation_num_points) return *n;
+  if (const int64_t n = checkpoint_train_points(f)) return n;
+  return 512;
 }
 
 int run(const Settings& s) {
   forediff::cli::apply_threads_option(s.threads);
   const std::optional<forediff::infer::WeightType> planned = forediff::cli::planned_weight_type(s.weights);
   forediff::cli::prepare_task(s.task);
+  const forediff::SuccessCounting counting =
+      forediff::detail::parse_name(forediff::kSuccessCountingNames, s.success_counting, "--success-counting");
 
   const auto file = forediff::SafetensorsFile::read(s.checkpoint);
   auto loaded = forediff::load_policy_checkpoint<float>(file);
@@ -93,8 +122,9 @@ int run(const Settings& s) {
   o.episodes = s.episodes;
   o.seed = uint64_t(s.seed);
   o.noise_std = s.task.noise_std;
-  const int64_t from_file = checkpoint_num_points(file);
-  o.num_points = from_file > 0 ? from_file : s.points;
+  o.num_points = evaluation_points(s, file);
+  o.success_counting = counting;
+  o.reuse_environment = !s.fresh_environments;
   o.cloud_channels = policy.point_cloud_channels();
   FOREDIFF_CHECK(o.cloud_channels == 3 || o.cloud_channels == 6, s.checkpoint, ": the point-cloud normaliser has ",
                  o.cloud_channels, " channels, expected 3 or 6");
@@ -127,6 +157,9 @@ int run(const Settings& s) {
                          {"successes", int64_t(std::count(r.successes.begin(), r.successes.end(), 1))},
                          {"seed", s.seed},
                          {"num_points", o.num_points},
+                         {"train_num_points", checkpoint_train_points(file)},
+                         {"success_counting", s.success_counting},
+                         {"fresh_environments", s.fresh_environments},
                          {"n_obs_steps", cfg.n_obs_steps},
                          {"n_action_steps", cfg.n_action_steps},
                          {"predict_calls", int64_t(r.predict_ms.size())},

@@ -1,11 +1,15 @@
 // forediff-demos on a MetaWorld task: the store it writes reads with python3-zarr exactly like DP3's
-// MetaWorld demonstrations (whole 200-step episodes, DP3's layout and compression). Skipped, with the
+// MetaWorld demonstrations (whole 200-step episodes at 1024 points, DP3's layout and compression), and
+// a policy trained on it is evaluated on DP3's 512-point clouds. Skipped, with the
 // reason, where the tools lack the MetaWorld component or the scene files are absent.
 #include <gtest/gtest.h>
 
 #include <cstdio>
 #include <filesystem>
+#include <fstream>
 #include <string>
+
+#include <nlohmann/json.hpp>
 
 #include "scene_files.hpp"
 #include "tool_runner.hpp"
@@ -23,7 +27,7 @@ TEST(MetaWorldDemos, StoreReadsLikeDp3Demonstrations) {
   fs::create_directories(dir);
   const std::string store = (dir / "reach.zarr").string();
   const auto demos = run(forediff_test::tool_path("forediff-demos") + " --task metaworld/reach --episodes 2 "
-                         "--points 128 --seed 0 --out " + store + " --assets " + assets);
+                         "--points 1024 --seed 0 --out " + store + " --assets " + assets);
   if (demos.status == 2 && demos.output.find("needs the MetaWorld component") != std::string::npos) {
     fs::remove_all(dir);
     GTEST_SKIP() << "the tools were built without MuJoCo: " << demos.output;
@@ -31,8 +35,26 @@ TEST(MetaWorldDemos, StoreReadsLikeDp3Demonstrations) {
   ASSERT_EQ(demos.status, 0) << demos.output;
   EXPECT_NE(demos.output.find("\"mean_episode_length\":200"), std::string::npos) << demos.output;
   const auto check = run(std::string(FOREDIFF_PYTHON) + " " + FOREDIFF_SOURCE_DIR +
-                         "/tests/reference/check_dp3_demos.py " + store + " 2 128 200 --frame-records");
+                         "/tests/reference/check_dp3_demos.py " + store + " 2 1024 200 --frame-records");
   EXPECT_EQ(check.status, 0) << check.output;
+
+  // DP3's published setting: a policy trained on the stored 1024-point clouds is evaluated on 512.
+  const std::string config = (dir / "train.json").string(), run_dir = (dir / "run").string();
+  {
+    std::ofstream(config) << R"({"policy": {"policy": "dp3", "horizon": 8, "n_action_steps": 4,
+      "encoder_output_dim": 16, "state_mlp_size": [16], "down_dims": [16, 32], "n_groups": 4, "kernel_size": 3,
+      "diffusion_step_embed_dim": 8, "num_inference_steps": 2},
+      "training": {"batch_size": 8, "max_steps": 2, "val_ratio": 0.5, "lr_warmup_steps": 1}})";
+  }
+  const auto train = run(forediff_test::tool_path("forediff-train") + " --config " + config + " --data " + store +
+                         " --out " + run_dir + " --threads 1");
+  ASSERT_EQ(train.status, 0) << train.output;
+  const auto eval = run(forediff_test::tool_path("forediff-eval") + " --checkpoint " + run_dir +
+                        "/checkpoint.safetensors --task metaworld/reach --episodes 1 --threads 1 --assets " + assets);
+  ASSERT_EQ(eval.status, 0) << eval.output;
+  const auto j = nlohmann::json::parse(eval.output.substr(eval.output.rfind('{')));
+  EXPECT_EQ(j["train_num_points"], 1024) << eval.output;
+  EXPECT_EQ(j["num_points"], 512) << eval.output;
   fs::remove_all(dir);
 }
 

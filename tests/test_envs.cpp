@@ -3,6 +3,7 @@
 // zarr demonstrations (read back with the zarr reader) and closed-loop evaluation of a tiny policy.
 #include <gtest/gtest.h>
 
+#include <algorithm>
 #include <array>
 #include <cmath>
 #include <cstdio>
@@ -388,7 +389,11 @@ TEST(Envs, DemonstrationsRoundTripThroughDp3Zarr) {
   fs::remove_all(dir);
 }
 
-TEST(Envs, ClosedLoopEvaluationOfATinyRandomPolicy) {
+namespace {
+
+// A tiny untrained DP3 policy for reach (2 observed steps, 4 executed per call), its normaliser fitted
+// on a few expert frames of 32-point clouds.
+std::unique_ptr<DiffusionPolicy<float>> tiny_reach_policy() {
   PolicyConfig cfg;
   cfg.policy = PolicyKind::kDp3;
   cfg.horizon = 8;
@@ -402,17 +407,103 @@ TEST(Envs, ClosedLoopEvaluationOfATinyRandomPolicy) {
   cfg.diffusion_step_embed_dim = 8;
   cfg.num_inference_steps = 2;
   Generator gen(0);
-  DiffusionPolicy<float> policy(cfg, gen);
-  // Fit the normaliser on a few expert frames.
+  auto policy = std::make_unique<DiffusionPolicy<float>>(cfg, gen);
   const DemoSet d = collect_demonstrations("reach", 1, 32, 0);
   const int64_t T = d.frames();
   std::vector<float> xyz;
   for (int64_t i = 0; i < T * 32; ++i)
     xyz.insert(xyz.end(), d.point_cloud.begin() + i * 6, d.point_cloud.begin() + i * 6 + 3);
-  policy.normalizer().fit("action", Tensor<float>::from_vector({T, 4}, d.action));
-  policy.normalizer().fit("agent_pos", Tensor<float>::from_vector({T, 9}, d.state));
-  policy.normalizer().fit("point_cloud", Tensor<float>::from_vector({T * 32, 3}, xyz));
-  policy.eval();
+  policy->normalizer().fit("action", Tensor<float>::from_vector({T, 4}, d.action));
+  policy->normalizer().fit("agent_pos", Tensor<float>::from_vector({T, 9}, d.state));
+  policy->normalizer().fit("point_cloud", Tensor<float>::from_vector({T * 32, 3}, xyz));
+  policy->eval();
+  return policy;
+}
+
+// Reach with a scripted success signal: the success rule "holds" exactly at the steps in
+// `success_steps` (1-based) and the episode runs to `limit` steps whatever happens, as MetaWorld's do.
+// Records the episodes_before it was made with.
+class ScriptedSuccess : public ShortEpisodes {
+ public:
+  ScriptedSuccess(const EnvOptions& o, std::vector<int64_t> success_steps, int64_t limit)
+      : ShortEpisodes(make_env("reach", o), limit), success_steps_(std::move(success_steps)) {
+    made_with().push_back(o.episodes_before);
+  }
+  EnvObservation reset(uint64_t seed) override {
+    step_ = 0;
+    return ShortEpisodes::reset(seed);
+  }
+  EnvStep step(const std::vector<float>& action) override {
+    EnvStep r = ShortEpisodes::step(action);
+    ++step_;
+    r.info.success = std::find(success_steps_.begin(), success_steps_.end(), step_) != success_steps_.end();
+    r.done = step_ >= max_episode_steps();
+    return r;
+  }
+  static std::vector<int64_t>& made_with() {
+    static std::vector<int64_t> v;
+    return v;
+  }
+
+ private:
+  std::vector<int64_t> success_steps_;
+  int64_t step_ = 0;
+};
+
+}  // namespace
+
+TEST(Envs, EvaluationCountsSuccessAsDp3sRunner) {
+  const auto policy = tiny_reach_policy();
+  // n_obs_steps 2, n_action_steps 4: chunks are steps 1-4, 5-8, ...; DP3 reads steps 3-4, 7-8, ...
+  auto rate = [&](std::vector<int64_t> steps, SuccessCounting counting, int64_t limit = 12) {
+    register_env("test-scripted-success", [steps, limit](const EnvOptions& eo) {
+      return std::make_unique<ScriptedSuccess>(eo, steps, limit);
+    });
+    EvalOptions o;
+    o.episodes = 2;
+    o.num_points = 32;
+    o.success_counting = counting;
+    return evaluate_policy(*policy, "test-scripted-success", o);
+  };
+  const SuccessCounting dp3 = SuccessCounting::kLastObservedSteps, any = SuccessCounting::kAnyStep;
+  // A success that holds only in the first steps of chunks is not counted by default.
+  EXPECT_EQ(rate({1, 2, 5, 6, 9}, dp3).success_rate, 0.0);
+  EXPECT_EQ(rate({1, 2, 5, 6, 9}, any).success_rate, 1.0);
+  // One in the last two steps of a chunk is, and the episode stops there.
+  const EvalResult late = rate({7}, dp3);
+  EXPECT_EQ(late.success_rate, 1.0);
+  EXPECT_EQ(late.lengths, (std::vector<int64_t>{8, 8}));
+  EXPECT_EQ(rate({4}, dp3).success_rate, 1.0);
+  // An episode that ends inside a chunk: its last steps are the observed ones.
+  EXPECT_EQ(rate({9}, dp3, 10).success_rate, 1.0);
+  // Without a success the episode runs to its limit.
+  EXPECT_EQ(rate({}, dp3).lengths, (std::vector<int64_t>{12, 12}));
+}
+
+TEST(Envs, EvaluationReusesOneEnvironmentHistoryByDefault) {
+  const auto policy = tiny_reach_policy();
+  register_env("test-scripted-success", [](const EnvOptions& eo) {
+    return std::make_unique<ScriptedSuccess>(eo, std::vector<int64_t>{}, 4);
+  });
+  EvalOptions o;
+  o.episodes = 3;
+  o.num_points = 32;
+  ScriptedSuccess::made_with().clear();
+  evaluate_policy(*policy, "test-scripted-success", o);
+  // Episode i runs on an environment that has been through i episodes, as DP3's one reused environment.
+  EXPECT_EQ(ScriptedSuccess::made_with(), (std::vector<int64_t>{0, 1, 2}));
+  ScriptedSuccess::made_with().clear();
+  o.reuse_environment = false;
+  evaluate_policy(*policy, "test-scripted-success", o);
+  EXPECT_EQ(ScriptedSuccess::made_with(), (std::vector<int64_t>{0, 0, 0}));
+  EnvOptions bad;
+  bad.episodes_before = -1;
+  EXPECT_THROW(make_env("reach", bad), Error);
+}
+
+TEST(Envs, ClosedLoopEvaluationOfATinyRandomPolicy) {
+  const auto owned = tiny_reach_policy();
+  const DiffusionPolicy<float>& policy = *owned;
 
   register_env("test-reach-short", [](const EnvOptions& eo) {
     return std::make_unique<ShortEpisodes>(make_env("reach", eo), 24);
@@ -439,7 +530,7 @@ TEST(Envs, ClosedLoopEvaluationOfATinyRandomPolicy) {
 
   const fs::path dir = temp_dir("eval");
   const std::string ckpt = (dir / "tiny.safetensors").string();
-  save_policy_checkpoint(ckpt, policy, {{"num_points", "32"}});
+  save_policy_checkpoint(ckpt, policy, {{"train_num_points", "32"}});
   const fs::path tool = tool_path("forediff-eval");
   if (fs::exists(tool)) {
     int status = 0;
@@ -453,6 +544,27 @@ TEST(Envs, ClosedLoopEvaluationOfATinyRandomPolicy) {
     EXPECT_TRUE(j["success_rate"].is_number());
     EXPECT_TRUE(j["mean_episode_length"].is_number());
     EXPECT_GT(j["ms_per_predict_median"].get<double>(), 0.0);
+    EXPECT_EQ(j["train_num_points"], 32);
+    EXPECT_EQ(j["success_counting"], "last_observed_steps");
+    // The cloud size: --points, else the checkpoint's eval_num_points, else (no task size for reach) the
+    // training size; files of earlier versions name the training size num_points.
+    auto points_of = [&](const std::string& file, const std::string& extra) {
+      const std::string o = run_command(tool.string() + " --checkpoint " + file +
+                                            " --task reach --episodes 1 --seed 1 --threads 1 " + extra + " 2>&1",
+                                        status);
+      EXPECT_EQ(status, 0) << o;
+      return status == 0 ? nlohmann::json::parse(o)["num_points"].get<int64_t>() : -1;
+    };
+    EXPECT_EQ(points_of(ckpt, "--points 16"), 16);
+    const std::string both = (dir / "both.safetensors").string(), legacy = (dir / "legacy.safetensors").string();
+    save_policy_checkpoint(both, policy, {{"train_num_points", "32"}, {"eval_num_points", "24"}});
+    save_policy_checkpoint(legacy, policy, {{"num_points", "40"}});
+    EXPECT_EQ(points_of(both, ""), 24);
+    EXPECT_EQ(points_of(legacy, ""), 40);
+    const std::string bad_rule = run_command(
+        tool.string() + " --checkpoint " + ckpt + " --task reach --episodes 1 --success-counting often 2>&1", status);
+    EXPECT_EQ(status, 2) << bad_rule;
+    EXPECT_NE(bad_rule.find("any_step"), std::string::npos) << bad_rule;
     const std::string err =
         run_command(tool.string() + " --checkpoint " + ckpt + " --task nope --episodes 1 2>&1", status);
     EXPECT_EQ(status, 2) << err;

@@ -9,6 +9,8 @@
 #ifdef FOREDIFF_HAVE_METAWORLD
 #include <mujoco/mujoco.h>
 
+#include <algorithm>
+#include <array>
 #include <cmath>
 #include <cstdio>
 #include <filesystem>
@@ -177,6 +179,81 @@ TEST(MetaWorldQuirks, Dp3DefaultsAndCorrectedSwitches) {
   }
 }
 
+// DP3's runner reuses one environment, so reach's goal grid advances from episode to episode of one
+// evaluation: an environment made with episodes_before = k starts where k episodes left it.
+TEST(MetaWorldQuirks, ReachGoalAdvancesAcrossEpisodesOfOneEnvironment) {
+  REQUIRE_ASSETS();
+  mw::register_metaworld_envs(assets_dir());
+  double previous = 0;
+  for (int64_t k = 0; k < 3; ++k) {
+    forediff::EnvOptions o;
+    o.num_points = 0;
+    o.episodes_before = k;
+    auto env = forediff::make_env("metaworld/reach", o);
+    env->reset(100);
+    const double z = dynamic_cast<mw::MetaWorldEnv&>(*env).full_state()[38];
+    EXPECT_NEAR(z, 0.12 + 0.02 * double(k), 1e-12) << k;  // grid count k + 1
+    if (k > 0) EXPECT_NE(z, previous);
+    previous = z;
+  }
+}
+
+// The experts' rules where they differ from a plausible rewrite: observations made by hand, the action
+// read off. obs: hand 0..2, gripper opening 3, object 4..6, goal 36..38.
+TEST(MetaWorldQuirks, ExpertsFollowTheForksPolicies) {
+  REQUIRE_ASSETS();
+  auto obs_with = [](std::array<double, 3> hand, double opening, std::array<double, 3> obj,
+                     std::array<double, 3> goal) {
+    std::array<double, 39> o{};
+    for (int k = 0; k < 3; ++k) o[k] = hand[k], o[4 + k] = obj[k], o[36 + k] = goal[k];
+    o[3] = opening;
+    return o;
+  };
+  // pick-place (SawyerPickPlaceV2Policy): over the puck and down, it holds still until the fingers
+  // have closed to an opening of 0.73, then heads for the goal; the grab is 1 within 0.07 of the puck.
+  {
+    auto env = mw::make_task("pick-place", assets_dir());
+    const std::array<double, 3> puck{0.0, 0.65, 0.02}, goal{0.05, 0.85, 0.2}, hand{-0.005, 0.65, 0.05};
+    const auto wait = env->expert_action(obs_with(hand, 0.8, puck, goal));
+    for (int k = 0; k < 3; ++k) EXPECT_EQ(wait[k], 0.0) << k;
+    EXPECT_EQ(wait[3], 1.0);
+    const auto go = env->expert_action(obs_with(hand, 0.7, puck, goal));
+    for (int k = 0; k < 3; ++k) EXPECT_NEAR(go[k], 10 * (goal[k] - hand[k]), 1e-12) << k;
+    // Puck still above 0.04 (lifted): no descent stage, straight to the wait/goal stages.
+    const auto far = env->expert_action(obs_with({-0.005, 0.65, 0.2}, 1.0, puck, goal));
+    EXPECT_EQ(far[3], 0.0);  // 0.18 from the puck: open
+    // A whole episode: the grab is only ever 0 or 1.
+    auto o = env->reset(3);
+    for (int t = 0; t < 200; ++t) {
+      const auto a = env->expert_action(o);
+      ASSERT_TRUE(a[3] == 0.0 || a[3] == 1.0) << "step " << t << ": grab " << a[3];
+      o = env->step(a).obs;
+    }
+  }
+  // The grab effort is measured from the object's raw position, not the offset point the hand aims at.
+  {
+    // basketball aims 0.01 above the ball; 0.155 above the raw ball is out of the 0.15 grab range.
+    auto env = mw::make_task("basketball", assets_dir());
+    const auto a = env->expert_action(obs_with({0, 0.6, 0.185}, 1.0, {0, 0.6, 0.03}, {0, 0.9, 0.3}));
+    EXPECT_EQ(a[3], -1.0);
+  }
+  for (const char* task : {"push", "push-wall"}) {
+    // push aims 0.005 in -x of the puck; 0.0225 from the raw puck is out of the 0.02 range.
+    auto env = mw::make_task(task, assets_dir());
+    const auto a = env->expert_action(obs_with({-0.0225, 0.6, 0.02}, 1.0, {0, 0.6, 0.02}, {0.1, 0.8, 0.02}));
+    EXPECT_EQ(a[3], 0.0) << task;
+    const auto b = env->expert_action(obs_with({-0.0175, 0.6, 0.02}, 1.0, {0, 0.6, 0.02}, {0.1, 0.8, 0.02}));
+    EXPECT_EQ(b[3], 0.6) << task;
+  }
+  {
+    auto env = mw::make_task("pick-place-wall", assets_dir());
+    const auto a = env->expert_action(obs_with({-0.0175, 0.6, 0.02}, 1.0, {0, 0.6, 0.015}, {0.05, 0.85, 0.2}));
+    EXPECT_EQ(a[3], 0.0);
+    const auto b = env->expert_action(obs_with({-0.0125, 0.6, 0.02}, 1.0, {0, 0.6, 0.015}, {0.05, 0.85, 0.2}));
+    EXPECT_EQ(b[3], 0.9);
+  }
+}
+
 // Each task's scripted expert: at least 90% of seeded episodes kept by DP3's rule (>= 5 success steps).
 // 10 fixed seeds per task here; docs/metaworld.md records the 100-episode measurement.
 class MetaWorldExpert : public ::testing::TestWithParam<std::string> {};
@@ -237,6 +314,38 @@ TEST(MetaWorldEnv, ObservationShapesCloudsAndSeedReproducibility) {
   const auto oc = b.reset(12);
   EXPECT_NE(oc.point_cloud.to_vector(), a.reset(11).point_cloud.to_vector());
   EXPECT_EQ(a.last_frame().width, 128);
+}
+
+// DP3's wrapper sets the clip planes to znear 0.1 and zfar 1.5 (of the extent): background pixels read
+// the far plane, 1.5 extents away, not tens of metres. DP3 stores data/depth bottom-up, like data/img.
+TEST(MetaWorldEnv, ClipPlanesAndFrameRecordRowsAsDp3) {
+  REQUIRE_ASSETS();
+  mw::MetaWorldEnvOptions opt;
+  opt.assets_dir = assets_dir();
+  opt.num_points = 128;
+  mw::MetaWorldEnv env("push", opt);
+  env.reset(2);
+  const mjModel* m = env.sim().scene().model();
+  EXPECT_FLOAT_EQ(m->vis.map.znear, 0.1f);
+  EXPECT_FLOAT_EQ(m->vis.map.zfar, 1.5f);
+  const mw::Frame& f = env.last_frame();
+  const double far = 1.5 * m->stat.extent;
+  float deepest = 0;
+  for (float d : f.depth) deepest = std::max(deepest, d);
+  EXPECT_LE(deepest, far * 1.0001);
+  EXPECT_GT(deepest, 0.5 * far);  // the background is in view
+  const auto record = env.frame_record();
+  ASSERT_TRUE(record.has_value());
+  ASSERT_EQ(record->depth.size(), f.depth.size());
+  const int64_t h = f.height, w = f.width;
+  for (int64_t i = 0; i < h; ++i)
+    for (int64_t j = 0; j < w; ++j) {
+      ASSERT_EQ(record->depth[i * w + j], f.depth[(h - 1 - i) * w + j]) << i << "," << j;
+      for (int c = 0; c < 3; ++c) ASSERT_EQ(record->image[(i * w + j) * 3 + c], f.rgb[((h - 1 - i) * w + j) * 3 + c]);
+    }
+  mw::MetaWorldEnvOptions bad = opt;
+  bad.cloud.zfar = 0.05;
+  EXPECT_NE(error_of([&] { mw::MetaWorldEnv e("push", bad); }).find("zfar"), std::string::npos);
 }
 
 TEST(MetaWorldEnv, EveryTaskRendersAFiniteCroppedCloud) {

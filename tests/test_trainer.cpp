@@ -88,7 +88,8 @@ TEST(TrainConfig, EmptyObjectTakesDp3Defaults) {
   EXPECT_EQ(c.training.checkpoint_every_epochs, 200);
   EXPECT_FALSE(c.training.max_steps);
   EXPECT_FALSE(c.training.grad_clip_norm);
-  EXPECT_EQ(*c.data.num_points, 512);
+  EXPECT_FALSE(c.data.num_points);  // DP3 trains on the clouds as stored
+  EXPECT_FALSE(c.evaluation.num_points);
   EXPECT_EQ(c.data.point_cloud_key, "point_cloud");
   EXPECT_EQ(c.policy.down_dims, (std::vector<int64_t>{512, 1024, 2048}));
   // to_json round-trips.
@@ -114,6 +115,8 @@ TEST(TrainConfig, ErrorsNameTheKey) {
   EXPECT_NE(message({{"training", {{"ema", {{"enabled", 1}}}}}}).find("training.ema.enabled"), std::string::npos);
   EXPECT_NE(message({{"data", {{"num_points", -3}}}}).find("data.num_points"), std::string::npos);
   EXPECT_NE(message({{"data", {{"colour", true}}}}).find("data.colour"), std::string::npos);
+  EXPECT_NE(message({{"evaluation", {{"num_points", 0}}}}).find("evaluation.num_points"), std::string::npos);
+  EXPECT_NE(message({{"evaluation", {{"episodes", 3}}}}).find("evaluation.episodes"), std::string::npos);
   EXPECT_NE(message({{"policy", {{"down_dim", {1}}}}}).find("down_dim"), std::string::npos);
   EXPECT_NE(message(nlohmann::json::array()).find("JSON object"), std::string::npos);
 }
@@ -132,6 +135,36 @@ TEST(Trainer, PreparesDatasetWithSplitAndFarthestPointSampling) {
   cfg.policy.state_dim = 4;
   cfg.state_dim_given = true;
   EXPECT_THROW(prepare_dataset(data, cfg.dataset_spec()), Error);
+}
+
+// DP3 trains on the stored clouds (its MetaWorld demonstrations have 1024 points, its runner renders
+// 512): without data.num_points nothing is reduced and the normaliser sees every stored point; the
+// checkpoint records the training and the evaluation cloud sizes separately.
+TEST_F(SingleThread, TrainsOnStoredCloudsAndRecordsBothCloudSizes) {
+  const std::string data = write_dataset("stored_clouds", 4, 24);
+  nlohmann::json j = small_config("dp3", 2);
+  j.erase("data");
+  j["evaluation"] = {{"num_points", 16}};
+  const TrainConfig cfg = TrainConfig::from_json(j);
+  const PreparedDataset d = prepare_dataset(data, cfg.dataset_spec());
+  EXPECT_EQ(d.buffer["point_cloud"].size(1), 48);
+  TrainerOptions o;
+  o.progress = ProgressMode::kNone;
+  const std::string run = temp_dir("stored_clouds_run");
+  Trainer trainer(cfg, data, run, o);
+  trainer.run();
+  const SafetensorsFile f = SafetensorsFile::read(run + "/checkpoint.safetensors");
+  EXPECT_EQ(f.metadata().at("train_num_points"), "48");
+  EXPECT_EQ(f.metadata().at("eval_num_points"), "16");
+  // The normaliser's cloud range is that of all 48 points of every frame.
+  const ReplayBuffer<float> raw = ReplayBuffer<float>::load(data, {"point_cloud"});
+  const Tensor<float> pc = raw["point_cloud"].contiguous();
+  float lo = pc.data()[0], hi = pc.data()[0];
+  for (int64_t i = 0; i < pc.numel() / 6; ++i) lo = std::min(lo, pc.data()[i * 6]), hi = std::max(hi, pc.data()[i * 6]);
+  const auto loaded = load_policy_checkpoint<float>(f);
+  const auto& stats = loaded.policy->normalizer().field("point_cloud");
+  EXPECT_FLOAT_EQ(stats.min.data()[0], lo);
+  EXPECT_FLOAT_EQ(stats.max.data()[0], hi);
 }
 
 // N steps straight == N/2 steps, SIGINT, resume, N/2 steps: every tensor of the resume state bitwise.

@@ -47,9 +47,10 @@ if frame_records:
     img, depth = rb["data/img"][:], rb["data/depth"][:]
     if img.max() == img.min():
         fail("data/img is uniform")
-    # Scene pixels lie within a few metres; background pixels read the far plane (zfar * extent).
-    if not (depth.min() > 0.05 and np.median(depth) < 5):
-        fail(f"data/depth implausible: min {depth.min()} m, median {np.median(depth)} m")
+    # Scene pixels lie within a few metres; background pixels read DP3's far plane (zfar 1.5 extents,
+    # about 3.35 m), not MuJoCo's default tens of metres.
+    if not (depth.min() > 0.05 and np.median(depth) < 5 and depth.max() < 4):
+        fail(f"data/depth implausible: min {depth.min()} m, median {np.median(depth)} m, max {depth.max()} m")
     # The agent_pos is read off the full state: hand xyz = full_state[0:3].
     if not np.allclose(rb["data/full_state"][:, :3], rb["data/state"][:, :3], atol=1e-5):
         fail("data/full_state[:, :3] differs from the hand position in data/state")

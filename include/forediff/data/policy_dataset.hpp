@@ -22,9 +22,10 @@ namespace forediff {
 
 // The training configuration's `data` object: which arrays of the store to read, and the cloud size.
 struct DataOptions {
-  // Points per cloud after farthest point sampling. Absent: 512, or the dataset's own size when it has
-  // fewer. JSON null: the dataset's own size (no reduction).
-  std::optional<int64_t> num_points = 512;
+  // Points per training cloud. Absent (JSON null): the clouds as the dataset stores them, as DP3 trains
+  // (its MetaWorld demonstrations hold 1024 points). A number: clouds with more points are reduced to it
+  // by farthest point sampling, clouds with fewer are used as they are.
+  std::optional<int64_t> num_points;
   std::string point_cloud_key = "point_cloud";
   std::string state_key = "state";
   std::string action_key = "action";

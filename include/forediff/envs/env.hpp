@@ -47,6 +47,11 @@ struct EnvStep {
 struct EnvOptions {
   int64_t num_points = 512;
   double noise_std = 0.0;  // Gaussian noise on cloud xyz, metres
+  // The environment starts as one that has already run this many episodes. DP3's runner reuses one
+  // environment for all episodes of an evaluation, and where resets depend on that history (MetaWorld
+  // reach's goal grid follows the reset count) episode i of an evaluation differs from a fresh
+  // environment's first; environments whose resets depend only on the seed ignore it.
+  int64_t episodes_before = 0;
 };
 
 // An environment. Deterministic: the same seed and actions give the same observations and rewards.
@@ -85,6 +90,9 @@ struct EnvEntry {
   EnvFactory factory;
   std::string tier;         // "easy", "medium", "hard" or anything a user chooses
   std::string description;  // one line
+  // The cloud size the benchmark evaluates policies on, where its protocol fixes one (DP3's MetaWorld
+  // runner renders 512 points whatever the training clouds had); absent: the policy's training size.
+  std::optional<int64_t> evaluation_num_points;
 };
 
 }  // namespace forediff

@@ -5,6 +5,7 @@
 
 #include <map>
 #include <memory>
+#include <optional>
 #include <string>
 #include <vector>
 
@@ -31,9 +32,12 @@ inline std::map<std::string, EnvEntry>& env_registry() {
 
 // Registers (or replaces) an environment under `name`.
 inline void register_env(const std::string& name, EnvFactory factory, std::string tier = "",
-                         std::string description = "") {
+                         std::string description = "", std::optional<int64_t> evaluation_num_points = std::nullopt) {
   FOREDIFF_CHECK(!name.empty() && factory, "register_env: needs a non-empty name and a factory");
-  detail::env_registry()[name] = EnvEntry{std::move(factory), std::move(tier), std::move(description)};
+  FOREDIFF_CHECK(!evaluation_num_points || *evaluation_num_points >= 1, "register_env: '", name,
+                 "': evaluation_num_points must be >= 1, got ", evaluation_num_points.value_or(0));
+  detail::env_registry()[name] =
+      EnvEntry{std::move(factory), std::move(tier), std::move(description), evaluation_num_points};
 }
 
 inline std::vector<std::string> env_names() {
@@ -54,8 +58,9 @@ inline const EnvEntry& env_entry(const std::string& name) {
 }
 
 inline std::unique_ptr<Env> make_env(const std::string& name, const EnvOptions& options = {}) {
-  FOREDIFF_CHECK(options.num_points >= 0 && options.noise_std >= 0, "make_env: num_points ",
-                 options.num_points, " and noise_std ", options.noise_std, " must be >= 0");
+  FOREDIFF_CHECK(options.num_points >= 0 && options.noise_std >= 0 && options.episodes_before >= 0,
+                 "make_env: num_points ", options.num_points, ", noise_std ", options.noise_std,
+                 " and episodes_before ", options.episodes_before, " must be >= 0");
   return env_entry(name).factory(options);
 }
 

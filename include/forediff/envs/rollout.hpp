@@ -15,6 +15,7 @@
 
 #include <nlohmann/json.hpp>
 
+#include "forediff/core/enum_names.hpp"
 #include "forediff/core/error.hpp"
 #include "forediff/core/finite.hpp"
 #include "forediff/core/tensor.hpp"
@@ -178,26 +179,43 @@ inline void write_dp3_zarr(const std::string& path, const DemoSet& d, const nloh
   }
 }
 
+// Which steps of an episode can make it a success.
+enum class SuccessCounting {
+  // DP3's runner: MultiStepWrapper hands back the info of the last n_obs_steps steps of each executed
+  // chunk only, so a success counts when it holds in one of those (steps 7-8 of an 8-step chunk; the
+  // last steps before the episode ended, where it ended inside a chunk).
+  kLastObservedSteps,
+  // Any step of the episode.
+  kAnyStep,
+};
+inline constexpr detail::EnumNames<SuccessCounting, 2> kSuccessCountingNames{
+    {{SuccessCounting::kLastObservedSteps, "last_observed_steps"}, {SuccessCounting::kAnyStep, "any_step"}}};
+
 struct EvalOptions {
   int64_t episodes = 20;
   uint64_t seed = 0;           // episode i resets with seed + i; the policy's noise comes from seed too
-  int64_t num_points = 512;    // cloud size the policy expects
+  int64_t num_points = 512;    // cloud size the policy is given
   int64_t cloud_channels = 3;  // 3 (xyz) or 6 (xyz + rgb), as the policy's normaliser was fitted
   double noise_std = 0.0;
+  SuccessCounting success_counting = SuccessCounting::kLastObservedSteps;
+  // DP3's runner runs all episodes on one environment: episode i starts from an environment that has
+  // run i episodes (EnvOptions::episodes_before). false: every episode on a fresh environment.
+  bool reuse_environment = true;
 };
 
 struct EvalResult {
   double success_rate = 0;
   double mean_episode_length = 0;
   int64_t episodes = 0;
-  std::vector<int> successes;          // per episode, 1 when the success rule held at some step
-  std::vector<int64_t> lengths;        // per episode, steps run (until success or the time limit)
+  std::vector<int> successes;          // per episode, 1 when a success was counted (EvalOptions::success_counting)
+  std::vector<int64_t> lengths;        // per episode, steps run (until a counted success or the time limit)
   std::vector<double> predict_ms;      // wall time of each predict_action call
   std::vector<int64_t> predict_batch;  // batch size of each call
 };
 
 // Closed-loop evaluation: all episodes run together, one predict_action call per round with a batch of
-// the episodes still running. An episode ends at its first success or at max_episode_steps.
+// the episodes still running. An episode ends at its first counted success (the outcome cannot change
+// after it), when the environment says it is done, or at max_episode_steps.
 // What evaluation calls for actions: the policy's predict_action by default, or any other path that
 // takes the same raw observations (the planned inference path of infer/, for example).
 template <class T>
@@ -217,7 +235,10 @@ EvalResult evaluate_policy(const DiffusionPolicy<T>& policy, const std::string& 
   const int64_t E = o.episodes, To = cfg.n_obs_steps, Ta = cfg.n_action_steps, P = o.num_points,
                 C = o.cloud_channels;
   std::vector<std::unique_ptr<Env>> envs;
-  for (int64_t i = 0; i < E; ++i) envs.push_back(make_env(task, eo));
+  for (int64_t i = 0; i < E; ++i) {
+    eo.episodes_before = o.reuse_environment ? i : 0;
+    envs.push_back(make_env(task, eo));
+  }
   const int64_t Ds = envs[0]->state_dim(), Da = envs[0]->action_dim();
   FOREDIFF_CHECK(Ds == cfg.state_dim && Da == cfg.action_dim, "evaluate_policy: task '", task, "' has state ",
                  Ds, " and action ", Da, " dimensions, the policy ", cfg.state_dim, " and ", cfg.action_dim);
@@ -271,6 +292,8 @@ EvalResult evaluate_policy(const DiffusionPolicy<T>& policy, const std::string& 
       for (int64_t b = lo; b < hi; ++b) {
         const int64_t i = run[b];
         try {
+          // The success flags of this chunk's steps; DP3 reads only the last To of them.
+          std::vector<char> chunk_success;
           for (int64_t k = 0; k < Ta && !done[i]; ++k) {
             // Only the last To observations of the chunk are read by the next call.
             envs[i]->set_render_cloud(clouds && k >= Ta - To);
@@ -278,10 +301,18 @@ EvalResult evaluate_policy(const DiffusionPolicy<T>& policy, const std::string& 
             for (int64_t j = 0; j < Da; ++j) a[j] = float(act.data()[(b * Ta + k) * Da + j]);
             EnvStep r = envs[i]->step(a);
             res.lengths[i] = r.info.step;
-            if (r.info.success) res.successes[i] = 1;
+            chunk_success.push_back(r.info.success ? 1 : 0);
             if (r.done || r.info.step >= envs[i]->max_episode_steps()) done[i] = 1;
             hist[i].erase(hist[i].begin());
             hist[i].push_back(std::move(r.observation));
+          }
+          const size_t counted = o.success_counting == SuccessCounting::kAnyStep
+                                     ? chunk_success.size()
+                                     : std::min(chunk_success.size(), static_cast<size_t>(To));
+          if (std::find(chunk_success.end() - static_cast<std::ptrdiff_t>(counted), chunk_success.end(), 1) !=
+              chunk_success.end()) {
+            res.successes[i] = 1;
+            done[i] = 1;
           }
         } catch (...) {
           errors[b] = std::current_exception();

@@ -50,11 +50,19 @@ struct TrainingOptions {
   int64_t log_every_steps = 100;   // plain progress lines when stdout is not a terminal
 };
 
+// What the run records for the policy's evaluation (the `evaluation` object).
+struct EvaluationOptions {
+  // The cloud size closed-loop evaluation gives the policy, recorded in the checkpoint as
+  // eval_num_points. Absent: the task decides (DP3's 512 on MetaWorld), else the training size.
+  std::optional<int64_t> num_points;
+};
+
 struct TrainConfig {
   PolicyConfig policy;
   bool action_dim_given = false, state_dim_given = false;  // otherwise taken from the dataset
   TrainingOptions training;
   DataOptions data;  // data/policy_dataset.hpp
+  EvaluationOptions evaluation;
 
   // What the trainer reads from the dataset: the `data` keys, the episode split, what the policy
   // observes, its windows, and the widths the `policy` object names (the others come from the data).
@@ -94,8 +102,10 @@ struct TrainConfig {
         parse_training(v, c.training);
       } else if (k == "data") {
         parse_data(v, c.data);
+      } else if (k == "evaluation") {
+        parse_evaluation(v, c.evaluation);
       } else {
-        fail("training config: ", k, ": unknown key (known: policy, training, data)");
+        fail("training config: ", k, ": unknown key (known: policy, training, data, evaluation)");
       }
     }
     return c;
@@ -135,7 +145,9 @@ struct TrainConfig {
                       {"state_key", data.state_key},
                       {"action_key", data.action_key},
                       {"missing_chunks", detail::name_of(kZarrMissingChunksNames, data.missing_chunks)}};
-    return {{"policy", policy.to_json()}, {"training", tj}, {"data", dj}};
+    const nlohmann::json ej{
+        {"num_points", evaluation.num_points ? nlohmann::json(*evaluation.num_points) : nlohmann::json()}};
+    return {{"policy", policy.to_json()}, {"training", tj}, {"data", dj}, {"evaluation", ej}};
   }
 
  private:
@@ -267,6 +279,16 @@ struct TrainConfig {
       } else {
         fail("training config: ", k, ": unknown key (known: teacher, fake_score_lr)");
       }
+    }
+  }
+
+  static void parse_evaluation(const nlohmann::json& j, EvaluationOptions& e) {
+    check_object(j, "evaluation");
+    for (auto it = j.begin(); it != j.end(); ++it) {
+      const std::string k = "evaluation." + it.key();
+      if (it.key() == "num_points")
+        e.num_points = it.value().is_null() ? std::nullopt : std::optional<int64_t>(get_int(it.value(), k, 1));
+      else fail("training config: ", k, ": unknown key (known: num_points)");
     }
   }
 

@@ -402,8 +402,11 @@ class Trainer {
     state.write(resume_path());
     std::map<std::string, std::string> provenance{{"train_step", std::to_string(step_)},
                                                   {"train_epoch", std::to_string(epoch_)}};
-    // The cloud size the policy was trained on, so evaluation tools can match it.
-    if (data_.buffer.has("point_cloud")) provenance["num_points"] = std::to_string(data_.buffer["point_cloud"].size(1));
+    // The cloud sizes the policy was trained on and is to be evaluated on (docs/checkpoint_format.md).
+    if (data_.buffer.has("point_cloud")) {
+      provenance["train_num_points"] = std::to_string(data_.buffer["point_cloud"].size(1));
+      if (cfg_.evaluation.num_points) provenance["eval_num_points"] = std::to_string(*cfg_.evaluation.num_points);
+    }
     save_policy_checkpoint(checkpoint_path(), ema_policy(), provenance);
     if (cfg_.training.keep_epoch_checkpoints)
       save_policy_checkpoint(run_dir_ + "/checkpoint_epoch_" + std::to_string(epoch_) + ".safetensors", ema_policy(),

@@ -26,6 +26,7 @@ struct MetaWorldEnvOptions {
   int64_t num_points = 512;      // 0: no clouds, no renderer (state-only, fast)
   double noise_std = 0.0;        // Gaussian noise on cloud xyz, metres (not in DP3)
   int64_t episode_length = 200;  // DP3's MetaWorldEnv
+  int64_t episodes_before = 0;   // as EnvOptions::episodes_before (reach's goal grid follows it)
   Fidelity fidelity = Fidelity::dp3();
   CloudOptions cloud;
 };
@@ -38,6 +39,7 @@ class MetaWorldEnv : public Env {
                        opt_.episode_length <= SawyerEnv::kMaxPathLength,
                    "MetaWorldEnv: num_points ", opt_.num_points, " and noise_std ", opt_.noise_std,
                    " must be >= 0, episode_length ", opt_.episode_length, " in [1, ", SawyerEnv::kMaxPathLength, "]");
+    sim_->advance_episode_count(opt_.episodes_before);
     if (opt_.num_points > 0) renderer_ = std::make_unique<Renderer>(sim_->scene().model(), opt_.cloud);
   }
 
@@ -90,8 +92,9 @@ class MetaWorldEnv : public Env {
   const Frame& last_frame() const { return frame_; }
 
   // DP3's data/img, data/depth and data/full_state for the current observation. DP3 stores the colour
-  // image as mujoco-py returns it (OpenGL's bottom-up rows) and the depth flipped (top-down); both come
-  // from the cloud's own render (DP3 renders the colour image a second time, with MuJoCo's shadows and
+  // image as mujoco-py returns it (OpenGL's bottom-up rows) and the depth flipped twice (its point-cloud
+  // generator flips the readout, the wrapper flips that back), so both are bottom-up; both come from the
+  // cloud's own render (DP3 renders the colour image a second time, with MuJoCo's shadows and
   // reflections on: its pixels can differ slightly, its depth cannot). Without clouds: full_state only.
   std::optional<FrameRecord> frame_record() const override {
     FrameRecord r;
@@ -99,12 +102,16 @@ class MetaWorldEnv : public Env {
     r.full_state.assign(fs.begin(), fs.end());
     if (!frame_.depth.empty() && render_) {
       r.height = frame_.height, r.width = frame_.width;
-      r.depth = frame_.depth;
       r.image.resize(frame_.rgb.size());
-      const size_t row = static_cast<size_t>(frame_.width) * 3;
-      for (int64_t i = 0; i < frame_.height; ++i)
-        std::copy_n(frame_.rgb.begin() + static_cast<std::ptrdiff_t>(static_cast<size_t>(frame_.height - 1 - i) * row),
-                    row, r.image.begin() + static_cast<std::ptrdiff_t>(static_cast<size_t>(i) * row));
+      r.depth.resize(frame_.depth.size());
+      const size_t w = static_cast<size_t>(frame_.width);
+      for (int64_t i = 0; i < frame_.height; ++i) {
+        const size_t src = static_cast<size_t>(frame_.height - 1 - i), dst = static_cast<size_t>(i);
+        std::copy_n(frame_.rgb.begin() + static_cast<std::ptrdiff_t>(src * w * 3), w * 3,
+                    r.image.begin() + static_cast<std::ptrdiff_t>(dst * w * 3));
+        std::copy_n(frame_.depth.begin() + static_cast<std::ptrdiff_t>(src * w), w,
+                    r.depth.begin() + static_cast<std::ptrdiff_t>(dst * w));
+      }
     }
     return r;
   }
@@ -137,6 +144,9 @@ class MetaWorldEnv : public Env {
   int64_t step_ = 0;
 };
 
+// DP3's MetaWorld runner renders 512-point clouds, whatever the demonstrations were recorded with.
+inline constexpr int64_t kEvaluationNumPoints = 512;
+
 // True for "metaworld/<name>".
 inline bool is_metaworld_task(const std::string& name) { return name.rfind("metaworld/", 0) == 0; }
 
@@ -152,10 +162,12 @@ inline void register_metaworld_envs(const std::string& assets_dir = "", Fidelity
           m.assets_dir = assets_dir;
           m.num_points = o.num_points;
           m.noise_std = o.noise_std;
+          m.episodes_before = o.episodes_before;
           m.fidelity = fidelity;
           return std::make_unique<MetaWorldEnv>(task, m);
         },
-        "metaworld " + kv.second.tier, "MetaWorld " + task + "-v2 (DP3 setup, MuJoCo " + mj_versionString() + ")");
+        "metaworld " + kv.second.tier, "MetaWorld " + task + "-v2 (DP3 setup, MuJoCo " + mj_versionString() + ")",
+        kEvaluationNumPoints);
   }
 }
 

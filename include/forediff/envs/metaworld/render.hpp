@@ -27,6 +27,10 @@ struct CloudOptions {
   double camera_pos[3] = {0.6, 0.295, 0.8};  // corner2's cam_pos as DP3 overrides it
   std::array<double, 3> crop_min{-0.5, -1.5, -0.795};
   std::array<double, 3> crop_max{1.0, -0.4, 100.0};
+  // The clip planes DP3's wrapper sets (vis.map.znear / zfar, fractions of the model's extent); they
+  // also fix the depth decode's near and far. With the scene files' own values (0.01 and MuJoCo's
+  // default far, 50) background pixels decode to tens of metres.
+  double znear = 0.1, zfar = 1.5;
   // MuJoCo's shadow and reflection passes: off gives the same depth several times faster.
   bool shadows = false;
   bool reflections = false;
@@ -82,10 +86,13 @@ struct Frame {
 
 class Renderer {
  public:
-  // Edits model->cam_pos of corner2 (DP3 does the same); the model must outlive the renderer.
+  // Edits corner2's model->cam_pos and the model's clip planes (DP3 does the same); the model must
+  // outlive the renderer.
   Renderer(mjModel* m, CloudOptions opt = {}) : m_(m), opt_(opt) {
     FOREDIFF_CHECK(opt_.image_size >= 8 && opt_.image_size <= 1024, "metaworld Renderer: image_size ",
                    opt_.image_size, " must be in [8, 1024]");
+    FOREDIFF_CHECK(opt_.znear > 0 && opt_.zfar > opt_.znear, "metaworld Renderer: clip planes znear ", opt_.znear,
+                   " and zfar ", opt_.zfar, " must satisfy 0 < znear < zfar");
     dpy_ = detail::egl_display();
     const EGLint cfg_attr[] = {EGL_RED_SIZE, 8, EGL_GREEN_SIZE, 8, EGL_BLUE_SIZE, 8, EGL_ALPHA_SIZE, 8,
                                EGL_DEPTH_SIZE, 24, EGL_STENCIL_SIZE, 8, EGL_COLOR_BUFFER_TYPE, EGL_RGB_BUFFER,
@@ -101,6 +108,8 @@ class Renderer {
     cam_id_ = mj_name2id(m_, mjOBJ_CAMERA, "corner2");
     FOREDIFF_CHECK(cam_id_ >= 0, "metaworld Renderer: the scene has no camera 'corner2'");
     for (int k = 0; k < 3; ++k) m_->cam_pos[3 * cam_id_ + k] = opt_.camera_pos[k];
+    m_->vis.map.znear = static_cast<float>(opt_.znear);
+    m_->vis.map.zfar = static_cast<float>(opt_.zfar);
     Current cur(*this);
     mjv_defaultOption(&vopt_);
     mjv_defaultScene(&scn_);

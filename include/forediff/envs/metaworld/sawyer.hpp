@@ -214,6 +214,13 @@ class SawyerEnv {
     constructed_ = true;
   }
 
+  // Puts the reset count where `episodes` episode resets would have left it, as if this environment had
+  // run them (DP3 reuses one environment for an evaluation; reach's goal grid reads the count).
+  void advance_episode_count(int64_t episodes) {
+    FOREDIFF_CHECK(episodes >= 0, "metaworld ", spec_.name, ": episodes to advance must be >= 0, got ", episodes);
+    num_resets_ += episodes * (fid_.triple_reset ? 3 : 1);
+  }
+
   // A DP3 episode reset: seeded draws (three resets with Fidelity::triple_reset). Returns the 39-d obs.
   const std::array<double, 39>& reset(uint64_t seed) {
     if (!constructed_) construct(seed ^ 0x9E3779B97F4A7C15ULL);

@@ -71,7 +71,9 @@ class Basketball : public SawyerEnv {
     else if (std::abs(hand[2] - ball[2]) > 0.025) to = ball;
     else if (std::abs(ball[2] - hoop[2]) > 0.025) to = {hand[0], hand[1], hoop[2]};
     else to = hoop;
-    const double g = (norm_xy(hand, ball) > 0.04 || std::abs(hand[2] - ball[2]) > 0.15) ? -1.0 : 0.6;
+    // _grab_effort measures from the ball's raw position, not the raised grasp point.
+    const Vec3 raw = obs_obj(o);
+    const double g = (norm_xy(hand, raw) > 0.04 || std::abs(hand[2] - raw[2]) > 0.15) ? -1.0 : 0.6;
     return move(hand, to, 25, g);
   }
 
@@ -215,7 +217,9 @@ class Push : public ObjGoalTask {
              p[1] <= 0.755)
       to = hand + Vec3{0, 1, 0};
     else to = goal;
-    const double g = (norm_xy(hand, p) > 0.02 || std::abs(hand[2] - p[2]) > 0.1) ? 0.0 : 0.6;
+    // grab_effort measures from the puck's raw position, not the offset target p.
+    const Vec3 raw = obs_obj(o);
+    const double g = (norm_xy(hand, raw) > 0.02 || std::abs(hand[2] - raw[2]) > 0.1) ? 0.0 : 0.6;
     return move(hand, to, 10, g);
   }
 
@@ -348,7 +352,7 @@ class PickPlace : public ObjGoalTask {
   }
   bool success(const detail::O& o) const override { return norm3(obs_obj(o) - obs_goal(o)) <= 0.07; }
   detail::A policy(const detail::O& o) const override {
-    const Vec3 hand = obs_hand(o), p = obs_obj(o) + Vec3{-0.005, 0, 0}, goal = obs_goal(o);
+    const Vec3 hand = obs_hand(o), raw = obs_obj(o), p = raw + Vec3{-0.005, 0, 0}, goal = obs_goal(o);
     Vec3 to;
     double grab;
     if (wall_) {
@@ -359,13 +363,17 @@ class PickPlace : public ObjGoalTask {
       else if (in_wall && hand[2] < 0.35) to = {goal[0], goal[1], hand[2]};
       else if (std::abs(hand[2] - goal[2]) > 0.04) to = {hand[0], hand[1], goal[2]};
       else to = goal;
-      grab = (norm_xy(hand, p) > 0.015 || std::abs(hand[2] - p[2]) > 0.1) ? 0.0 : 0.9;
+      // grab_effort measures from the puck's raw position, not the offset target p.
+      grab = (norm_xy(hand, raw) > 0.015 || std::abs(hand[2] - raw[2]) > 0.1) ? 0.0 : 0.9;
     } else {
+      // The fork's SawyerPickPlaceV2Policy: above the puck, down onto it, wait until the fingers have
+      // closed (obs[3], the gripper opening, at most 0.73), then straight to the goal; the grab closes
+      // fully once the hand is within 0.07 of the puck.
       if (norm_xy(hand, p) > 0.02) to = p + Vec3{0, 0, 0.1};
-      else if (std::abs(hand[2] - p[2]) > 0.05 && p[2] < 0.03) to = p + Vec3{0, 0, 0.03};
-      else if (norm_xy(hand, goal) > 0.02) to = {goal[0], goal[1], hand[2]};
+      else if (std::abs(hand[2] - p[2]) > 0.05 && p[2] < 0.04) to = p + Vec3{0, 0, 0.03};
+      else if (o[3] > 0.73) to = hand;
       else to = goal;
-      grab = (norm_xy(hand, p) > 0.02 || std::abs(hand[2] - p[2]) > 0.15) ? 0.0 : 0.8;
+      grab = norm3(hand - raw) < 0.07 ? 1.0 : 0.0;
     }
     return move(hand, to, 10, grab);
   }
