@@ -1,11 +1,15 @@
 #!/usr/bin/python3
-"""The DP3 paper's evaluation protocol in miniature on the built-in task suite (the paper's: seeds 0-2,
-20 episodes every 200 epochs, the mean of the 5 best; docs/experiments.md).
+"""The DP3 paper's evaluation protocol (seeds 0-2, 20 episodes every 200 epochs, the mean of the 5
+best; docs/experiments.md) on the built-in task suite and on MetaWorld tasks (metaworld/<task>, with
+forediff built with MuJoCo and the scenes in $FOREDIFF_METAWORLD_ASSETS or --assets).
 
 For every (task, variant, number of demonstrations, seed): generate expert demonstrations (once per
 task and demo count), train with a checkpoint kept every --eval-every epochs, evaluate each kept EMA
-checkpoint with --eval-episodes closed-loop episodes, then the final policy with --final-episodes
-episodes on different reset seeds. Per run: the mean of the top-5 periodic success rates (top-k when
+checkpoint with --eval-episodes closed-loop episodes (fresh reset seeds for every evaluation, as DP3's
+runner draws fresh resets; --fixed-eval-seeds: the same ones each time), then the final policy with
+--final-episodes episodes on reset seeds of their own. MetaWorld demonstrations are recorded at DP3's
+1024 points and evaluated on its 512 (forediff-eval's default for MetaWorld); success is counted as
+DP3's runner counts it. Per run: the mean of the top-5 periodic success rates (top-k when
 there are fewer periods) and the plain final rate; per (task, variant, demos): mean and std over seeds.
 
 A distilled variant (manicm, sdm, sdm-ddim, fd-cd) first runs its teacher variant (dp3-h4, fd-h4) for the same task,
@@ -14,6 +18,8 @@ on the next invocation; a run interrupted in training resumes from its resume st
 
     tools/run_experiments.py --budget quick --tasks push --variants dp3,fd-early --seeds 0,1,2 \
         --tools build/apps --out /tmp/exp
+    tools/run_experiments.py --budget cpu --tasks metaworld/push-wall --variants dp3,fd-early,fd-mid \
+        --tools build/apps --out /tmp/exp-mw
 """
 import argparse
 import concurrent.futures
@@ -30,7 +36,13 @@ import threading
 import time
 
 TIERS = {"reach": "easy", "push": "easy", "pick-place": "medium", "pick-place-shelf": "hard",
-         "push-wall": "hard", "stack": "hard", "peg-insert": "hard"}
+         "push-wall": "hard", "stack": "hard", "peg-insert": "hard",
+         # MetaWorld's difficulty tiers as DP3 groups its tasks (docs/metaworld.md).
+         "metaworld/push-wall": "medium", "metaworld/hammer": "medium", "metaworld/pick-out-of-hole": "hard",
+         "metaworld/pick-place-wall": "very hard"}
+METAWORLD_PREFIX = "metaworld/"
+# DP3 records MetaWorld demonstrations at 1024 points (its MetaWorldEnv's default).
+METAWORLD_DEMO_POINTS = 1024
 
 # Policy variants: the overrides applied to the base configuration's "policy" object. The beta
 # ablation is run on the released layout (early injection); "fd-early" is its fixed-beta member.
@@ -81,6 +93,12 @@ BUDGETS = {
     # The paper's protocol: DP3's network and schedule, 3000 epochs, evaluation every 200 epochs.
     "full": {"config": "full.json", "epochs": 3000, "eval_every": 200, "eval_episodes": 20,
              "final_episodes": 100, "demos": "10", "topk": 5},
+    # MetaWorld on a 2-core machine (docs/experiments.md measures it): a small U-Net, DP3's 1024-point
+    # demonstrations reduced to 256 points for training (evaluation on DP3's 512), batch 32, 27 epochs
+    # (about 1500 optimiser steps with 10 demonstrations), 6 periodic evaluations of 20 episodes, 50
+    # final episodes.
+    "cpu": {"config": "cpu.json", "epochs": 27, "eval_every": 4, "eval_episodes": 20,
+            "final_episodes": 50, "demos": "10", "topk": 5},
 }
 
 # Reset seeds: demonstrations use 0, 1, ...; periodic evaluation and the final evaluation use their
@@ -190,10 +208,14 @@ class Runner:
 
     # ---- demonstrations ----
     def demos_path(self, task, n):
-        return os.path.join(self.a.out, "data", f"{task}_n{n}_p{self.num_points()}.zarr")
+        return os.path.join(self.a.out, "data", f"{task_folder(task)}_n{n}_p{self.demo_points(task)}.zarr")
 
-    def num_points(self):
-        return int(self.base.get("data", {}).get("num_points", 512))
+    def demo_points(self, task):
+        """Points per recorded cloud: DP3's 1024 on MetaWorld; on the built-in suite the training size
+        (the configuration's data.num_points, else 512)."""
+        if task.startswith(METAWORLD_PREFIX):
+            return METAWORLD_DEMO_POINTS
+        return int(self.base.get("data", {}).get("num_points") or 512)
 
     def ensure_demos(self, task, n):
         key = (task, n)
@@ -207,13 +229,16 @@ class Runner:
             os.makedirs(os.path.dirname(path), exist_ok=True)
             log(f"demos  {task} x{n}")
             out = self.cmd([self.tool("forediff-demos"), "--task", task, "--episodes", str(n), "--points",
-                            str(self.num_points()), "--out", path, "--seed", "0"])
+                            str(self.demo_points(task)), "--out", path, "--seed", "0"] + self.assets_args(task))
             write_json(done, json.loads(out.strip().splitlines()[-1]))
             return path
 
+    def assets_args(self, task):
+        return ["--assets", self.a.assets] if self.a.assets and task.startswith(METAWORLD_PREFIX) else []
+
     # ---- one run ----
     def run_dir(self, task, variant, n, seed):
-        return os.path.join(self.a.out, "runs", task, f"demos{n}", variant, f"seed{seed}")
+        return os.path.join(self.a.out, "runs", task_folder(task), f"demos{n}", variant, f"seed{seed}")
 
     def train_config(self, variant, seed, teacher=None):
         cfg = deep_merge(self.base, {"policy": VARIANTS[variant]})
@@ -260,7 +285,8 @@ class Runner:
             return read_json(out_json)
         self.check_stop()
         out = self.cmd([self.tool("forediff-eval"), "--checkpoint", ckpt, "--task", task, "--episodes",
-                        str(episodes), "--seed", str(seed), "--threads", str(self.a.threads)])
+                        str(episodes), "--seed", str(seed), "--threads", str(self.a.threads)] +
+                       self.assets_args(task))
         res = json.loads(out.strip().splitlines()[-1])
         write_json(out_json, res)
         return res
@@ -291,7 +317,8 @@ class Runner:
         t0 = time.time()
         periods = []
         for epoch, p in sorted(ckpts):
-            r = self.evaluate(p, task, self.a.eval_episodes, PERIODIC_EVAL_SEED, os.path.join(ev, f"epoch_{epoch}.json"))
+            r = self.evaluate(p, task, self.a.eval_episodes, periodic_eval_seed(epoch, self.a),
+                              os.path.join(ev, f"epoch_{epoch}.json"))
             periods.append((epoch, r))
         final = self.evaluate(os.path.join(d, "checkpoint.safetensors"), task, self.a.final_episodes,
                               FINAL_EVAL_SEED, os.path.join(ev, "final.json"))
@@ -301,6 +328,21 @@ class Runner:
         return info, periods, final
 
 
+def task_folder(task):
+    """A task's folder name under OUT: "metaworld/hammer" -> "metaworld.hammer" (task names hold no dots)."""
+    return task.replace("/", ".")
+
+
+def folder_task(folder):
+    return folder.replace(".", "/")
+
+
+def periodic_eval_seed(epoch, a):
+    """The first reset seed of the evaluation after `epoch`: fresh episodes for every evaluation, as
+    DP3's runner draws fresh resets, unless --fixed-eval-seeds asks for the same ones every time."""
+    return PERIODIC_EVAL_SEED if a.fixed_eval_seeds else PERIODIC_EVAL_SEED + epoch * a.eval_episodes
+
+
 def finished_runs(out):
     """Every run under OUT/runs, whichever invocation started it: (task, variant, demos, seed)."""
     found = []
@@ -308,7 +350,7 @@ def finished_runs(out):
         rest, seed = os.path.split(d)
         rest, variant = os.path.split(rest)
         rest, demos = os.path.split(rest)
-        task = os.path.basename(rest)
+        task = folder_task(os.path.basename(rest))
         if variant in VARIANTS and re.fullmatch(r"demos\d+", demos) and re.fullmatch(r"seed\d+", seed):
             found.append((task, variant, int(demos[5:]), int(seed[4:])))
     order = list(VARIANTS)
@@ -402,11 +444,16 @@ def main():
     ap.add_argument("--eval-episodes", type=int, help="episodes per periodic evaluation (protocol: 20)")
     ap.add_argument("--final-episodes", type=int, help="episodes for the plain rate of the final policy")
     ap.add_argument("--topk", type=int, help="the protocol's k (5)")
+    ap.add_argument("--fixed-eval-seeds", action="store_true",
+                    help="every periodic evaluation on the same reset seeds (default: fresh ones each time, as DP3)")
+    ap.add_argument("--assets", default=os.environ.get("FOREDIFF_METAWORLD_ASSETS", ""),
+                    help="MetaWorld's metaworld/envs/assets_v2 folder, for metaworld/<task> tasks")
     ap.add_argument("--config", help="base training configuration (default apps/configs/experiments/<budget>.json)")
     ap.add_argument("--tools", default=os.environ.get("FOREDIFF_TOOLS", "build/apps"),
                     help="folder with forediff-demos, forediff-train, forediff-eval")
     ap.add_argument("--out", default="experiments_out", help="work folder: data, runs, per-step JSON")
     ap.add_argument("--results", help="folder for the CSVs (default OUT/results)")
+    ap.add_argument("--name", default="", help="the CSVs are experiments[_NAME]_{periods,runs,summary}.csv")
     ap.add_argument("--plots", help="also write the SVG charts into this folder (tools/plot_results.py)")
     ap.add_argument("--jobs", type=int, default=2, help="runs in parallel")
     ap.add_argument("--threads", type=int, default=1, help="threads per run (OMP_NUM_THREADS, --threads)")
@@ -415,9 +462,9 @@ def main():
     a = ap.parse_args()
 
     b = BUDGETS[a.budget]
-    for k in ("epochs", "eval_every", "eval_episodes", "final_episodes", "demos", "topk"):
+    for k in ("epochs", "eval_every", "eval_episodes", "final_episodes", "demos", "topk", "max_steps"):
         if getattr(a, k) is None:
-            setattr(a, k, b[k])
+            setattr(a, k, b.get(k))
     if a.config is None:
         a.config = os.path.join(here, "..", "apps", "configs", "experiments", b["config"])
     a.results = a.results or os.path.join(a.out, "results")
@@ -472,9 +519,10 @@ def main():
     if runner.stopped:
         print("\ninterrupted; run the same command again to resume", file=sys.stderr)
     periods, runs, summary = collect(a, runner, combos)
-    write_csv(os.path.join(a.results, "experiments_periods.csv"), PERIOD_HEADER, periods)
-    write_csv(os.path.join(a.results, "experiments_runs.csv"), RUN_HEADER, runs)
-    write_csv(os.path.join(a.results, "experiments_summary.csv"), SUMMARY_HEADER, summary)
+    stem = os.path.join(a.results, "experiments" + (f"_{a.name}" if a.name else ""))
+    write_csv(stem + "_periods.csv", PERIOD_HEADER, periods)
+    write_csv(stem + "_runs.csv", RUN_HEADER, runs)
+    write_csv(stem + "_summary.csv", SUMMARY_HEADER, summary)
     print(f"\n{len(runs)} finished runs under {a.out} ({len(combos)} selected) ({time.time() - t0:.0f} s this invocation); "
           f"CSVs in {a.results}\n")
     print_table(summary)
