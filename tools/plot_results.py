@@ -1,7 +1,7 @@
 #!/usr/bin/python3
 """SVG charts of tools/run_experiments.py's CSVs, written by a small pure-Python SVG writer.
 
-    tools/plot_results.py --results RESULTS_DIR --out docs/images
+    tools/plot_results.py --results RESULTS_DIR --out docs/images [--name NAME]
 
 Writes, where the CSVs hold the runs each needs:
   experiments_curves.svg     success rate vs epoch per variant (mean over seeds, band = min..max), a panel per task
@@ -26,7 +26,8 @@ LABELS = {"dp3": "DP3", "fd-early": "ForeDiff, early injection", "fd-mid": "Fore
           "fd-none": "ForeDiff, no injection", "fd-dynamic": "ForeDiff, dynamic beta",
           "fd-nobeta": "ForeDiff, beta = 0 (no L_cons)"}
 VARIANT_ORDER = ["dp3", "fd-none", "fd-early", "fd-mid", "fd-dynamic", "fd-nobeta"]
-TASK_ORDER = ["reach", "push", "pick-place", "pick-place-shelf", "push-wall", "stack", "peg-insert"]
+TASK_ORDER = ["reach", "push", "pick-place", "pick-place-shelf", "push-wall", "stack", "peg-insert",
+              "metaworld/push-wall", "metaworld/hammer", "metaworld/pick-out-of-hole", "metaworld/pick-place-wall"]
 FONT = "DejaVu Sans, Helvetica, Arial, sans-serif"
 
 
@@ -331,10 +332,12 @@ def plot_demos(runs, path):
     return True
 
 
-def plot_all(results, out):
+def plot_all(results, out, name=""):
+    """Reads RESULTS/experiments[_NAME]_{periods,runs}.csv; writes experiments[_NAME]_<chart>.svg."""
     os.makedirs(out, exist_ok=True)
-    periods = read_csv(os.path.join(results, "experiments_periods.csv"))
-    runs = read_csv(os.path.join(results, "experiments_runs.csv"))
+    stem = "experiments" + (f"_{name}" if name else "")
+    periods = read_csv(os.path.join(results, stem + "_periods.csv"))
+    runs = read_csv(os.path.join(results, stem + "_runs.csv"))
     written = []
     sub = (f"bars: mean over seeds; whiskers: std; dots: seeds\nsolid: mean of the top-k periodic evaluations "
            f"(k = {per_task(runs, 'topk')})\nlight: plain success rate of the final policy (episodes: {per_task(runs, 'final_episodes')})")
@@ -348,9 +351,10 @@ def plot_all(results, out):
                                                       "Ablation: consistency weight beta (early injection)", sub)),
         ("experiments_demos.svg", lambda p: plot_demos(runs, p)),
     ]
-    for name, fn in jobs:
-        if fn(os.path.join(out, name)):
-            written.append(name)
+    for chart, fn in jobs:
+        file = chart.replace("experiments", stem, 1)
+        if fn(os.path.join(out, file)):
+            written.append(file)
     return written
 
 
@@ -358,8 +362,9 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--results", required=True, help="folder with experiments_periods.csv and experiments_runs.csv")
     ap.add_argument("--out", required=True, help="folder for the SVG files")
+    ap.add_argument("--name", default="", help="read experiments_NAME_*.csv and write experiments_NAME_*.svg")
     a = ap.parse_args()
-    written = plot_all(a.results, a.out)
+    written = plot_all(a.results, a.out, a.name)
     print("wrote", ", ".join(written) if written else "nothing (no finished runs)")
     return 0
 

@@ -529,7 +529,7 @@ def main():
     if a.plots:
         sys.path.insert(0, here)
         import plot_results
-        plot_results.plot_all(a.results, a.plots)
+        plot_results.plot_all(a.results, a.plots, a.name)
         print(f"charts in {a.plots}")
     for c, e in failures:
         print("failed:", *c, "--", e, file=sys.stderr)
