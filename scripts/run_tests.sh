@@ -7,6 +7,11 @@ build="${1:-$root/build}"
 "$root/scripts/install_deps.sh"
 cmake -S "$root" -B "$build" -DCMAKE_BUILD_TYPE=Release
 cmake --build "$build" -j"$(nproc)"
+echo "run_tests: installed and built in ${SECONDS} s"
+built_at=$SECONDS
 cd "$build"
 # Tests run side by side, one OpenMP thread each (the threading tests ask for their own thread counts).
-OMP_NUM_THREADS=1 ctest --output-on-failure -j"$(nproc)" --timeout 900
+status=0
+OMP_NUM_THREADS=1 ctest --output-on-failure -j"$(nproc)" --timeout 900 || status=$?
+echo "run_tests: tests ran in $((SECONDS - built_at)) s"
+exit $status
