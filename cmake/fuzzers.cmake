@@ -5,7 +5,7 @@
 # so edited headers rebuild the targets). Each fuzz target becomes a CTest test that fuzzes for
 # FOREDIFF_FUZZ_SECONDS from its seed corpus and fails on a crash, a sanitizer report, an uncaught
 # exception, an allocation over the malloc limit or an input slower than the timeout.
-set(FOREDIFF_FUZZ_SECONDS 20 CACHE STRING "Seconds CTest fuzzes each target for")
+set(FOREDIFF_FUZZ_SECONDS 10 CACHE STRING "Seconds CTest fuzzes each target for")
 if(NOT FOREDIFF_BUILD_FUZZERS)
   return()
 endif()

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Builds forediff's I/O, tensor, autograd, trainer and command-line tests (and the tools the latter run)
+# Builds forediff's I/O, tensor, trainer and command-line tests (and the tools the latter run)
 # with AddressSanitizer and UndefinedBehaviorSanitizer, runs them with CTest and fails on any failed test
 # or any sanitizer report, the reports of the tools the tests start included.
 # Usage: scripts/run_sanitized_tests.sh [build-dir] [golden-dir]
@@ -9,13 +9,14 @@
 #   FOREDIFF_JOBS  parallel compile and test jobs (default: the number of cores)
 #
 # The subset, chosen to fit CI's time: every test that reads or writes files (test_io_json, test_io_npy,
-# test_io_safetensors, test_zarr), the tensor and autograd layers under them (test_tensor,
-# test_autograd), the trainer (test_trainer: resuming, damaged resume files, non-finite stops) and the
-# tests that run forediff-infer and forediff-train on good and bad input (test_cli_infer,
-# test_cli_train, test_cli_options). Left to the Release build: the model, kernel, data and environment
-# tests, mostly arithmetic on tensors whose bounds test_tensor and test_autograd cover, and whose
-# instrumented build would take as long again; the MetaWorld tests (MuJoCo and Mesa are not
-# instrumented). Left out of the subset's tests:
+# test_io_safetensors, test_zarr), the tensor layer under them (test_tensor), the trainer (test_trainer:
+# the autograd graph, resuming, damaged resume files, non-finite stops) and the tests that run
+# forediff-infer and forediff-train on good and bad input (test_cli_infer, test_cli_train; each builds
+# only the tool it runs). Left to the Release build: the model, kernel, data and environment tests,
+# mostly arithmetic on tensors whose bounds test_tensor covers, and whose instrumented build would take
+# as long again; test_autograd (its graph code runs here through the trainer tests) and
+# test_cli_options (every tool's option table: it needs all four tools built again); the MetaWorld
+# tests (MuJoCo and Mesa are not instrumented). Left out of the subset's tests:
 #   - the trainer's learning-quality tests (*LearnsSyntheticTask, *DistilsATeacherIntoOneStep): each is
 #     minutes of arithmetic under the sanitizers, through the code the short trainer tests run;
 #   - AlignedBuffer.MovesOwnershipAndRefusesImpossibleSizes: it checks that an impossible allocation
@@ -34,8 +35,8 @@ golden="${2:-}"
 cxx="${FOREDIFF_SANITIZE_CXX:-clang++-14}"
 jobs="${FOREDIFF_JOBS:-$(nproc)}"
 
-tests=(test_io_json test_io_npy test_io_safetensors test_zarr test_tensor test_autograd test_trainer
-       test_cli_infer test_cli_train test_cli_options)
+tests=(test_io_json test_io_npy test_io_safetensors test_zarr test_tensor test_trainer test_cli_infer
+       test_cli_train)
 excluded='LearnsSyntheticTask|DistilsATeacherIntoOneStep|AlignedBuffer\.MovesOwnershipAndRefusesImpossibleSizes'
 
 sanitize="-fsanitize=address,undefined -fno-sanitize-recover=all -fno-omit-frame-pointer"
