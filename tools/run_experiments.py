@@ -188,13 +188,20 @@ class Runner:
     def tool(self, name):
         return os.path.join(self.a.tools, name)
 
-    def cmd(self, argv, log_path=None, timeout=None):
+    def cmd(self, argv, log_path=None, timeout=None, cpu_seconds=None):
+        """Runs argv (niced). With log_path, its output goes there; with cpu_seconds (a list), the
+        process's user + system CPU seconds are appended to it, also when it fails."""
         full = (["nice", "-n", str(self.a.nice)] if self.a.nice else []) + argv
         if log_path:
             with open(log_path, "a") as lf:
                 lf.write("$ " + " ".join(full) + "\n")
                 lf.flush()
-                p = subprocess.run(full, stdout=lf, stderr=subprocess.STDOUT, env=self.env, timeout=timeout)
+                p = subprocess.Popen(full, stdout=lf, stderr=subprocess.STDOUT, env=self.env)
+                # wait4 reports the child's own resource use (robust to other load, or to pauses).
+                _, status, usage = os.wait4(p.pid, 0)
+                p.returncode = os.waitstatus_to_exitcode(status)
+            if cpu_seconds is not None:
+                cpu_seconds.append(usage.ru_utime + usage.ru_stime)
             self.finished(argv, p.returncode)
             if p.returncode != 0:
                 raise RuntimeError(f"{argv[0]} failed (exit {p.returncode}); see {log_path}")
@@ -270,13 +277,23 @@ class Runner:
             argv.append("--resume")
         log(f"train  {task} demos={n} {variant} seed={seed}{' (resume)' if resumed else ''}")
         t0 = time.time()
-        self.cmd(argv, log_path=os.path.join(d, "train.out"))
+        # CPU seconds of the interrupted invocations of this run, carried over to the one that finishes.
+        partial = os.path.join(d, "train_cpu_seconds.partial.json")
+        cpu = [read_json(partial)["cpu_seconds"]] if os.path.exists(partial) else []
+        try:
+            self.cmd(argv, log_path=os.path.join(d, "train.out"), cpu_seconds=cpu)
+        except BaseException:
+            write_json(partial, {"cpu_seconds": sum(cpu)})
+            raise
         seconds = time.time() - t0
         with open(os.path.join(d, "train.out")) as f:
             m = re.findall(r"finished: (\d+) steps, (\d+) epochs", f.read())
         steps, epochs = (int(m[-1][0]), int(m[-1][1])) if m else (-1, -1)
-        info = {"train_seconds": round(seconds, 1), "steps": steps, "epochs": epochs, "resumed": resumed}
+        info = {"train_seconds": round(seconds, 1), "train_cpu_seconds": round(sum(cpu), 1), "steps": steps,
+                "epochs": epochs, "resumed": resumed}
         write_json(done, info)
+        if os.path.exists(partial):
+            os.remove(partial)
         log(f"trained {task} demos={n} {variant} seed={seed}: {steps} steps in {seconds:.0f} s")
         return info
 
@@ -389,7 +406,8 @@ def collect(a, runner, combos):
                          "final_success": final["success_rate"], "final_episodes": final["episodes"],
                          "final_mean_episode_length": round(final["mean_episode_length"], 2),
                          "ms_per_predict_median": round(final.get("ms_per_predict_median", float("nan")), 2),
-                         "steps": info["steps"], "epochs": info["epochs"], "train_seconds": info["train_seconds"]})
+                         "steps": info["steps"], "epochs": info["epochs"], "train_seconds": info["train_seconds"],
+                         "train_cpu_seconds": info.get("train_cpu_seconds", "")})
     summary = []
     groups = {}
     for r in run_rows:
@@ -402,6 +420,8 @@ def collect(a, runner, combos):
                         "topk_std": round(std(top), 4), "final_mean": round(mean(fin), 4),
                         "final_std": round(std(fin), 4), "final_episodes": rs[0]["final_episodes"],
                         "train_seconds_mean": round(mean([r["train_seconds"] for r in rs]), 1),
+                        "train_cpu_seconds_mean": round(mean([r["train_cpu_seconds"] for r in rs]), 1)
+                        if all(r["train_cpu_seconds"] != "" for r in rs) else "",
                         "steps": rs[0]["steps"]})
     return period_rows, run_rows, summary
 
@@ -424,9 +444,9 @@ PERIOD_HEADER = ["task", "tier", "variant", "demos", "seed", "epoch", "success_r
                  "episodes", "ms_per_predict_median"]
 RUN_HEADER = ["task", "tier", "variant", "demos", "seed", "periods", "topk", "topk_success", "best_epoch",
               "final_success", "final_episodes", "final_mean_episode_length", "ms_per_predict_median", "steps",
-              "epochs", "train_seconds"]
+              "epochs", "train_seconds", "train_cpu_seconds"]
 SUMMARY_HEADER = ["task", "tier", "variant", "demos", "seeds", "topk", "topk_mean", "topk_std", "final_mean",
-                  "final_std", "final_episodes", "train_seconds_mean", "steps"]
+                  "final_std", "final_episodes", "train_seconds_mean", "train_cpu_seconds_mean", "steps"]
 
 
 def main():
