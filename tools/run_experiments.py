@@ -479,6 +479,9 @@ def main():
     ap.add_argument("--threads", type=int, default=1, help="threads per run (OMP_NUM_THREADS, --threads)")
     ap.add_argument("--nice", type=int, default=10, help="nice level of the child processes (0: none)")
     ap.add_argument("--dry-run", action="store_true", help="print the runs and exit")
+    ap.add_argument("--collect-only", action="store_true",
+                    help="write the CSVs (and charts) of the runs finished under --out so far and exit, starting "
+                         "nothing (safe while another invocation is running)")
     a = ap.parse_args()
 
     b = BUDGETS[a.budget]
@@ -514,6 +517,8 @@ def main():
     runner = Runner(a)
     failures = []
     t0 = time.time()
+    if a.collect_only:
+        combos = []
     pool = concurrent.futures.ThreadPoolExecutor(max_workers=max(1, a.jobs))
     futs = {pool.submit(runner.run_one, *c): c for c in combos}
     try:
