@@ -90,6 +90,14 @@ if(NOT FOREDIFF_NATIVE AND CMAKE_CXX_COMPILER_ID MATCHES "GNU|Clang")
   endforeach()
 endif()
 
+# The study tools (tools/run_experiments.py, tools/plot_results.py; standard library only) on a tiny budget.
+if(FOREDIFF_BUILD_TOOLS)
+  add_test(NAME study_tools_end_to_end
+    COMMAND ${FOREDIFF_PYTHON} ${CMAKE_CURRENT_SOURCE_DIR}/tools/check_run_experiments.py ${PROJECT_SOURCE_DIR}
+            ${FOREDIFF_TOOLS_DIR} ${CMAKE_CURRENT_BINARY_DIR}/study_tools_scratch)
+  set_tests_properties(study_tools_end_to_end PROPERTIES LABELS study_tools)
+endif()
+
 add_subdirectory(downstream)
 add_subdirectory(no_openmp)
 include(${PROJECT_SOURCE_DIR}/cmake/fuzzers.cmake)

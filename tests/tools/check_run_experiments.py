@@ -1,0 +1,67 @@
+#!/usr/bin/python3
+"""The study tools end to end on a tiny budget: tools/run_experiments.py runs one built-in-task run
+(demonstrations, training, periodic and final evaluation), records its results and CPU time, skips the
+finished work on a second invocation, --collect-only writes the CSVs without starting anything, and
+tools/plot_results.py draws the charts. Usage: check_run_experiments.py SOURCE_DIR TOOLS_DIR SCRATCH."""
+import csv
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+
+source, tools, scratch = sys.argv[1:4]
+shutil.rmtree(scratch, ignore_errors=True)
+os.makedirs(scratch)
+runner = [sys.executable, os.path.join(source, "tools", "run_experiments.py")]
+common = ["--budget", "quick", "--tasks", "reach", "--variants", "dp3", "--seeds", "0", "--epochs", "2",
+          "--eval-every", "1", "--eval-episodes", "2", "--final-episodes", "2", "--jobs", "1", "--nice", "0",
+          "--tools", tools, "--out", os.path.join(scratch, "out"), "--name", "tiny"]
+
+
+def fail(msg):
+    print("check_run_experiments:", msg)
+    sys.exit(1)
+
+
+def run(argv):
+    p = subprocess.run(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, universal_newlines=True)
+    if p.returncode != 0:
+        fail(f"{' '.join(argv)} exited {p.returncode}:\n{p.stdout}")
+    return p.stdout
+
+
+first = run(runner + common)
+results = os.path.join(scratch, "out", "results")
+rows = list(csv.DictReader(open(os.path.join(results, "experiments_tiny_runs.csv"))))
+if len(rows) != 1:
+    fail(f"expected one run row, got {rows}")
+r = rows[0]
+if int(r["periods"]) != 2 or int(r["final_episodes"]) != 2 or not 0 <= float(r["final_success"]) <= 1:
+    fail(f"unexpected run row {r}")
+if not float(r["train_cpu_seconds"]) > 0:
+    fail(f"train_cpu_seconds missing: {r}")
+periods = list(csv.DictReader(open(os.path.join(results, "experiments_tiny_periods.csv"))))
+# Fresh reset seeds per periodic evaluation: each period's evaluation names its own first seed.
+seeds = set()
+for epoch in (1, 2):
+    path = os.path.join(scratch, "out", "runs", "reach", "demos10", "dp3", "seed0", "evals", f"epoch_{epoch}.json")
+    with open(path) as f:
+        seeds.add(json.load(f)["seed"])
+if len(periods) != 2 or len(seeds) != 2:
+    fail(f"expected two periods on different reset seeds, got {periods} and seeds {seeds}")
+# A second invocation finds everything done: it starts no tool.
+second = run(runner + common)
+if re.search(r"^\d\d:\d\d:\d\d (train|demos) ", second, re.M):
+    fail(f"the second invocation redid finished work:\n{second}")
+os.remove(os.path.join(results, "experiments_tiny_runs.csv"))
+run(runner + common + ["--collect-only"])
+if not os.path.exists(os.path.join(results, "experiments_tiny_runs.csv")):
+    fail("--collect-only wrote no CSV")
+charts = os.path.join(scratch, "charts")
+out = run([sys.executable, os.path.join(source, "tools", "plot_results.py"), "--results", results, "--out", charts,
+           "--name", "tiny"])
+if not os.path.exists(os.path.join(charts, "experiments_tiny_curves.svg")):
+    fail(f"plot_results wrote no curves chart: {out}")
+print("check_run_experiments: ok")
