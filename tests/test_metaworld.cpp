@@ -316,8 +316,9 @@ TEST(MetaWorldEnv, ObservationShapesCloudsAndSeedReproducibility) {
   EXPECT_EQ(a.last_frame().width, 128);
 }
 
-// DP3's wrapper sets the clip planes to znear 0.1 and zfar 1.5 (of the extent): background pixels read
-// the far plane, 1.5 extents away, not tens of metres. DP3 stores data/depth bottom-up, like data/img.
+// DP3's wrapper sets the clip planes to znear 0.1 and zfar 1.5 (of the extent): the background (the
+// skybox) then lies within 1.5 extents, not tens of metres away. DP3 stores data/depth bottom-up, like
+// data/img.
 TEST(MetaWorldEnv, ClipPlanesAndFrameRecordRowsAsDp3) {
   REQUIRE_ASSETS();
   mw::MetaWorldEnvOptions opt;

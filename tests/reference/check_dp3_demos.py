@@ -47,8 +47,8 @@ if frame_records:
     img, depth = rb["data/img"][:], rb["data/depth"][:]
     if img.max() == img.min():
         fail("data/img is uniform")
-    # Scene pixels lie within a few metres; background pixels read DP3's far plane (zfar 1.5 extents,
-    # about 3.35 m), not MuJoCo's default tens of metres.
+    # Scene pixels lie within a few metres, and so does the background within DP3's far plane (zfar 1.5
+    # extents, about 3.35 m), not tens of metres away as with the scene files' own clip planes.
     if not (depth.min() > 0.05 and np.median(depth) < 5 and depth.max() < 4):
         fail(f"data/depth implausible: min {depth.min()} m, median {np.median(depth)} m, max {depth.max()} m")
     # The agent_pos is read off the full state: hand xyz = full_state[0:3].

@@ -29,7 +29,7 @@ struct CloudOptions {
   std::array<double, 3> crop_max{1.0, -0.4, 100.0};
   // The clip planes DP3's wrapper sets (vis.map.znear / zfar, fractions of the model's extent); they
   // also fix the depth decode's near and far. With the scene files' own values (0.01 and MuJoCo's
-  // default far, 50) background pixels decode to tens of metres.
+  // default far, 50) the skybox's pixels decode to tens of metres.
   double znear = 0.1, zfar = 1.5;
   // MuJoCo's shadow and reflection passes: off gives the same depth several times faster.
   bool shadows = false;
