@@ -193,7 +193,9 @@ TEST(MetaWorldQuirks, ReachGoalAdvancesAcrossEpisodesOfOneEnvironment) {
     env->reset(100);
     const double z = dynamic_cast<mw::MetaWorldEnv&>(*env).full_state()[38];
     EXPECT_NEAR(z, 0.12 + 0.02 * double(k), 1e-12) << k;  // grid count k + 1
-    if (k > 0) EXPECT_NE(z, previous);
+    if (k > 0) {
+      EXPECT_NE(z, previous);
+    }
     previous = z;
   }
 }
