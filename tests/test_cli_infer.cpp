@@ -17,7 +17,7 @@
 
 #include <nlohmann/json.hpp>
 
-#include "forediff/infer/amx.hpp"
+#include "forediff/infer/avx512_panels.hpp"
 #include "forediff/models/checkpoint.hpp"
 #include "tool_runner.hpp"
 
@@ -82,12 +82,15 @@ TEST_F(InferCli, WritesTheActionsPredictActionGives) {
   so.initial_noise = &noise_;
   const auto expected = policy_->predict_action({point_cloud_, agent_pos_}, so);
   // zoo: the same module forward on the same F32 weights, bit for bit; f32 (the default): the planned
-  // path, equal up to float rounding; bf16: reduced-precision weights, bf16-amx also activations, int8-amx
-  // int8 weights and activations (docs/performance.md), where this machine has AMX tiles.
+  // path, equal up to float rounding; bf16: reduced-precision weights, bf16-amx / bf16-avx512 also
+  // activations, int8-amx / int8-vnni int8 weights and activations (docs/performance.md), where this
+  // machine has their instructions.
   std::vector<std::pair<std::string, double>> modes{{"zoo", 0.0}, {"", 1e-4}, {"f32", 1e-4}, {"bf16", 5e-2}};
-  if (forediff::infer::amx_available()) modes.push_back({"bf16-amx", 5e-2});
-  if (forediff::infer::amx_supports(forediff::infer::WeightType::kInt8Amx))
-    modes.push_back({"int8-amx", 1e-1});
+  using forediff::infer::WeightType;
+  for (WeightType t : {WeightType::kBFloat16Amx, WeightType::kInt8Amx, WeightType::kBFloat16Avx512,
+                       WeightType::kInt8Vnni})
+    if (forediff::infer::weight_type_supported(t))
+      modes.push_back({forediff::infer::weight_type_name(t), forediff::infer::int8_columns(t) ? 1e-1 : 5e-2});
   for (const auto& [weights, tolerance] : modes) {
     SCOPED_TRACE("weights '" + weights + "'");
     const std::string extra = weights.empty() ? "" : " --weights " + weights;

@@ -164,7 +164,8 @@ const std::vector<ToolContract> kTools{
       "--success-counting", "--fresh-environments"},
      "--checkpoint",
      "--checkpoint c --task reach --weights int4",
-     "option --weights (zoo or a weight type): expected f32, bf16, bf16-amx or int8-amx, got 'int4'"},
+     "option --weights (zoo or a weight type): expected f32, bf16, bf16-amx, int8-amx, bf16-avx512 or int8-vnni, "
+     "got 'int4'"},
 };
 
 // stderr only, so the one-line contract can be counted.

@@ -15,7 +15,7 @@
 #include <nlohmann/json.hpp>
 
 #include "forediff/envs/rollout.hpp"
-#include "forediff/infer/amx.hpp"
+#include "forediff/infer/avx512_panels.hpp"
 #include "forediff/io/zarr.hpp"
 #include "forediff/models/checkpoint.hpp"
 #include "tool_runner.hpp"
@@ -572,13 +572,16 @@ TEST(Envs, ClosedLoopEvaluationOfATinyRandomPolicy) {
         tool.string() + " --checkpoint " + ckpt + " --task reach --episodes 1 --weights int4 2>&1", status);
     EXPECT_EQ(status, 2) << bad_weights;
     EXPECT_NE(bad_weights.find("--weights"), std::string::npos) << bad_weights;
-    if (forediff::infer::amx_available()) {  // the tiles' numeric mode runs the same episode
-      const std::string amx =
-          run_command(tool.string() + " --checkpoint " + ckpt +
-                          " --task reach --episodes 1 --seed 1 --threads 1 --weights bf16-amx 2>&1",
-                      status);
-      ASSERT_EQ(status, 0) << amx;
-      EXPECT_EQ(nlohmann::json::parse(amx)["weights"], "bf16-amx");
+    // The bf16-column mode runs an episode on whichever engine this machine has.
+    for (const auto t : {forediff::infer::WeightType::kBFloat16Amx, forediff::infer::WeightType::kBFloat16Avx512}) {
+      if (!forediff::infer::weight_type_supported(t)) continue;
+      const std::string name = forediff::infer::weight_type_name(t);
+      const std::string out = run_command(tool.string() + " --checkpoint " + ckpt +
+                                              " --task reach --episodes 1 --seed 1 --threads 1 --weights " + name +
+                                              " 2>&1",
+                                          status);
+      ASSERT_EQ(status, 0) << out;
+      EXPECT_EQ(nlohmann::json::parse(out)["weights"], name);
     }
   } else {
     std::fprintf(stderr, "note: %s not built; its command-line check was skipped\n", tool.c_str());

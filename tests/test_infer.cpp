@@ -7,10 +7,13 @@
 #include <cmath>
 #include <cstdlib>
 #include <cstring>
+#include <map>
 #include <new>
+#include <tuple>
+#include <vector>
 
 #include "forediff/forediff.hpp"
-#include "forediff/infer/amx.hpp"
+#include "forediff/infer/avx512_panels.hpp"
 #include "forediff/infer/plan.hpp"
 
 // Counting global operator new / delete for this test binary (GCC flags free() in a replaced delete).
@@ -49,6 +52,7 @@ namespace {
 using infer::InferencePlan;
 using infer::PlanOptions;
 using infer::WeightType;
+using infer::FmaKernels;
 
 PolicyConfig small_config(const std::string& policy, const std::string& injection = "early") {
   PolicyConfig c = PolicyConfig::defaults_for(parse_policy_kind(policy));
@@ -147,46 +151,64 @@ void check_policy(const PolicyConfig& cfg, int64_t batch) {
   o.threads = 1;
   const PolicyOutput<float> pb1 = planned(f, o);
   EXPECT_EQ(pb1.action_pred.to_vector(), pb.action_pred.to_vector()) << "bf16: 1 and 2 threads differ";
-  // bf16-amx: the reference twin (bf16 columns, any machine) within the bf16 tolerance of the zoo policy;
-  // the tiles, where this machine has them, close to their twin and the same for 1 and 2 threads.
-  o.weights = WeightType::kBFloat16Amx;
-  o.reference = true;
-  const PolicyOutput<float> pa_ref = planned(f, o);
-  EXPECT_LE(max_abs_diff(pa_ref.action_pred, ref.action_pred) / scale, kBf16Tol);
-  o.reference = false;
-  if (infer::amx_available()) {
-    const PolicyOutput<float> pa1 = planned(f, o);
-    o.threads = 2;
-    const PolicyOutput<float> pa2 = planned(f, o);
-    const double amx = max_abs_diff(pa1.action_pred, ref.action_pred) / scale;
-    std::cout << "  bf16-amx err " << amx << ", against its reference twin "
-              << max_abs_diff(pa1.action_pred, pa_ref.action_pred) / scale << "\n";
-    EXPECT_LE(amx, kBf16Tol);
-    // Not closer than that: the twin sums in another order, and a last-bit difference in a column moves
-    // its bf16 rounding by a whole bf16 step (2^-9), layer after layer (the GEMM test compares to 1e-4).
-    EXPECT_LE(max_abs_diff(pa1.action_pred, pa_ref.action_pred) / scale, kBf16Tol);
-    EXPECT_EQ(pa1.action_pred.to_vector(), pa2.action_pred.to_vector()) << "bf16-amx: 1 and 2 threads differ";
-    o.threads = 1;
-  } else {
-    EXPECT_THROW(planned(f, o), Error);  // no tiles: a clear error, not a silent fallback
+  // float32 and bfloat16 weights on both kernel families where this machine has them (the default above
+  // is kAuto): the row kernels everywhere, the AVX-512 panel kernels where the CPU has AVX-512, each
+  // within its tolerance and the same for 1 and 2 threads.
+  for (FmaKernels kernels : {FmaKernels::kRows, FmaKernels::kPanels}) {
+    if (kernels == FmaKernels::kPanels && !infer::avx512_features().foundation) {
+      o.fma_kernels = kernels;
+      EXPECT_THROW(planned(f, o), Error);
+      continue;
+    }
+    for (WeightType wt : {WeightType::kFloat32, WeightType::kBFloat16}) {
+      SCOPED_TRACE(std::string(infer::weight_type_name(wt)) + " on " + infer::fma_kernels_name(kernels));
+      o.fma_kernels = kernels, o.weights = wt, o.threads = 1;
+      const PolicyOutput<float> k1 = planned(f, o);
+      o.threads = 2;
+      const PolicyOutput<float> k2 = planned(f, o);
+      EXPECT_LE(max_abs_diff(k1.action_pred, ref.action_pred) / scale,
+                wt == WeightType::kFloat32 ? kF32Tol : kBf16Tol);
+      EXPECT_EQ(k1.action_pred.to_vector(), k2.action_pred.to_vector()) << "1 and 2 threads differ";
+    }
   }
-  // int8-amx: int8 weights and columns; its twin runs anywhere, the tiles where the machine has them.
-  o.weights = WeightType::kInt8Amx;
-  o.reference = true;
-  const PolicyOutput<float> pi_ref = planned(f, o);
-  const double int8_twin = max_abs_diff(pi_ref.action_pred, ref.action_pred) / scale;
-  EXPECT_LE(int8_twin, kInt8Tol);
-  o.reference = false;
-  if (infer::amx_supports(WeightType::kInt8Amx)) {
-    const PolicyOutput<float> pi1 = planned(f, o);
-    o.threads = 2;
-    const PolicyOutput<float> pi2 = planned(f, o);
-    const double int8 = max_abs_diff(pi1.action_pred, ref.action_pred) / scale;
-    std::cout << "  int8-amx err " << int8 << " (its twin " << int8_twin << ")\n";
-    EXPECT_LE(int8, kInt8Tol);
-    EXPECT_EQ(pi1.action_pred.to_vector(), pi2.action_pred.to_vector()) << "int8-amx: 1 and 2 threads differ";
+  o.fma_kernels = FmaKernels::kAuto;
+  // The tile layouts, bf16 columns (bf16-amx, bf16-avx512) and int8 columns (int8-amx, int8-vnni): the
+  // reference twin (any machine) within the mode's tolerance of the zoo policy; each engine, where this
+  // machine has it, close to its twin and the same for 1 and 2 threads, and where it has not, a clear
+  // error, not a silent fallback. The two int8 engines give the same actions bit for bit.
+  std::map<WeightType, std::vector<float>> staged;
+  for (WeightType wt : {WeightType::kBFloat16Amx, WeightType::kBFloat16Avx512, WeightType::kInt8Amx,
+                        WeightType::kInt8Vnni}) {
+    SCOPED_TRACE(infer::weight_type_name(wt));
+    const double tol = infer::int8_columns(wt) ? kInt8Tol : kBf16Tol;
+    o.weights = wt;
+    o.reference = true;
     o.threads = 1;
+    const PolicyOutput<float> twin = planned(f, o);
+    const double twin_err = max_abs_diff(twin.action_pred, ref.action_pred) / scale;
+    EXPECT_LE(twin_err, tol);
+    o.reference = false;
+    if (!infer::weight_type_supported(wt)) {
+      EXPECT_THROW(planned(f, o), Error);
+      continue;
+    }
+    const PolicyOutput<float> p1 = planned(f, o);
+    o.threads = 2;
+    const PolicyOutput<float> p2 = planned(f, o);
+    const double err = max_abs_diff(p1.action_pred, ref.action_pred) / scale;
+    std::cout << "  " << infer::weight_type_name(wt) << " err " << err << " (its twin " << twin_err << ")\n";
+    EXPECT_LE(err, tol);
+    // Not closer than the mode's tolerance: the twin sums in another order, and a last-bit difference in a
+    // column moves its bf16 rounding (or int8 step) by a whole step, layer after layer (the GEMM test
+    // compares each kernel to 1e-4).
+    EXPECT_LE(max_abs_diff(p1.action_pred, twin.action_pred) / scale, tol);
+    EXPECT_EQ(p1.action_pred.to_vector(), p2.action_pred.to_vector()) << "1 and 2 threads differ";
+    staged[wt] = p1.action_pred.to_vector();
   }
+  if (staged.count(WeightType::kInt8Amx) && staged.count(WeightType::kInt8Vnni)) {
+    EXPECT_EQ(staged[WeightType::kInt8Amx], staged[WeightType::kInt8Vnni]) << "int8-amx and int8-vnni differ";
+  }
+  o.threads = 1;
   o.weights = WeightType::kBFloat16;
 }
 
@@ -326,13 +348,16 @@ TEST(InferPlan, NoHeapAllocationInsidePredict) {
   for (int i = 0; i < 3; ++i) plan.predict(f.obs, so);
   plan.denoise_once(3);
   EXPECT_EQ(g_allocations.load() - before, 0);
-  if (infer::amx_available()) {  // nor does the AMX path (staging lives in the arena)
-    o.weights = WeightType::kBFloat16Amx;
-    InferencePlan amx(*f.policy, o);
-    amx.predict(f.obs, so);
+  // Nor do the tile layouts (their staging lives in the arena), on the engines this machine has.
+  for (WeightType wt : {WeightType::kBFloat16Amx, WeightType::kInt8Amx, WeightType::kBFloat16Avx512,
+                        WeightType::kInt8Vnni}) {
+    if (!infer::weight_type_supported(wt)) continue;
+    o.weights = wt;
+    InferencePlan staged(*f.policy, o);
+    staged.predict(f.obs, so);
     const long long b1 = g_allocations.load();
-    amx.predict(f.obs, so);
-    EXPECT_EQ(g_allocations.load() - b1, 0);
+    staged.predict(f.obs, so);
+    EXPECT_EQ(g_allocations.load() - b1, 0) << infer::weight_type_name(wt);
   }
   // The counter works: the ordinary path allocates.
   const long long b2 = g_allocations.load();
@@ -392,6 +417,7 @@ TEST(InferPlan, ReportsSizes) {
   const Fixture f = make(small_config("dp3"), 1, 32);
   PlanOptions o;
   o.num_points = 32;
+  o.fma_kernels = FmaKernels::kRows;  // unpadded rows: bf16 is exactly half of f32
   InferencePlan p32(*f.policy, o);
   o.weights = WeightType::kBFloat16;
   InferencePlan p16(*f.policy, o);
@@ -408,9 +434,7 @@ TEST(InferPlan, ReportsSizes) {
 }
 
 TEST(InferKernels, WeightTypeNames) {
-  for (WeightType t :
-       {WeightType::kFloat32, WeightType::kBFloat16, WeightType::kBFloat16Amx, WeightType::kInt8Amx})
-    EXPECT_EQ(infer::parse_weight_type(infer::weight_type_name(t)), t);
+  for (WeightType t : infer::kAllWeightTypes) EXPECT_EQ(infer::parse_weight_type(infer::weight_type_name(t)), t);
   EXPECT_THROW(infer::parse_weight_type("int8"), Error);
 }
 
@@ -560,33 +584,39 @@ TEST(InferKernels, GemmMatchesReference) {
         }
 }
 
-// The AMX tiles against the reference twin on the columns as the tiles see them (bf16-rounded, or
-// int8-quantised): one-tile (up to 16 columns) and two-tile kernels, partial panels and column tiles,
-// depth padding, staging split over "threads".
-TEST(InferKernels, AmxGemmMatchesReference) {
+// The kernels on weights in panels (AMX tiles; AVX-512 f32, bf16-weight and dot-product kernels) against
+// the reference twin on the columns as they see them (float, bf16-rounded, or int8-quantised): the AMX
+// one-tile (up to 16 columns) and two-tile kernels and the AVX-512 kernels' 1-4 panel blocks of every width, partial panels and column blocks, depth
+// padding, staging split over "threads". Where both int8 engines run, their outputs are the same bit for bit.
+TEST(InferKernels, StagedGemmMatchesReference) {
   int tested = 0;
-  for (WeightType wt : {WeightType::kBFloat16Amx, WeightType::kInt8Amx}) {
-    if (!infer::amx_supports(wt)) continue;
+  std::map<std::tuple<int64_t, int64_t, int64_t>, std::vector<float>> int8_outputs;
+  for (WeightType wt : {WeightType::kFloat32, WeightType::kBFloat16, WeightType::kBFloat16Amx, WeightType::kInt8Amx,
+                        WeightType::kBFloat16Avx512, WeightType::kInt8Vnni}) {
+    const bool fma = !infer::stages_columns(wt);  // f32 / bf16 weights in panels: the AVX-512 panel kernels
+    if (fma ? !infer::avx512_features().foundation : !infer::weight_type_supported(wt)) continue;
     ++tested;
     Generator gen(4);
-    for (int64_t rows : {1, 13, 16, 40, 70, 130})      // partial and whole panels, 1-4 panels per call, tails
-      for (int64_t ncols : {1, 4, 7, 16, 17, 33, 40})  // one tile, two tiles, an odd third tile
+    for (int64_t rows : {1, 13, 16, 40, 70, 130})  // partial and whole panels, 1-4 panels per call, tails
+      for (int64_t ncols : {1, 4, 6, 7, 8, 12, 13, 16, 17, 33, 40})  // each block width, one and two tiles
         for (int64_t depth : {16, 48, 96, 144}) {      // within one chunk, across chunks, padded
           const Tensor<float> w = Tensor<float>::randn({rows, depth}, gen);
           const Tensor<float> x = Tensor<float>::randn({ncols, depth}, gen);
           infer::PackedWeights pw;
-          pw.pack(rows, depth, wt, [&](int64_t r, int64_t j) { return w.data()[r * depth + j]; });
+          pw.pack(rows, depth, wt, [&](int64_t r, int64_t j) { return w.data()[r * depth + j]; }, /*in_panels=*/true);
+          ASSERT_TRUE(pw.panels);
           for (int64_t r = 0; r < rows; ++r)
             pw.bias[static_cast<size_t>(r)] = 0.1f * static_cast<float>(r) - 2.0f;
           for (int64_t r = 0; r < rows; ++r) {
             const float* row = w.data() + r * depth;
             const float scale = infer::int8_scale(row, depth);
             for (int64_t j = 0; j < depth; ++j) {
-              const float want = wt == WeightType::kBFloat16Amx
+              const float want = wt == WeightType::kFloat32 ? row[j]
+                                 : !infer::int8_columns(wt)
                                      ? infer::bf16_to_float(infer::float_to_bf16(row[j]))
                                      : infer::quantize_int8(row[j], infer::int8_inverse_scale(scale)) * scale;
               ASSERT_EQ(pw.at(r, j), want) << r << ", " << j;
-              if (wt == WeightType::kInt8Amx) {
+              if (infer::int8_columns(wt)) {
                 ASSERT_NEAR(pw.at(r, j), row[j], 0.5f * scale + 1e-7f);
               }
             }
@@ -595,19 +625,27 @@ TEST(InferKernels, AmxGemmMatchesReference) {
           infer::GemmTask& t = g.task;
           t.relu = g.twin.relu = rows == 40;
           // Staging over 3 "threads" (shares of whole chunks), into a buffer that holds garbage before.
-          infer::AlignedBuffer<unsigned char> staged(static_cast<size_t>(infer::amx_staging_bytes(t)));
+          infer::AlignedBuffer<unsigned char> staged(static_cast<size_t>(infer::staging_bytes(t)));
           std::memset(staged.data(), 0x7f, staged.size());
           t.staged = staged.data();
-          for (int tid = 0; tid < 3; ++tid) infer::amx_stage_columns(t, tid, 3);
-          infer::amx_gemm_rows(t, 0, rows);
+          for (int tid = 0; tid < 3; ++tid) infer::stage_columns(t, tid, 3);
+          infer::staged_gemm_rows(t, 0, rows);
           infer::gemm_reference(g.twin);
           for (size_t i = 0; i < g.out.size(); ++i)
             ASSERT_NEAR(g.out[i], g.ref[i], 1e-4) << infer::weight_type_name(wt) << " rows " << rows << " cols "
                                                   << ncols << " depth " << depth << " at " << i;
-          expect_split_invariant(t, g.out, infer::amx_gemm_rows);
+          expect_split_invariant(t, g.out, infer::staged_gemm_rows);
+          if (infer::int8_columns(wt)) {
+            const auto key = std::make_tuple(rows, ncols, depth);
+            if (int8_outputs.count(key)) {
+              EXPECT_EQ(g.out, int8_outputs[key]) << "int8 engines differ: rows " << rows << " cols " << ncols;
+            } else {
+              int8_outputs[key] = g.out;
+            }
+          }
         }
   }
-  if (tested == 0) GTEST_SKIP() << "this machine runs no AMX tiles";
+  if (tested == 0) GTEST_SKIP() << "this machine runs neither AMX tiles nor AVX-512";
 }
 
 TEST(InferKernels, Int8Quantisation) {

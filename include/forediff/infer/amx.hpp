@@ -4,7 +4,7 @@
 // batch 1 a GEMM costs only the stream of its weights at every horizon, where the FMA kernels spend 8 or
 // 16 FMAs on each bf16 weight at horizons 8 and 16 and fall behind the memory (docs/performance.md). The
 // tile product takes the same type on both sides: the activation columns are rounded to bfloat16, or
-// quantised to int8 with one scale per column, once per GEMM (amx_stage_columns); that makes each a
+// quantised to int8 with one scale per column, once per GEMM (stage_columns); that makes each a
 // numeric mode of its own. bf16 products are exact and summed in float; int8 sums are exact int32.
 //
 // Operands: C[m][n] += sum_k A[m][k] B[k][n], A = the staged columns (row m of A = GEMM column m, 64
@@ -21,6 +21,7 @@
 #include <cstdint>
 
 #include "forediff/infer/kernels.hpp"
+#include "forediff/infer/panels.hpp"
 
 #if defined(__x86_64__) && defined(__linux__) && (defined(__GNUC__) || defined(__clang__))
 #define FOREDIFF_AMX_COMPILED 1
@@ -63,61 +64,6 @@ inline bool amx_supports(WeightType type) {
 }
 // AMX-BF16 tiles (the kBFloat16Amx mode).
 inline bool amx_available() { return amx_supports(WeightType::kBFloat16Amx); }
-
-// Staged columns: tiles of 16 columns (an even number of tiles where there are several, for the
-// two-tile kernel; the padding columns are never read back), each column's values (bfloat16, or int8)
-// in 64-byte depth chunks at a stride of its chunks plus one, so a tile's 16 rows do not all fall into
-// one L1 set; for int8, the column scales after the columns.
-constexpr int64_t kAmxCols = 16, kAmxChunkBytes = 64;
-inline int64_t amx_depth_chunks(const PackedWeights& w) {
-  const int64_t per_chunk = w.type == WeightType::kInt8Amx ? kAmxInt8Depth : kAmxDepth;
-  return round_up(w.depth, per_chunk) / per_chunk;
-}
-inline int64_t amx_column_stride_bytes(const PackedWeights& w) {
-  return (amx_depth_chunks(w) + 1) * kAmxChunkBytes;
-}
-inline int64_t amx_column_tiles(int64_t ncols) {
-  const int64_t tiles = (ncols + kAmxCols - 1) / kAmxCols;
-  return tiles > 1 ? round_up(tiles, 2) : tiles;
-}
-inline int64_t amx_staged_columns_bytes(const GemmTask& t) {
-  return amx_column_tiles(static_cast<int64_t>(t.in.size())) * kAmxCols * amx_column_stride_bytes(*t.w);
-}
-// Bytes of the staging buffer a task needs (GemmTask::staged), a multiple of 64.
-inline int64_t amx_staging_bytes(const GemmTask& t) {
-  const int64_t scales = t.w->type == WeightType::kInt8Amx ? static_cast<int64_t>(t.in.size()) * 4 : 0;
-  return amx_staged_columns_bytes(t) + round_up(scales, 64);
-}
-inline float* amx_column_scales(const GemmTask& t) {
-  return reinterpret_cast<float*>(t.staged + amx_staged_columns_bytes(t));
-}
-
-// Thread tid's share of staging: every column's depth chunks [k0, k1), rounded to bfloat16 or quantised
-// to int8 (each thread finds the column's scale itself, thread 0 stores it), zeros in the depth padding.
-// Each share is whole 64-byte lines, so threads never write the same line. All shares must be staged
-// (a barrier) before any thread runs amx_gemm_rows on the task.
-inline void amx_stage_columns(const GemmTask& t, int tid, int nthreads) {
-  const int64_t depth = t.w->depth, chunks = amx_depth_chunks(*t.w), stride = amx_column_stride_bytes(*t.w);
-  const bool int8 = t.w->type == WeightType::kInt8Amx;
-  const int64_t per_chunk = int8 ? kAmxInt8Depth : kAmxDepth;
-  const int64_t j0 = chunks * tid / nthreads * per_chunk, j1 = chunks * (tid + 1) / nthreads * per_chunk;
-  const int64_t used = std::min(j1, depth);
-  for (size_t c = 0; c < t.in.size(); ++c) {
-    unsigned char* column = t.staged + static_cast<int64_t>(c) * stride;
-    const float* src = t.in[c];
-    if (int8) {
-      const float scale = int8_scale(src, depth), inv = int8_inverse_scale(scale);
-      if (tid == 0) amx_column_scales(t)[c] = scale;
-      int8_t* dst = reinterpret_cast<int8_t*>(column);
-      if (used > j0) quantize_int8_n(src + j0, used - j0, inv, dst + j0);
-      for (int64_t j = std::max(j0, depth); j < j1; ++j) dst[j] = 0;
-    } else {
-      uint16_t* dst = reinterpret_cast<uint16_t*>(column);
-      for (int64_t j = j0; j < used; ++j) dst[j] = float_to_bf16(src[j]);
-      for (int64_t j = std::max(j0, depth); j < j1; ++j) dst[j] = 0;
-    }
-  }
-}
 
 #if defined(FOREDIFF_AMX_COMPILED)
 namespace amx_detail {
@@ -180,14 +126,14 @@ inline void touch_tile(const unsigned char* tile) {
     (void)*reinterpret_cast<const volatile unsigned char*>(tile + 64 * line);
 }
 
-// Weight tiles are kTileBytes, a panel `chunks` of them; the columns advance kAmxChunkBytes per chunk.
-constexpr int64_t kTileBytes = 1024;
+using panel_detail::kTileBytes;
+constexpr int64_t kAmxChunkBytes = 64;  // the columns advance one 64-byte tile row per depth chunk
 
 // NP (1-4) weight panels against one column tile: C[p] in tmm p, columns in tmm4, weights rotating
 // through tmm5-7. Results to out[p] (16 x 16 32-bit sums each, row = column).
 template <bool kInt8, int NP>
 inline void panels_one_tile(const unsigned char* w, int64_t chunks, const unsigned char* cols,
-                            int64_t col_stride_bytes, float (*out)[kAmxCols * kAmxRows]) {
+                            int64_t col_stride_bytes, float (*out)[kStagedTileColumns * kAmxRows]) {
   static_assert(NP >= 1 && NP <= 4, "one-tile kernel: 1 to 4 panels");
   const int64_t panel = chunks * kTileBytes;
   FOREDIFF_TILE_ZERO(0);
@@ -228,7 +174,7 @@ inline void panels_one_tile(const unsigned char* w, int64_t chunks, const unsign
 template <bool kInt8, int NP>
 inline void panels_two_tiles(const unsigned char* w, int64_t chunks, const unsigned char* cols,
                              int64_t col_stride_bytes, int64_t tile_stride,
-                             float (*out)[kAmxCols * kAmxRows]) {
+                             float (*out)[kStagedTileColumns * kAmxRows]) {
   static_assert(NP >= 1 && NP <= 2, "two-tile kernel: 1 or 2 panels");
   const int64_t panel = chunks * kTileBytes;
   FOREDIFF_TILE_ZERO(0);
@@ -268,41 +214,16 @@ inline void panels_two_tiles(const unsigned char* w, int64_t chunks, const unsig
 #undef FOREDIFF_TILE_DP_BF16
 #undef FOREDIFF_TILE_DP_INT8
 
-// One result tile (columns [c0, c0 + 16) x rows [r0, r0 + 16), both clipped) into the task's outputs;
-// int8 sums scaled by their column's and row's scales.
-template <bool kInt8>
-inline void emit_tile(const GemmTask& t, const float* tile, int64_t c0, int64_t r0) {
-  const int64_t ncols = std::min<int64_t>(kAmxCols, static_cast<int64_t>(t.in.size()) - c0);
-  const int64_t nrows = std::min<int64_t>(kAmxRows, t.w->rows - r0);
-  const float* bias = t.w->bias.data() + r0;
-  for (int64_t m = 0; m < ncols; ++m) {
-    float* o = t.out[static_cast<size_t>(c0 + m)] + r0;
-    if constexpr (kInt8) {
-      int32_t sums[kAmxRows];
-      std::memcpy(sums, tile + m * kAmxRows, sizeof(sums));
-      const float col_scale = amx_column_scales(t)[c0 + m];
-      const float* row_scale = t.w->row_scale.data() + r0;
-      for (int64_t n = 0; n < nrows; ++n) {
-        const float v = static_cast<float>(sums[n]) * col_scale * row_scale[n] + bias[n];
-        o[n] = t.relu ? std::max(v, 0.0f) : v;
-      }
-    } else {
-      const float* v = tile + m * kAmxRows;
-      for (int64_t n = 0; n < nrows; ++n) o[n] = t.relu ? std::max(v[n] + bias[n], 0.0f) : v[n] + bias[n];
-    }
-  }
-}
-
 // Rows [r0, r1) (panel-aligned r0) of a task whose columns are staged, on one tile type.
 template <bool kInt8>
 inline void gemm_panels(const GemmTask& t, const unsigned char* w, int64_t r0, int64_t r1) {
-  const int64_t ncols = static_cast<int64_t>(t.in.size()), tiles = amx_column_tiles(ncols);
-  const int64_t chunks = amx_depth_chunks(*t.w), col_stride = amx_column_stride_bytes(*t.w);
-  const int64_t tile_stride = kAmxCols * col_stride, panel = chunks * kTileBytes;
+  const int64_t ncols = static_cast<int64_t>(t.in.size()), tiles = staged_column_tiles(ncols);
+  const int64_t chunks = panel_depth_chunks(*t.w), col_stride = staged_column_stride_bytes(*t.w);
+  const int64_t tile_stride = kStagedTileColumns * col_stride, panel = chunks * kTileBytes;
   const unsigned char* cols = t.staged;
   const int64_t p0 = r0 / kAmxRows, p1 = (r1 + kAmxRows - 1) / kAmxRows;
-  alignas(64) float result[4][kAmxCols * kAmxRows];
-  configure_tiles(tiles == 1 ? static_cast<int>(ncols) : kAmxCols);
+  alignas(64) float result[4][kStagedTileColumns * kAmxRows];
+  configure_tiles(tiles == 1 ? static_cast<int>(ncols) : kStagedTileColumns);
   if (tiles == 1) {
     for (int64_t p = p0; p < p1; p += 4) {
       const unsigned char* wp = w + p * panel;
@@ -321,7 +242,7 @@ inline void gemm_panels(const GemmTask& t, const unsigned char* w, int64_t r0, i
           panels_one_tile<kInt8, 1>(wp, chunks, cols, col_stride, result);
           break;
       }
-      for (int64_t i = 0; i < np; ++i) emit_tile<kInt8>(t, result[i], 0, (p + i) * kAmxRows);
+      for (int64_t i = 0; i < np; ++i) panel_detail::emit_tile<kInt8>(t, result[i], 0, ncols, (p + i) * kAmxRows);
     }
   } else {
     for (int64_t p = p0; p < p1; p += 2) {
@@ -335,8 +256,9 @@ inline void gemm_panels(const GemmTask& t, const unsigned char* w, int64_t r0, i
           panels_two_tiles<kInt8, 1>(wp, chunks, c, col_stride, tile_stride, result);
         for (int64_t tile = 0; tile < 2; ++tile)
           for (int64_t i = 0; i < np; ++i)
-            if ((ct + tile) * kAmxCols < ncols)
-              emit_tile<kInt8>(t, result[2 * tile + i], (ct + tile) * kAmxCols, (p + i) * kAmxRows);
+            if ((ct + tile) * kStagedTileColumns < ncols)
+              panel_detail::emit_tile<kInt8>(t, result[2 * tile + i], (ct + tile) * kStagedTileColumns,
+                                            std::min(kStagedTileColumns, ncols - (ct + tile) * kStagedTileColumns), (p + i) * kAmxRows);
       }
     }
   }

@@ -11,7 +11,7 @@
 #include <vector>
 
 #include "forediff/core/threading.hpp"
-#include "forediff/infer/amx.hpp"
+#include "forediff/infer/avx512_panels.hpp"
 #include "forediff/infer/kernels.hpp"
 
 namespace forediff {
@@ -127,13 +127,13 @@ class Executor {
     } else {
       bool staged = false;  // the same on every thread: the phase decides
       for (const GemmTask& g : ph.gemms)
-        if (g.staged) amx_stage_columns(g, tid, nt), staged = true;
+        if (g.staged) stage_columns(g, tid, nt), staged = true;
       if (staged) barrier(nt);
       for (const GemmTask& g : ph.gemms) {
         int64_t r0, r1;
         split_rows(g, tid, nt, &r0, &r1);
         if (g.staged)
-          amx_gemm_rows(g, r0, r1);
+          staged_gemm_rows(g, r0, r1);
         else
           gemm_rows(g, r0, r1);
       }

@@ -35,14 +35,22 @@ namespace infer {
 #pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
 #endif
 
-// Numeric mode of a GEMM's packed weights. Accumulation is float32 in all three.
+// Numeric mode of a GEMM's packed weights. Accumulation is float32 in all of them.
 // kFloat32, kBFloat16: float32 / bfloat16 weights times float32 activations, on the FMA kernels below.
 // kBFloat16Amx: bfloat16 weights times activations rounded to bfloat16, on AMX tiles (infer/amx.hpp;
 // needs AMX-BF16 at run time, see amx_available()).
 // kInt8Amx: int8 weights (one scale per output channel) times int8 activations (one scale per column,
 // i.e. per position and batch element, from the column's largest magnitude), exact int32 sums, on AMX
 // tiles (needs AMX-INT8).
-enum class WeightType { kFloat32, kBFloat16, kBFloat16Amx, kInt8Amx };
+// kBFloat16Avx512, kInt8Vnni: the numeric modes of kBFloat16Amx and kInt8Amx, in the same packed layout,
+// on AVX-512 dot-product instructions instead of tiles (infer/avx512_panels.hpp; need AVX512-BF16 /
+// AVX512-VNNI at run time, see avx512_dot_supports()): for CPUs without AMX. int8-vnni gives the
+// results of int8-amx bit for bit (both sums are exact); bf16-avx512 sums in another order than the
+// tiles, so it agrees with bf16-amx to float rounding.
+enum class WeightType { kFloat32, kBFloat16, kBFloat16Amx, kInt8Amx, kBFloat16Avx512, kInt8Vnni };
+constexpr WeightType kAllWeightTypes[] = {WeightType::kFloat32,      WeightType::kBFloat16,
+                                          WeightType::kBFloat16Amx,  WeightType::kInt8Amx,
+                                          WeightType::kBFloat16Avx512, WeightType::kInt8Vnni};
 
 inline const char* weight_type_name(WeightType t) {
   switch (t) {
@@ -52,19 +60,31 @@ inline const char* weight_type_name(WeightType t) {
       return "bf16";
     case WeightType::kBFloat16Amx:
       return "bf16-amx";
-    default:
+    case WeightType::kInt8Amx:
       return "int8-amx";
+    case WeightType::kBFloat16Avx512:
+      return "bf16-avx512";
+    default:
+      return "int8-vnni";
   }
 }
-// Whether a weight type runs on the AMX tiles (infer/amx.hpp) rather than the FMA kernels.
+// Whether a weight type runs on the AMX tiles (infer/amx.hpp).
 inline bool runs_on_amx(WeightType t) { return t == WeightType::kBFloat16Amx || t == WeightType::kInt8Amx; }
+// Whether a weight type multiplies int8 columns (kInt8Amx, kInt8Vnni) or bfloat16 columns
+// (kBFloat16Amx, kBFloat16Avx512); both kinds use the tile layout of amx_storage_index /
+// amx_int8_storage_index and stage their columns once per GEMM (infer/panels.hpp), not the FMA kernels.
+inline bool int8_columns(WeightType t) { return t == WeightType::kInt8Amx || t == WeightType::kInt8Vnni; }
+inline bool bf16_columns(WeightType t) {
+  return t == WeightType::kBFloat16Amx || t == WeightType::kBFloat16Avx512;
+}
+inline bool stages_columns(WeightType t) { return int8_columns(t) || bf16_columns(t); }
 // The WeightType of a name weight_type_name gives; anything else is an error naming the choices,
 // prefixed by `what` (where the name came from, e.g. a command-line option).
 inline WeightType parse_weight_type(const std::string& name, const std::string& what = "weight type") {
-  for (WeightType t :
-       {WeightType::kFloat32, WeightType::kBFloat16, WeightType::kBFloat16Amx, WeightType::kInt8Amx})
+  for (WeightType t : kAllWeightTypes)
     if (name == weight_type_name(t)) return t;
-  FOREDIFF_CHECK(false, what, ": expected f32, bf16, bf16-amx or int8-amx, got '", name, "'");
+  FOREDIFF_CHECK(false, what, ": expected f32, bf16, bf16-amx, int8-amx, bf16-avx512 or int8-vnni, got '", name,
+                 "'");
   return WeightType::kFloat32;
 }
 
@@ -139,6 +159,17 @@ inline void quantize_int8_n(const float* x, int64_t n, float inv_scale, int8_t* 
 #endif
   for (; j < n; ++j) q[j] = quantize_int8(x[j], inv_scale);
 }
+// The sum of quantize_int8(x[j], inv_scale) over j < n, exact (|sum| <= 127 n).
+inline int32_t int8_sum(const float* x, int64_t n, float inv_scale) {
+  int8_t block[256];
+  int32_t sum = 0;
+  for (int64_t j = 0; j < n; j += 256) {
+    const int64_t m = std::min<int64_t>(256, n - j);
+    quantize_int8_n(x + j, m, inv_scale, block);
+    for (int64_t i = 0; i < m; ++i) sum += block[i];
+  }
+  return sum;
+}
 inline float int8_inverse_scale(float scale) { return scale > 0.0f ? 1.0f / scale : 0.0f; }
 
 // The plan's arena and packed weights: zero-filled, 64-byte aligned, large ones on huge pages
@@ -169,13 +200,15 @@ inline int64_t bf16_storage_index(int64_t depth, int64_t j) {
   return base + (k < detail::kVL ? 2 * k : 2 * (k - detail::kVL) + 1);
 }
 
-// The AMX layout (WeightType::kBFloat16Amx): rows in panels of kAmxRows, depth in chunks of kAmxDepth
-// (both zero-padded); panel p's chunks are contiguous 1 KiB tiles, and a tile holds its 16 rows'
-// values in pairs: value (n, 2i + q) of the tile at 32 i + 2 n + q (the "VNNI" pair layout the tile
-// product reads as its second operand). Returns the storage index of value (r, j).
-// The int8 layout (kInt8Amx) is the same with chunks of kAmxInt8Depth values held in fours: value
-// (n, 4i + q) of a tile at 64 i + 4 n + q.
-constexpr int64_t kAmxRows = 16, kAmxDepth = 32, kAmxInt8Depth = 64;
+// The panel layout (infer/panels.hpp): rows in panels of kAmxRows, depth in chunks (both zero-padded);
+// panel p's chunks are contiguous 1 KiB tiles of 16 lines of 64 bytes, and line i of a tile holds its
+// 16 rows' values at one, two or four consecutive depths, row after row. bfloat16 (kBFloat16Amx,
+// kBFloat16Avx512, and kBFloat16 weights in panels): chunks of kAmxDepth values held in pairs, value
+// (n, 2i + q) of a tile at 32 i + 2 n + q (the "VNNI" pair layout the tile product reads as its second
+// operand). int8 (kInt8Amx, kInt8Vnni): chunks of kAmxInt8Depth values held in fours, value (n, 4i + q)
+// at 64 i + 4 n + q. float32 (kFloat32 weights in panels): chunks of kPanelF32Depth, value (n, i) at
+// 16 i + n. Each returns the storage index of value (r, j).
+constexpr int64_t kAmxRows = 16, kAmxDepth = 32, kAmxInt8Depth = 64, kPanelF32Depth = 16;
 inline int64_t amx_storage_index(int64_t depth, int64_t r, int64_t j) {
   const int64_t chunks = round_up(depth, kAmxDepth) / kAmxDepth;
   const int64_t p = r / kAmxRows, n = r % kAmxRows, k = j / kAmxDepth, i = j % kAmxDepth / 2, q = j % 2;
@@ -187,35 +220,49 @@ inline int64_t amx_int8_storage_index(int64_t depth, int64_t r, int64_t j) {
                 q = j % 4;
   return ((p * chunks + k) * 16 + i) * 64 + 4 * n + q;
 }
+inline int64_t panel_f32_storage_index(int64_t depth, int64_t r, int64_t j) {
+  const int64_t chunks = round_up(depth, kPanelF32Depth) / kPanelF32Depth;
+  const int64_t p = r / kAmxRows, n = r % kAmxRows, k = j / kPanelF32Depth, i = j % kPanelF32Depth;
+  return ((p * chunks + k) * 16 + i) * 16 + n;
+}
 
-// Weight rows of one GEMM: rows x depth (depth a multiple of kDepthAlign, zero-padded), in float32 or
-// bfloat16 (in the FMA kernels' or the AMX layout), plus a float bias per row.
+// Weight rows of one GEMM: rows x depth (depth a multiple of kDepthAlign, zero-padded), in float32,
+// bfloat16 or int8, plus a float bias per row. float32 and bfloat16 weights are rows for the FMA kernels
+// below, or panels for the AVX-512 panel kernels (infer/avx512_panels.hpp); the other types are always
+// panels.
 struct PackedWeights {
   int64_t rows = 0, depth = 0;
   WeightType type = WeightType::kFloat32;
+  bool panels = false;  // float32 / bfloat16 weights in the panel layout
   AlignedBuffer<float> f32;
   AlignedBuffer<uint16_t> b16;
   AlignedBuffer<int8_t> i8;
-  std::vector<float> row_scale;  // kInt8Amx: value = i8 * row_scale[row]
+  std::vector<float> row_scale;  // int8_columns(type): value = i8 * row_scale[row]
   std::vector<float> bias;
 
-  // Packs from a row-major float matrix: value(r, j) for j < used_depth, zeros beyond.
+  // Packs from a row-major float matrix: value(r, j) for j < used_depth, zeros beyond; float32 and
+  // bfloat16 weights in panels when `in_panels` (the other types always are).
   template <class F>
-  void pack(int64_t r, int64_t d, WeightType t, F value) {
+  void pack(int64_t r, int64_t d, WeightType t, F value, bool in_panels = false) {
     FOREDIFF_CHECK(d % kDepthAlign == 0 && r > 0, "PackedWeights::pack: depth ", d, " must be a multiple of ",
                    kDepthAlign, " and rows ", r, " positive");
     rows = r, depth = d, type = t;
+    panels = in_panels || stages_columns(t);
     bias.assign(static_cast<size_t>(r), 0.0f);
-    if (t == WeightType::kFloat32) {
+    if (t == WeightType::kFloat32 && panels) {
+      f32 = AlignedBuffer<float>(static_cast<size_t>(round_up(r, kAmxRows) * round_up(d, kPanelF32Depth)));
+      for (int64_t i = 0; i < r; ++i)
+        for (int64_t j = 0; j < d; ++j) f32.data()[panel_f32_storage_index(d, i, j)] = value(i, j);
+    } else if (t == WeightType::kFloat32) {
       f32 = AlignedBuffer<float>(static_cast<size_t>(r * d));
       for (int64_t i = 0; i < r; ++i)
         for (int64_t j = 0; j < d; ++j) f32.data()[i * d + j] = value(i, j);
-    } else if (t == WeightType::kBFloat16) {
+    } else if (t == WeightType::kBFloat16 && !panels) {
       b16 = AlignedBuffer<uint16_t>(static_cast<size_t>(r * d));
       for (int64_t i = 0; i < r; ++i)
         for (int64_t j = 0; j < d; ++j)
           b16.data()[i * d + bf16_storage_index(d, j)] = float_to_bf16(value(i, j));
-    } else if (t == WeightType::kBFloat16Amx) {
+    } else if (t == WeightType::kBFloat16 || bf16_columns(t)) {
       b16 = AlignedBuffer<uint16_t>(static_cast<size_t>(round_up(r, kAmxRows) * round_up(d, kAmxDepth)));
       for (int64_t i = 0; i < r; ++i)
         for (int64_t j = 0; j < d; ++j) b16.data()[amx_storage_index(d, i, j)] = float_to_bf16(value(i, j));
@@ -235,10 +282,12 @@ struct PackedWeights {
   float at(int64_t r, int64_t j) const {
     switch (type) {
       case WeightType::kFloat32:
-        return f32.data()[r * depth + j];
+        return f32.data()[panels ? panel_f32_storage_index(depth, r, j) : r * depth + j];
       case WeightType::kBFloat16:
-        return bf16_to_float(b16.data()[r * depth + bf16_storage_index(depth, j)]);
+        return bf16_to_float(b16.data()[panels ? amx_storage_index(depth, r, j)
+                                               : r * depth + bf16_storage_index(depth, j)]);
       case WeightType::kBFloat16Amx:
+      case WeightType::kBFloat16Avx512:
         return bf16_to_float(b16.data()[amx_storage_index(depth, r, j)]);
       default:
         return static_cast<float>(i8.data()[amx_int8_storage_index(depth, r, j)]) *
@@ -248,7 +297,7 @@ struct PackedWeights {
   // Bytes streamed per GEMM (the AMX layouts' padding included).
   size_t bytes() const {
     return type == WeightType::kFloat32   ? f32.size() * 4
-           : type == WeightType::kInt8Amx ? i8.size()
+           : int8_columns(type)           ? i8.size()
                                           : b16.size() * 2;
   }
 };
@@ -262,9 +311,9 @@ struct GemmTask {
   std::vector<float*> out;
   int64_t col_tile = 0;
   bool relu = false;  // apply max(0, .) on store
-  // AMX types only: where the columns are staged, rounded to bfloat16 or quantised to int8 with their
-  // scales (amx_stage_columns; amx_staging_bytes bytes, 64-byte aligned). The plan points it into its
-  // arena.
+  // Weights in panels only: where the columns are staged, copied, rounded to bfloat16 or quantised to
+  // int8 with their scales (stage_columns; staging_bytes bytes, 64-byte aligned, infer/panels.hpp). The
+  // plan points it into its arena.
   unsigned char* staged = nullptr;
 };
 
@@ -511,10 +560,10 @@ inline void gemm_rows_impl(const GemmTask& t, const WT* w, int64_t r0, int64_t r
 }  // namespace detail
 
 // Rows [r0, r1) of a GEMM task (the part one thread streams).
-// AMX tasks (runs_on_amx) run on amx_gemm_rows (infer/amx.hpp) instead.
+// Tasks on weights in panels run on staged_gemm_rows (infer/avx512_panels.hpp) instead.
 inline void gemm_rows(const GemmTask& t, int64_t r0, int64_t r1) {
-  FOREDIFF_CHECK(!runs_on_amx(t.w->type), "gemm_rows: ", weight_type_name(t.w->type),
-                 " weights run on amx_gemm_rows");
+  FOREDIFF_CHECK(!t.w->panels, "gemm_rows: ", weight_type_name(t.w->type),
+                 " weights in panels run on staged_gemm_rows (infer/avx512_panels.hpp)");
   if (r0 >= r1) return;
   if (t.w->type == WeightType::kFloat32)
     detail::gemm_rows_impl<float>(t, t.w->f32.data(), r0, r1);
@@ -526,9 +575,9 @@ inline void gemm_rows(const GemmTask& t, int64_t r0, int64_t r1) {
 inline void split_rows(const GemmTask& t, int tid, int nthreads, int64_t* r0, int64_t* r1) {
   const int64_t ncols = static_cast<int64_t>(t.in.size());
   const int64_t n = t.col_tile > 0 ? std::min(ncols, t.col_tile) : ncols;
-  const int64_t mr = t.w->type == WeightType::kFloat32    ? detail::sweep_rows<float>(n)
-                     : t.w->type == WeightType::kBFloat16 ? detail::sweep_rows<uint16_t>(n)
-                                                          : kAmxRows;  // AMX: whole panels
+  const int64_t mr = t.w->panels                           ? kAmxRows  // whole panels
+                     : t.w->type == WeightType::kFloat32 ? detail::sweep_rows<float>(n)
+                                                         : detail::sweep_rows<uint16_t>(n);
   const int64_t rows = t.w->rows;
   const int64_t blocks = (rows + mr - 1) / mr;
   const int64_t b0 = blocks * tid / nthreads, b1 = blocks * (tid + 1) / nthreads;
@@ -536,20 +585,20 @@ inline void split_rows(const GemmTask& t, int tid, int nthreads, int64_t* r0, in
   *r1 = std::min(rows, b1 * mr);
 }
 
-// Reference twin: the same GEMM with a plain double-accumulated loop (AMX types: on the columns as the
-// tiles see them, rounded to bfloat16 or quantised to int8 and scaled back).
+// Reference twin: the same GEMM with a plain double-accumulated loop (tile layouts: on the columns as the
+// tiles and dot products see them, rounded to bfloat16 or quantised to int8 and scaled back).
 inline void gemm_reference(const GemmTask& t) {
   const WeightType type = t.w->type;
   for (size_t c = 0; c < t.in.size(); ++c) {
-    const float scale = type == WeightType::kInt8Amx ? int8_scale(t.in[c], t.w->depth) : 0.0f;
+    const float scale = int8_columns(type) ? int8_scale(t.in[c], t.w->depth) : 0.0f;
     const float inv = int8_inverse_scale(scale);
     for (int64_t r = 0; r < t.w->rows; ++r) {
       double s = t.w->bias[static_cast<size_t>(r)];
       for (int64_t j = 0; j < t.w->depth; ++j) {
         const float v = t.in[c][j];
-        const float x = type == WeightType::kBFloat16Amx ? bf16_to_float(float_to_bf16(v))
-                        : type == WeightType::kInt8Amx   ? static_cast<float>(quantize_int8(v, inv)) * scale
-                                                         : v;
+        const float x = bf16_columns(type)   ? bf16_to_float(float_to_bf16(v))
+                        : int8_columns(type) ? static_cast<float>(quantize_int8(v, inv)) * scale
+                                             : v;
         s += static_cast<double>(t.w->at(r, j)) * x;
       }
       float v = static_cast<float>(s);

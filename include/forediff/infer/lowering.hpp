@@ -65,6 +65,7 @@ struct LoweringOptions {
   int64_t batch = 1;
   int64_t num_points = 0;                      // N of the point clouds (point-cloud encoders)
   WeightType unet_weights = WeightType::kFloat32;  // the encoder, the foresight head and FiLM stay float32
+  bool fma_weights_in_panels = false;  // float32 / bfloat16 weights packed for the AVX-512 panel kernels
 };
 
 // Where the plan stages its inputs and finds its result (all in the arena).
@@ -159,7 +160,7 @@ class Lowering {
                       const Variable<float>& bias) {
     weights_.push_back(std::make_unique<PackedWeights>());
     PackedWeights* w = weights_.back().get();
-    w->pack(rows, depth, type, value);
+    w->pack(rows, depth, type, value, opt_.fma_weights_in_panels);
     if (bias.value().defined()) {
       const Tensor<float> b = bias.value().contiguous();
       for (int64_t r = 0; r < rows; ++r) w->bias[static_cast<size_t>(r)] = b.data()[r];

@@ -1,8 +1,9 @@
 // InferencePlan: DiffusionPolicy<float>::predict_action compiled once per (policy, batch size, point
 // count). Its pieces, each in its own header:
-//   - lowering.hpp walks the policy's modules into a Program of phases (weights prepacked into the rows
-//     the GEMM kernel streams, float32 or bfloat16 or AMX tiles for the U-Net as PlanOptions::weights
-//     names, float32 for the encoder, the foresight head and the FiLM projections);
+//   - lowering.hpp walks the policy's modules into a Program of phases (weights prepacked for the GEMM
+//     kernels, in the U-Net's numeric mode as PlanOptions::weights names, float32 for the encoder, the
+//     foresight head and the FiLM projections; rows for the FMA kernels of kernels.hpp or panels for the
+//     AVX-512 and AMX kernels of avx512_panels.hpp and amx.hpp);
 //   - arena.hpp holds every activation, so predict allocates nothing after construction;
 //   - executor.hpp runs the phases on one thread team per call, with a barrier between phases and an
 //     optional per-phase profile;
@@ -18,6 +19,7 @@
 #include "forediff/diffusion/reverse_step.hpp"
 #include "forediff/infer/amx.hpp"
 #include "forediff/infer/arena.hpp"
+#include "forediff/infer/avx512_panels.hpp"
 #include "forediff/infer/executor.hpp"
 #include "forediff/infer/kernels.hpp"
 #include "forediff/infer/lowering.hpp"
@@ -29,7 +31,8 @@ namespace infer {
 struct PlanOptions {
   int64_t batch = 1;
   int64_t num_points = 0;  // N of the point clouds the plan takes (required for point-cloud policies)
-  WeightType weights = WeightType::kFloat32;  // the AMX types need amx_supports(weights) (or reference)
+  WeightType weights = WeightType::kFloat32;  // needs weight_type_supported(weights) (or reference)
+  FmaKernels fma_kernels = FmaKernels::kAuto;  // the kernels of every float32 and bfloat16 GEMM
   int threads = 0;         // 0: forediff::get_num_threads() at construction
   bool reference = false;  // run the plain reference twin of every kernel, single-threaded
   bool profile = false;    // time every U-Net phase (see InferencePlan::profile)
@@ -53,23 +56,23 @@ class InferencePlan {
     if (cfg_.uses_point_cloud())
       FOREDIFF_CHECK(opt_.num_points > 0, "InferencePlan: num_points must be positive for policy '", cfg_.policy,
                      "', got ", opt_.num_points);
-    FOREDIFF_CHECK(
-        !runs_on_amx(opt_.weights) || opt_.reference || amx_supports(opt_.weights),
-        "InferencePlan: ", weight_type_name(opt_.weights),
-        " weights need AMX tiles (AMX-BF16 / AMX-INT8: Intel Xeon Sapphire "
-        "Rapids or later, Linux 5.16 or later), which this machine does not offer; use f32 or bf16");
+    FOREDIFF_CHECK(opt_.reference || weight_type_supported(opt_.weights), "InferencePlan: ",
+                   weight_type_name(opt_.weights), " weights need ", weight_type_requirement(opt_.weights),
+                   ", which this machine does not offer; it runs ", supported_weight_types());
     action_field_ = policy.action_normalizer();
     state_field_ = policy.state_normalizer();
     if (cfg_.uses_point_cloud()) point_field_ = policy.point_cloud_normalizer();
 
-    Lowering lowered(policy, schedule_, LoweringOptions{opt_.batch, opt_.num_points, opt_.weights}, arena_, weights_);
+    // The reference twin reads any layout, so it takes the panels on any machine when asked.
+    const bool in_panels = opt_.reference ? opt_.fma_kernels == FmaKernels::kPanels : fma_weights_in_panels(opt_.fma_kernels);
+    Lowering lowered(policy, schedule_, LoweringOptions{opt_.batch, opt_.num_points, opt_.weights, in_panels}, arena_, weights_);
     program_ = std::move(lowered.program);
     buffers_ = lowered.buffers;
     cost_ = lowered.cost;
     Phase update;
     update.loops.push_back(RowLoop{1, [this](int64_t, int64_t, int step) { sampler_update(step); }});
     program_.update.push_back(std::move(update));
-    stage_amx_columns();
+    point_staged_columns();
     executor_.attach_profile(program_);
 
     const int64_t B = opt_.batch;
@@ -120,16 +123,16 @@ class InferencePlan {
  private:
   int64_t steps() const { return static_cast<int64_t>(schedule_.size()); }
 
-  // Points every AMX GEMM at its part of one staging area for its converted columns (the GEMMs of one
+  // Points every GEMM on weights in panels (AMX tiles or AVX-512 panel kernels) at its part of one staging area for its converted columns (the GEMMs of one
   // phase side by side; phases reuse it, since a phase stages its columns after the barrier ending the
   // previous one).
-  void stage_amx_columns() {
+  void point_staged_columns() {
     size_t need = 0;
     for (std::vector<Phase>* phases : {&program_.prologue, &program_.denoiser})
       for (const Phase& ph : *phases) {
         size_t bytes = 0;
         for (const GemmTask& g : ph.gemms)
-          if (runs_on_amx(g.w->type)) bytes += static_cast<size_t>(amx_staging_bytes(g));  // multiples of 64 bytes
+          if (g.w->panels) bytes += static_cast<size_t>(staging_bytes(g));  // multiples of 64 bytes
         need = std::max(need, bytes);
       }
     if (need == 0) return;
@@ -138,9 +141,9 @@ class InferencePlan {
       for (Phase& ph : *phases) {
         size_t offset = 0;
         for (GemmTask& g : ph.gemms) {
-          if (!runs_on_amx(g.w->type)) continue;
+          if (!g.w->panels) continue;
           g.staged = base + offset;
-          offset += static_cast<size_t>(amx_staging_bytes(g));
+          offset += static_cast<size_t>(staging_bytes(g));
         }
       }
   }
