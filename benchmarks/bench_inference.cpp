@@ -2,8 +2,9 @@
 // predict_action (encoder + 10 DDIM steps), full DP3 MetaWorld size and a small size, batch 1 and 8,
 // 1 and 2 threads; and at the one-step lineage's horizon 4 (full size, batch 1), 10-step DP3
 // ("full_h4") beside one-step FlowPolicy ("flow_h4"), so one run gives the one-step policy's cost
-// against one U-Net evaluation and against its 10-step counterpart in every weight type; float32 and bfloat16 weights (and, where the machine has AMX tiles, bf16-amx: bfloat16
-// weights and columns, and int8-amx: int8 weights and columns). Before the timings two probes
+// against one U-Net evaluation and against its 10-step counterpart in every weight type this machine
+// runs: float32 and bfloat16 weights, and bfloat16 weights and columns (bf16-amx on AMX tiles,
+// bf16-avx512 on AVX512-BF16) and int8 weights and columns (int8-amx, int8-vnni). Before the timings two probes
 // (machine_probes.hpp) measure the machine's limits: a bandwidth probe streams a 1 GiB buffer, an FMA probe
 // runs register-only multiply-adds; every timing reports its ratio to the bandwidth floor of its weight
 // bytes and, on the FMA kernels, the fraction of the FMA peak it reaches. Counters: ms, weight_GBps (weight
@@ -41,6 +42,7 @@ using forediff::PolicyConfig;
 using forediff::Tensor;
 using forediff::infer::InferencePlan;
 using forediff::infer::PlanOptions;
+using forediff::infer::FmaKernels;
 using forediff::infer::WeightType;
 
 constexpr int64_t kPoints = 512;
@@ -71,7 +73,7 @@ PolicyConfig config_for(ModelKind k) {
 
 struct Model {
   std::shared_ptr<DiffusionPolicy<float>> policy;
-  std::map<std::pair<int64_t, int>, std::unique_ptr<InferencePlan>> plans;  // (batch, weight type)
+  std::map<std::pair<int64_t, std::string>, std::unique_ptr<InferencePlan>> plans;  // (batch, mode name)
   std::map<int64_t, forediff::Observation<float>> obs;
   std::map<int64_t, Tensor<float>> noise;
 };
@@ -103,11 +105,29 @@ void make_inputs(Model& m, int64_t batch) {
   m.noise[batch] = Tensor<float>::randn({batch, cfg.horizon, cfg.action_dim}, gen);
 }
 
-InferencePlan& plan(Model& m, int64_t batch, WeightType wt) {
-  auto& p = m.plans[{batch, static_cast<int>(wt)}];
+// A timed mode: a weight type on the kernels a plan picks for it (kAuto), or f32 / bf16 on the row
+// kernels where the CPU's AVX-512 makes kAuto take the panel kernels ("f32-rows", "bf16-rows"), so one
+// run times both kernel families.
+struct Mode {
+  WeightType weights = WeightType::kFloat32;
+  FmaKernels kernels = FmaKernels::kAuto;
+  std::string name;
+};
+std::vector<Mode> modes() {
+  std::vector<Mode> all;
+  for (WeightType t : forediff::infer::kAllWeightTypes)
+    if (forediff::infer::weight_type_supported(t)) all.push_back({t, FmaKernels::kAuto, forediff::infer::weight_type_name(t)});
+  if (forediff::infer::avx512_features().foundation)
+    for (WeightType t : {WeightType::kFloat32, WeightType::kBFloat16})
+      all.push_back({t, FmaKernels::kRows, std::string(forediff::infer::weight_type_name(t)) + "-rows"});
+  return all;
+}
+
+InferencePlan& plan(Model& m, int64_t batch, const Mode& mode) {
+  auto& p = m.plans[{batch, mode.name}];
   if (!p) {
     PlanOptions o;
-    o.batch = batch, o.num_points = kPoints, o.weights = wt;
+    o.batch = batch, o.num_points = kPoints, o.weights = mode.weights, o.fma_kernels = mode.kernels;
     p = std::make_unique<InferencePlan>(*m.policy, o);
     make_inputs(m, batch);
   }
@@ -115,9 +135,9 @@ InferencePlan& plan(Model& m, int64_t batch, WeightType wt) {
 }
 
 // Times are wall-clock; the counters are derived from the elapsed time in the fixture below.
-void run(benchmark::State& state, ModelKind kind, bool whole_action, int64_t batch, int threads, WeightType wt) {
+void run(benchmark::State& state, ModelKind kind, bool whole_action, int64_t batch, int threads, const Mode& mode) {
   Model& m = model(kind);
-  InferencePlan& p = plan(m, batch, wt);
+  InferencePlan& p = plan(m, batch, mode);
   p.set_threads(threads);
   forediff::SampleOptions<float> so;
   so.initial_noise = &m.noise[batch];
@@ -141,8 +161,9 @@ void run(benchmark::State& state, ModelKind kind, bool whole_action, int64_t bat
   state.counters["floor_ms"] = 1e3 * bytes / g_bandwidth;
   state.counters["floor_ratio"] = t / (bytes / g_bandwidth);
   state.counters["bw_probe_GBps"] = g_bandwidth * 1e-9;
-  // The FMA kernels' compute bound; the AMX tiles are not bound by it.
-  if (!forediff::infer::runs_on_amx(wt))
+  // The FMA kernels' compute bound (f32 and bf16 on either kernel family); the tiles and the dot
+  // products are not bound by it.
+  if (!forediff::infer::stages_columns(mode.weights))
     state.counters["fma_peak_ratio"] = flops / t / g_fma_peak.at(threads);
 }
 
@@ -163,28 +184,21 @@ void run_zoo(benchmark::State& state, ModelKind kind, int64_t batch, int threads
   state.counters["ms"] = 1e3 * seconds / static_cast<double>(std::max<int64_t>(iters, 1));
 }
 
-// The weight types this machine runs: f32, bf16, and bf16-amx / int8-amx where it has the tiles.
-std::vector<WeightType> weight_types() {
-  std::vector<WeightType> types{WeightType::kFloat32, WeightType::kBFloat16};
-  for (WeightType t : {WeightType::kBFloat16Amx, WeightType::kInt8Amx})
-    if (forediff::infer::amx_supports(t)) types.push_back(t);
-  return types;
-}
-
 // --profile: where a full-size U-Net evaluation's time goes, by the column count of each phase's GEMMs
 // (at batch 1 the horizon of the level: 4, 8 or 16; 0 for norm and update phases), per weight type, with
 // each type's speed-up over f32.
 void print_profile(int rounds) {
   Model& m = model(ModelKind::kFull);
-  const std::vector<WeightType> types = weight_types();
+  const std::vector<Mode> types = modes();
   const size_t nt = types.size();
   std::vector<std::unique_ptr<InferencePlan>> plans;
   make_inputs(m, 1);
   forediff::SampleOptions<float> so;
   so.initial_noise = &m.noise[1];
-  for (WeightType wt : types) {
+  for (const Mode& mode : types) {
     PlanOptions o;
-    o.batch = 1, o.num_points = kPoints, o.weights = wt, o.threads = 2, o.profile = true;
+    o.batch = 1, o.num_points = kPoints, o.weights = mode.weights, o.fma_kernels = mode.kernels, o.threads = 2;
+    o.profile = true;
     plans.push_back(std::make_unique<InferencePlan>(*m.policy, o));
     plans.back()->predict(m.obs[1], so);  // warm-up and conditions
     plans.back()->reset_profile();
@@ -206,8 +220,8 @@ void print_profile(int rounds) {
       "\nprofile: full size, batch 1, 2 threads, %d U-Net evaluations each, weight types alternated\n",
       rounds);
   std::printf("%8s %10s", "columns", "f32 MB");
-  for (WeightType wt : types) std::printf(" %9s ms %8s GB/s", forediff::infer::weight_type_name(wt), "");
-  for (size_t k = 1; k < nt; ++k) std::printf(" %8s", forediff::infer::weight_type_name(types[k]));
+  for (const Mode& mode : types) std::printf(" %9s ms %8s GB/s", mode.name.c_str(), "");
+  for (size_t k = 1; k < nt; ++k) std::printf(" %8s", types[k].name.c_str());
   std::printf("\n");
   std::vector<double> total(nt, 0.0);
   auto print_row = [&](const char* label, const std::vector<double>& sec, const std::vector<double>* bytes) {
@@ -246,11 +260,10 @@ int main(int argc, char** argv) {
   for (int threads : {1, 2}) g_fma_peak[threads] = forediff_bench::probe_fma_peak(threads);
   std::printf(
       "bandwidth probe (1 GiB streaming read, best pass): %.1f GB/s with 2 threads, %.1f GB/s with 1; "
-      "kernels %s%s\n",
+      "row kernels compiled for %s, f32 and bf16 on the %s kernels; weight types this machine runs: %s\n",
       g_bandwidth * 1e-9, bw1 * 1e-9, forediff::infer::kernel_isa(),
-      forediff::infer::amx_supports(WeightType::kInt8Amx) ? ", AMX-BF16 and AMX-INT8 tiles"
-      : forediff::infer::amx_available()                  ? ", AMX-BF16 tiles"
-                                                          : "");
+      forediff::infer::fma_weights_in_panels(FmaKernels::kAuto) ? "AVX-512 panel" : "row",
+      forediff::infer::supported_weight_types().c_str());
   std::printf(
       "FMA probe (register-only %s multiply-adds, best pass): %.0f GFLOP/s with 2 threads, %.0f with 1\n",
       forediff::infer::kernel_isa(), g_fma_peak[2] * 1e-9, g_fma_peak[1] * 1e-9);
@@ -258,13 +271,14 @@ int main(int argc, char** argv) {
     for (bool whole : {false, true})
       for (int64_t batch : {1, 8})
         for (int threads : {1, 2})
-          for (WeightType wt : weight_types()) {
+          for (const Mode& mode : modes()) {
             const bool horizon4 = kind == ModelKind::kFullH4 || kind == ModelKind::kFlowH4;
             if (horizon4 && batch != 1) continue;
             const std::string name = std::string(model_name(kind)) + "/" + (whole ? "predict_action" : "unet") +
                                      "/b" + std::to_string(batch) + "/t" + std::to_string(threads) + "/" +
-                                     forediff::infer::weight_type_name(wt);
-            benchmark::RegisterBenchmark(name.c_str(), [=](benchmark::State& s) { run(s, kind, whole, batch, threads, wt); })
+                                     mode.name;
+            benchmark::RegisterBenchmark(name.c_str(),
+                                         [=](benchmark::State& s) { run(s, kind, whole, batch, threads, mode); })
                 ->Unit(benchmark::kMillisecond)
                 ->UseRealTime()
                 ->MinTime(kind == ModelKind::kSmall ? 0.3 : 1.0);
