@@ -277,15 +277,18 @@ class Runner:
             argv.append("--resume")
         log(f"train  {task} demos={n} {variant} seed={seed}{' (resume)' if resumed else ''}")
         t0 = time.time()
-        # CPU seconds of the interrupted invocations of this run, carried over to the one that finishes.
+        # CPU and wall seconds of the interrupted invocations of this run, carried over to the one that
+        # finishes.
         partial = os.path.join(d, "train_cpu_seconds.partial.json")
-        cpu = [read_json(partial)["cpu_seconds"]] if os.path.exists(partial) else []
+        before = read_json(partial) if os.path.exists(partial) else {}
+        cpu = [before["cpu_seconds"]] if "cpu_seconds" in before else []
+        wall_before = before.get("wall_seconds", 0.0)
         try:
             self.cmd(argv, log_path=os.path.join(d, "train.out"), cpu_seconds=cpu)
         except BaseException:
-            write_json(partial, {"cpu_seconds": sum(cpu)})
+            write_json(partial, {"cpu_seconds": sum(cpu), "wall_seconds": wall_before + time.time() - t0})
             raise
-        seconds = time.time() - t0
+        seconds = wall_before + time.time() - t0
         with open(os.path.join(d, "train.out")) as f:
             m = re.findall(r"finished: (\d+) steps, (\d+) epochs", f.read())
         steps, epochs = (int(m[-1][0]), int(m[-1][1])) if m else (-1, -1)

@@ -1,6 +1,7 @@
 #!/usr/bin/python3
 """The study tools end to end on a tiny budget: tools/run_experiments.py runs one built-in-task run
-(demonstrations, training, periodic and final evaluation), records its results and CPU time, skips the
+(demonstrations, training, periodic and final evaluation), records its results and CPU and wall time
+(an interrupted invocation's included), skips the
 finished work on a second invocation, --collect-only writes the CSVs without starting anything, and
 tools/plot_results.py draws the charts. Usage: check_run_experiments.py SOURCE_DIR TOOLS_DIR SCRATCH."""
 import csv
@@ -32,6 +33,12 @@ def run(argv):
     return p.stdout
 
 
+# An earlier, interrupted invocation of the run (as run_experiments records one): its CPU and wall seconds
+# are carried into the run's totals.
+run_dir = os.path.join(scratch, "out", "runs", "reach", "demos10", "dp3", "seed0")
+os.makedirs(run_dir)
+with open(os.path.join(run_dir, "train_cpu_seconds.partial.json"), "w") as f:
+    json.dump({"cpu_seconds": 100.0, "wall_seconds": 1000.0}, f)
 first = run(runner + common)
 results = os.path.join(scratch, "out", "results")
 rows = list(csv.DictReader(open(os.path.join(results, "experiments_tiny_runs.csv"))))
@@ -40,8 +47,8 @@ if len(rows) != 1:
 r = rows[0]
 if int(r["periods"]) != 2 or int(r["final_episodes"]) != 2 or not 0 <= float(r["final_success"]) <= 1:
     fail(f"unexpected run row {r}")
-if not float(r["train_cpu_seconds"]) > 0:
-    fail(f"train_cpu_seconds missing: {r}")
+if not float(r["train_cpu_seconds"]) > 100 or not float(r["train_seconds"]) > 1000:
+    fail(f"the interrupted invocation's seconds were not carried over: {r}")
 periods = list(csv.DictReader(open(os.path.join(results, "experiments_tiny_periods.csv"))))
 # Fresh reset seeds per periodic evaluation: each period's evaluation names its own first seed.
 seeds = set()
