@@ -11,7 +11,8 @@ usage: compare_pytorch_inference.py BENCH_INFERENCE FOREDIFF_INFER [--threads 2]
 2. Times PyTorch: the U-Net eager and TorchScript-frozen (torch.jit.freeze(trace); the faster counts)
    and predict_action eager, each the median of --repeats after a warm-up.
 3. Runs BENCH_INFERENCE --checkpoint=... (the U-Net, f32 and bf16 weights, and bf16-amx / int8-amx where the
-   machine has AMX tiles) and FOREDIFF_INFER on the same files (predict_action, the same weight types), compares
+   machine has AMX tiles, bf16-avx512 / int8-vnni where it has AVX512-BF16 / AVX512-VNNI) and FOREDIFF_INFER
+   on the same files (predict_action, the same weight types), compares
    forediff's actions with PyTorch's and prints the speed-ups. Needs about 2 GB in the work folder (default: a temporary one, removed afterwards).
 """
 import argparse
@@ -130,7 +131,9 @@ def main():
     rows = {b["run_name"].split("/")[4]: b for b in data["benchmarks"] if b.get("aggregate_name") == "median"}
     result = {"torch_unet_eager_ms": eager_ms, "torch_unet_frozen_ms": frozen_ms,
               "torch_predict_action_ms": torch_action_ms}
-    weight_types = [wt for wt in ("f32", "bf16", "bf16-amx", "int8-amx") if wt in rows]
+    # Every weight type bench_inference timed on this machine (the -rows modes are its comparison of two
+    # kernel families for one numeric mode, not a --weights value).
+    weight_types = [wt for wt in ("f32", "bf16", "bf16-amx", "int8-amx", "bf16-avx512", "int8-vnni") if wt in rows]
     for wt in weight_types:
         r = rows[wt]
         result[f"forediff_unet_{wt}_ms"] = r["ms"]

@@ -31,7 +31,8 @@ import re
 import subprocess
 import sys
 
-WEIGHTS = ["f32", "bf16", "bf16-amx", "int8-amx", "bf16-avx512", "int8-vnni"]
+# The -rows modes: f32 and bf16 on the row kernels, timed beside the panel kernels on AVX-512 CPUs.
+WEIGHTS = ["f32", "bf16", "bf16-amx", "int8-amx", "bf16-avx512", "int8-vnni", "f32-rows", "bf16-rows"]
 WHAT_LABEL = {"unet": "U-Net", "predict_action": "predict_action"}
 COMMON = ["run", "date", "commit", "cpu", "command"]
 COLUMNS = {
