@@ -116,7 +116,8 @@ struct Mode {
 std::vector<Mode> modes() {
   std::vector<Mode> all;
   for (WeightType t : forediff::infer::kAllWeightTypes)
-    if (forediff::infer::weight_type_supported(t)) all.push_back({t, FmaKernels::kAuto, forediff::infer::weight_type_name(t)});
+    if (forediff::infer::weight_type_supported(t))
+      all.push_back({t, FmaKernels::kAuto, forediff::infer::weight_type_name(t)});
   if (forediff::infer::avx512_features().foundation)
     for (WeightType t : {WeightType::kFloat32, WeightType::kBFloat16})
       all.push_back({t, FmaKernels::kRows, std::string(forediff::infer::weight_type_name(t)) + "-rows"});

@@ -586,8 +586,9 @@ TEST(InferKernels, GemmMatchesReference) {
 
 // The kernels on weights in panels (AMX tiles; AVX-512 f32, bf16-weight and dot-product kernels) against
 // the reference twin on the columns as they see them (float, bf16-rounded, or int8-quantised): the AMX
-// one-tile (up to 16 columns) and two-tile kernels and the AVX-512 kernels' 1-4 panel blocks of every width, partial panels and column blocks, depth
-// padding, staging split over "threads". Where both int8 engines run, their outputs are the same bit for bit.
+// one-tile (up to 16 columns) and two-tile kernels and the AVX-512 kernels' 1-4 panel blocks of every
+// width, partial panels and column blocks, depth padding, staging split over "threads". Where both int8
+// engines run, their outputs are the same bit for bit.
 TEST(InferKernels, StagedGemmMatchesReference) {
   int tested = 0;
   std::map<std::tuple<int64_t, int64_t, int64_t>, std::vector<float>> int8_outputs;

@@ -256,9 +256,9 @@ inline void gemm_panels(const GemmTask& t, const unsigned char* w, int64_t r0, i
           panels_two_tiles<kInt8, 1>(wp, chunks, c, col_stride, tile_stride, result);
         for (int64_t tile = 0; tile < 2; ++tile)
           for (int64_t i = 0; i < np; ++i)
-            if ((ct + tile) * kStagedTileColumns < ncols)
-              panel_detail::emit_tile<kInt8>(t, result[2 * tile + i], (ct + tile) * kStagedTileColumns,
-                                            std::min(kStagedTileColumns, ncols - (ct + tile) * kStagedTileColumns), (p + i) * kAmxRows);
+            if (const int64_t c0 = (ct + tile) * kStagedTileColumns; c0 < ncols)
+              panel_detail::emit_tile<kInt8>(t, result[2 * tile + i], c0,
+                                             std::min(kStagedTileColumns, ncols - c0), (p + i) * kAmxRows);
       }
     }
   }

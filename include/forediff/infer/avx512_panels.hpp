@@ -112,9 +112,10 @@ inline const char* fma_kernels_name(FmaKernels k) {
 // Whether float32 / bfloat16 weights go into panels under `kernels`; kPanels without AVX-512 is an error.
 inline bool fma_weights_in_panels(FmaKernels kernels) {
   if (kernels == FmaKernels::kRows) return false;
-  FOREDIFF_CHECK(kernels == FmaKernels::kAuto || avx512_features().foundation,
-                 "the panel kernels for f32 and bf16 weights need AVX512F and AVX512BW, which this CPU does not "
-                 "offer; use the row kernels");
+  FOREDIFF_CHECK(
+      kernels == FmaKernels::kAuto || avx512_features().foundation,
+      "the panel kernels for f32 and bf16 weights need AVX512F and AVX512BW, which this CPU does not "
+      "offer; use the row kernels");
   return avx512_features().foundation;
 }
 
@@ -240,8 +241,9 @@ constexpr int max_columns(int np) {
 // line's depths. Writes the result tiles to out: panel p's at out + 16 NC p, column c's 16 rows at
 // + 16 c (emit_tile's layout); for int8, the sums less 128 x sums[c].
 template <class K, int NP, int NC>
-FOREDIFF_PANEL_TARGET void block(const unsigned char* w, int64_t panel_bytes, int64_t chunks, const unsigned char* cols,
-                                 int64_t col_stride, const int32_t* sums, float* out) {
+FOREDIFF_PANEL_TARGET void block(const unsigned char* w, int64_t panel_bytes, int64_t chunks,
+                                 const unsigned char* cols, int64_t col_stride, const int32_t* sums,
+                                 float* out) {
   static_assert(NP >= 1 && NC >= 1 && NC <= max_columns<K>(NP), "block: too many accumulators");
   constexpr int64_t kChunkBytes = 16 * K::kColumnBytes;
   typename K::Acc acc[NP][NC];
@@ -269,8 +271,8 @@ FOREDIFF_PANEL_TARGET void block(const unsigned char* w, int64_t panel_bytes, in
 
 // block<K, NP, nc> for a run-time nc in [NC, max_columns<K>(NP)].
 template <class K, int NP, int NC = 1>
-void block_columns(int nc, const unsigned char* w, int64_t panel_bytes, int64_t chunks, const unsigned char* cols,
-                   int64_t col_stride, const int32_t* sums, float* out) {
+void block_columns(int nc, const unsigned char* w, int64_t panel_bytes, int64_t chunks,
+                   const unsigned char* cols, int64_t col_stride, const int32_t* sums, float* out) {
   if constexpr (NC < max_columns<K>(NP)) {
     if (nc > NC) return block_columns<K, NP, NC + 1>(nc, w, panel_bytes, chunks, cols, col_stride, sums, out);
   }
@@ -304,10 +306,18 @@ void gemm_panels(const GemmTask& t, const unsigned char* w, int64_t r0, int64_t 
       const unsigned char* cols = t.staged + c0 * col_stride;
       const int32_t* s = sums ? sums + c0 : nullptr;
       switch (np) {
-        case 4: block_columns<K, 4>(nc, wp, panel_bytes, chunks, cols, col_stride, s, result); break;
-        case 3: block_columns<K, 3>(nc, wp, panel_bytes, chunks, cols, col_stride, s, result); break;
-        case 2: block_columns<K, 2>(nc, wp, panel_bytes, chunks, cols, col_stride, s, result); break;
-        default: block_columns<K, 1>(nc, wp, panel_bytes, chunks, cols, col_stride, s, result); break;
+        case 4:
+          block_columns<K, 4>(nc, wp, panel_bytes, chunks, cols, col_stride, s, result);
+          break;
+        case 3:
+          block_columns<K, 3>(nc, wp, panel_bytes, chunks, cols, col_stride, s, result);
+          break;
+        case 2:
+          block_columns<K, 2>(nc, wp, panel_bytes, chunks, cols, col_stride, s, result);
+          break;
+        default:
+          block_columns<K, 1>(nc, wp, panel_bytes, chunks, cols, col_stride, s, result);
+          break;
       }
       for (int i = 0; i < np; ++i)
         emit_tile<std::is_same_v<K, Int8DotKernel>>(t, result + 16 * nc * i, c0, nc, (p + i) * kAmxRows);
@@ -337,18 +347,26 @@ inline void avx512_panel_gemm_rows(const GemmTask& t, int64_t r0, int64_t r1) {
   const bool ok = type == WeightType::kInt8Vnni         ? f.vnni
                   : type == WeightType::kBFloat16Avx512 ? f.bf16
                                                         : f.foundation;
-  FOREDIFF_CHECK(ok, "avx512_panel_gemm_rows: this CPU lacks the AVX-512 instructions of ", weight_type_name(type),
-                 " weights in panels");
+  FOREDIFF_CHECK(ok, "avx512_panel_gemm_rows: this CPU lacks the AVX-512 instructions of ",
+                 weight_type_name(type), " weights in panels");
 #if defined(FOREDIFF_AVX512_PANELS_COMPILED)
   using namespace panel_detail;
   const auto* i8 = reinterpret_cast<const unsigned char*>(t.w->i8.data());
   const auto* b16 = reinterpret_cast<const unsigned char*>(t.w->b16.data());
   const auto* f32 = reinterpret_cast<const unsigned char*>(t.w->f32.data());
   switch (type) {
-    case WeightType::kInt8Vnni: gemm_panels<Int8DotKernel>(t, i8, r0, r1); break;
-    case WeightType::kBFloat16Avx512: gemm_panels<BFloat16DotKernel>(t, b16, r0, r1); break;
-    case WeightType::kBFloat16: gemm_panels<BFloat16WeightsKernel>(t, b16, r0, r1); break;
-    default: gemm_panels<Float32Kernel>(t, f32, r0, r1); break;
+    case WeightType::kInt8Vnni:
+      gemm_panels<Int8DotKernel>(t, i8, r0, r1);
+      break;
+    case WeightType::kBFloat16Avx512:
+      gemm_panels<BFloat16DotKernel>(t, b16, r0, r1);
+      break;
+    case WeightType::kBFloat16:
+      gemm_panels<BFloat16WeightsKernel>(t, b16, r0, r1);
+      break;
+    default:
+      gemm_panels<Float32Kernel>(t, f32, r0, r1);
+      break;
   }
 #endif
 }

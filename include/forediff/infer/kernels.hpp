@@ -48,8 +48,8 @@ namespace infer {
 // results of int8-amx bit for bit (both sums are exact); bf16-avx512 sums in another order than the
 // tiles, so it agrees with bf16-amx to float rounding.
 enum class WeightType { kFloat32, kBFloat16, kBFloat16Amx, kInt8Amx, kBFloat16Avx512, kInt8Vnni };
-constexpr WeightType kAllWeightTypes[] = {WeightType::kFloat32,      WeightType::kBFloat16,
-                                          WeightType::kBFloat16Amx,  WeightType::kInt8Amx,
+constexpr WeightType kAllWeightTypes[] = {WeightType::kFloat32,        WeightType::kBFloat16,
+                                          WeightType::kBFloat16Amx,    WeightType::kInt8Amx,
                                           WeightType::kBFloat16Avx512, WeightType::kInt8Vnni};
 
 inline const char* weight_type_name(WeightType t) {

@@ -32,7 +32,9 @@ constexpr int64_t kStagedTileColumns = 16;
 inline int64_t staged_value_bytes(const PackedWeights& w) {
   return int8_columns(w.type) ? 1 : bf16_columns(w.type) ? 2 : 4;
 }
-inline int64_t staged_chunk_bytes(const PackedWeights& w) { return panel_chunk_depth(w) * staged_value_bytes(w); }
+inline int64_t staged_chunk_bytes(const PackedWeights& w) {
+  return panel_chunk_depth(w) * staged_value_bytes(w);
+}
 inline int64_t staged_column_stride_bytes(const PackedWeights& w) {
   return (panel_depth_chunks(w) + 1) * staged_chunk_bytes(w);
 }
@@ -49,7 +51,8 @@ inline int64_t staged_scales_bytes(const GemmTask& t) {
 }
 // Bytes of the staging buffer a task on weights in panels needs (GemmTask::staged), a multiple of 64.
 inline int64_t staging_bytes(const GemmTask& t) {
-  const int64_t sums = t.w->type == WeightType::kInt8Vnni ? round_up(static_cast<int64_t>(t.in.size()) * 4, 64) : 0;
+  const int64_t sums =
+      t.w->type == WeightType::kInt8Vnni ? round_up(static_cast<int64_t>(t.in.size()) * 4, 64) : 0;
   return staged_columns_bytes(t) + staged_scales_bytes(t) + sums;
 }
 inline float* staged_column_scales(const GemmTask& t) {

@@ -64,8 +64,10 @@ class InferencePlan {
     if (cfg_.uses_point_cloud()) point_field_ = policy.point_cloud_normalizer();
 
     // The reference twin reads any layout, so it takes the panels on any machine when asked.
-    const bool in_panels = opt_.reference ? opt_.fma_kernels == FmaKernels::kPanels : fma_weights_in_panels(opt_.fma_kernels);
-    Lowering lowered(policy, schedule_, LoweringOptions{opt_.batch, opt_.num_points, opt_.weights, in_panels}, arena_, weights_);
+    const bool in_panels =
+        opt_.reference ? opt_.fma_kernels == FmaKernels::kPanels : fma_weights_in_panels(opt_.fma_kernels);
+    const LoweringOptions lowering{opt_.batch, opt_.num_points, opt_.weights, in_panels};
+    Lowering lowered(policy, schedule_, lowering, arena_, weights_);
     program_ = std::move(lowered.program);
     buffers_ = lowered.buffers;
     cost_ = lowered.cost;
