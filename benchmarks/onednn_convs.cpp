@@ -9,7 +9,8 @@
 // forediff: the plan's GEMM (PackedWeights, im2col columns as pointers into a zero-padded channel-last
 // activation, staging and the row split of infer/executor.hpp), on the kernels the plan takes for the
 // mode. oneDNN 2.6: convolution_forward primitives with format_tag::any (its own choice of layouts; weights
-// reordered once, outside the timing), bias fused, forward_inference, created once; its activations are
+// reordered once, outside the timing), bias fused, forward_inference, created once per thread count
+// (oneDNN fixes a primitive's thread count when it is created); its activations are
 // given in its chosen layout and type, so its time excludes the reorders and quantisation a network would
 // pay between layers, while forediff's includes its staging (conversion to bf16 or int8). Modes: f32
 // (both f32); bf16 (forediff bf16 weights x f32 columns; oneDNN has no such mode and runs bf16 x bf16);
@@ -265,12 +266,19 @@ int main(int argc, char** argv) {
       inputs.push_back(forediff::Tensor<float>::rand({batch * s.cin * s.length}, gen, -2.0f, 2.0f).to_vector());
     for (const Mode& mode : modes) {
       std::vector<std::unique_ptr<ForediffConv>> fd;
-      std::vector<std::unique_ptr<OnednnConv>> dn;
-      for (size_t i = 0; i < shapes.size(); ++i) {
+      for (size_t i = 0; i < shapes.size(); ++i)
         fd.push_back(make_forediff(shapes[i], batch, mode.forediff, weights[i], biases[i], inputs[i]));
+      // oneDNN fixes a primitive's thread count when it creates it (omp_get_max_threads then): the
+      // primitives are made again for each thread count.
+      std::vector<std::unique_ptr<OnednnConv>> dn;
+      const auto make_all = [&](int threads) {
+        omp_set_num_threads(threads);
+        dn.clear();
         const std::string onednn_mode = mode.name == "bf16x" ? "bf16" : mode.name;
-        dn.push_back(make_onednn(shapes[i], batch, onednn_mode, weights[i], biases[i], inputs[i], eng, strm));
-      }
+        for (size_t i = 0; i < shapes.size(); ++i)
+          dn.push_back(make_onednn(shapes[i], batch, onednn_mode, weights[i], biases[i], inputs[i], eng, strm));
+      };
+      make_all(1);
       std::vector<std::string> kernels;  // the implementations oneDNN chose, with how many convolutions each
       for (const auto& c : dn) kernels.push_back(c->implementation);
       std::sort(kernels.begin(), kernels.end());
@@ -283,7 +291,7 @@ int main(int argc, char** argv) {
       }
       std::printf("  %s batch %ld: oneDNN chose %s\n", mode.name.c_str(), static_cast<long>(batch), chosen.c_str());
       for (int threads : {1, 2}) {
-        omp_set_num_threads(threads);
+        if (threads != 1) make_all(threads);
         run_forediff(fd, threads);  // warm-up: first touch, the primitives' caches
         run_onednn(dn, strm);
         double best_fd = 1e30, best_dn = 1e30;
