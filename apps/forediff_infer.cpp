@@ -126,6 +126,7 @@ int run(const Settings& s) {
                      {"ms_per_step_median", med / steps},
                      {"ms_per_step_min", mn / steps},
                      {"weights", s.weights},
+                     {"kernels", planned ? forediff::infer::plan_kernels_name(*planned) : "module forward"},
                      {"batch", batch},
                      {"denoising_steps", cfg.num_inference_steps},
                      {"threads", forediff::get_num_threads()},

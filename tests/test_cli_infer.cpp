@@ -123,6 +123,9 @@ TEST_F(InferCli, BenchmarkPrintsOneJsonLine) {
   EXPECT_GT(j.at("ms_per_step_median").get<double>(), 0.0);
   EXPECT_EQ(j.at("denoising_steps").get<int>(), 4);
   EXPECT_EQ(j.at("weights").get<std::string>(), "f32");
+  // Which kernels ran (the AVX-512 panels on AVX-512 CPUs, else the row kernels of the build's ISA).
+  EXPECT_EQ(j.at("kernels").get<std::string>(),
+            forediff::infer::plan_kernels_name(forediff::infer::WeightType::kFloat32));
 }
 
 TEST_F(InferCli, WithoutNoiseTheSeedDecides) {

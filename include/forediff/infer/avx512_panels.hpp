@@ -119,6 +119,14 @@ inline bool fma_weights_in_panels(FmaKernels kernels) {
   return avx512_features().foundation;
 }
 
+// The kernels a plan runs its U-Net GEMMs on for a weight type and FmaKernels choice, in words (for
+// tools' reports): "amx tiles", "avx512 dot products", "avx512 panels" or "rows (<the compiled ISA>)".
+inline std::string plan_kernels_name(WeightType type, FmaKernels kernels = FmaKernels::kAuto) {
+  if (runs_on_amx(type)) return "amx tiles";
+  if (stages_columns(type)) return "avx512 dot products";
+  return fma_weights_in_panels(kernels) ? "avx512 panels" : std::string("rows (") + kernel_isa() + ")";
+}
+
 #if defined(FOREDIFF_AVX512_PANELS_COMPILED)
 // GCC 12's AVX-512 intrinsic headers build some intrinsics on an `_mm512_undefined_*()` operand that the
 // compiler then reports as (maybe) uninitialised once inlined (GCC bug 105593, fixed in GCC 13), also
