@@ -9,6 +9,7 @@
 #include <cmath>
 #include <csignal>
 #include <cstring>
+#include <algorithm>
 #include <filesystem>
 #include <fstream>
 #include <limits>
@@ -174,6 +175,7 @@ TEST_F(SingleThread, ResumeAfterSigintIsBitIdentical) {
   j["training"]["batch_size"] = 16;
   j["training"]["val_ratio"] = 0.25;
   j["training"]["checkpoint_every_epochs"] = 2;
+  j["training"]["keep_epoch_checkpoints"] = true;
   TrainerOptions quiet;
   quiet.progress = ProgressMode::kNone;
   const std::string a = temp_dir("run_a"), b = temp_dir("run_b");
@@ -205,6 +207,16 @@ TEST_F(SingleThread, ResumeAfterSigintIsBitIdentical) {
           << file << ": tensor " << n << " differs";
     }
   }
+  // The periodic checkpoints are the same files: the interruption, inside an epoch, kept none of its own.
+  const auto epoch_checkpoints = [](const std::string& dir) {
+    std::vector<std::string> names;
+    for (const auto& e : std::filesystem::directory_iterator(dir))
+      if (e.path().filename().string().rfind("checkpoint_epoch_", 0) == 0) names.push_back(e.path().filename());
+    std::sort(names.begin(), names.end());
+    return names;
+  };
+  EXPECT_FALSE(epoch_checkpoints(a).empty());
+  EXPECT_EQ(epoch_checkpoints(a), epoch_checkpoints(b));
   const auto la = read_log(a + "/log.jsonl"), lb = read_log(b + "/log.jsonl");
   ASSERT_EQ(la.size(), lb.size());
   for (size_t i = 0; i < la.size(); ++i) EXPECT_EQ(la[i], lb[i]) << "log line " << i;

@@ -243,7 +243,7 @@ class Trainer {
       if (epoch_ % t.checkpoint_every_epochs == 0 && epoch_ < t.num_epochs) save();
     }
     if (interrupted) {
-      save();
+      save(/*periodic=*/false);
       progress_.message("interrupted at step " + std::to_string(step_) + "; resumable state saved to " +
                         resume_path());
       res.interrupted = true;
@@ -380,7 +380,9 @@ class Trainer {
   }
 
   // ---- checkpoints ----
-  void save() {
+  // The resume state and the checkpoint; a periodic or final save (not an interruption's, which falls
+  // inside an epoch) also keeps checkpoint_epoch_<E> where the config asks for it.
+  void save(bool periodic = true) {
     ResumeState state;
     state.model = policy_->full_state_dict();
     state.optimizer = optim_->state();
@@ -408,7 +410,7 @@ class Trainer {
       if (cfg_.evaluation.num_points) provenance["eval_num_points"] = std::to_string(*cfg_.evaluation.num_points);
     }
     save_policy_checkpoint(checkpoint_path(), ema_policy(), provenance);
-    if (cfg_.training.keep_epoch_checkpoints)
+    if (periodic && cfg_.training.keep_epoch_checkpoints)
       save_policy_checkpoint(run_dir_ + "/checkpoint_epoch_" + std::to_string(epoch_) + ".safetensors", ema_policy(),
                              provenance);
     last_saved_step_ = step_;
