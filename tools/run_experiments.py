@@ -332,7 +332,7 @@ class Runner:
         ckpts = []
         for p in glob.glob(os.path.join(d, "checkpoint_epoch_*.safetensors")):
             m = re.search(r"checkpoint_epoch_(\d+)\.safetensors$", p)
-            if m:
+            if m and scheduled_epoch(int(m.group(1)), info, self.a):
                 ckpts.append((int(m.group(1)), p))
         t0 = time.time()
         periods = []
@@ -355,6 +355,13 @@ def task_folder(task):
 
 def folder_task(folder):
     return folder.replace(".", "/")
+
+
+def scheduled_epoch(epoch, info, a):
+    """Whether `epoch` is one of the protocol's periodic evaluations: every --eval-every epochs and the run's
+    last. An epoch checkpoint off that schedule (forediff-train before it stopped writing one when
+    interrupted) is not a period: counting it would give the top-k more draws."""
+    return epoch % a.eval_every == 0 or epoch == info.get("epochs")
 
 
 def periodic_eval_seed(epoch, a):
@@ -392,8 +399,8 @@ def collect(a, runner, combos):
         rates = []
         for p in glob.glob(os.path.join(d, "evals", "epoch_*.json")):
             epoch = int(re.search(r"epoch_(\d+)\.json$", p).group(1))
-            r = read_json(p)
-            rates.append((epoch, r))
+            if scheduled_epoch(epoch, info, a):
+                rates.append((epoch, read_json(p)))
         rates.sort(key=lambda x: x[0])
         for epoch, r in rates:
             period_rows.append({"task": task, "tier": TIERS.get(task, ""), "variant": variant, "demos": n,

@@ -16,8 +16,8 @@ source, tools, scratch = sys.argv[1:4]
 shutil.rmtree(scratch, ignore_errors=True)
 os.makedirs(scratch)
 runner = [sys.executable, os.path.join(source, "tools", "run_experiments.py")]
-common = ["--budget", "quick", "--tasks", "reach", "--variants", "dp3", "--seeds", "0", "--epochs", "2",
-          "--eval-every", "1", "--eval-episodes", "2", "--final-episodes", "2", "--jobs", "1", "--nice", "0",
+common = ["--budget", "quick", "--tasks", "reach", "--variants", "dp3", "--seeds", "0", "--epochs", "3",
+          "--eval-every", "2", "--eval-episodes", "2", "--final-episodes", "2", "--jobs", "1", "--nice", "0",
           "--tools", tools, "--out", os.path.join(scratch, "out"), "--name", "tiny"]
 
 
@@ -52,7 +52,7 @@ if not float(r["train_cpu_seconds"]) > 100 or not float(r["train_seconds"]) > 10
 periods = list(csv.DictReader(open(os.path.join(results, "experiments_tiny_periods.csv"))))
 # Fresh reset seeds per periodic evaluation: each period's evaluation names its own first seed.
 seeds = set()
-for epoch in (1, 2):
+for epoch in (2, 3):
     path = os.path.join(scratch, "out", "runs", "reach", "demos10", "dp3", "seed0", "evals", f"epoch_{epoch}.json")
     with open(path) as f:
         seeds.add(json.load(f)["seed"])
@@ -63,9 +63,20 @@ second = run(runner + common)
 if re.search(r"^\d\d:\d\d:\d\d (train|demos) ", second, re.M):
     fail(f"the second invocation redid finished work:\n{second}")
 os.remove(os.path.join(results, "experiments_tiny_runs.csv"))
+# An evaluation off the schedule (epoch 1 of every-2; an interrupted run's checkpoint once made one) is
+# not a period of the protocol: --collect-only leaves it out.
+evals = os.path.join(scratch, "out", "runs", "reach", "demos10", "dp3", "seed0", "evals")
+with open(os.path.join(evals, "epoch_2.json")) as f:
+    stray = json.load(f)
+stray["success_rate"] = 1.0
+with open(os.path.join(evals, "epoch_1.json"), "w") as f:
+    json.dump(stray, f)
 run(runner + common + ["--collect-only"])
 if not os.path.exists(os.path.join(results, "experiments_tiny_runs.csv")):
     fail("--collect-only wrote no CSV")
+periods = list(csv.DictReader(open(os.path.join(results, "experiments_tiny_periods.csv"))))
+if sorted(int(p["epoch"]) for p in periods) != [2, 3]:
+    fail(f"an off-schedule evaluation was counted as a period: {periods}")
 charts = os.path.join(scratch, "charts")
 out = run([sys.executable, os.path.join(source, "tools", "plot_results.py"), "--results", results, "--out", charts,
            "--name", "tiny"])
