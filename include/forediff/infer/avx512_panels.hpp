@@ -191,19 +191,24 @@ struct BFloat16WeightsKernel {
   FOREDIFF_PANEL_TARGET static void store(float* dst, Acc acc, int32_t) { _mm512_store_ps(dst, acc); }
 };
 
-// bf16-avx512: bfloat16 pairs times the column's bfloat16 pair, summed in float (vdpbf16ps).
-struct BFloat16DotKernel {
+// The dot-product kernels' operands: a weight line as 16 lanes of 32 bits (2 bf16 or 4 int8 values each)
+// and the column's 4 bytes at the line's depths, broadcast to all 16 lanes.
+struct DotOperands {
   static constexpr int kLineRegs = 1, kColumnBytes = 4;
-  using Acc = __m512;
   using Line = __m512i;
   using Column = __m512i;
-  FOREDIFF_PANEL_TARGET static Acc zero() { return _mm512_setzero_ps(); }
-  FOREDIFF_PANEL_TARGET static Line line(const unsigned char* p) { return _mm512_load_si512(p); }
   FOREDIFF_PANEL_TARGET static Column column(const unsigned char* p) {
     int32_t x;
     std::memcpy(&x, p, sizeof x);
     return _mm512_set1_epi32(x);
   }
+};
+
+// bf16-avx512: bfloat16 pairs times the column's bfloat16 pair, summed in float (vdpbf16ps).
+struct BFloat16DotKernel : DotOperands {
+  using Acc = __m512;
+  FOREDIFF_PANEL_TARGET static Acc zero() { return _mm512_setzero_ps(); }
+  FOREDIFF_PANEL_TARGET static Line line(const unsigned char* p) { return _mm512_load_si512(p); }
   FOREDIFF_PANEL_TARGET static Acc dot(Acc acc, Line w, Column x) {
     return _mm512_dpbf16_ps(acc, (__m512bh)w, (__m512bh)x);
   }
@@ -212,19 +217,11 @@ struct BFloat16DotKernel {
 
 // int8-vnni: int8 fours times the column's int8 four, exact int32 sums (vpdpbusd, weights flipped to
 // unsigned as the header says).
-struct Int8DotKernel {
-  static constexpr int kLineRegs = 1, kColumnBytes = 4;
+struct Int8DotKernel : DotOperands {
   using Acc = __m512i;
-  using Line = __m512i;
-  using Column = __m512i;
   FOREDIFF_PANEL_TARGET static Acc zero() { return _mm512_setzero_si512(); }
   FOREDIFF_PANEL_TARGET static Line line(const unsigned char* p) {
     return _mm512_xor_si512(_mm512_load_si512(p), _mm512_set1_epi8(static_cast<char>(-128)));
-  }
-  FOREDIFF_PANEL_TARGET static Column column(const unsigned char* p) {
-    int32_t x;
-    std::memcpy(&x, p, sizeof x);
-    return _mm512_set1_epi32(x);
   }
   FOREDIFF_PANEL_TARGET static Acc dot(Acc acc, Line w, Column x) { return _mm512_dpbusd_epi32(acc, w, x); }
   // The exact sums, less 128 times the column's sum (`offset`).
