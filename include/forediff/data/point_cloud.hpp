@@ -4,11 +4,11 @@
 #pragma once
 
 #include <array>
-#include <limits>
 #include <vector>
 
 #include "forediff/core/error.hpp"
 #include "forediff/core/tensor.hpp"
+#include "forediff/data/farthest_point_sampler.hpp"
 
 namespace forediff {
 
@@ -21,42 +21,17 @@ void check_cloud(const Tensor<T>& cloud, const char* op) {
 }
 }  // namespace detail
 
-// Indices of k points chosen by farthest point sampling on xyz: the first is index 0, each next one the
-// point whose squared distance to the chosen set is largest (the first such point on ties); returned in
-// selection order. Needs 1 <= k <= N.
+// Indices of k points chosen by farthest point sampling on xyz (FarthestPointSampler), starting at
+// index 0; returned in selection order. Needs 1 <= k <= N.
 template <class T>
 std::vector<int64_t> farthest_point_sample_indices(const Tensor<T>& cloud, int64_t k) {
   detail::check_cloud(cloud, "farthest_point_sample_indices");
   const Tensor<T> c = cloud.contiguous();
-  const int64_t n = c.size(0), ch = c.size(1);
+  const int64_t n = c.size(0);
   FOREDIFF_CHECK(k >= 1 && k <= n, "farthest_point_sample_indices: k ", k, " must be in [1, N = ", n,
                  "] for cloud of shape ", to_string(cloud.shape()));
-  const T* p = c.data();
-  std::vector<T> min_d2(static_cast<size_t>(n), std::numeric_limits<T>::infinity());
-  std::vector<int64_t> chosen;
-  chosen.reserve(static_cast<size_t>(k));
-  int64_t last = 0;
-  chosen.push_back(last);
-  for (int64_t s = 1; s < k; ++s) {
-    const T lx = p[last * ch], ly = p[last * ch + 1], lz = p[last * ch + 2];
-    int64_t best = 0;
-    T best_d2 = T(-1);
-    for (int64_t i = 0; i < n; ++i) {
-      const T dx = p[i * ch] - lx, dy = p[i * ch + 1] - ly, dz = p[i * ch + 2] - lz;
-      // Summed x, y, z in this order, rounded per operation, as the float32 reference does.
-      const T xx = dx * dx, yy = dy * dy, zz = dz * dz;
-      const T d2 = (xx + yy) + zz;
-      T& m = min_d2[static_cast<size_t>(i)];
-      if (d2 < m) m = d2;
-      if (m > best_d2) {
-        best_d2 = m;
-        best = i;
-      }
-    }
-    last = best;
-    chosen.push_back(last);
-  }
-  return chosen;
+  FarthestPointSampler<T> sampler;
+  return sampler.sample(c.data(), c.size(1), n, k);
 }
 
 // DP3's point_cloud_sampling(cloud, k, 'fps'): [N, C] -> [k, C]. A cloud with N <= k points is returned
