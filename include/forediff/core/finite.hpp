@@ -6,6 +6,7 @@
 #include <cmath>
 #include <cstdint>
 #include <string>
+#include <string_view>
 
 #include "forediff/core/error.hpp"
 #include "forediff/core/tensor.hpp"
@@ -13,16 +14,17 @@
 namespace forediff {
 
 // Throws "<what> holds a non-finite value (nan) at flat index i (shape [...])" for the first NaN or
-// infinity in `t`; an undefined tensor passes.
+// infinity in `t`; an undefined tensor passes. Allocates nothing for a contiguous tensor that passes
+// (it guards control loops' actions).
 template <class T>
-void check_finite(const Tensor<T>& t, const std::string& what) {
+void check_finite(const Tensor<T>& t, std::string_view what) {
   if (!t.defined()) return;
-  const Tensor<T> c = t.contiguous();
-  const T* p = c.data();
-  for (int64_t i = 0; i < c.numel(); ++i)
+  if (!t.is_contiguous()) return check_finite(t.contiguous(), what);
+  const T* p = t.data();
+  for (int64_t i = 0; i < t.numel(); ++i)
     if (!std::isfinite(static_cast<double>(p[i])))
       fail(what, " holds a non-finite value (", static_cast<double>(p[i]), ") at flat index ", i, " (shape ",
-           to_string(c.shape()), ")");
+           to_string(t.shape()), ")");
 }
 
 }  // namespace forediff
