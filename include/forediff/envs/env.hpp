@@ -11,6 +11,7 @@
 #include <vector>
 
 #include "forediff/core/tensor.hpp"
+#include "forediff/envs/camera_calibration.hpp"
 
 namespace forediff {
 
@@ -82,6 +83,8 @@ class Env {
   // The record of the current observation (FrameRecord), where the environment keeps one; the built-in
   // tasks do not.
   virtual std::optional<FrameRecord> frame_record() const { return std::nullopt; }
+  // The calibration of the frame records' camera, where the environment keeps records.
+  virtual std::optional<CameraCalibration> camera_calibration() const { return std::nullopt; }
 };
 
 using EnvFactory = std::function<std::unique_ptr<Env>(const EnvOptions&)>;

@@ -40,6 +40,7 @@ struct DemoSet {
   std::vector<uint8_t> img;           // [frames, image_height, image_width, 3]
   std::vector<float> depth;           // [frames, image_height, image_width]
   std::vector<float> full_state;      // [frames, full_state_dim]
+  std::optional<CameraCalibration> camera;  // the records' camera (Env::camera_calibration)
   int64_t frames() const { return episode_ends.empty() ? 0 : episode_ends.back(); }
 };
 
@@ -85,6 +86,7 @@ inline DemoSet collect_demonstrations(const std::string& task, int64_t episodes,
   d.num_points = num_points;
   d.state_dim = env->state_dim();
   d.action_dim = env->action_dim();
+  if (record_frames) d.camera = env->camera_calibration();
   const int64_t max_attempts = 10 * episodes + 10;
   while (int64_t(d.episode_ends.size()) < episodes) {
     FOREDIFF_CHECK(d.attempts < max_attempts, "collect_demonstrations: the expert of '", task,
@@ -132,7 +134,8 @@ inline DemoSet collect_demonstrations(const std::string& task, int64_t episodes,
 // Writes the demonstrations as DP3's zarr v2 store: data/point_cloud float32 (T, N, 6), data/state
 // float32 (T, Ds), data/action float32 (T, Da), meta/episode_ends int64 (E,), and where the set holds
 // frame records data/img uint8 (T, H, W, 3), data/depth float32 (T, H, W) and data/full_state float32
-// (T, D); Blosc zstd level 3 with byte shuffle, chunks of 100 frames. Built in a sibling temporary folder and renamed into place; an
+// (T, D), with the records' camera calibration as the attribute "camera"; Blosc zstd level 3 with byte
+// shuffle, chunks of 100 frames. Built in a sibling temporary folder and renamed into place; an
 // existing zarr group at `path` is replaced, any other existing path is refused.
 inline void write_dp3_zarr(const std::string& path, const DemoSet& d, const nlohmann::json& attrs = nullptr) {
   namespace fs = std::filesystem;
@@ -170,7 +173,9 @@ inline void write_dp3_zarr(const std::string& path, const DemoSet& d, const nloh
       data.create_array("full_state", Tensor<float>::from_vector({T, d.full_state_dim}, d.full_state), opt);
     meta.create_array("episode_ends",
                       Tensor<int64_t>::from_vector({int64_t(d.episode_ends.size())}, d.episode_ends), opt);
-    if (!attrs.is_null()) root.set_attrs(attrs);
+    nlohmann::json all = attrs.is_null() ? nlohmann::json::object() : attrs;
+    if (d.camera && !d.img.empty()) all["camera"] = to_json(*d.camera);
+    if (!all.empty()) root.set_attrs(all);
     if (exists) fs::remove_all(target);
     fs::rename(tmp, target);
   } catch (...) {

@@ -1,7 +1,7 @@
 // Offscreen rendering of a MetaWorld scene with MuJoCo 2.2.2 on EGL (no display; Mesa's llvmpipe on a
 // CPU box, the GPU driver where one exists) and DP3's point clouds from it: camera corner2 moved to
-// DP3's position, 128x128 depth, back-projection with Open3D's intrinsics, DP3's frame convention, crop,
-// farthest point sampling. One Renderer per environment; it may be used from any thread, one at a time.
+// DP3's position, 128x128 depth, and the cloud through forediff's camera pipeline (vision/) with
+// Open3D's intrinsics, DP3's frame convention, crop and farthest point sampling. One Renderer per environment; it may be used from any thread, one at a time.
 #pragma once
 
 #include <EGL/egl.h>
@@ -10,6 +10,7 @@
 
 #include <cmath>
 #include <cstdint>
+#include <memory>
 #include <mutex>
 #include <string>
 #include <vector>
@@ -17,6 +18,7 @@
 #include "forediff/core/error.hpp"
 #include "forediff/core/tensor.hpp"
 #include "forediff/data/point_cloud.hpp"
+#include "forediff/vision/cloud_pipeline.hpp"
 
 namespace forediff {
 namespace metaworld {
@@ -169,51 +171,60 @@ class Renderer {
     return f;
   }
 
-  // DP3's cloud before sampling: [M, 6] float (xyz in DP3's frame, rgb 0..255), the strict crop applied.
-  Tensor<float> cropped_cloud(const Frame& f) const {
-    const int s = f.width;
-    // Open3D's default intrinsics for a s x s image with fovy 60: f = s / (2 tan 30deg), centre s/2.
-    const double fovy = m_->cam_fovy[cam_id_] * M_PI / 180.0;
-    const double foc = s / (2.0 * std::tan(fovy / 2.0)), cx = s / 2.0, cy = s / 2.0;
-    // camera -> "world" uses camera 0 (topview, identity pose) as DP3's code does: (x, -y, -z); then the
-    // fixed rotation T = Rx(61.4 deg) Ry(-7 deg), applied as p @ T^T.
+  // The camera as forediff's cloud pipeline sees it: Open3D's intrinsics for an s x s image with
+  // corner2's fovy (f = s / (2 tan(fovy / 2)), centre s / 2, no half-pixel shift), and as its pose
+  // camera 0's (topview, identity) as DP3's code uses it: the OpenGL camera frame (x, -y, -z) followed
+  // by DP3's fixed rotation T = Rx(61.4 deg) Ry(-7 deg).
+  vision::PinholeIntrinsics intrinsics() const {
+    return vision::PinholeIntrinsics::from_fovy(opt_.image_size, opt_.image_size, m_->cam_fovy[cam_id_]);
+  }
+  static vision::RigidTransform camera_pose() {
     const double ax = 61.4 * M_PI / 180.0, ay = -7.0 * M_PI / 180.0;
     const double c = std::cos(ax), sn = std::sin(ax), cyy = std::cos(ay), sy = std::sin(ay);
     const double rx[3][3] = {{1, 0, 0}, {0, c, sn}, {0, -sn, c}};
     const double ry[3][3] = {{cyy, 0, sy}, {0, 1, 0}, {-sy, 0, cyy}};
-    double T[3][3];
+    vision::RigidTransform gl;
     for (int r = 0; r < 3; ++r)
-      for (int k = 0; k < 3; ++k) T[r][k] = rx[r][0] * ry[0][k] + rx[r][1] * ry[1][k] + rx[r][2] * ry[2][k];
-    std::vector<float> pts;
-    pts.reserve(static_cast<size_t>(s) * s * 6 / 4);
-    for (int i = 0; i < s; ++i) {
-      for (int j = 0; j < s; ++j) {
-        const size_t a = static_cast<size_t>(i) * s + j;
-        const double z = f.depth[a];
-        if (!(z > 0)) continue;
-        const double pc[3] = {(j - cx) * z / foc, -((i - cy) * z / foc), -z};
-        double p[3];
-        for (int r = 0; r < 3; ++r) p[r] = T[r][0] * pc[0] + T[r][1] * pc[1] + T[r][2] * pc[2];
-        bool in = true;
-        for (int k = 0; k < 3 && in; ++k) in = p[k] > opt_.crop_min[k] && p[k] < opt_.crop_max[k];
-        if (!in) continue;
-        for (int k = 0; k < 3; ++k) pts.push_back(static_cast<float>(p[k]));
-        for (int k = 0; k < 3; ++k) pts.push_back(static_cast<float>(f.rgb[3 * a + k]));
-      }
-    }
-    const int64_t m = static_cast<int64_t>(pts.size() / 6);
-    Tensor<float> out({m, 6});
-    std::copy(pts.begin(), pts.end(), out.data());
-    return out;
+      for (int k = 0; k < 3; ++k)
+        gl.rotation[size_t(3 * r + k)] = rx[r][0] * ry[0][k] + rx[r][1] * ry[1][k] + rx[r][2] * ry[2][k];
+    return vision::RigidTransform::from_opengl_camera(gl);
+  }
+  // A rendered frame as the pipeline's camera frame (views into f's pixels).
+  vision::CameraFrame camera_frame(const Frame& f) const {
+    vision::CameraFrame c;
+    c.depth = vision::DepthImage::from_float(f.depth.data(), f.width, f.height);
+    c.color = vision::ColorImage::from_rgb(f.rgb.data(), f.width, f.height);
+    c.intrinsics = intrinsics();
+    c.camera_to_world = camera_pose();
+    return c;
+  }
+  // DP3's cloud settings for the pipeline: the strict crop box, colour, no voxel grid, FPS from the
+  // first point, an empty crop giving zeros as DP3's point_cloud_sampling does.
+  vision::CloudPipelineOptions pipeline_options(int64_t num_points) const {
+    vision::CloudPipelineOptions o;
+    o.num_points = num_points;
+    o.color = true;
+    o.crop_min = opt_.crop_min, o.crop_max = opt_.crop_max;
+    o.crop_bounds = BoxBounds::kStrict;
+    o.empty_cloud_is_error = false;
+    return o;
+  }
+
+  // DP3's cloud before sampling: [M, 6] float (xyz in DP3's frame, rgb 0..255), the strict crop applied.
+  Tensor<float> cropped_cloud(const Frame& f) const {
+    vision::CloudPipeline all(pipeline_options(int64_t(f.width) * f.height));
+    const Tensor<float> padded = all.run({camera_frame(f)});
+    return padded.narrow(0, 0, all.stats().sampled_from).contiguous();
   }
 
   // The full pipeline: render, back-project, crop, FPS to num_points (zero rows pad a short cloud).
   Tensor<float> point_cloud(mjData* d, int64_t num_points, Frame* frame_out = nullptr) {
     Frame f = render(d);
-    Tensor<float> c = cropped_cloud(f);
+    if (!pipeline_ || pipeline_->options().num_points != num_points)
+      pipeline_ = std::make_unique<vision::CloudPipeline>(pipeline_options(num_points));
+    Tensor<float> c = pipeline_->run({camera_frame(f)});
     if (frame_out) *frame_out = std::move(f);
-    if (c.size(0) == 0) return Tensor<float>({num_points, 6});
-    return farthest_point_sample(c, num_points);
+    return c;
   }
 
  private:
@@ -237,6 +248,7 @@ class Renderer {
   mjvOption vopt_;
   mjvCamera cam_;
   mjrContext con_;
+  std::unique_ptr<vision::CloudPipeline> pipeline_;
 };
 
 }  // namespace metaworld
