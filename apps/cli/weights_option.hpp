@@ -7,17 +7,14 @@
 #include <string>
 
 #include "cli/options.hpp"
-#include "forediff/infer/kernels.hpp"
+#include "forediff/infer/weights_mode.hpp"
 
 namespace forediff::cli {
 
-inline constexpr const char* kModuleForward = "zoo";
-
-// The planned path's weight type for a --weights value; nullopt for the module forward. Anything else is
-// an error naming the option and the choices.
+// The planned path's weight type for a --weights value (infer/weights_mode.hpp); nullopt for the module
+// forward. Anything else is an error naming the option and the choices.
 inline std::optional<infer::WeightType> planned_weight_type(const std::string& weights) {
-  if (weights == kModuleForward) return std::nullopt;
-  return infer::parse_weight_type(weights, "option --weights (zoo or a weight type)");
+  return infer::planned_weight_type(weights, "option --weights (zoo or a weight type)");
 }
 
 // `weights` keeps its initial value (the default) when the option is absent.

@@ -24,6 +24,7 @@
 #include <cstring>
 #include <string>
 #include <type_traits>
+#include <vector>
 
 #include "forediff/infer/amx.hpp"
 #include "forediff/infer/kernels.hpp"
@@ -94,12 +95,28 @@ inline const char* weight_type_requirement(WeightType type) {
   }
 }
 
+// The weight types this machine runs, in kAllWeightTypes order.
+inline std::vector<WeightType> supported_weight_type_list() {
+  std::vector<WeightType> types;
+  for (WeightType t : kAllWeightTypes)
+    if (weight_type_supported(t)) types.push_back(t);
+  return types;
+}
+
 // The names of the weight types this machine runs, comma-separated.
 inline std::string supported_weight_types() {
   std::string names;
-  for (WeightType t : kAllWeightTypes)
-    if (weight_type_supported(t)) names += std::string(names.empty() ? "" : ", ") + weight_type_name(t);
+  for (WeightType t : supported_weight_type_list())
+    names += std::string(names.empty() ? "" : ", ") + weight_type_name(t);
   return names;
+}
+
+// Throws "<who>: <type> weights need <requirement>, which this machine does not offer; it runs ..." where
+// this machine does not run `type`.
+inline void require_weight_type_supported(WeightType type, const std::string& who) {
+  FOREDIFF_CHECK(weight_type_supported(type), who, ": ", weight_type_name(type), " weights need ",
+                 weight_type_requirement(type), ", which this machine does not offer; it runs ",
+                 supported_weight_types());
 }
 
 // Which kernels run a plan's float32 and bfloat16 GEMMs: the row kernels of kernels.hpp (compiled for the

@@ -56,9 +56,7 @@ class InferencePlan {
     if (cfg_.uses_point_cloud())
       FOREDIFF_CHECK(opt_.num_points > 0, "InferencePlan: num_points must be positive for policy '", cfg_.policy,
                      "', got ", opt_.num_points);
-    FOREDIFF_CHECK(opt_.reference || weight_type_supported(opt_.weights), "InferencePlan: ",
-                   weight_type_name(opt_.weights), " weights need ", weight_type_requirement(opt_.weights),
-                   ", which this machine does not offer; it runs ", supported_weight_types());
+    if (!opt_.reference) require_weight_type_supported(opt_.weights, "InferencePlan");
     action_field_ = policy.action_normalizer();
     state_field_ = policy.state_normalizer();
     if (cfg_.uses_point_cloud()) point_field_ = policy.point_cloud_normalizer();
