@@ -66,44 +66,12 @@ forediff::Tensor<float> pad_batch(const forediff::Tensor<float>& t, int64_t batc
   return out;
 }
 
-// An integer metadata value of the checkpoint (0 where it is absent or not a positive integer).
-int64_t metadata_count(const forediff::SafetensorsFile& f, const std::string& key) {
-  const auto& meta = f.metadata();
-  const auto it = meta.find(key);
-  if (it == meta.end()) return 0;
-  try {
-    const nlohmann::json j = forediff::parse_json_text(it->second, "metadata");
-    return j.is_number_integer() && j.get<int64_t>() > 0 ? j.get<int64_t>() : 0;
-  } catch (const forediff::Error&) {
-    return 0;  // a value that is not JSON records no count
-  }
-}
-
-// The cloud size the policy was trained on, where the checkpoint records it (train_num_points; files
-// of earlier versions: num_points, or data.num_points of an embedded training config); 0 where not.
-int64_t checkpoint_train_points(const forediff::SafetensorsFile& f) {
-  if (const int64_t n = metadata_count(f, "train_num_points")) return n;
-  if (const int64_t n = metadata_count(f, "num_points")) return n;
-  for (const auto& [key, value] : f.metadata()) {
-    nlohmann::json j;
-    try {
-      j = forediff::parse_json_text(value, "metadata");
-    } catch (const forediff::Error&) {
-      continue;
-    }
-    if (j.is_object() && j.contains("data") && j["data"].is_object() && j["data"].contains("num_points") &&
-        j["data"]["num_points"].is_number_integer() && j["data"]["num_points"].get<int64_t>() > 0)
-      return j["data"]["num_points"].get<int64_t>();
-  }
-  return 0;
-}
-
 // The evaluation cloud size, in the order kAbout states.
 int64_t evaluation_points(const Settings& s, const forediff::SafetensorsFile& f) {
   if (s.points > 0) return s.points;
-  if (const int64_t n = metadata_count(f, "eval_num_points")) return n;
+  if (const int64_t n = forediff::checkpoint_metadata_count(f, "eval_num_points")) return n;
   if (const auto n = forediff::env_entry(s.task.task).evaluation_num_points) return *n;
-  if (const int64_t n = checkpoint_train_points(f)) return n;
+  if (const int64_t n = forediff::checkpoint_train_points(f)) return n;
   return 512;
 }
 
@@ -157,7 +125,7 @@ int run(const Settings& s) {
                          {"successes", int64_t(std::count(r.successes.begin(), r.successes.end(), 1))},
                          {"seed", s.seed},
                          {"num_points", o.num_points},
-                         {"train_num_points", checkpoint_train_points(file)},
+                         {"train_num_points", forediff::checkpoint_train_points(file)},
                          {"success_counting", s.success_counting},
                          {"fresh_environments", s.fresh_environments},
                          {"n_obs_steps", cfg.n_obs_steps},

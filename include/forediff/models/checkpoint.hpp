@@ -5,6 +5,7 @@
 // reported, not fatal.
 #pragma once
 
+#include <cstdint>
 #include <memory>
 #include <string>
 #include <vector>
@@ -119,6 +120,38 @@ LoadedPolicy<T> load_policy_checkpoint(const SafetensorsFile& file) {
 template <class T>
 LoadedPolicy<T> load_policy_checkpoint(const std::string& path) {
   return load_policy_checkpoint<T>(SafetensorsFile::read(path));
+}
+
+// An integer metadata value of a checkpoint (0 where it is absent or not a positive integer).
+inline int64_t checkpoint_metadata_count(const SafetensorsFile& f, const std::string& key) {
+  const auto& meta = f.metadata();
+  const auto it = meta.find(key);
+  if (it == meta.end()) return 0;
+  try {
+    const nlohmann::json j = parse_json_text(it->second, "metadata");
+    return j.is_number_integer() && j.get<int64_t>() > 0 ? j.get<int64_t>() : 0;
+  } catch (const Error&) {
+    return 0;  // a value that is not JSON records no count
+  }
+}
+
+// The cloud size the policy was trained on, where the checkpoint records it (train_num_points; files
+// of earlier versions: num_points, or data.num_points of an embedded training config); 0 where not.
+inline int64_t checkpoint_train_points(const SafetensorsFile& f) {
+  if (const int64_t n = checkpoint_metadata_count(f, "train_num_points")) return n;
+  if (const int64_t n = checkpoint_metadata_count(f, "num_points")) return n;
+  for (const auto& [key, value] : f.metadata()) {
+    nlohmann::json j;
+    try {
+      j = parse_json_text(value, "metadata");
+    } catch (const Error&) {
+      continue;
+    }
+    if (j.is_object() && j.contains("data") && j["data"].is_object() && j["data"].contains("num_points") &&
+        j["data"]["num_points"].is_number_integer() && j["data"]["num_points"].get<int64_t>() > 0)
+      return j["data"]["num_points"].get<int64_t>();
+  }
+  return 0;
 }
 
 // Writes the policy (its current weights: pass the EMA policy to save EMA weights) atomically, in F32.
