@@ -18,6 +18,7 @@
 #include "forediff/forediff.hpp"
 #include "forediff/infer/plan.hpp"
 #include "forediff/models/checkpoint.hpp"
+#include "forediff/models/predict_checks.hpp"
 
 namespace {
 
@@ -48,18 +49,13 @@ void declare_options(forediff::cli::OptionTable& options, Settings& s) {
 
 using forediff::Tensor;
 
-// Reads an observation tensor, checks its rank and that every value is finite.
-Tensor<float> read_observation(const forediff::SafetensorsFile& f, const std::string& name, int64_t rank,
-                               bool required) {
+// An observation tensor of the file; a missing one is an error when `required` (else undefined).
+Tensor<float> read_observation(const forediff::SafetensorsFile& f, const std::string& name, bool required) {
   if (!f.contains(name)) {
     FOREDIFF_CHECK(!required, f.source(), ": observation file has no '", name, "' tensor");
     return Tensor<float>();
   }
-  Tensor<float> t = f.get<float>(name);
-  FOREDIFF_CHECK(t.dim() == rank, f.source(), ": '", name, "' has shape ", forediff::to_string(t.shape()), ", expected ",
-                 rank, " dimensions");
-  forediff::check_finite(t, f.source() + ": '" + name + "'");
-  return t;
+  return f.get<float>(name);
 }
 
 int run(const Settings& s) {
@@ -74,19 +70,11 @@ int run(const Settings& s) {
 
   const auto obs_file = forediff::SafetensorsFile::read(s.obs);
   forediff::Observation<float> obs;
-  obs.agent_pos = read_observation(obs_file, "agent_pos", 3, true);
-  obs.point_cloud = read_observation(obs_file, "point_cloud", 4, cfg.uses_point_cloud());
-  const Tensor<float> noise = read_observation(obs_file, "noise", 3, false);
+  obs.agent_pos = read_observation(obs_file, "agent_pos", true);
+  obs.point_cloud = read_observation(obs_file, "point_cloud", cfg.uses_point_cloud());
+  const Tensor<float> noise = read_observation(obs_file, "noise", false);
+  forediff::check_observation(policy, obs, &noise, obs_file.source());
   const int64_t batch = obs.agent_pos.size(0);
-  FOREDIFF_CHECK(obs.agent_pos.size(1) == cfg.n_obs_steps, s.obs, ": agent_pos has ", obs.agent_pos.size(1),
-                 " frames, the policy observes n_obs_steps = ", cfg.n_obs_steps);
-  if (cfg.uses_point_cloud())
-    FOREDIFF_CHECK(obs.point_cloud.size(0) == batch && obs.point_cloud.size(1) == cfg.n_obs_steps, s.obs,
-                   ": point_cloud ", forediff::to_string(obs.point_cloud.shape()), " must be [", batch, ", ",
-                   cfg.n_obs_steps, ", N, C]");
-  if (noise.defined())
-    FOREDIFF_CHECK(noise.shape() == forediff::Shape({batch, cfg.horizon, cfg.action_dim}), s.obs, ": noise ",
-                   forediff::to_string(noise.shape()), " must be [", batch, ", ", cfg.horizon, ", ", cfg.action_dim, "]");
 
   forediff::Generator gen(static_cast<uint64_t>(s.seed));
   std::unique_ptr<forediff::infer::InferencePlan> plan;
@@ -105,8 +93,7 @@ int run(const Settings& s) {
   };
   const auto result = predict();
   // A non-finite action is never written: a robot reading the file would execute it.
-  forediff::check_finite(result.action, s.checkpoint + ": the policy's action");
-  forediff::check_finite(result.action_pred, s.checkpoint + ": the policy's action_pred");
+  forediff::check_policy_output(result, s.checkpoint);
   forediff::SafetensorsWriter writer;
   writer.add("action", result.action);
   writer.add("action_pred", result.action_pred);
