@@ -13,6 +13,9 @@ option(FOREDIFF_BUILD_BENCHMARKS "Build forediff's benchmarks" ${FOREDIFF_IS_TOP
 # The libFuzzer targets (tests/fuzz/) are built with their own clang when one links -fsanitize=fuzzer,
 # and skipped with a message otherwise (cmake/fuzzers.cmake); they need FOREDIFF_BUILD_TESTS.
 option(FOREDIFF_BUILD_FUZZERS "Build the libFuzzer targets and run each briefly in CTest" ${FOREDIFF_IS_TOP_LEVEL})
+# The Python package (python/): skipped with a message where pybind11 or Python's development files are
+# missing.
+option(FOREDIFF_BUILD_PYTHON "Build forediff's Python bindings (pybind11)" ${FOREDIFF_IS_TOP_LEVEL})
 option(FOREDIFF_NATIVE "Compile tools, examples, tests and benchmarks with -march=native" OFF)
 option(FOREDIFF_USE_OPENMP "Use OpenMP when found" ON)
 
@@ -99,4 +102,8 @@ if(FOREDIFF_BUILD_TESTS)
 endif()
 if(FOREDIFF_BUILD_BENCHMARKS)
   add_subdirectory(benchmarks)
+endif()
+# After tests/: its tests use the tools and need enable_testing().
+if(FOREDIFF_BUILD_PYTHON)
+  add_subdirectory(python)
 endif()
