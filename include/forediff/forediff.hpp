@@ -55,4 +55,5 @@
 #include "forediff/models/foresight.hpp"
 #include "forediff/models/normalizer.hpp"
 #include "forediff/models/policy_config.hpp"
+#include "forediff/models/predict_checks.hpp"
 #include "forediff/models/unet1d.hpp"
