@@ -39,6 +39,12 @@ def _as_numpy(value):
     return value.numpy()
 
 
+def _first_frames(value, frames):
+    """Frames [0, frames) of a [B, To, ...] array, as DP3's predict_action takes them (x[:, :To])."""
+    shape = getattr(value, "shape", ())
+    return value[:, :frames] if len(shape) >= 2 and shape[1] > frames else value
+
+
 class DP3Policy:
     """A forediff.Policy behind DP3's policy interface (predict_action, reset, device, dtype, eval, to)."""
 
@@ -63,11 +69,13 @@ class DP3Policy:
         return torch.float32 if torch is not None else np.dtype(np.float32)
 
     def predict_action(self, obs_dict):
-        """obs_dict: {'agent_pos': [B, n_obs_steps, D], 'point_cloud': [B, n_obs_steps, N, C]} (other keys
-        ignored), torch tensors or NumPy arrays. Returns {'action': [B, n_action_steps, A], 'action_pred':
-        [B, horizon, A]}: torch tensors on agent_pos's device and floating dtype when it is a tensor, else
-        float32 NumPy arrays. Each call draws a fresh initial sample from the policy's generator."""
-        obs = {k: _as_numpy(obs_dict[k]) for k in _OBSERVATION_KEYS if k in obs_dict}
+        """obs_dict: {'agent_pos': [B, To, D], 'point_cloud': [B, To, N, C]} (other keys ignored), torch
+        tensors or NumPy arrays; as in DP3, frames beyond the first n_obs_steps are dropped. Returns
+        {'action': [B, n_action_steps, A], 'action_pred': [B, horizon, A]}: torch tensors on agent_pos's
+        device and floating dtype when it is a tensor, else float32 NumPy arrays. Each call draws a fresh
+        initial sample from the policy's generator."""
+        frames = self.n_obs_steps
+        obs = {k: _first_frames(_as_numpy(obs_dict[k]), frames) for k in _OBSERVATION_KEYS if k in obs_dict}
         out = self.policy.predict(obs)
         like = obs_dict.get("agent_pos")
         if not _is_tensor(like):

@@ -28,9 +28,9 @@ sys.path.insert(0, os.path.join(ARGS.source, "tests", "reference"))
 from golden import load_safetensors, save_safetensors  # noqa: E402
 
 POINTS = 32
-TINY_POLICY = {"horizon": 8, "n_obs_steps": 2, "n_action_steps": 4, "encoder_output_dim": 16, "state_mlp_size": [16],
-               "down_dims": [16, 32], "kernel_size": 3, "n_groups": 4, "diffusion_step_embed_dim": 8,
-               "num_inference_steps": 3}
+TINY_POLICY = {"horizon": 8, "n_obs_steps": 2, "n_action_steps": 4, "encoder_output_dim": 16,
+               "state_mlp_size": [16], "down_dims": [16, 32], "kernel_size": 3, "n_groups": 4,
+               "diffusion_step_embed_dim": 8, "num_inference_steps": 3}
 
 
 def scratch(name):
@@ -53,8 +53,8 @@ def train(name, **policy):
               "data": {"num_points": POINTS}}
     with open(scratch(name + ".json"), "w") as f:
         json.dump(config, f)
-    run([ARGS.train, "--config", scratch(name + ".json"), "--data", scratch("demos.zarr"), "--out", scratch(name),
-         "--threads", "1"])
+    run([ARGS.train, "--config", scratch(name + ".json"), "--data", scratch("demos.zarr"),
+         "--out", scratch(name), "--threads", "1"])
     return os.path.join(scratch(name), "checkpoint.safetensors")
 
 
@@ -62,7 +62,8 @@ def setUpModule():
     global FORESIGHT, LOWDIM
     shutil.rmtree(ARGS.scratch, ignore_errors=True)
     os.makedirs(ARGS.scratch)
-    run([ARGS.demos, "--task", "reach", "--episodes", "2", "--points", str(POINTS), "--out", scratch("demos.zarr")])
+    run([ARGS.demos, "--task", "reach", "--episodes", "2", "--points", str(POINTS),
+         "--out", scratch("demos.zarr")])
     FORESIGHT = train("foresight", policy="foresight")
     # A low-dimensional policy with the DDPM sampler, which draws noise at every step.
     LOWDIM = train("lowdim", policy="lowdim", noise_scheduler={"type": "ddpm"})
@@ -135,8 +136,8 @@ class ParityWithForediffInfer(unittest.TestCase):
                      "point_cloud": np.asfortranarray(obs["point_cloud"])}
         strided = np.zeros((2, policy.horizon, policy.action_dim * 2), np.float32)
         strided[:, :, ::2] = noise
-        assert_bitwise_equal(self, policy.predict(converted, noise=strided[:, :, ::2])["action_pred"], reference,
-                             "float64, Fortran-order and strided inputs")
+        got = policy.predict(converted, noise=strided[:, :, ::2])["action_pred"]
+        assert_bitwise_equal(self, got, reference, "float64, Fortran-order and strided inputs")
         policy.threads = 2
         self.assertEqual(policy.threads, 2)
         assert_bitwise_equal(self, policy.predict(obs, noise=noise)["action_pred"], reference, "two threads")
@@ -177,7 +178,8 @@ class ParityWithForediffInfer(unittest.TestCase):
         policy = load(FORESIGHT, weights="bf16")
         self.assertEqual((policy.policy_kind, policy.weights, policy.threads), ("foresight", "bf16", 1))
         self.assertEqual((policy.horizon, policy.n_obs_steps, policy.n_action_steps), (8, 2, 4))
-        self.assertEqual((policy.num_points, policy.point_cloud_channels, policy.num_inference_steps), (POINTS, 6, 3))
+        self.assertEqual((policy.num_points, policy.point_cloud_channels), (POINTS, 6))
+        self.assertEqual(policy.num_inference_steps, 3)
         self.assertEqual(policy.config["down_dims"], [16, 32])
         self.assertEqual(policy.config["action_dim"], policy.action_dim)
         self.assertEqual(policy.config["state_dim"], policy.state_dim)
@@ -201,6 +203,10 @@ class DP3Adapter(unittest.TestCase):
         for key in out:
             self.assertIsInstance(out[key], np.ndarray)
             assert_bitwise_equal(self, out[key], expected[key], key)
+        # Frames beyond n_obs_steps are dropped, as DP3's predict_action drops them.
+        longer = {k: np.concatenate([v, v[:, :1]], axis=1) for k, v in obs.items() if k != "imagin_robot"}
+        again = dp3(FORESIGHT, weights="f32", seed=4).predict_action(longer)
+        assert_bitwise_equal(self, again["action"], expected["action"], "three frames")
         self.assertIs(policy.eval(), policy)
         self.assertIs(policy.to("cuda:0"), policy)
         policy.reset()
@@ -209,7 +215,8 @@ class DP3Adapter(unittest.TestCase):
     def test_numpy_only_never_imports_torch(self):
         code = ("import sys, numpy as np, forediff\n"
                 f"p = forediff.dp3_policy({LOWDIM!r}, threads=1)\n"
-                "out = p.predict_action({'agent_pos': np.zeros((1, p.n_obs_steps, p.policy.state_dim), np.float32)})\n"
+                "ap = np.zeros((1, p.n_obs_steps, p.policy.state_dim), np.float32)\n"
+                "out = p.predict_action({'agent_pos': ap})\n"
                 "assert out['action'].shape == (1, p.n_action_steps, p.action_dim)\n"
                 "assert 'torch' not in sys.modules, 'torch was imported'\n")
         run([sys.executable, "-c", code])
@@ -232,7 +239,8 @@ class DP3Adapter(unittest.TestCase):
         self.assertEqual((policy.device, policy.dtype), (torch.device("cpu"), torch.float32))
         # float64 and non-contiguous inputs: converted in, results in the input's dtype.
         doubles = {"agent_pos": torch.from_numpy(obs["agent_pos"]).double(),
-                   "point_cloud": torch.from_numpy(obs["point_cloud"]).transpose(0, 1).contiguous().transpose(0, 1)}
+                   "point_cloud": torch.from_numpy(obs["point_cloud"]).transpose(0, 1).contiguous()
+                   .transpose(0, 1)}
         again = dp3(FORESIGHT, weights="bf16", seed=1).predict_action(doubles)
         self.assertEqual(again["action"].dtype, torch.float64)
         assert_bitwise_equal(self, again["action"].float().numpy(), expected["action"], "float64 inputs")
@@ -256,7 +264,7 @@ class Errors(unittest.TestCase):
 
     def test_wrong_shapes(self):
         ap, pc = self.obs["agent_pos"], self.obs["point_cloud"]
-        self.expect_error("n_obs_steps", self.predict_with(agent_pos=np.zeros((2, 3, ap.shape[2]), np.float32)))
+        self.expect_error("n_obs_steps", self.predict_with(agent_pos=np.concatenate([ap, ap[:, :1]], axis=1)))
         self.expect_error("state_dim", self.predict_with(agent_pos=ap[:, :, :-1]))
         self.expect_error("expected 3 dimensions", self.predict_with(agent_pos=ap[0]))
         self.expect_error("batch size 0", self.predict_with(agent_pos=ap[:0], point_cloud=pc[:0]))
@@ -282,7 +290,8 @@ class Errors(unittest.TestCase):
         self.expect_error("'point_cloud' holds a non-finite value", self.predict_with(point_cloud=pc))
         self.expect_error("'noise' holds a non-finite value", self.predict_with(noise=noise))
         with np.errstate(over="ignore"):  # float64 beyond float32's range converts to infinity
-            self.expect_error("non-finite", self.predict_with(agent_pos=np.full_like(ap, 1e300, dtype=np.float64)))
+            huge = np.full_like(ap, 1e300, dtype=np.float64)
+            self.expect_error("non-finite", self.predict_with(agent_pos=huge))
 
     def test_missing_keys(self):
         self.expect_error("agent_pos", self.predict_with(agent_pos=None))
@@ -297,7 +306,8 @@ class Errors(unittest.TestCase):
         self.expect_error("expected f32, bf16", lambda: load(FORESIGHT, weights="int4"))
         for weights in ("bf16-amx", "int8-amx", "bf16-avx512", "int8-vnni"):
             if weights not in forediff.supported_weight_types():
-                self.expect_error("which this machine does not offer", lambda: load(FORESIGHT, weights=weights))
+                self.expect_error("which this machine does not offer",
+                                  lambda: load(FORESIGHT, weights=weights))
         self.expect_error("threads", lambda: load(FORESIGHT, threads=-1))
         self.expect_error("seed", lambda: load(FORESIGHT, seed=-1))
         self.expect_error("seed", lambda: self.policy.predict(self.obs, seed=-2))
@@ -306,7 +316,8 @@ class Errors(unittest.TestCase):
         before = self.policy.predict(self.obs, noise=self.noise)["action"]
         self.test_wrong_shapes()
         self.test_non_finite_values()
-        assert_bitwise_equal(self, self.policy.predict(self.obs, noise=self.noise)["action"], before, "after errors")
+        after = self.policy.predict(self.obs, noise=self.noise)["action"]
+        assert_bitwise_equal(self, after, before, "after errors")
 
 
 if __name__ == "__main__":
