@@ -98,6 +98,15 @@ if(FOREDIFF_BUILD_TOOLS)
   set_tests_properties(study_tools_end_to_end PROPERTIES LABELS study_tools)
 endif()
 
+# The deployment example on recorded MetaWorld frames (skipped, exit 77, without the scene files).
+if(FOREDIFF_BUILD_TOOLS AND FOREDIFF_BUILD_EXAMPLES AND TARGET example_control_loop)
+  add_test(NAME example_control_loop_replays_recorded_frames
+    COMMAND ${FOREDIFF_PYTHON} ${CMAKE_CURRENT_SOURCE_DIR}/tools/check_control_loop.py
+            $<TARGET_FILE:forediff-demos> $<TARGET_FILE:forediff-train> $<TARGET_FILE:example_control_loop>
+            ${CMAKE_CURRENT_BINARY_DIR}/control_loop_scratch "${FOREDIFF_METAWORLD_ASSETS}")
+  set_tests_properties(example_control_loop_replays_recorded_frames PROPERTIES SKIP_RETURN_CODE 77 LABELS deploy)
+endif()
+
 add_subdirectory(downstream)
 add_subdirectory(no_openmp)
 include(${PROJECT_SOURCE_DIR}/cmake/fuzzers.cmake)
