@@ -10,6 +10,9 @@
 //
 // Thread safety: predict, set_threads and clear_plans lock one mutex per session; the Python binding
 // calls them with the GIL released, so they never wait for the GIL while holding that mutex.
+//
+// The checkpoint loading, `weights` parsing and `threads` resolution here are also those of
+// forediff.PolicyRunner (runner_binding.cpp).
 #pragma once
 
 #include <atomic>
@@ -23,11 +26,11 @@
 #include <utility>
 #include <vector>
 
-#include "forediff/core/threading.hpp"
 #include "forediff/infer/plan.hpp"
 #include "forediff/infer/weights_mode.hpp"
 #include "forediff/models/checkpoint.hpp"
 #include "forediff/models/predict_checks.hpp"
+#include "thread_setting.hpp"
 
 namespace forediff::python {
 
@@ -44,24 +47,45 @@ struct PredictInputs {
   std::optional<ArrayRef> noise;
 };
 
+// A `weights` argument (infer/weights_mode.hpp): the planned path's weight type, checked to run on this
+// machine (an error names `who`), or nullopt for "zoo", the module forward.
+inline std::optional<infer::WeightType> weights_mode(const std::string& weights, const char* who) {
+  const std::optional<infer::WeightType> planned = infer::planned_weight_type(weights);
+  if (planned) infer::require_weight_type_supported(*planned, who);
+  return planned;
+}
+
+// A policy checkpoint as the bindings load it.
+struct CheckpointPolicy {
+  std::shared_ptr<DiffusionPolicy<float>> policy;
+  std::vector<std::string> unused_tensors;  // tensors no module uses (ignored)
+  int64_t train_num_points = 0;             // the cloud size it was trained on; 0 where it does not say
+};
+
+inline CheckpointPolicy load_checkpoint_policy(const std::string& checkpoint) {
+  const SafetensorsFile file = SafetensorsFile::read(checkpoint);
+  LoadedPolicy<float> loaded = load_policy_checkpoint<float>(file);
+  return {std::move(loaded.policy), std::move(loaded.report.ignored), checkpoint_train_points(file)};
+}
+
 class PolicySession {
  public:
   // threads 0: forediff's default (OMP_NUM_THREADS, else every core), resolved here once.
   PolicySession(const std::string& checkpoint, const std::string& weights, int threads, uint64_t seed)
       : checkpoint_(checkpoint),
         weights_(weights),
-        planned_(infer::planned_weight_type(weights)),
+        planned_(weights_mode(weights, "Policy")),
         generator_(seed) {
-    if (planned_) infer::require_weight_type_supported(*planned_, "Policy");
     threads_ = resolve_threads(threads);
-    const SafetensorsFile file = SafetensorsFile::read(checkpoint);
-    LoadedPolicy<float> loaded = load_policy_checkpoint<float>(file);
+    CheckpointPolicy loaded = load_checkpoint_policy(checkpoint);
     policy_ = std::move(loaded.policy);
-    unused_tensors_ = std::move(loaded.report.ignored);
-    train_num_points_ = checkpoint_train_points(file);
+    unused_tensors_ = std::move(loaded.unused_tensors);
+    train_num_points_ = loaded.train_num_points;
   }
 
   const DiffusionPolicy<float>& policy() const { return *policy_; }
+  // The loaded policy itself, for other parts of the module that run it (forediff.PolicyRunner).
+  std::shared_ptr<const DiffusionPolicy<float>> shared_policy() const { return policy_; }
   const PolicyConfig& config() const { return policy_->config(); }
   const std::string& checkpoint() const { return checkpoint_; }
   const std::string& weights() const { return weights_; }
@@ -134,21 +158,6 @@ class PolicySession {
     Tensor<float> agent_pos, point_cloud, noise;
   };
 
-  // forediff's process-wide thread count (core/threading.hpp) is a plain setting: sessions read and set it
-  // under this lock only. Plans never read it, since they are given their count.
-  static std::mutex& thread_setting_mutex() {
-    static std::mutex m;
-    return m;
-  }
-
-  static int resolve_threads(int threads) {
-    FOREDIFF_CHECK(threads >= 0 && threads <= kMaxThreads, "threads must be in [0, ", kMaxThreads,
-                   "] (0: all cores), got ", threads);
-    if (threads > 0) return threads;
-    std::lock_guard<std::mutex> lock(thread_setting_mutex());
-    return get_num_threads();
-  }
-
   // The staging tensors (and plan) of (batch, points), made on first use; `in` gives the shapes.
   Staging& staging(int64_t batch, int64_t points, const PredictInputs& in) {
     Staging& st = cache_[{batch, points}];
@@ -174,9 +183,7 @@ class PolicySession {
 
   // The module forward reads the process-wide thread count: set it for the call, one session at a time.
   PolicyOutput<float> module_forward(const Observation<float>& obs, const SampleOptions<float>& so) {
-    std::lock_guard<std::mutex> lock(thread_setting_mutex());
-    ThreadCountGuard guard(threads_);
-    return policy_->predict_action(obs, so);
+    return with_thread_count(threads_, [&] { return policy_->predict_action(obs, so); });
   }
 
   std::string checkpoint_, weights_;
