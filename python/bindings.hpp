@@ -3,15 +3,21 @@
 // here, a call in module.cpp and its source in python/CMakeLists.txt.
 #pragma once
 
+#include <optional>
 #include <string>
+#include <vector>
 
 #include <pybind11/numpy.h>
 #include <pybind11/pybind11.h>
+
+#include "forediff/vision/cloud_pipeline.hpp"
 
 namespace forediff::python {
 
 // forediff.Policy (policy_binding.cpp).
 void bind_policy(pybind11::module_& m);
+// forediff.Camera and forediff.CloudPipeline (vision_binding.cpp).
+void bind_vision(pybind11::module_& m);
 
 // A float32, C-contiguous NumPy array: where `value` already is one, the array itself (no copy).
 using FloatArray = pybind11::array_t<float, pybind11::array::c_style | pybind11::array::forcecast>;
@@ -20,5 +26,26 @@ using FloatArray = pybind11::array_t<float, pybind11::array::c_style | pybind11:
 // objects with __array__), converted where they are not float32 C-contiguous. Anything else, integer and
 // boolean arrays included, is a forediff::Error naming `what` (e.g. "obs['agent_pos']") and the dtype.
 FloatArray float_array(const pybind11::handle& value, const std::string& what);
+
+// The shape of an array as Python prints it, e.g. "(2, 3)".
+std::string shape_text(const pybind11::array& a);
+
+// The cameras argument of CloudPipeline.run and PolicyRunner.observe: a forediff.Camera, a sequence of
+// them, or None (no camera). `keep` receives the Camera objects, so that the arrays the frames view stay
+// alive while a call runs without the GIL; it must be destroyed with the GIL held.
+std::vector<vision::CameraFrame> camera_frames(const pybind11::handle& cameras, const std::string& who,
+                                               std::vector<pybind11::object>& keep);
+
+// Cloud options by CloudPipeline's parameter names (num_points, color, crop_min, ...), applied over
+// `base`; an unknown name or a value of the wrong kind is a forediff::Error naming `who`. The C++
+// pipeline checks the values themselves.
+vision::CloudPipelineOptions cloud_options(const pybind11::dict& options, const std::string& who,
+                                           vision::CloudPipelineOptions base = {});
+// The same names back: what cloud_options takes to rebuild `options`.
+pybind11::dict cloud_options_dict(const vision::CloudPipelineOptions& options);
+// The options of `value` where it is a forediff.CloudPipeline, else nullopt.
+std::optional<vision::CloudPipelineOptions> pipeline_options(const pybind11::handle& value);
+// CloudStats as {"measured": [...], "kept": [...], "sampled_from": n, "padded": n}.
+pybind11::dict stats_dict(const vision::CloudStats& stats);
 
 }  // namespace forediff::python

@@ -24,6 +24,12 @@ FloatArray float_array(const py::handle& value, const std::string& what) {
   return FloatArray::ensure(any);
 }
 
+std::string shape_text(const py::array& a) {
+  std::string s = "(";
+  for (py::ssize_t d = 0; d < a.ndim(); ++d) s += (d ? ", " : "") + std::to_string(a.shape(d));
+  return s + (a.ndim() == 1 ? ",)" : ")");
+}
+
 }  // namespace forediff::python
 
 PYBIND11_MODULE(_forediff, m) {
@@ -45,4 +51,5 @@ PYBIND11_MODULE(_forediff, m) {
       "weights='zoo' (the module forward) runs everywhere too.");
 
   forediff::python::bind_policy(m);
+  forediff::python::bind_vision(m);
 }

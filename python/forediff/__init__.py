@@ -7,9 +7,13 @@
 
     policy = forediff.dp3_policy("policy.safetensors")  # DP3's predict_action(obs_dict), torch or NumPy
 
+    camera = forediff.Camera(depth, (fx, fy, cx, cy), camera_to_world, color=rgb)  # NumPy arrays, in place
+    cloud = forediff.CloudPipeline(num_points=512, crop_min=lo, crop_max=hi).run([camera])  # [512, 3]
+
 docs/python.md describes the API, the numeric modes and what is copied.
 """
-from ._forediff import Error, Policy, __version__, supported_weight_types
+from ._forediff import Camera, CloudPipeline, Error, Policy, __version__, supported_weight_types
 from .dp3 import DP3Policy, dp3_policy
 
-__all__ = ["Error", "Policy", "DP3Policy", "dp3_policy", "supported_weight_types", "__version__"]
+__all__ = ["Error", "Policy", "DP3Policy", "dp3_policy", "Camera", "CloudPipeline",
+           "supported_weight_types", "__version__"]
