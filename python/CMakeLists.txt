@@ -23,7 +23,7 @@ message(STATUS "forediff: Python bindings for ${Python3_EXECUTABLE} (pybind11 ${
 set(package_dir ${CMAKE_CURRENT_BINARY_DIR}/forediff)
 # One source per part of the API (bindings.hpp); NO_EXTRAS: no link-time optimisation or stripping.
 pybind11_add_module(_forediff MODULE NO_EXTRAS
-                    module.cpp policy_binding.cpp vision_binding.cpp)
+                    module.cpp policy_binding.cpp vision_binding.cpp runner_binding.cpp)
 target_link_libraries(_forediff PRIVATE forediff::forediff forediff_build_flags)
 target_compile_definitions(_forediff PRIVATE FOREDIFF_VERSION="${PROJECT_VERSION}")
 set_target_properties(_forediff PROPERTIES LIBRARY_OUTPUT_DIRECTORY ${package_dir})

@@ -18,6 +18,8 @@ namespace forediff::python {
 void bind_policy(pybind11::module_& m);
 // forediff.Camera and forediff.CloudPipeline (vision_binding.cpp).
 void bind_vision(pybind11::module_& m);
+// forediff.PolicyRunner (runner_binding.cpp); after bind_policy and bind_vision, whose types it takes.
+void bind_runner(pybind11::module_& m);
 
 // A float32, C-contiguous NumPy array: where `value` already is one, the array itself (no copy).
 using FloatArray = pybind11::array_t<float, pybind11::array::c_style | pybind11::array::forcecast>;

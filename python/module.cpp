@@ -52,4 +52,5 @@ PYBIND11_MODULE(_forediff, m) {
 
   forediff::python::bind_policy(m);
   forediff::python::bind_vision(m);
+  forediff::python::bind_runner(m);
 }
