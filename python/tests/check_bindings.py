@@ -7,63 +7,25 @@ every bad input is a forediff.Error (a ValueError) with forediff's message, neve
     check_bindings.py --source DIR --scratch DIR --infer TOOL --demos TOOL --train TOOL [TestClass ...]
 
 The forediff package must be importable (PYTHONPATH=<build>/python)."""
-import argparse
 import concurrent.futures
-import json
 import os
-import shutil
-import subprocess
 import sys
 import unittest
 
 import numpy as np
 
 import forediff
+import harness
+from harness import POINTS, assert_bitwise_equal, run, scratch, train
 
-parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-for flag in ("--source", "--scratch", "--infer", "--demos", "--train"):
-    parser.add_argument(flag, required=True)
-ARGS, UNITTEST_ARGV = parser.parse_known_args()
-sys.path.insert(0, os.path.join(ARGS.source, "tests", "reference"))
+ARGS, UNITTEST_ARGV = harness.parse_args(__doc__)
 from golden import load_safetensors, save_safetensors  # noqa: E402
-
-POINTS = 32
-TINY_POLICY = {"horizon": 8, "n_obs_steps": 2, "n_action_steps": 4, "encoder_output_dim": 16,
-               "state_mlp_size": [16], "down_dims": [16, 32], "kernel_size": 3, "n_groups": 4,
-               "diffusion_step_embed_dim": 8, "num_inference_steps": 3}
-
-
-def scratch(name):
-    return os.path.join(ARGS.scratch, name)
-
-
-def run(argv):
-    p = subprocess.run(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, universal_newlines=True)
-    if p.returncode != 0:
-        raise AssertionError(f"{' '.join(argv)} exited {p.returncode}:\n{p.stdout}")
-    return p.stdout
-
-
-def train(name, **policy):
-    """A checkpoint of two training steps on the demonstrations (the weights barely move from their
-    initialisation; the normaliser is fitted on the data)."""
-    config = {"policy": dict(TINY_POLICY, **policy),
-              "training": {"seed": 1, "batch_size": 8, "num_epochs": 1, "max_steps": 2, "val_ratio": 0.0,
-                           "checkpoint_every_epochs": 100000, "val_every_epochs": 100000},
-              "data": {"num_points": POINTS}}
-    with open(scratch(name + ".json"), "w") as f:
-        json.dump(config, f)
-    run([ARGS.train, "--config", scratch(name + ".json"), "--data", scratch("demos.zarr"),
-         "--out", scratch(name), "--threads", "1"])
-    return os.path.join(scratch(name), "checkpoint.safetensors")
 
 
 def setUpModule():
     global FORESIGHT, LOWDIM
-    shutil.rmtree(ARGS.scratch, ignore_errors=True)
-    os.makedirs(ARGS.scratch)
-    run([ARGS.demos, "--task", "reach", "--episodes", "2", "--points", str(POINTS),
-         "--out", scratch("demos.zarr")])
+    harness.fresh_scratch()
+    harness.make_demos()
     FORESIGHT = train("foresight", policy="foresight")
     # A low-dimensional policy with the DDPM sampler, which draws noise at every step.
     LOWDIM = train("lowdim", policy="lowdim", noise_scheduler={"type": "ddpm"})
@@ -87,13 +49,6 @@ def observation(policy, batch=2, seed=0):
             (batch, policy.n_obs_steps, POINTS, policy.point_cloud_channels), dtype=np.float32)
     noise = rng.standard_normal((batch, policy.horizon, policy.action_dim), dtype=np.float32)
     return obs, noise
-
-
-def assert_bitwise_equal(test, got, expected, what):
-    test.assertEqual(got.dtype, np.float32, what)
-    test.assertEqual(got.shape, expected.shape, what)
-    test.assertTrue(np.array_equal(got.view(np.uint32), expected.astype(np.float32).view(np.uint32)),
-                    f"{what}: largest difference {np.abs(got - expected).max()}")
 
 
 class ParityWithForediffInfer(unittest.TestCase):
