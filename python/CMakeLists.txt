@@ -49,4 +49,20 @@ if(FOREDIFF_BUILD_TESTS AND FOREDIFF_BUILD_TOOLS)
     set_tests_properties(python.${case} PROPERTIES ENVIRONMENT "PYTHONPATH=${CMAKE_CURRENT_BINARY_DIR}"
                          LABELS python)
   endforeach()
+  # The deployment path (python/tests/check_deploy.py): Camera and CloudPipeline against a NumPy twin,
+  # PolicyRunner against Policy.predict, the error cases, and (MetaWorldClouds) every frame of a MetaWorld
+  # demonstration rebuilt into the environment's cloud. That one needs forediff-demos built with MetaWorld
+  # and the scenes ($FOREDIFF_METAWORLD_ASSETS when it runs, else as configured); without them it prints
+  # why and CTest reports it skipped.
+  foreach(case CameraClouds MetaWorldClouds Runner DeployErrors)
+    add_test(NAME python.${case}
+      COMMAND ${Python3_EXECUTABLE} ${CMAKE_CURRENT_SOURCE_DIR}/tests/check_deploy.py
+              --source ${PROJECT_SOURCE_DIR} --scratch ${CMAKE_CURRENT_BINARY_DIR}/test_scratch/${case}
+              --infer $<TARGET_FILE:forediff-infer> --demos $<TARGET_FILE:forediff-demos>
+              --train $<TARGET_FILE:forediff-train> --metaworld=${FOREDIFF_HAVE_METAWORLD}
+              --metaworld-assets=${FOREDIFF_METAWORLD_ASSETS} ${case})
+    set_tests_properties(python.${case} PROPERTIES ENVIRONMENT "PYTHONPATH=${CMAKE_CURRENT_BINARY_DIR}"
+                         LABELS python)
+  endforeach()
+  set_tests_properties(python.MetaWorldClouds PROPERTIES SKIP_REGULAR_EXPRESSION "MetaWorldClouds skipped: ")
 endif()
