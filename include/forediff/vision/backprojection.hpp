@@ -50,6 +50,31 @@ inline double depth_metres(Pixel p, double metres_per_unit) {
   }
 }
 
+// The voxel key of every pixel of a row (used only where keep is set); returns how many kept points lie
+// outside the key's range. GCC vectorises std::floor only without trapping-math, which this loop does
+// not need (it never reads the floating-point exception flags).
+#if defined(__GNUC__) && !defined(__clang__)
+__attribute__((optimize("no-trapping-math")))
+#endif
+inline int64_t voxel_keys_row(const double* wx, const double* wy, const double* wz, const int64_t* keep,
+                              uint64_t* keys, int w, double voxels_per_metre) {
+  const double lim = double(kVoxelCoordinateLimit);
+  // Clamped into the key's range first (NaN to its low end), so every conversion is defined.
+  auto cell = [lim](double c) {
+    const double lo = c >= -lim ? c : -lim;
+    return int64_t(lo < lim ? lo : lim - 1);
+  };
+  int64_t overflow = 0;
+  for (int u = 0; u < w; ++u) {
+    const double cx = std::floor(wx[u] * voxels_per_metre), cy = std::floor(wy[u] * voxels_per_metre),
+                 cz = std::floor(wz[u] * voxels_per_metre);
+    const bool fits = (cx >= -lim) & (cx < lim) & (cy >= -lim) & (cy < lim) & (cz >= -lim) & (cz < lim);
+    overflow += keep[u] & int64_t(!fits);
+    keys[u] = pack_voxel_key(cell(cx), cell(cy), cell(cz));
+  }
+  return overflow;
+}
+
 // Transforms row v of the frame into world coordinates and marks the pixels kept. r.ray_x holds
 // (u - cx) / fx per column. Written without branches (bitwise & on the tests) so it vectorises.
 template <class Pixel>
@@ -75,7 +100,7 @@ void transform_row(const CameraFrame& f, const Pixel* row, int v, const Backproj
   double* wz = r.wz.data();
   int64_t* keep = r.keep.data();
   uint64_t* keys = r.keys.data();
-  const double inv = s.voxels_per_metre, lim = double(kVoxelCoordinateLimit);
+  const double inv = s.voxels_per_metre;
   int64_t measured = 0, kept = 0, non_finite = 0, overflow = 0;
   for (int u = 0; u < w; ++u) {
     const double z = depth_metres(row[u], scale);
@@ -91,15 +116,7 @@ void transform_row(const CameraFrame& f, const Pixel* row, int v, const Backproj
     kept += valid & inside;
     non_finite += !finite;
   }
-  if (inv > 0) {
-    for (int u = 0; u < w; ++u) {
-      const double cx = std::floor(wx[u] * inv), cy = std::floor(wy[u] * inv), cz = std::floor(wz[u] * inv);
-      const bool fits = (cx >= -lim) & (cx < lim) & (cy >= -lim) & (cy < lim) & (cz >= -lim) & (cz < lim);
-      // A kept point outside the key's range is counted (and reported by the pipeline).
-      overflow += keep[u] & int64_t(!fits);
-      keys[u] = pack_voxel_key(fits ? int64_t(cx) : 0, fits ? int64_t(cy) : 0, fits ? int64_t(cz) : 0);
-    }
-  }
+  if (inv > 0) overflow = voxel_keys_row(wx, wy, wz, keep, keys, w, inv);
   r.measured += measured, r.kept += kept;
   r.voxel_overflow = r.voxel_overflow || overflow > 0;
   if (non_finite > 0 && r.non_finite == 0) {
