@@ -54,6 +54,8 @@ struct ResumeState {
 
   // Writes the state to `path` (atomically).
   void write(const std::string& path) const;
+  // The file's bytes (what write() writes), e.g. to send to other processes.
+  std::vector<uint8_t> serialize() const;
   // Reads a resume file; anything missing, misshapen or unknown is a forediff::Error naming the file and
   // the tensor.
   static ResumeState read(const SafetensorsFile& file);
@@ -117,6 +119,10 @@ class ResumeWriter {
   void write(const std::string& path) {
     metadata_["format"] = kResumeFormat;
     out_.write(path, metadata_);
+  }
+  std::vector<uint8_t> serialize() {
+    metadata_["format"] = kResumeFormat;
+    return out_.serialize(metadata_);
   }
 
  private:
@@ -204,6 +210,12 @@ inline void ResumeState::write(const std::string& path) const {
   detail::ResumeWriter writer;
   visit_fields(*this, writer);
   writer.write(path);
+}
+
+inline std::vector<uint8_t> ResumeState::serialize() const {
+  detail::ResumeWriter writer;
+  visit_fields(*this, writer);
+  return writer.serialize();
 }
 
 inline ResumeState ResumeState::read(const SafetensorsFile& file) {

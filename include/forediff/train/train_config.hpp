@@ -15,6 +15,7 @@
 #include "forediff/models/policy_config.hpp"
 #include "forediff/optim/ema.hpp"
 #include "forediff/optim/lr_schedule.hpp"
+#include "forediff/train/communicator.hpp"
 
 namespace forediff {
 
@@ -45,6 +46,11 @@ struct TrainingOptions {
   // eps and weight decay as above) and its own LR schedule of the same shape: this is its base LR
   // ("distill": {"fake_score_lr": LR}; absent: lr, as SDM's config sets both).
   std::optional<double> distill_fake_score_lr;
+  // Data-parallel training (docs/training.md, "Training on several processes"): each batch's gradient
+  // is the sum of this many groups' (a power of two, at most batch_size), reduced in a fixed order so
+  // that any power-of-two process count up to it gives the same bits. Absent: one backward pass per
+  // batch in one process.
+  std::optional<int64_t> reduction_groups;
   // Extensions beyond DP3's yaml names:
   int64_t val_every_epochs = 1;    // DP3's training.val_every
   int64_t log_every_steps = 100;   // plain progress lines when stdout is not a terminal
@@ -134,6 +140,8 @@ struct TrainConfig {
                       {"val_ratio", t.val_ratio},
                       {"max_train_episodes",
                        t.max_train_episodes ? nlohmann::json(*t.max_train_episodes) : nlohmann::json()},
+                      {"reduction_groups",
+                       t.reduction_groups ? nlohmann::json(*t.reduction_groups) : nlohmann::json()},
                       {"checkpoint_every_epochs", t.checkpoint_every_epochs},
                       {"keep_epoch_checkpoints", t.keep_epoch_checkpoints},
                       {"val_every_epochs", t.val_every_epochs},
@@ -224,7 +232,11 @@ struct TrainConfig {
         FOREDIFF_CHECK(t.val_ratio < 1, "training config: ", k, ": must be in [0, 1), got ", t.val_ratio);
       } else if (n == "max_train_episodes")
         t.max_train_episodes = v.is_null() ? std::nullopt : std::optional<int64_t>(get_int(v, k, 1));
-      else if (n == "checkpoint_every_epochs") t.checkpoint_every_epochs = get_int(v, k, 1);
+      else if (n == "reduction_groups") {
+        t.reduction_groups = v.is_null() ? std::nullopt : std::optional<int64_t>(get_int(v, k, 1));
+        FOREDIFF_CHECK(!t.reduction_groups || is_power_of_two(*t.reduction_groups), "training config: ", k,
+                       ": must be a power of two (1, 2, 4, ...), got ", *t.reduction_groups);
+      } else if (n == "checkpoint_every_epochs") t.checkpoint_every_epochs = get_int(v, k, 1);
       else if (n == "keep_epoch_checkpoints") t.keep_epoch_checkpoints = get_bool(v, k);
       else if (n == "val_every_epochs") t.val_every_epochs = get_int(v, k, 1);
       else if (n == "log_every_steps") t.log_every_steps = get_int(v, k, 1);
@@ -232,9 +244,12 @@ struct TrainConfig {
       else
         fail("training config: ", k,
              ": unknown key (known: seed, batch_size, num_epochs, max_steps, lr, betas, eps, weight_decay, "
-             "lr_scheduler, lr_warmup_steps, grad_clip_norm, ema, val_ratio, max_train_episodes, "
+             "lr_scheduler, lr_warmup_steps, grad_clip_norm, ema, val_ratio, max_train_episodes, reduction_groups, "
              "checkpoint_every_epochs, keep_epoch_checkpoints, val_every_epochs, log_every_steps, distill)");
     }
+    FOREDIFF_CHECK(!t.reduction_groups || *t.reduction_groups <= t.batch_size, "training config: "
+                   "training.reduction_groups: ", t.reduction_groups.value_or(0), " groups need a batch_size of at "
+                   "least as many, got ", t.batch_size);
   }
 
   static void parse_ema(const nlohmann::json& j, TrainingOptions& t) {

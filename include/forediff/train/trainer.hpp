@@ -6,12 +6,16 @@
 // network follows after every step and is saved with the resume state. A policy with the score-distilled
 // generator (sdm) is distilled from its teacher by score_train_step (models/score_distillation.hpp): a
 // second optimiser trains the fake score, and the resume state holds it, its optimiser and the gradients
-// the generator carries between its steps. Its pieces
-// live beside it: the dataset and batches in data/policy_dataset.hpp, the resume file in
-// resume_state.hpp, the JSONL log in train_log.hpp and the progress display in progress.hpp.
+// the generator carries between its steps. With a communicator of several ranks (train/communicator.hpp)
+// it trains data-parallel: rank 0's state goes to every rank at the start, each rank computes its
+// reduction groups of every batch (train/gradient_reduction.hpp), the reduced gradient is applied on
+// every rank alike, and rank 0 alone writes the run folder. Its pieces live beside it: the dataset and
+// batches in data/policy_dataset.hpp, the resume file in resume_state.hpp, the JSONL log in
+// train_log.hpp and the progress display in progress.hpp.
 #pragma once
 
 #include <algorithm>
+#include <chrono>
 #include <cmath>
 #include <csignal>
 #include <filesystem>
@@ -35,6 +39,8 @@
 #include "forediff/optim/ema.hpp"
 #include "forediff/optim/lr_schedule.hpp"
 #include "forediff/optim/optimizer.hpp"
+#include "forediff/train/communicator.hpp"
+#include "forediff/train/gradient_reduction.hpp"
 #include "forediff/train/progress.hpp"
 #include "forediff/train/resume_state.hpp"
 #include "forediff/train/train_config.hpp"
@@ -54,6 +60,9 @@ struct TrainerOptions {
   // inspect or log them; fault-injection tests). Score distillation calls it before the generator's
   // steps only.
   std::function<void(int64_t step, DiffusionPolicy<float>& policy)> after_backward;
+  // The ranks to train across (data-parallel, training.reduction_groups); null: this process alone. Only
+  // rank 0 writes the run folder and the progress; the others need no access to it.
+  Communicator* communicator = nullptr;
 };
 
 struct TrainResult {
@@ -80,7 +89,7 @@ class Trainer {
         data_dir_(std::move(data_dir)),
         run_dir_(std::move(run_dir)),
         opt_(std::move(opt)),
-        progress_(opt_.out, opt_.progress, cfg_.training.log_every_steps) {}
+        progress_(opt_.out, is_root() ? opt_.progress : ProgressMode::kNone, cfg_.training.log_every_steps) {}
 
   std::string checkpoint_path() const { return run_dir_ + "/checkpoint.safetensors"; }
   std::string resume_path() const { return run_dir_ + "/resume.safetensors"; }
@@ -93,13 +102,17 @@ class Trainer {
   const TrainConfig& config() const { return cfg_; }
 
   // Trains in run_dir, which one trainer at a time may use: a second one is refused, naming the first
-  // (io/directory_lock.hpp).
+  // (io/directory_lock.hpp). Across ranks, rank 0 reads the resume state and sends its state to the others.
   TrainResult run(bool resume = false) {
-    std::filesystem::create_directories(run_dir_);
-    const DirectoryLock lock(run_dir_, "train");
+    std::optional<DirectoryLock> lock;
+    if (is_root()) {
+      std::filesystem::create_directories(run_dir_);
+      lock.emplace(run_dir_, "train");
+    }
     setup();
-    if (resume) load_resume();
-    log_.open(log_path(), resume ? std::optional<int64_t>(step_) : std::nullopt);
+    if (resume && is_root()) load_resume();
+    if (distributed()) share_root_state();
+    if (is_root()) log_.open(log_path(), resume ? std::optional<int64_t>(step_) : std::nullopt);
     return loop();
   }
 
@@ -170,6 +183,7 @@ class Trainer {
           score_->fake_score_parameters(),
           AdamWOptions{fake_score_lr(), t.beta1, t.beta2, t.eps, t.weight_decay});
     if (t.ema_enabled) ema_ = std::make_unique<EmaModel<float, DiffusionPolicy<float>>>(*policy_, t.ema);
+    setup_reduction();
     const int64_t n = static_cast<int64_t>(data_.train_windows.size());
     steps_per_epoch_ = (n + t.batch_size - 1) / t.batch_size;  // DP3's loader keeps the last partial batch
     total_steps_ = steps_per_epoch_ * t.num_epochs;
@@ -191,6 +205,31 @@ class Trainer {
   }
 
   bool interrupt_requested() const { return opt_.interrupt_flag && *opt_.interrupt_flag; }
+  // Whether to stop before the next step; across ranks, when any rank was interrupted, so all stop at
+  // the same step.
+  bool stop_requested() {
+    const bool here = interrupt_requested();
+    return distributed() ? opt_.communicator->any(here) : here;
+  }
+
+  bool is_root() const { return !opt_.communicator || opt_.communicator->is_root(); }
+  bool distributed() const { return opt_.communicator && opt_.communicator->size() > 1; }
+
+  // The grouped reduction's checks and buffers (training.reduction_groups).
+  void setup_reduction() {
+    const TrainingOptions& t = cfg_.training;
+    const int ranks = opt_.communicator ? opt_.communicator->size() : 1;
+    FOREDIFF_CHECK(ranks == 1 || t.reduction_groups, "train: ", ranks, " processes need training.reduction_groups "
+                   "(a power of two, at least the process count): the batch's gradient is reduced over those "
+                   "groups in a fixed order, so the result does not depend on the process count");
+    if (!t.reduction_groups) return;
+    FOREDIFF_CHECK(!score_, "train: training.reduction_groups: score distillation (policy sdm) carries gradients "
+                   "between its steps and trains in one process, without reduction groups");
+    FOREDIFF_CHECK(ranks <= *t.reduction_groups, "train: ", ranks, " processes for training.reduction_groups ",
+                   *t.reduction_groups, ": each process needs at least one group");
+    layout_ = FlatGradientLayout(optim_->parameters(), kReducedLossTerms);
+    tree_ = PairwiseTreeSum(layout_.length());
+  }
 
   double fake_score_lr() const { return cfg_.training.distill_fake_score_lr.value_or(cfg_.training.lr); }
 
@@ -227,7 +266,7 @@ class Trainer {
       if (batch_in_epoch_ == 0) order_ = epoch_order(epoch_);
       const int64_t n = static_cast<int64_t>(order_.size());
       while (batch_in_epoch_ < steps_per_epoch_ && step_ < total_steps_) {
-        if (interrupt_requested()) {
+        if (stop_requested()) {
           interrupted = true;
           break;
         }
@@ -259,8 +298,9 @@ class Trainer {
     return res;
   }
 
-  // The validation loss at the current step, logged.
+  // The validation loss at the current step, logged (by rank 0, which alone writes the log).
   void validate() {
+    if (!is_root()) return;
     last_val_ = validation_loss();
     last_val_step_ = step_;
     if (last_val_) log_.write({{"epoch", epoch_}, {"step", step_}, {"val_loss", *last_val_}});
@@ -268,6 +308,7 @@ class Trainer {
 
   double train_step(const int64_t* idx, int64_t m) {
     if (score_) return score_train_step(idx, m);
+    if (cfg_.training.reduction_groups) return grouped_train_step(idx, m);
     const TrainingOptions& t = cfg_.training;
     if (opt_.before_step) opt_.before_step(step_, *policy_);
     const PolicyBatch<float> batch = policy_batch(gather_batch(data_, data_.train_windows, idx, m));
@@ -281,23 +322,99 @@ class Trainer {
       stop_non_finite(detail::concat_message("the loss is ", loss));
     terms.loss.backward();
     if (opt_.after_backward) opt_.after_backward(step_, *policy_);
+    apply_step(loss,
+               {{"loss", loss},
+                {"diffusion_loss", terms.diffusion_loss},
+                {"consistency_loss", terms.consistency_loss},
+                {"beta", terms.beta},
+                {"lr", lr}},
+               {0, 0, static_cast<double>(terms.loss.value().item()), static_cast<double>(terms.diffusion_loss),
+                static_cast<double>(terms.consistency_loss), terms.beta, lr});
+    return loss;
+  }
+
+  // The step's end, whichever way its gradients were formed: clipping, checks and AdamW, the distillation
+  // target and the EMA, the log line (`line` plus the counters, the gradient norm and the EMA decay) and
+  // the progress (`report` with the counters filled in). With `started`, the line adds the seconds since.
+  void apply_step(double loss, nlohmann::json line, StepReport report,
+                  const std::chrono::steady_clock::time_point* started = nullptr) {
     const std::optional<double> grad_norm = clip_check_and_step(*optim_, loss, "");
     if (distill_) distill_->update_target(*policy_);
     if (ema_) ema_->step(*policy_);
-    nlohmann::json line{{"step", step_},
-                        {"epoch", epoch_},
-                        {"loss", loss},
-                        {"diffusion_loss", terms.diffusion_loss},
-                        {"consistency_loss", terms.consistency_loss},
-                        {"beta", terms.beta},
-                        {"lr", lr}};
+    line["step"] = step_;
+    line["epoch"] = epoch_;
     if (grad_norm) line["grad_norm"] = *grad_norm;
     if (ema_) line["ema_decay"] = ema_->decay();
-    log_.write(line);
+    if (started) line["step_seconds"] = std::chrono::duration<double>(std::chrono::steady_clock::now() - *started).count();
+    if (is_root()) log_.write(line);
     ++step_;
-    progress_.step({step_, epoch_, static_cast<double>(terms.loss.value().item()),
-                    static_cast<double>(terms.diffusion_loss), static_cast<double>(terms.consistency_loss),
-                    terms.beta, lr});
+    report.step = step_;
+    report.epoch = epoch_;
+    progress_.step(report);
+  }
+
+  // The loss terms the reduction sums beside the gradient: the loss, L_diff and L_cons.
+  static constexpr size_t kReducedLossTerms = 3;
+
+  // A step with training.reduction_groups (train/gradient_reduction.hpp): this rank's groups of the batch
+  // `idx`, each a forward and backward pass on its samples, summed with the other ranks' in the fixed
+  // tree. Every group draws its noise from its own generator, seeded by one draw of the training
+  // generator per step, so a group draws the same on whichever rank computes it. The log line adds the
+  // seconds the step and its allreduce took.
+  double grouped_train_step(const int64_t* idx, int64_t m) {
+    using Clock = std::chrono::steady_clock;
+    const auto start = Clock::now();
+    const TrainingOptions& t = cfg_.training;
+    if (opt_.before_step) opt_.before_step(step_, *policy_);
+    const double lr = schedule_.lr(t.lr, step_);
+    optim_->set_lr(lr);
+    NamedParameters<float> params = optim_->parameters();
+    const int64_t groups = *t.reduction_groups;
+    const auto [first, last] = rank_reduction_groups(opt_.communicator ? opt_.communicator->rank() : 0,
+                                                     opt_.communicator ? opt_.communicator->size() : 1, groups);
+    const uint64_t step_seed = train_gen_.next_u64();
+    double beta = 0;
+    tree_.reset();
+    for (int64_t g = first; g < last; ++g) {
+      std::vector<double>& leaf = tree_.next_leaf();
+      const int64_t begin = reduction_group_begin(g, m, groups), end = reduction_group_begin(g + 1, m, groups);
+      if (end > begin) {
+        policy_->zero_grad();
+        Generator gen(step_seed + 0x9E3779B97F4A7C15ULL * static_cast<uint64_t>(g + 1));
+        const PolicyBatch<float> batch =
+            policy_batch(gather_batch(data_, data_.train_windows, idx + begin, end - begin));
+        LossTerms<float> terms = loss_of(batch, gen);
+        // A non-finite loss is found in the reduced sum, by every rank alike.
+        terms.loss.backward();
+        const double weight = static_cast<double>(end - begin) / static_cast<double>(m);
+        layout_.write_leaf(params, weight, leaf);
+        double* extras = leaf.data() + layout_.extras_offset();
+        extras[0] = weight * static_cast<double>(terms.loss.value().item());
+        extras[1] = weight * static_cast<double>(terms.diffusion_loss);
+        extras[2] = weight * static_cast<double>(terms.consistency_loss);
+        beta = terms.beta;
+      }
+      tree_.push();
+    }
+    std::vector<double>& sum = tree_.sum();
+    const auto reduce_start = Clock::now();
+    if (opt_.communicator) opt_.communicator->allreduce_sum(sum.data(), sum.size());
+    const double allreduce_seconds = std::chrono::duration<double>(Clock::now() - reduce_start).count();
+    const double* extras = sum.data() + layout_.extras_offset();
+    const double loss = extras[0], diffusion_loss = extras[1], consistency_loss = extras[2];
+    if (!std::isfinite(loss) || !std::isfinite(diffusion_loss) || !std::isfinite(consistency_loss))
+      stop_non_finite(detail::concat_message("the loss is ", loss));
+    layout_.read_gradients(sum, params);
+    if (opt_.after_backward) opt_.after_backward(step_, *policy_);
+    // Rank 0 computes group 0, which is never empty: its beta is the step's.
+    apply_step(loss,
+               {{"loss", loss},
+                {"diffusion_loss", diffusion_loss},
+                {"consistency_loss", consistency_loss},
+                {"beta", beta},
+                {"lr", lr},
+                {"allreduce_seconds", allreduce_seconds}},
+               {0, 0, loss, diffusion_loss, consistency_loss, beta, lr}, &start);
     return loss;
   }
 
@@ -383,6 +500,25 @@ class Trainer {
   // The resume state and the checkpoint; a periodic or final save (not an interruption's, which falls
   // inside an epoch) also keeps checkpoint_epoch_<E> where the config asks for it.
   void save(bool periodic = true) {
+    if (!is_root()) return;
+    snapshot().write(resume_path());
+    std::map<std::string, std::string> provenance{{"train_step", std::to_string(step_)},
+                                                  {"train_epoch", std::to_string(epoch_)}};
+
+    // The cloud sizes the policy was trained on and is to be evaluated on (docs/checkpoint_format.md).
+    if (data_.buffer.has("point_cloud")) {
+      provenance["train_num_points"] = std::to_string(data_.buffer["point_cloud"].size(1));
+      if (cfg_.evaluation.num_points) provenance["eval_num_points"] = std::to_string(*cfg_.evaluation.num_points);
+    }
+    save_policy_checkpoint(checkpoint_path(), ema_policy(), provenance);
+    if (periodic && cfg_.training.keep_epoch_checkpoints)
+      save_policy_checkpoint(run_dir_ + "/checkpoint_epoch_" + std::to_string(epoch_) + ".safetensors", ema_policy(),
+                             provenance);
+    last_saved_step_ = step_;
+  }
+
+  // Everything the run continues from (resume_state.hpp).
+  ResumeState snapshot() const {
     ResumeState state;
     state.model = policy_->full_state_dict();
     state.optimizer = optim_->state();
@@ -401,28 +537,32 @@ class Trainer {
     state.sampler_order = order_;
     state.policy_config = cfg_.policy.to_json().dump();
     state.train_config = cfg_.to_json().dump();
-    state.write(resume_path());
-    std::map<std::string, std::string> provenance{{"train_step", std::to_string(step_)},
-                                                  {"train_epoch", std::to_string(epoch_)}};
-    // The cloud sizes the policy was trained on and is to be evaluated on (docs/checkpoint_format.md).
-    if (data_.buffer.has("point_cloud")) {
-      provenance["train_num_points"] = std::to_string(data_.buffer["point_cloud"].size(1));
-      if (cfg_.evaluation.num_points) provenance["eval_num_points"] = std::to_string(*cfg_.evaluation.num_points);
-    }
-    save_policy_checkpoint(checkpoint_path(), ema_policy(), provenance);
-    if (periodic && cfg_.training.keep_epoch_checkpoints)
-      save_policy_checkpoint(run_dir_ + "/checkpoint_epoch_" + std::to_string(epoch_) + ".safetensors", ema_policy(),
-                             provenance);
-    last_saved_step_ = step_;
+    return state;
   }
 
   void load_resume() {
     FOREDIFF_CHECK(std::filesystem::exists(resume_path()), "train: --resume: no resume state '", resume_path(), "'");
-    const ResumeState state = ResumeState::read(SafetensorsFile::read(resume_path()));
-    FOREDIFF_CHECK(parse_json_text(state.policy_config, "train: --resume: the policy configuration") ==
+    restore(ResumeState::read(SafetensorsFile::read(resume_path())), resume_path());
+    last_saved_step_ = step_;
+  }
+
+  // Rank 0's state (a fresh start's or the resumed one) on every rank, in the resume file's layout.
+  void share_root_state() {
+    std::vector<uint8_t> bytes;
+    if (is_root()) bytes = snapshot().serialize();
+    opt_.communicator->broadcast(bytes, 0);
+    if (!is_root()) {
+      const std::string source = "rank 0's training state";
+      restore(ResumeState::read(SafetensorsFile::parse(std::move(bytes), source)), source);
+    }
+  }
+
+  // Continues from `state`; `source` names where it came from in errors.
+  void restore(const ResumeState& state, const std::string& source) {
+    FOREDIFF_CHECK(parse_json_text(state.policy_config, "train: " + source + ": the policy configuration") ==
                        cfg_.policy.to_json(),
-                   "train: --resume: the policy configuration differs from the one the run in '", run_dir_,
-                   "' was started with: ", state.policy_config);
+                   "train: ", source, ": the policy configuration differs from this run's (",
+                   cfg_.policy.to_json().dump(), "): ", state.policy_config);
     try {
       // full_state_dict's layout: the modules' tensors, and the normaliser's under "normalizer.".
       StateDict<float> modules, normalizer;
@@ -439,25 +579,24 @@ class Trainer {
         load_carried_gradients(state.carried_grad);
       }
     } catch (const Error& e) {
-      fail(resume_path(), ": ", e.what());
+      fail(source, ": ", e.what());
     }
     train_gen_.set_state(state.train_rng);
     step_ = state.step;
     epoch_ = state.epoch;
     batch_in_epoch_ = state.batch_in_epoch;
     FOREDIFF_CHECK(step_ >= 0 && epoch_ >= 0 && batch_in_epoch_ >= 0 && batch_in_epoch_ <= steps_per_epoch_,
-                   resume_path(), ": invalid counters (step ", step_, ", epoch ", epoch_, ", batch ", batch_in_epoch_,
+                   source, ": invalid counters (step ", step_, ", epoch ", epoch_, ", batch ", batch_in_epoch_,
                    ")");
     if (batch_in_epoch_ > 0) {
       const size_t windows = data_.train_windows.size();
-      FOREDIFF_CHECK(state.sampler_order.size() == windows, resume_path(),
+      FOREDIFF_CHECK(state.sampler_order.size() == windows, source,
                      ": the sampler order does not match the dataset's ", windows, " training windows");
       for (int64_t i : state.sampler_order)
-        FOREDIFF_CHECK(i >= 0 && i < static_cast<int64_t>(windows), resume_path(),
+        FOREDIFF_CHECK(i >= 0 && i < static_cast<int64_t>(windows), source,
                        ": sampler order holds an index out of range");
       order_ = state.sampler_order;
     }
-    last_saved_step_ = step_;
   }
 
   // The generator's gradients as saved (those without an entry had none).
@@ -495,6 +634,8 @@ class Trainer {
   int64_t step_ = 0, epoch_ = 0, batch_in_epoch_ = 0, last_saved_step_ = -1;
   int64_t last_val_step_ = -1;
   std::optional<double> last_val_;
+  FlatGradientLayout layout_;  // with training.reduction_groups
+  PairwiseTreeSum tree_;
 };
 
 }  // namespace forediff
