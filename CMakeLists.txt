@@ -73,10 +73,15 @@ endif()
 
 # Optional MetaWorld component (forediff::metaworld) when MuJoCo and EGL are found.
 include(cmake/metaworld.cmake)
+# Optional MPI component (forediff::mpi) when MPI is found.
+include(cmake/mpi.cmake)
 
 # ---- install and package config ----
 install(DIRECTORY include/ DESTINATION ${CMAKE_INSTALL_INCLUDEDIR})
 install(TARGETS forediff EXPORT forediffTargets)
+if(FOREDIFF_HAVE_MPI)
+  install(TARGETS forediff_mpi EXPORT forediffTargets)
+endif()
 install(EXPORT forediffTargets NAMESPACE forediff:: DESTINATION ${CMAKE_INSTALL_LIBDIR}/cmake/forediff)
 include(CMakePackageConfigHelpers)
 configure_package_config_file(cmake/forediffConfig.cmake.in

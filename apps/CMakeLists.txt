@@ -11,6 +11,10 @@ foreach(src ${FOREDIFF_TOOL_SOURCES})
   install(TARGETS ${tool} RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})
   list(APPEND tools ${tool})
 endforeach()
+# forediff-train runs as one rank of an MPI job where MPI is found (cmake/mpi.cmake).
+if(FOREDIFF_HAVE_MPI)
+  target_link_libraries(forediff-train PRIVATE forediff::mpi)
+endif()
 # For the tests that run the tools (tests/CMakeLists.txt).
 set(FOREDIFF_TOOL_TARGETS ${tools} PARENT_SCOPE)
 set(FOREDIFF_TOOLS_DIR ${CMAKE_CURRENT_BINARY_DIR} PARENT_SCOPE)

@@ -1,9 +1,12 @@
 // forediff-train: trains a DP3 / ForeDiffusion policy on a DP3 zarr dataset (docs/training.md). Writes
 // RUN_DIR/checkpoint.safetensors (the EMA policy), RUN_DIR/resume.safetensors and RUN_DIR/log.jsonl.
 // Errors follow the tools' contract (cli/run_tool.hpp); Ctrl-C saves a resumable state and exits 130.
+// Built with MPI (cmake/mpi.cmake) and started by mpirun or srun, it is one rank of a data-parallel run
+// (docs/training.md, "Training on several processes").
 #include <unistd.h>
 
 #include <csignal>
+#include <memory>
 #include <string>
 
 #include <nlohmann/json.hpp>
@@ -12,6 +15,9 @@
 #include "cli/threads_option.hpp"
 #include "forediff/io/json.hpp"
 #include "forediff/train/trainer.hpp"
+#ifdef FOREDIFF_HAVE_MPI
+#include "forediff/train/mpi_communicator.hpp"
+#endif
 
 namespace {
 
@@ -23,6 +29,12 @@ const char* kAbout =
 // The process's only signal state: SIGINT sets it, the trainer polls it between steps.
 volatile std::sig_atomic_t g_interrupted = 0;
 void on_sigint(int) { g_interrupted = 1; }
+
+#ifdef FOREDIFF_HAVE_MPI
+// The job's communicator when an MPI launcher started this process; it outlives run() so that main can
+// end the whole job when this rank fails.
+std::unique_ptr<forediff::MpiCommunicator> g_mpi;
+#endif
 
 struct Settings {
   std::string config, data, out;
@@ -55,6 +67,14 @@ int run(const Settings& s) {
   options.progress = isatty(STDOUT_FILENO) ? forediff::ProgressMode::kBar : forediff::ProgressMode::kPlain;
   options.interrupt_flag = &g_interrupted;
   std::signal(SIGINT, on_sigint);
+#ifdef FOREDIFF_HAVE_MPI
+  if (forediff::launched_by_mpi()) {
+    g_mpi = std::make_unique<forediff::MpiCommunicator>();
+    options.communicator = g_mpi.get();
+    // mpirun and SLURM pass Ctrl-C and a job's cancellation on to the ranks as SIGTERM.
+    std::signal(SIGTERM, on_sigint);
+  }
+#endif
   forediff::Trainer trainer(config, s.data, s.out, options);
   return trainer.run(s.resume).interrupted ? 130 : 0;
 }
@@ -62,5 +82,12 @@ int run(const Settings& s) {
 }  // namespace
 
 int main(int argc, char** argv) {
-  return forediff::cli::run_tool("forediff-train", kAbout, argc, argv, declare_options, run);
+  const int status = forediff::cli::run_tool("forediff-train", kAbout, argc, argv, declare_options, run);
+#ifdef FOREDIFF_HAVE_MPI
+  // A failed rank ends every rank of the job (the others may be waiting for it in a collective); rank 0
+  // writes every file atomically, so the last checkpoint saved stays whole.
+  if (g_mpi && g_mpi->size() > 1 && status != 0 && status != 130) g_mpi->abort(status);
+  g_mpi.reset();
+#endif
+  return status;
 }

@@ -107,6 +107,7 @@ if(FOREDIFF_BUILD_TOOLS AND FOREDIFF_BUILD_EXAMPLES AND TARGET example_control_l
   set_tests_properties(example_control_loop_replays_recorded_frames PROPERTIES SKIP_RETURN_CODE 77 LABELS deploy)
 endif()
 
+add_subdirectory(mpi)
 add_subdirectory(downstream)
 add_subdirectory(no_openmp)
 include(${PROJECT_SOURCE_DIR}/cmake/fuzzers.cmake)

@@ -1,0 +1,183 @@
+// forediff-train as an MPI job (mpirun -n K): with training.reduction_groups the run does not depend on
+// K: 2 and 4 ranks write checkpoints and resume states bitwise identical to one plain process's, and a
+// run resumed with another K continues bit for bit. A failing rank ends the job and leaves the last
+// checkpoint whole; a process count that is not a power of two, or several ranks without reduction
+// groups, are refused with the reason.
+#include <gtest/gtest.h>
+
+#include <cstdlib>
+#include <fstream>
+#include <iterator>
+#include <string>
+#include <vector>
+
+#include <nlohmann/json.hpp>
+
+#include "scratch_dir.hpp"
+#include "synthetic_dataset.hpp"
+#include "tool_runner.hpp"
+
+namespace {
+
+const std::string kTool = forediff_test::tool_path("forediff-train");
+
+// The launcher with what it needs here: Open MPI refuses root (CI's user) without the two variables and
+// more ranks than cores without --oversubscribe.
+std::string mpirun(int ranks) {
+  static const std::string version = forediff_test::run_command(std::string(FOREDIFF_MPIEXEC) + " --version 2>&1").output;
+  static const bool open_mpi =
+      version.find("Open MPI") != std::string::npos || version.find("OpenRTE") != std::string::npos;
+  return "OMPI_ALLOW_RUN_AS_ROOT=1 OMPI_ALLOW_RUN_AS_ROOT_CONFIRM=1 " + std::string(FOREDIFF_MPIEXEC) +
+         (open_mpi ? " --oversubscribe" : "") + " -n " + std::to_string(ranks) + " ";
+}
+
+nlohmann::json config(const std::string& policy, int64_t max_steps) {
+  return {{"policy",
+           {{"policy", policy},
+            {"horizon", 8},
+            {"n_obs_steps", 2},
+            {"n_action_steps", 4},
+            {"encoder_output_dim", 16},
+            {"state_mlp_size", {16}},
+            {"down_dims", {16, 32}},
+            {"kernel_size", 3},
+            {"n_groups", 4},
+            {"diffusion_step_embed_dim", 8}}},
+          {"training",
+           {{"seed", 5},
+            {"batch_size", 12},
+            {"num_epochs", 1000},
+            {"max_steps", max_steps},
+            {"lr", 1e-3},
+            {"lr_scheduler", "constant"},
+            {"lr_warmup_steps", 2},
+            {"grad_clip_norm", 1.0},
+            {"reduction_groups", 4},
+            {"val_ratio", 0.25},
+            {"checkpoint_every_epochs", 1000},
+            {"val_every_epochs", 1000}}},
+          {"data", {{"num_points", 16}}}};
+}
+
+std::string write_config(const forediff_test::ScratchDir& dir, const std::string& name, const nlohmann::json& j) {
+  const std::string path = dir / name;
+  std::ofstream(path) << j.dump();
+  return path;
+}
+
+std::string file_bytes(const std::string& path) {
+  std::ifstream in(path, std::ios::binary);
+  EXPECT_TRUE(in.good()) << path;
+  return std::string((std::istreambuf_iterator<char>(in)), std::istreambuf_iterator<char>());
+}
+
+// The log's training lines without the timings, which alone may differ between runs.
+std::vector<nlohmann::json> training_lines(const std::string& path) {
+  std::vector<nlohmann::json> out;
+  std::ifstream in(path);
+  for (std::string line; std::getline(in, line);) {
+    nlohmann::json j = nlohmann::json::parse(line);
+    if (!j.contains("loss")) continue;
+    EXPECT_TRUE(j.contains("allreduce_seconds") && j.contains("step_seconds")) << line;
+    j.erase("allreduce_seconds");
+    j.erase("step_seconds");
+    out.push_back(j);
+  }
+  return out;
+}
+
+std::string train_args(const std::string& cfg, const std::string& data, const std::string& run) {
+  return kTool + " --config " + cfg + " --data " + data + " --out " + run + " --threads 1";
+}
+
+void expect_same_run(const std::string& a, const std::string& b) {
+  EXPECT_EQ(file_bytes(a + "/checkpoint.safetensors"), file_bytes(b + "/checkpoint.safetensors")) << a << " vs " << b;
+  EXPECT_EQ(file_bytes(a + "/resume.safetensors"), file_bytes(b + "/resume.safetensors")) << a << " vs " << b;
+  EXPECT_EQ(training_lines(a + "/log.jsonl"), training_lines(b + "/log.jsonl")) << a << " vs " << b;
+}
+
+TEST(MpiTrain, TwoAndFourRanksMatchOneProcessBitwise) {
+  const forediff_test::ScratchDir dir("mpi_train_k");
+  const std::string data = dir / "data.zarr";
+  forediff_test::write_circle_dataset(data, 4, 24);
+  // 54 training windows in batches of 12: the epoch's last batch (6) splits 2, 2, 1, 1 over the groups.
+  const std::string cfg = write_config(dir, "train.json", config("dp3", 7));
+  const auto alone = forediff_test::run_command(train_args(cfg, data, dir / "alone") + " 2>&1");
+  ASSERT_EQ(alone.status, 0) << alone.output;
+  for (int k : {2, 4}) {
+    const std::string run = dir / ("k" + std::to_string(k));
+    const auto r = forediff_test::run_command(mpirun(k) + train_args(cfg, data, run) + " 2>&1");
+    ASSERT_EQ(r.status, 0) << r.output;
+    EXPECT_NE(r.output.find("finished: 7 steps"), std::string::npos) << r.output;
+    expect_same_run(dir / "alone", run);
+  }
+}
+
+// A ForeDiffusion run (foresight loss, EMA) of 6 steps on 4 ranks against 3 steps on 2 ranks resumed for
+// 3 more on 4, and 3 steps in one process resumed on 2 ranks.
+TEST(MpiTrain, ResumeWithAnotherRankCountContinuesBitwise) {
+  const forediff_test::ScratchDir dir("mpi_train_resume");
+  const std::string data = dir / "data.zarr";
+  forediff_test::write_circle_dataset(data, 4, 24);
+  const std::string full = write_config(dir, "full.json", config("foresight", 6));
+  const std::string half = write_config(dir, "half.json", config("foresight", 3));
+  auto r = forediff_test::run_command(mpirun(4) + train_args(full, data, dir / "straight") + " 2>&1");
+  ASSERT_EQ(r.status, 0) << r.output;
+  r = forediff_test::run_command(mpirun(2) + train_args(half, data, dir / "resumed") + " 2>&1");
+  ASSERT_EQ(r.status, 0) << r.output;
+  r = forediff_test::run_command(mpirun(4) + train_args(full, data, dir / "resumed") + " --resume 2>&1");
+  ASSERT_EQ(r.status, 0) << r.output;
+  EXPECT_NE(r.output.find("finished: 6 steps"), std::string::npos) << r.output;
+  expect_same_run(dir / "straight", dir / "resumed");
+  r = forediff_test::run_command(train_args(half, data, dir / "from_one") + " 2>&1");
+  ASSERT_EQ(r.status, 0) << r.output;
+  r = forediff_test::run_command(mpirun(2) + train_args(full, data, dir / "from_one") + " --resume 2>&1");
+  ASSERT_EQ(r.status, 0) << r.output;
+  expect_same_run(dir / "straight", dir / "from_one");
+}
+
+// Rank 1 cannot read its dataset while resuming: the job ends with the error, and the run folder keeps the
+// checkpoint and resume state of the last good run.
+TEST(MpiTrain, AFailingRankEndsTheJobAndKeepsTheLastCheckpoint) {
+  const forediff_test::ScratchDir dir("mpi_train_fail");
+  const std::string data = dir / "data.zarr", run = dir / "run";
+  forediff_test::write_circle_dataset(data, 4, 24);
+  const std::string cfg = write_config(dir, "train.json", config("dp3", 2));
+  auto r = forediff_test::run_command(mpirun(2) + train_args(cfg, data, run) + " 2>&1");
+  ASSERT_EQ(r.status, 0) << r.output;
+  const std::string checkpoint = file_bytes(run + "/checkpoint.safetensors");
+  const std::string resume = file_bytes(run + "/resume.safetensors");
+  const std::string longer = write_config(dir, "longer.json", config("dp3", 4));
+  r = forediff_test::run_command(mpirun(1) + train_args(longer, data, run) + " --resume : -n 1 " +
+                                 train_args(longer, dir / "absent.zarr", run) + " --resume 2>&1");
+  EXPECT_NE(r.status, 0) << r.output;
+  EXPECT_NE(r.output.find("forediff-train: error: "), std::string::npos) << r.output;
+  EXPECT_NE(r.output.find("absent.zarr"), std::string::npos) << r.output;
+  EXPECT_EQ(file_bytes(run + "/checkpoint.safetensors"), checkpoint);
+  EXPECT_EQ(file_bytes(run + "/resume.safetensors"), resume);
+}
+
+TEST(MpiTrain, RefusesWhatCannotBeDeterministic) {
+  const forediff_test::ScratchDir dir("mpi_train_refused");
+  const std::string data = dir / "data.zarr";
+  forediff_test::write_circle_dataset(data, 4, 24);
+  const std::string cfg = write_config(dir, "train.json", config("dp3", 2));
+  auto r = forediff_test::run_command(mpirun(3) + train_args(cfg, data, dir / "three") + " 2>&1");
+  EXPECT_NE(r.status, 0) << r.output;
+  EXPECT_NE(r.output.find("3 processes; the deterministic reduction needs a power of two"), std::string::npos)
+      << r.output;
+  nlohmann::json ungrouped = config("dp3", 2);
+  ungrouped["training"].erase("reduction_groups");
+  const std::string plain = write_config(dir, "plain.json", ungrouped);
+  r = forediff_test::run_command(mpirun(2) + train_args(plain, data, dir / "plain") + " 2>&1");
+  EXPECT_NE(r.status, 0) << r.output;
+  EXPECT_NE(r.output.find("2 processes need training.reduction_groups"), std::string::npos) << r.output;
+  nlohmann::json few = config("dp3", 2);
+  few["training"]["reduction_groups"] = 2;
+  const std::string two_groups = write_config(dir, "two_groups.json", few);
+  r = forediff_test::run_command(mpirun(4) + train_args(two_groups, data, dir / "few") + " 2>&1");
+  EXPECT_NE(r.status, 0) << r.output;
+  EXPECT_NE(r.output.find("4 processes for training.reduction_groups 2"), std::string::npos) << r.output;
+}
+
+}  // namespace
