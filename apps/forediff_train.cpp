@@ -71,6 +71,9 @@ int run(const Settings& s) {
   if (forediff::launched_by_mpi()) {
     g_mpi = std::make_unique<forediff::MpiCommunicator>();
     options.communicator = g_mpi.get();
+    // Launchers give the ranks a terminal of their own (Open MPI a pseudo-terminal) whatever the job's
+    // output goes to, so isatty says nothing about it: plain lines.
+    options.progress = forediff::ProgressMode::kPlain;
     // mpirun and SLURM pass Ctrl-C and a job's cancellation on to the ranks as SIGTERM.
     std::signal(SIGTERM, on_sigint);
   }

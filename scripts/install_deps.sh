@@ -5,7 +5,8 @@
 #                                     standard library (the job's final table)
 #   scripts/install_deps.sh --tests   that, plus what the tests compare against and build with: GoogleTest,
 #                                     Google Benchmark, PyTorch, NumPy, zarr, dill, clang (fuzz targets,
-#                                     sanitizers), pybind11 (the Python bindings)
+#                                     sanitizers), pybind11 (the Python bindings), Open MPI (the MPI
+#                                     tests of data-parallel training)
 # Safe to run repeatedly; runs `apt-get update` only when something must be installed.
 set -euo pipefail
 
@@ -27,6 +28,8 @@ case "${1:-}" in
       clang-14 libclang-rt-14-dev
       # the Python bindings (python/)
       python3-dev pybind11-dev python3-pybind11
+      # data-parallel training (forediff::mpi) and its tests under mpirun
+      libopenmpi-dev openmpi-bin
     )
     ;;
   *)

@@ -1,18 +1,25 @@
 // forediff-train as an MPI job (mpirun -n K): with training.reduction_groups the run does not depend on
 // K: 2 and 4 ranks write checkpoints and resume states bitwise identical to one plain process's, and a
 // run resumed with another K continues bit for bit. A failing rank ends the job and leaves the last
-// checkpoint whole; a process count that is not a power of two, or several ranks without reduction
-// groups, are refused with the reason.
+// checkpoint whole; Ctrl-C on mpirun stops every rank with a resumable state; a process count that is
+// not a power of two, or several ranks without reduction groups, are refused with the reason.
+#include <sys/wait.h>
+#include <unistd.h>
+
 #include <gtest/gtest.h>
 
+#include <chrono>
+#include <csignal>
 #include <cstdlib>
 #include <fstream>
 #include <iterator>
 #include <string>
+#include <thread>
 #include <vector>
 
 #include <nlohmann/json.hpp>
 
+#include "forediff/io/safetensors.hpp"
 #include "scratch_dir.hpp"
 #include "synthetic_dataset.hpp"
 #include "tool_runner.hpp"
@@ -155,6 +162,47 @@ TEST(MpiTrain, AFailingRankEndsTheJobAndKeepsTheLastCheckpoint) {
   EXPECT_NE(r.output.find("absent.zarr"), std::string::npos) << r.output;
   EXPECT_EQ(file_bytes(run + "/checkpoint.safetensors"), checkpoint);
   EXPECT_EQ(file_bytes(run + "/resume.safetensors"), resume);
+}
+
+size_t count_lines(const std::string& path) {
+  std::ifstream in(path);
+  size_t n = 0;
+  for (std::string line; std::getline(in, line);) ++n;
+  return n;
+}
+
+// SIGINT to mpirun (what Ctrl-C sends it) reaches every rank; they stop at the same step, rank 0 saves the
+// resumable state, and a resume on another rank count finishes.
+TEST(MpiTrain, SigintOnMpirunStopsEveryRankWithAResumableState) {
+  const forediff_test::ScratchDir dir("mpi_train_sigint");
+  const std::string data = dir / "data.zarr", run = dir / "run", output = dir / "train.txt";
+  forediff_test::write_circle_dataset(data, 4, 24);
+  const std::string long_run = write_config(dir, "long.json", config("dp3", 1000000));
+  const std::string command = "exec env " + mpirun(2) + train_args(long_run, data, run) + " >" + output + " 2>&1";
+  const pid_t pid = fork();
+  if (pid == 0) {
+    ::execl("/bin/sh", "sh", "-c", command.c_str(), static_cast<char*>(nullptr));
+    ::_exit(127);
+  }
+  ASSERT_GE(pid, 0);
+  const auto deadline = std::chrono::steady_clock::now() + std::chrono::minutes(3);
+  int raw = 0;
+  while (count_lines(run + "/log.jsonl") < 3 && std::chrono::steady_clock::now() < deadline) {
+    ASSERT_EQ(::waitpid(pid, &raw, WNOHANG), 0) << "mpirun ended before training started: " << file_bytes(output);
+    std::this_thread::sleep_for(std::chrono::milliseconds(50));
+  }
+  ASSERT_EQ(::kill(pid, SIGINT), 0);
+  ASSERT_EQ(::waitpid(pid, &raw, 0), pid);
+  const std::string text = file_bytes(output);
+  EXPECT_NE(text.find("interrupted at step "), std::string::npos) << text;
+  const forediff::SafetensorsFile state = forediff::SafetensorsFile::read(run + "/resume.safetensors");
+  const int64_t saved_step = state.get<int64_t>("counter.step").data()[0];
+  EXPECT_GE(saved_step, 3);
+  const std::string short_run = write_config(dir, "short.json", config("dp3", saved_step + 2));
+  const auto resumed = forediff_test::run_command(mpirun(4) + train_args(short_run, data, run) + " --resume 2>&1");
+  EXPECT_EQ(resumed.status, 0) << resumed.output;
+  EXPECT_NE(resumed.output.find("finished: " + std::to_string(saved_step + 2) + " steps"), std::string::npos)
+      << resumed.output;
 }
 
 TEST(MpiTrain, RefusesWhatCannotBeDeterministic) {
