@@ -18,6 +18,7 @@
 #include <set>
 
 #include "forediff/models/checkpoint.hpp"
+#include "forediff/train/gradient_reduction.hpp"
 #include "forediff/train/trainer.hpp"
 #include "scratch_dir.hpp"
 #include "synthetic_dataset.hpp"
@@ -120,7 +121,62 @@ TEST(TrainConfig, ErrorsNameTheKey) {
   EXPECT_NE(message({{"evaluation", {{"episodes", 3}}}}).find("evaluation.episodes"), std::string::npos);
   EXPECT_NE(message({{"policy", {{"down_dim", {1}}}}}).find("down_dim"), std::string::npos);
   EXPECT_NE(message(nlohmann::json::array()).find("JSON object"), std::string::npos);
+  EXPECT_NE(message({{"training", {{"reduction_groups", 3}}}}).find("training.reduction_groups: must be a power of two"),
+            std::string::npos);
+  EXPECT_NE(message({{"training", {{"batch_size", 4}, {"reduction_groups", 8}}}}).find("batch_size of at least"),
+            std::string::npos);
+  EXPECT_EQ(TrainConfig::from_json({{"training", {{"reduction_groups", 4}}}}).training.reduction_groups, 4);
 }
+
+// Leaves summed as the balanced tree in push order, with their weights, back into the gradients; a
+// parameter no leaf gave a gradient keeps none.
+TEST(GradientReduction, LeavesSumAsTheBalancedTreeIntoTheGradients) {
+  Variable<float> a(Tensor<float>::from_vector({2}, {1, 2}), true), b(Tensor<float>::from_vector({1}, {3}), true);
+  NamedParameters<float> params{{"a", a}, {"b", b}};
+  const FlatGradientLayout layout(params, 1);
+  EXPECT_EQ(layout.length(), 2u + 1u + 2u + 1u);
+  PairwiseTreeSum tree(layout.length());
+  const std::vector<std::vector<float>> grads{{1e8f, 1}, {-1e8f, 3}, {1, 5}, {2, 7}};
+  for (size_t g = 0; g < grads.size(); ++g) {
+    params[0].second.grad() = Tensor<float>::from_vector({2}, grads[g]);
+    std::vector<double>& leaf = tree.next_leaf();
+    layout.write_leaf(params, 0.5, leaf);
+    leaf[layout.extras_offset()] = static_cast<double>(g);
+    tree.push();
+  }
+  std::vector<double>& sum = tree.sum();
+  // (1e8 / 2 - 1e8 / 2) + (1 / 2 + 2 / 2): each leaf weighted by one half.
+  EXPECT_EQ(sum[0], 0.5 * 1e8 + -0.5 * 1e8 + (0.5 + 1.0));
+  EXPECT_EQ(sum[1], 8.0);
+  EXPECT_EQ(sum[layout.extras_offset()], 6.0);
+  params[0].second.zero_grad();
+  layout.read_gradients(sum, params);
+  EXPECT_EQ(params[0].second.grad().to_vector(), (std::vector<float>{1.5f, 8.0f}));
+  EXPECT_FALSE(params[1].second.grad().defined());
+  tree.reset();
+  tree.next_leaf();
+  tree.push();
+  tree.next_leaf();
+  tree.push();
+  tree.next_leaf();
+  tree.push();
+  EXPECT_THROW(tree.sum(), Error);  // three leaves: not a balanced tree
+  EXPECT_EQ(reduction_group_begin(1, 6, 4), 2);  // a batch of 6 over 4 groups: 2, 2, 1, 1
+  EXPECT_EQ(reduction_group_begin(3, 6, 4), 5);
+  EXPECT_EQ(rank_reduction_groups(1, 2, 8), (std::pair<int64_t, int64_t>{4, 8}));
+  EXPECT_THROW(rank_reduction_groups(0, 4, 2), Error);
+}
+
+// A communicator of two ranks that only answers its size: the trainer's checks come before any
+// collective.
+struct TwoRanksForChecks final : Communicator {
+  int rank() const override { return 0; }
+  int size() const override { return 2; }
+  void broadcast(std::vector<uint8_t>&, int) override { ADD_FAILURE() << "no collective expected"; }
+  void allreduce_sum(double*, size_t) override { ADD_FAILURE() << "no collective expected"; }
+  bool any(bool flag) override { return flag; }
+  void barrier() override {}
+};
 
 TEST(Trainer, PreparesDatasetWithSplitAndFarthestPointSampling) {
   const std::string data = write_dataset("prep");
@@ -230,6 +286,58 @@ TrainerOptions quiet_options() {
   TrainerOptions o;
   o.progress = ProgressMode::kNone;
   return o;
+}
+
+// One process with reduction groups: a run resumed after SIGINT is bit-identical to the straight run, the
+// log records the allreduce's and the step's seconds, and several ranks need the groups.
+TEST_F(SingleThread, ReductionGroupsResumeBitIdenticallyAndAreNeededAcrossRanks) {
+  const std::string data = write_dataset("grouped_data", 4, 24);
+  nlohmann::json j = small_config("foresight", 8);
+  j["training"]["batch_size"] = 16;
+  j["training"]["val_ratio"] = 0.25;
+  j["training"]["reduction_groups"] = 4;
+  const std::string a = temp_dir("grouped_a"), b = temp_dir("grouped_b");
+  const TrainResult ra = Trainer(TrainConfig::from_json(j), data, a, quiet_options()).run();
+  EXPECT_EQ(ra.steps, 8);
+  EXPECT_TRUE(std::isfinite(ra.last_loss));
+  std::signal(SIGINT, on_sigint);
+  g_sigint_seen = 0;
+  TrainerOptions stop = quiet_options();
+  SingleProcessCommunicator alone;
+  stop.communicator = &alone;
+  stop.interrupt_flag = &g_sigint_seen;
+  stop.before_step = [](int64_t step, DiffusionPolicy<float>&) {
+    if (step == 3) std::raise(SIGINT);
+  };
+  EXPECT_TRUE(Trainer(TrainConfig::from_json(j), data, b, stop).run().interrupted);
+  std::signal(SIGINT, SIG_DFL);
+  g_sigint_seen = 0;
+  EXPECT_EQ(Trainer(TrainConfig::from_json(j), data, b, quiet_options()).run(true).steps, 8);
+  for (const char* file : {"/resume.safetensors", "/checkpoint.safetensors"}) {
+    const SafetensorsFile fa = SafetensorsFile::read(a + file), fb = SafetensorsFile::read(b + file);
+    ASSERT_EQ(fa.names(), fb.names()) << file;
+    for (const auto& n : fa.names())
+      EXPECT_EQ(0, std::memcmp(fa.raw_data(n), fb.raw_data(n), fa.entry(n).end - fa.entry(n).begin))
+          << file << ": tensor " << n << " differs";
+  }
+  for (const auto& line : read_log(a + "/log.jsonl")) {
+    if (line.contains("loss")) {
+      EXPECT_TRUE(line.contains("allreduce_seconds") && line.contains("step_seconds")) << line;
+    }
+  }
+
+  TwoRanksForChecks two;
+  TrainerOptions across = quiet_options();
+  across.communicator = &two;
+  nlohmann::json ungrouped = j;
+  ungrouped["training"].erase("reduction_groups");
+  try {
+    Trainer(TrainConfig::from_json(ungrouped), data, temp_dir("grouped_c"), across).run();
+    ADD_FAILURE() << "no error";
+  } catch (const Error& e) {
+    EXPECT_NE(std::string(e.what()).find("2 processes need training.reduction_groups"), std::string::npos)
+        << e.what();
+  }
 }
 
 // A short run of `steps` steps: a small dataset (4 episodes of 24 frames), batches of 16, the run folder.
