@@ -121,17 +121,20 @@ TEST(TrainConfig, ErrorsNameTheKey) {
   EXPECT_NE(message({{"evaluation", {{"episodes", 3}}}}).find("evaluation.episodes"), std::string::npos);
   EXPECT_NE(message({{"policy", {{"down_dim", {1}}}}}).find("down_dim"), std::string::npos);
   EXPECT_NE(message(nlohmann::json::array()).find("JSON object"), std::string::npos);
-  EXPECT_NE(message({{"training", {{"reduction_groups", 3}}}}).find("training.reduction_groups: must be a power of two"),
+  EXPECT_NE(message({{"training", {{"reduction_groups", 3}}}})
+                .find("training.reduction_groups: must be a power of two"),
             std::string::npos);
-  EXPECT_NE(message({{"training", {{"batch_size", 4}, {"reduction_groups", 8}}}}).find("batch_size of at least"),
-            std::string::npos);
+  EXPECT_NE(
+      message({{"training", {{"batch_size", 4}, {"reduction_groups", 8}}}}).find("batch_size of at least"),
+      std::string::npos);
   EXPECT_EQ(TrainConfig::from_json({{"training", {{"reduction_groups", 4}}}}).training.reduction_groups, 4);
 }
 
 // Leaves summed as the balanced tree in push order, with their weights, back into the gradients; a
 // parameter no leaf gave a gradient keeps none.
 TEST(GradientReduction, LeavesSumAsTheBalancedTreeIntoTheGradients) {
-  Variable<float> a(Tensor<float>::from_vector({2}, {1, 2}), true), b(Tensor<float>::from_vector({1}, {3}), true);
+  Variable<float> a(Tensor<float>::from_vector({2}, {1, 2}), true),
+      b(Tensor<float>::from_vector({1}, {3}), true);
   NamedParameters<float> params{{"a", a}, {"b", b}};
   const FlatGradientLayout layout(params, 1);
   EXPECT_EQ(layout.length(), 2u + 1u + 2u + 1u);
@@ -160,7 +163,7 @@ TEST(GradientReduction, LeavesSumAsTheBalancedTreeIntoTheGradients) {
   tree.push();
   tree.next_leaf();
   tree.push();
-  EXPECT_THROW(tree.sum(), Error);  // three leaves: not a balanced tree
+  EXPECT_THROW(tree.sum(), Error);               // three leaves: not a balanced tree
   EXPECT_EQ(reduction_group_begin(1, 6, 4), 2);  // a batch of 6 over 4 groups: 2, 2, 1, 1
   EXPECT_EQ(reduction_group_begin(3, 6, 4), 5);
   EXPECT_EQ(rank_reduction_groups(1, 2, 8), (std::pair<int64_t, int64_t>{4, 8}));

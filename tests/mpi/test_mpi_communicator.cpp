@@ -95,8 +95,9 @@ int main(int argc, char** argv) {
   g_comm = &comm;
   ::testing::InitGoogleTest(&argc, argv);
   // Only rank 0 prints the results; every rank's failures still fail the run.
-  if (!comm.is_root()) delete ::testing::UnitTest::GetInstance()->listeners().Release(
-      ::testing::UnitTest::GetInstance()->listeners().default_result_printer());
+  if (!comm.is_root())
+    delete ::testing::UnitTest::GetInstance()->listeners().Release(
+        ::testing::UnitTest::GetInstance()->listeners().default_result_printer());
   const int failed = RUN_ALL_TESTS();
   return comm.any(failed != 0) ? 1 : 0;
 }

@@ -31,7 +31,8 @@ const std::string kTool = forediff_test::tool_path("forediff-train");
 // The launcher with what it needs here: Open MPI refuses root (CI's user) without the two variables and
 // more ranks than cores without --oversubscribe.
 std::string mpirun(int ranks) {
-  static const std::string version = forediff_test::run_command(std::string(FOREDIFF_MPIEXEC) + " --version 2>&1").output;
+  static const std::string version =
+      forediff_test::run_command(std::string(FOREDIFF_MPIEXEC) + " --version 2>&1").output;
   static const bool open_mpi =
       version.find("Open MPI") != std::string::npos || version.find("OpenRTE") != std::string::npos;
   return "OMPI_ALLOW_RUN_AS_ROOT=1 OMPI_ALLOW_RUN_AS_ROOT_CONFIRM=1 " + std::string(FOREDIFF_MPIEXEC) +
@@ -66,7 +67,8 @@ nlohmann::json config(const std::string& policy, int64_t max_steps) {
           {"data", {{"num_points", 16}}}};
 }
 
-std::string write_config(const forediff_test::ScratchDir& dir, const std::string& name, const nlohmann::json& j) {
+std::string write_config(const forediff_test::ScratchDir& dir, const std::string& name,
+                         const nlohmann::json& j) {
   const std::string path = dir / name;
   std::ofstream(path) << j.dump();
   return path;
@@ -98,7 +100,8 @@ std::string train_args(const std::string& cfg, const std::string& data, const st
 }
 
 void expect_same_run(const std::string& a, const std::string& b) {
-  EXPECT_EQ(file_bytes(a + "/checkpoint.safetensors"), file_bytes(b + "/checkpoint.safetensors")) << a << " vs " << b;
+  EXPECT_EQ(file_bytes(a + "/checkpoint.safetensors"), file_bytes(b + "/checkpoint.safetensors"))
+      << a << " vs " << b;
   EXPECT_EQ(file_bytes(a + "/resume.safetensors"), file_bytes(b + "/resume.safetensors")) << a << " vs " << b;
   EXPECT_EQ(training_lines(a + "/log.jsonl"), training_lines(b + "/log.jsonl")) << a << " vs " << b;
 }
@@ -178,7 +181,8 @@ TEST(MpiTrain, SigintOnMpirunStopsEveryRankWithAResumableState) {
   const std::string data = dir / "data.zarr", run = dir / "run", output = dir / "train.txt";
   forediff_test::write_circle_dataset(data, 4, 24);
   const std::string long_run = write_config(dir, "long.json", config("dp3", 1000000));
-  const std::string command = "exec env " + mpirun(2) + train_args(long_run, data, run) + " >" + output + " 2>&1";
+  const std::string command =
+      "exec env " + mpirun(2) + train_args(long_run, data, run) + " >" + output + " 2>&1";
   const pid_t pid = fork();
   if (pid == 0) {
     ::execl("/bin/sh", "sh", "-c", command.c_str(), static_cast<char*>(nullptr));
@@ -188,7 +192,8 @@ TEST(MpiTrain, SigintOnMpirunStopsEveryRankWithAResumableState) {
   const auto deadline = std::chrono::steady_clock::now() + std::chrono::minutes(3);
   int raw = 0;
   while (count_lines(run + "/log.jsonl") < 3 && std::chrono::steady_clock::now() < deadline) {
-    ASSERT_EQ(::waitpid(pid, &raw, WNOHANG), 0) << "mpirun ended before training started: " << file_bytes(output);
+    ASSERT_EQ(::waitpid(pid, &raw, WNOHANG), 0)
+        << "mpirun ended before training started: " << file_bytes(output);
     std::this_thread::sleep_for(std::chrono::milliseconds(50));
   }
   ASSERT_EQ(::kill(pid, SIGINT), 0);
@@ -199,7 +204,8 @@ TEST(MpiTrain, SigintOnMpirunStopsEveryRankWithAResumableState) {
   const int64_t saved_step = state.get<int64_t>("counter.step").data()[0];
   EXPECT_GE(saved_step, 3);
   const std::string short_run = write_config(dir, "short.json", config("dp3", saved_step + 2));
-  const auto resumed = forediff_test::run_command(mpirun(4) + train_args(short_run, data, run) + " --resume 2>&1");
+  const auto resumed =
+      forediff_test::run_command(mpirun(4) + train_args(short_run, data, run) + " --resume 2>&1");
   EXPECT_EQ(resumed.status, 0) << resumed.output;
   EXPECT_NE(resumed.output.find("finished: " + std::to_string(saved_step + 2) + " steps"), std::string::npos)
       << resumed.output;

@@ -20,12 +20,15 @@
 namespace forediff {
 
 // The first sample of group g of a batch of m in `groups` (ceil(g m / groups)): group 0 is never empty.
-inline int64_t reduction_group_begin(int64_t g, int64_t m, int64_t groups) { return (g * m + groups - 1) / groups; }
+inline int64_t reduction_group_begin(int64_t g, int64_t m, int64_t groups) {
+  return (g * m + groups - 1) / groups;
+}
 
 // The groups [first, last) a rank computes.
 inline std::pair<int64_t, int64_t> rank_reduction_groups(int rank, int size, int64_t groups) {
-  FOREDIFF_CHECK(is_power_of_two(size) && is_power_of_two(groups) && size <= groups, "reduction groups: ", size,
-                 " processes and ", groups, " groups; both must be powers of two, the processes at most the groups");
+  FOREDIFF_CHECK(is_power_of_two(size) && is_power_of_two(groups) && size <= groups,
+                 "reduction groups: ", size, " processes and ", groups,
+                 " groups; both must be powers of two, the processes at most the groups");
   const int64_t per = groups / size;
   return {rank * per, (rank + 1) * per};
 }
@@ -47,7 +50,8 @@ class PairwiseTreeSum {
     return leaf;
   }
   void push() {
-    FOREDIFF_CHECK(!spare_.empty() && spare_.back().size() == length_, "PairwiseTreeSum::push: no leaf to push");
+    FOREDIFF_CHECK(!spare_.empty() && spare_.back().size() == length_,
+                   "PairwiseTreeSum::push: no leaf to push");
     stack_.push_back({1, std::move(spare_.back())});
     spare_.pop_back();
     while (stack_.size() >= 2 && stack_[stack_.size() - 1].leaves == stack_[stack_.size() - 2].leaves) {
@@ -149,8 +153,8 @@ class FlatGradientLayout {
  private:
   void check(const NamedParameters<float>& params, const std::vector<double>& buffer, const char* op) const {
     FOREDIFF_CHECK(params.size() == offsets_.size() && buffer.size() == length_, op, ": ", params.size(),
-                   " parameters and a buffer of ", buffer.size(), " for a layout of ", offsets_.size(), " and ",
-                   length_);
+                   " parameters and a buffer of ", buffer.size(), " for a layout of ", offsets_.size(),
+                   " and ", length_);
   }
 
   std::vector<size_t> offsets_;

@@ -32,7 +32,8 @@ class MpiCommunicator final : public Communicator {
   // Initialises MPI unless the program already has, and then finalises it when destroyed. OpenMP's
   // threads never call MPI, so the main thread's level (MPI_THREAD_FUNNELED) is all it asks for.
   // `bucket_bytes`: the size of one bucket of allreduce_sum.
-  explicit MpiCommunicator(int* argc = nullptr, char*** argv = nullptr, size_t bucket_bytes = size_t(64) << 20)
+  explicit MpiCommunicator(int* argc = nullptr, char*** argv = nullptr,
+                           size_t bucket_bytes = size_t(64) << 20)
       : bucket_(std::max<size_t>(2, bucket_bytes / sizeof(double))) {
     int initialized = 0;
     MPI_Initialized(&initialized);
@@ -57,7 +58,8 @@ class MpiCommunicator final : public Communicator {
   int size() const override { return size_; }
 
   void broadcast(std::vector<uint8_t>& bytes, int root) override {
-    FOREDIFF_CHECK(root >= 0 && root < size_, "MpiCommunicator::broadcast: root ", root, " of ", size_, " ranks");
+    FOREDIFF_CHECK(root >= 0 && root < size_, "MpiCommunicator::broadcast: root ", root, " of ", size_,
+                   " ranks");
     uint64_t n = bytes.size();
     MPI_Bcast(&n, 1, MPI_UINT64_T, root, MPI_COMM_WORLD);
     bytes.resize(n);

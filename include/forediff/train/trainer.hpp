@@ -219,14 +219,17 @@ class Trainer {
   void setup_reduction() {
     const TrainingOptions& t = cfg_.training;
     const int ranks = opt_.communicator ? opt_.communicator->size() : 1;
-    FOREDIFF_CHECK(ranks == 1 || t.reduction_groups, "train: ", ranks, " processes need training.reduction_groups "
+    FOREDIFF_CHECK(ranks == 1 || t.reduction_groups, "train: ", ranks,
+                   " processes need training.reduction_groups "
                    "(a power of two, at least the process count): the batch's gradient is reduced over those "
                    "groups in a fixed order, so the result does not depend on the process count");
     if (!t.reduction_groups) return;
-    FOREDIFF_CHECK(!score_, "train: training.reduction_groups: score distillation (policy sdm) carries gradients "
+    FOREDIFF_CHECK(!score_,
+                   "train: training.reduction_groups: score distillation (policy sdm) carries gradients "
                    "between its steps and trains in one process, without reduction groups");
-    FOREDIFF_CHECK(ranks <= *t.reduction_groups, "train: ", ranks, " processes for training.reduction_groups ",
-                   *t.reduction_groups, ": each process needs at least one group");
+    FOREDIFF_CHECK(ranks <= *t.reduction_groups, "train: ", ranks,
+                   " processes for training.reduction_groups ", *t.reduction_groups,
+                   ": each process needs at least one group");
     layout_ = FlatGradientLayout(optim_->parameters(), kReducedLossTerms);
     tree_ = PairwiseTreeSum(layout_.length());
   }
@@ -322,14 +325,15 @@ class Trainer {
       stop_non_finite(detail::concat_message("the loss is ", loss));
     terms.loss.backward();
     if (opt_.after_backward) opt_.after_backward(step_, *policy_);
-    apply_step(loss,
-               {{"loss", loss},
-                {"diffusion_loss", terms.diffusion_loss},
-                {"consistency_loss", terms.consistency_loss},
-                {"beta", terms.beta},
-                {"lr", lr}},
-               {0, 0, static_cast<double>(terms.loss.value().item()), static_cast<double>(terms.diffusion_loss),
-                static_cast<double>(terms.consistency_loss), terms.beta, lr});
+    apply_step(
+        loss,
+        {{"loss", loss},
+         {"diffusion_loss", terms.diffusion_loss},
+         {"consistency_loss", terms.consistency_loss},
+         {"beta", terms.beta},
+         {"lr", lr}},
+        {0, 0, static_cast<double>(terms.loss.value().item()), static_cast<double>(terms.diffusion_loss),
+         static_cast<double>(terms.consistency_loss), terms.beta, lr});
     return loss;
   }
 
@@ -345,7 +349,9 @@ class Trainer {
     line["epoch"] = epoch_;
     if (grad_norm) line["grad_norm"] = *grad_norm;
     if (ema_) line["ema_decay"] = ema_->decay();
-    if (started) line["step_seconds"] = std::chrono::duration<double>(std::chrono::steady_clock::now() - *started).count();
+    if (started)
+      line["step_seconds"] =
+          std::chrono::duration<double>(std::chrono::steady_clock::now() - *started).count();
     if (is_root()) log_.write(line);
     ++step_;
     report.step = step_;
@@ -370,14 +376,16 @@ class Trainer {
     optim_->set_lr(lr);
     NamedParameters<float> params = optim_->parameters();
     const int64_t groups = *t.reduction_groups;
-    const auto [first, last] = rank_reduction_groups(opt_.communicator ? opt_.communicator->rank() : 0,
-                                                     opt_.communicator ? opt_.communicator->size() : 1, groups);
+    const auto [first, last] =
+        rank_reduction_groups(opt_.communicator ? opt_.communicator->rank() : 0,
+                              opt_.communicator ? opt_.communicator->size() : 1, groups);
     const uint64_t step_seed = train_gen_.next_u64();
     double beta = 0;
     tree_.reset();
     for (int64_t g = first; g < last; ++g) {
       std::vector<double>& leaf = tree_.next_leaf();
-      const int64_t begin = reduction_group_begin(g, m, groups), end = reduction_group_begin(g + 1, m, groups);
+      const int64_t begin = reduction_group_begin(g, m, groups),
+                    end = reduction_group_begin(g + 1, m, groups);
       if (end > begin) {
         policy_->zero_grad();
         Generator gen(step_seed + 0x9E3779B97F4A7C15ULL * static_cast<uint64_t>(g + 1));
@@ -508,12 +516,13 @@ class Trainer {
     // The cloud sizes the policy was trained on and is to be evaluated on (docs/checkpoint_format.md).
     if (data_.buffer.has("point_cloud")) {
       provenance["train_num_points"] = std::to_string(data_.buffer["point_cloud"].size(1));
-      if (cfg_.evaluation.num_points) provenance["eval_num_points"] = std::to_string(*cfg_.evaluation.num_points);
+      if (cfg_.evaluation.num_points)
+        provenance["eval_num_points"] = std::to_string(*cfg_.evaluation.num_points);
     }
     save_policy_checkpoint(checkpoint_path(), ema_policy(), provenance);
     if (periodic && cfg_.training.keep_epoch_checkpoints)
-      save_policy_checkpoint(run_dir_ + "/checkpoint_epoch_" + std::to_string(epoch_) + ".safetensors", ema_policy(),
-                             provenance);
+      save_policy_checkpoint(run_dir_ + "/checkpoint_epoch_" + std::to_string(epoch_) + ".safetensors",
+                             ema_policy(), provenance);
     last_saved_step_ = step_;
   }
 
@@ -586,8 +595,8 @@ class Trainer {
     epoch_ = state.epoch;
     batch_in_epoch_ = state.batch_in_epoch;
     FOREDIFF_CHECK(step_ >= 0 && epoch_ >= 0 && batch_in_epoch_ >= 0 && batch_in_epoch_ <= steps_per_epoch_,
-                   source, ": invalid counters (step ", step_, ", epoch ", epoch_, ", batch ", batch_in_epoch_,
-                   ")");
+                   source, ": invalid counters (step ", step_, ", epoch ", epoch_, ", batch ",
+                   batch_in_epoch_, ")");
     if (batch_in_epoch_ > 0) {
       const size_t windows = data_.train_windows.size();
       FOREDIFF_CHECK(state.sampler_order.size() == windows, source,
