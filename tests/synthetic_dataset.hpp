@@ -9,6 +9,8 @@
 #include <string>
 #include <vector>
 
+#include <nlohmann/json.hpp>
+
 #include "forediff/core/tensor.hpp"
 #include "forediff/io/zarr.hpp"
 
@@ -46,6 +48,20 @@ inline void write_circle_dataset(const std::string& dir, int episodes, int lengt
   data.create_array("action", action);
   data.create_array("point_cloud", cloud);
   meta.create_array("episode_ends", Tensor<int64_t>::from_vector({episodes}, ends));
+}
+
+// The policy object of the smallest `policy` the tools' tests train on this dataset (a few seconds per run).
+inline nlohmann::json tiny_policy(const std::string& policy) {
+  return {{"policy", policy},
+          {"horizon", 8},
+          {"n_obs_steps", 2},
+          {"n_action_steps", 4},
+          {"encoder_output_dim", 16},
+          {"state_mlp_size", {16}},
+          {"down_dims", {16, 32}},
+          {"kernel_size", 3},
+          {"n_groups", 4},
+          {"diffusion_step_embed_dim", 8}};
 }
 
 }  // namespace forediff_test

@@ -73,6 +73,19 @@ std::vector<nlohmann::json> read_log(const std::string& path) {
   return out;
 }
 
+// The resume states and checkpoints of run folders `a` and `b` hold the same tensors, bit for bit.
+void expect_same_state_files(const std::string& a, const std::string& b) {
+  for (const char* file : {"/resume.safetensors", "/checkpoint.safetensors"}) {
+    const SafetensorsFile fa = SafetensorsFile::read(a + file), fb = SafetensorsFile::read(b + file);
+    ASSERT_EQ(fa.names(), fb.names()) << file;
+    for (const auto& n : fa.names()) {
+      ASSERT_EQ(fa.entry(n).end - fa.entry(n).begin, fb.entry(n).end - fb.entry(n).begin) << n;
+      EXPECT_EQ(0, std::memcmp(fa.raw_data(n), fb.raw_data(n), fa.entry(n).end - fa.entry(n).begin))
+          << file << ": tensor " << n << " differs";
+    }
+  }
+}
+
 TEST(TrainConfig, EmptyObjectTakesDp3Defaults) {
   const TrainConfig c = TrainConfig::from_json(nlohmann::json::object());
   EXPECT_EQ(c.training.batch_size, 128);
@@ -257,15 +270,7 @@ TEST_F(SingleThread, ResumeAfterSigintIsBitIdentical) {
   const TrainResult rb2 = Trainer(TrainConfig::from_json(j), data, b, quiet).run(/*resume=*/true);
   EXPECT_EQ(rb2.steps, 14);
 
-  for (const char* file : {"/resume.safetensors", "/checkpoint.safetensors"}) {
-    const SafetensorsFile fa = SafetensorsFile::read(a + file), fb = SafetensorsFile::read(b + file);
-    ASSERT_EQ(fa.names(), fb.names()) << file;
-    for (const auto& n : fa.names()) {
-      ASSERT_EQ(fa.entry(n).end - fa.entry(n).begin, fb.entry(n).end - fb.entry(n).begin) << n;
-      EXPECT_EQ(0, std::memcmp(fa.raw_data(n), fb.raw_data(n), fa.entry(n).end - fa.entry(n).begin))
-          << file << ": tensor " << n << " differs";
-    }
-  }
+  expect_same_state_files(a, b);
   // The periodic checkpoints are the same files: the interruption, inside an epoch, kept none of its own.
   const auto epoch_checkpoints = [](const std::string& dir) {
     std::vector<std::string> names;
@@ -291,6 +296,28 @@ TrainerOptions quiet_options() {
   return o;
 }
 
+// Trains `j` in `run` with `options` until a SIGINT raised before step `at` (a program's handler sets the
+// flag the trainer polls), which saves a resumable state.
+void interrupt_at(const nlohmann::json& j, const std::string& data, const std::string& run, int64_t at,
+                  TrainerOptions options = quiet_options()) {
+  std::signal(SIGINT, on_sigint);
+  g_sigint_seen = 0;
+  options.interrupt_flag = &g_sigint_seen;
+  options.before_step = [at](int64_t step, DiffusionPolicy<float>&) {
+    if (step == at) std::raise(SIGINT);
+  };
+  EXPECT_TRUE(Trainer(TrainConfig::from_json(j), data, run, options).run().interrupted);
+  std::signal(SIGINT, SIG_DFL);
+  g_sigint_seen = 0;
+}
+
+// interrupt_at, then the run resumed to its end; returns the resumed run's steps.
+int64_t interrupt_then_resume(const nlohmann::json& j, const std::string& data, const std::string& run, int64_t at,
+                              TrainerOptions options = quiet_options()) {
+  interrupt_at(j, data, run, at, std::move(options));
+  return Trainer(TrainConfig::from_json(j), data, run, quiet_options()).run(true).steps;
+}
+
 // One process with reduction groups: a run resumed after SIGINT is bit-identical to the straight run, the
 // log records the allreduce's and the step's seconds, and several ranks need the groups.
 TEST_F(SingleThread, ReductionGroupsResumeBitIdenticallyAndAreNeededAcrossRanks) {
@@ -303,26 +330,11 @@ TEST_F(SingleThread, ReductionGroupsResumeBitIdenticallyAndAreNeededAcrossRanks)
   const TrainResult ra = Trainer(TrainConfig::from_json(j), data, a, quiet_options()).run();
   EXPECT_EQ(ra.steps, 8);
   EXPECT_TRUE(std::isfinite(ra.last_loss));
-  std::signal(SIGINT, on_sigint);
-  g_sigint_seen = 0;
-  TrainerOptions stop = quiet_options();
+  TrainerOptions alone_options = quiet_options();
   SingleProcessCommunicator alone;
-  stop.communicator = &alone;
-  stop.interrupt_flag = &g_sigint_seen;
-  stop.before_step = [](int64_t step, DiffusionPolicy<float>&) {
-    if (step == 3) std::raise(SIGINT);
-  };
-  EXPECT_TRUE(Trainer(TrainConfig::from_json(j), data, b, stop).run().interrupted);
-  std::signal(SIGINT, SIG_DFL);
-  g_sigint_seen = 0;
-  EXPECT_EQ(Trainer(TrainConfig::from_json(j), data, b, quiet_options()).run(true).steps, 8);
-  for (const char* file : {"/resume.safetensors", "/checkpoint.safetensors"}) {
-    const SafetensorsFile fa = SafetensorsFile::read(a + file), fb = SafetensorsFile::read(b + file);
-    ASSERT_EQ(fa.names(), fb.names()) << file;
-    for (const auto& n : fa.names())
-      EXPECT_EQ(0, std::memcmp(fa.raw_data(n), fb.raw_data(n), fa.entry(n).end - fa.entry(n).begin))
-          << file << ": tensor " << n << " differs";
-  }
+  alone_options.communicator = &alone;
+  EXPECT_EQ(interrupt_then_resume(j, data, b, 3, alone_options), 8);
+  expect_same_state_files(a, b);
   for (const auto& line : read_log(a + "/log.jsonl")) {
     if (line.contains("loss")) {
       EXPECT_TRUE(line.contains("allreduce_seconds") && line.contains("step_seconds")) << line;
@@ -616,24 +628,8 @@ TEST_F(SingleThread, DistillationResumesBitIdentically) {
   const nlohmann::json j = manicm_config(teacher, 12);
   const std::string a = temp_dir("distill_a"), b = temp_dir("distill_b");
   Trainer(TrainConfig::from_json(j), data, a, quiet_options()).run();
-  std::signal(SIGINT, on_sigint);
-  g_sigint_seen = 0;
-  TrainerOptions stop = quiet_options();
-  stop.interrupt_flag = &g_sigint_seen;
-  stop.before_step = [](int64_t step, DiffusionPolicy<float>&) {
-    if (step == 5) std::raise(SIGINT);
-  };
-  EXPECT_TRUE(Trainer(TrainConfig::from_json(j), data, b, stop).run().interrupted);
-  std::signal(SIGINT, SIG_DFL);
-  g_sigint_seen = 0;
-  EXPECT_EQ(Trainer(TrainConfig::from_json(j), data, b, quiet_options()).run(true).steps, 12);
-  for (const char* file : {"/resume.safetensors", "/checkpoint.safetensors"}) {
-    const SafetensorsFile fa = SafetensorsFile::read(a + file), fb = SafetensorsFile::read(b + file);
-    ASSERT_EQ(fa.names(), fb.names()) << file;
-    for (const auto& n : fa.names())
-      EXPECT_EQ(0, std::memcmp(fa.raw_data(n), fb.raw_data(n), fa.entry(n).end - fa.entry(n).begin))
-          << file << ": tensor " << n << " differs";
-  }
+  EXPECT_EQ(interrupt_then_resume(j, data, b, 5), 12);
+  expect_same_state_files(a, b);
   EXPECT_TRUE(SafetensorsFile::read(a + "/resume.safetensors").contains("target.final_conv.1.weight"));
 }
 
@@ -718,28 +714,13 @@ TEST_F(SingleThread, SdmResumesBitIdentically) {
   const int64_t stop_at = per_epoch + per_epoch / 2;  // inside epoch 1: no generator step
   j["training"]["max_steps"] = 2 * per_epoch + 2;     // into epoch 2: the generator steps again
   Trainer(TrainConfig::from_json(j), data, a, quiet_options()).run();
-  std::signal(SIGINT, on_sigint);
-  g_sigint_seen = 0;
-  TrainerOptions stop = quiet_options();
-  stop.interrupt_flag = &g_sigint_seen;
-  stop.before_step = [stop_at](int64_t step, DiffusionPolicy<float>&) {
-    if (step == stop_at) std::raise(SIGINT);
-  };
-  EXPECT_TRUE(Trainer(TrainConfig::from_json(j), data, b, stop).run().interrupted);
-  std::signal(SIGINT, SIG_DFL);
-  g_sigint_seen = 0;
+  interrupt_at(j, data, b, stop_at);
   const SafetensorsFile paused = SafetensorsFile::read(b + "/resume.safetensors");
   EXPECT_TRUE(paused.contains("carried_grad.model.final_conv.1.weight"));
   EXPECT_TRUE(paused.contains("fake.final_conv.1.weight"));
   EXPECT_TRUE(paused.contains("fake_optim.final_conv.1.weight.exp_avg"));
   EXPECT_EQ(Trainer(TrainConfig::from_json(j), data, b, quiet_options()).run(true).steps, 2 * per_epoch + 2);
-  for (const char* file : {"/resume.safetensors", "/checkpoint.safetensors"}) {
-    const SafetensorsFile fa = SafetensorsFile::read(a + file), fb = SafetensorsFile::read(b + file);
-    ASSERT_EQ(fa.names(), fb.names()) << file;
-    for (const auto& n : fa.names())
-      EXPECT_EQ(0, std::memcmp(fa.raw_data(n), fb.raw_data(n), fa.entry(n).end - fa.entry(n).begin))
-          << file << ": tensor " << n << " differs";
-  }
+  expect_same_state_files(a, b);
 }
 
 TEST_F(SingleThread, DistillationErrorsNameTheTeacher) {

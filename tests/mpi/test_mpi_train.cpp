@@ -40,17 +40,7 @@ std::string mpirun(int ranks) {
 }
 
 nlohmann::json config(const std::string& policy, int64_t max_steps) {
-  return {{"policy",
-           {{"policy", policy},
-            {"horizon", 8},
-            {"n_obs_steps", 2},
-            {"n_action_steps", 4},
-            {"encoder_output_dim", 16},
-            {"state_mlp_size", {16}},
-            {"down_dims", {16, 32}},
-            {"kernel_size", 3},
-            {"n_groups", 4},
-            {"diffusion_step_embed_dim", 8}}},
+  return {{"policy", forediff_test::tiny_policy(policy)},
           {"training",
            {{"seed", 5},
             {"batch_size", 12},
