@@ -44,8 +44,11 @@ class MpiCommunicator final : public Communicator {
     }
     MPI_Comm_rank(MPI_COMM_WORLD, &rank_);
     MPI_Comm_size(MPI_COMM_WORLD, &size_);
-    FOREDIFF_CHECK(is_power_of_two(size_), "MpiCommunicator: ", size_,
-                   " processes; the deterministic reduction needs a power of two (1, 2, 4, 8, ...)");
+    if (!is_power_of_two(size_)) {
+      if (owns_mpi_) MPI_Finalize();  // every rank refuses alike
+      fail("MpiCommunicator: ", size_,
+           " processes; the deterministic reduction needs a power of two (1, 2, 4, 8, ...)");
+    }
     scratch_.resize(bucket_ / 2 + 1);
   }
   ~MpiCommunicator() override {
