@@ -2,8 +2,12 @@
 # an MPI job against one plain process. Where MPI is not found one test stands for them and skips,
 # saying why.
 if(NOT FOREDIFF_HAVE_MPI)
-  add_test(NAME mpi_tests_skipped
-           COMMAND sh -c "echo 'skipped: MPI for C++ not found (install libopenmpi-dev and openmpi-bin: scripts/install_deps.sh --tests)'; exit 77")
+  if(FOREDIFF_WITH_MPI)
+    set(reason "MPI for C++ not found (install libopenmpi-dev and openmpi-bin: scripts/install_deps.sh --tests)")
+  else()
+    set(reason "FOREDIFF_WITH_MPI is OFF")
+  endif()
+  add_test(NAME mpi_tests_skipped COMMAND sh -c "echo 'skipped: ${reason}'; exit 77")
   set_tests_properties(mpi_tests_skipped PROPERTIES SKIP_RETURN_CODE 77 LABELS mpi)
   return()
 endif()
