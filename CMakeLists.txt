@@ -73,6 +73,8 @@ endif()
 
 # Optional MetaWorld component (forediff::metaworld) when MuJoCo and EGL are found.
 include(cmake/metaworld.cmake)
+# Optional Adroit component (forediff::adroit), likewise.
+include(cmake/adroit.cmake)
 
 # ---- install and package config ----
 install(DIRECTORY include/ DESTINATION ${CMAKE_INSTALL_INCLUDEDIR})

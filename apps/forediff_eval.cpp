@@ -23,7 +23,8 @@ namespace {
 const char* kAbout =
     "Episode i resets with seed S + i, on an environment that has run i episodes (DP3's runner reuses one), "
     "and succeeds as DP3's runner counts it: the success rule holds in one of the last n_obs_steps steps of an "
-    "executed chunk. Clouds have --points points, else the checkpoint's eval_num_points, else the task's "
+    "executed chunk (Adroit tasks as DP3's Adroit runner scores them: each episode runs until done and scores the "
+    "mean of its last n_obs_steps steps' flags; success_rate is the mean score). Clouds have --points points, else the checkpoint's eval_num_points, else the task's "
     "evaluation size (MetaWorld: DP3's 512), else the checkpoint's training size. All running episodes share "
     "one predict_action call.";
 
@@ -32,7 +33,7 @@ struct Settings {
   forediff::cli::TaskSelection task;
   int64_t episodes = 20, seed = 0, threads = 0, points = 0;  // points 0: not given
   std::string weights = "f32";
-  std::string success_counting = "last_observed_steps";
+  std::string success_counting;  // empty: the task's (EnvEntry::evaluation_success_counting)
   bool fresh_environments = false;
 };
 
@@ -45,8 +46,11 @@ void declare_options(forediff::cli::OptionTable& options, Settings& s) {
   options.add("--points", "P", "points per cloud", s.points, forediff::cli::at_least(1))
       .default_text("eval_num_points of the checkpoint, the task's evaluation size, the training size");
   options.add("--success-counting", "RULE",
-              "last_observed_steps (DP3's runner: the last n_obs_steps steps of each executed chunk) or any_step",
-              s.success_counting);
+              "last_observed_steps (DP3's runner: the last n_obs_steps steps of each executed chunk), any_step, "
+              "or final_steps (DP3's Adroit runner: each episode runs until done and scores the mean of its last "
+              "n_obs_steps steps)",
+              s.success_counting)
+      .default_text("the task's: final_steps for adroit/<name>, else last_observed_steps");
   options.flag("--fresh-environments",
                "run every episode on a new environment (DP3's runner reuses one: MetaWorld reach's goal grid "
                "advances per episode)",
@@ -80,7 +84,10 @@ int run(const Settings& s) {
   const std::optional<forediff::infer::WeightType> planned = forediff::cli::planned_weight_type(s.weights);
   forediff::cli::prepare_task(s.task);
   const forediff::SuccessCounting counting =
-      forediff::detail::parse_name(forediff::kSuccessCountingNames, s.success_counting, "--success-counting");
+      s.success_counting.empty()
+          ? forediff::env_entry(s.task.task).evaluation_success_counting.value_or(
+                forediff::SuccessCounting::kLastObservedSteps)
+          : forediff::detail::parse_name(forediff::kSuccessCountingNames, s.success_counting, "--success-counting");
 
   const auto file = forediff::SafetensorsFile::read(s.checkpoint);
   auto loaded = forediff::load_policy_checkpoint<float>(file);
@@ -126,7 +133,7 @@ int run(const Settings& s) {
                          {"seed", s.seed},
                          {"num_points", o.num_points},
                          {"train_num_points", forediff::checkpoint_train_points(file)},
-                         {"success_counting", s.success_counting},
+                         {"success_counting", forediff::detail::name_of(forediff::kSuccessCountingNames, counting)},
                          {"fresh_environments", s.fresh_environments},
                          {"n_obs_steps", cfg.n_obs_steps},
                          {"n_action_steps", cfg.n_action_steps},

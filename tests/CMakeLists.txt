@@ -7,7 +7,8 @@ set(FOREDIFF_GOLDEN_DIR ${CMAKE_CURRENT_BINARY_DIR}/golden CACHE PATH "Folder of
 # Reference data the tests compare against lives in tests/data/ (its README names each file's source).
 # Scene files are not shipped: the MetaWorld tests read MetaWorld's metaworld/envs/assets_v2 folder from
 # $FOREDIFF_METAWORLD_ASSETS when they run, else from FOREDIFF_METAWORLD_ASSETS as configured
-# (cmake/metaworld.cmake), and skip with the reason when neither names one (tests/scene_files.hpp).
+# (cmake/metaworld.cmake), and skip with the reason when neither names one (tests/scene_files.hpp); the
+# Adroit tests likewise read $FOREDIFF_ADROIT_ASSETS (cmake/adroit.cmake).
 
 # One executable per layer; each test becomes its own CTest entry.
 # forediff_add_test(name source... [TEST_PREFIX p]): TEST_PREFIX names the tests p<Suite>.<Test>, for
@@ -23,6 +24,7 @@ function(forediff_add_test name)
     FOREDIFF_GOLDEN_DIR="${FOREDIFF_GOLDEN_DIR}"
     FOREDIFF_SOURCE_DIR="${PROJECT_SOURCE_DIR}"
     FOREDIFF_CONFIGURED_METAWORLD_ASSETS="${FOREDIFF_METAWORLD_ASSETS}"
+    FOREDIFF_CONFIGURED_ADROIT_ASSETS="${FOREDIFF_ADROIT_ASSETS}"
     FOREDIFF_PYTHON="${FOREDIFF_PYTHON}"
     FOREDIFF_TOOLS_DIR="${FOREDIFF_TOOLS_DIR}")
   target_include_directories(${name} PRIVATE ${CMAKE_CURRENT_SOURCE_DIR})

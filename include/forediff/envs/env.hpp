@@ -12,6 +12,7 @@
 
 #include "forediff/core/tensor.hpp"
 #include "forediff/envs/camera_calibration.hpp"
+#include "forediff/envs/success_counting.hpp"
 
 namespace forediff {
 
@@ -35,6 +36,11 @@ struct FrameRecord {
 struct EnvInfo {
   bool success = false;  // the task's success rule holds in the state after this step
   int64_t step = 0;      // steps taken since reset
+  // Environments that repeat an action over several simulator steps (DP3's Adroit wrapper): how many
+  // of them met the success rule. Others leave it 0 (DemoRule::count_success_substeps is off for them).
+  int64_t success_substeps = 0;
+  // A simulator warning ended the episode: a flagged failure, never kept as a demonstration.
+  bool sim_warning = false;
 };
 
 struct EnvStep {
@@ -78,6 +84,11 @@ class Env {
   struct DemoRule {
     bool stop_at_first_success = true;
     int64_t min_success_steps = 1;
+    // Count EnvInfo::success_substeps towards min_success_steps instead of successful steps.
+    bool count_success_substeps = false;
+    // > 0: every demonstration runs this many steps, stepping on after done (DP3's Adroit script runs
+    // pen to 100 steps past its 50-step limit); 0: until done or max_episode_steps.
+    int64_t episode_steps = 0;
   };
   virtual DemoRule demo_rule() const { return {}; }
   // The record of the current observation (FrameRecord), where the environment keeps one; the built-in
@@ -96,6 +107,9 @@ struct EnvEntry {
   // The cloud size the benchmark evaluates policies on, where its protocol fixes one (DP3's MetaWorld
   // runner renders 512 points whatever the training clouds had); absent: the policy's training size.
   std::optional<int64_t> evaluation_num_points;
+  // The success rule the benchmark's runner scores with (DP3's Adroit runner: kFinalSteps); absent:
+  // DP3's MultiStepWrapper rule, kLastObservedSteps.
+  std::optional<SuccessCounting> evaluation_success_counting;
 };
 
 }  // namespace forediff

@@ -32,12 +32,13 @@ inline std::map<std::string, EnvEntry>& env_registry() {
 
 // Registers (or replaces) an environment under `name`.
 inline void register_env(const std::string& name, EnvFactory factory, std::string tier = "",
-                         std::string description = "", std::optional<int64_t> evaluation_num_points = std::nullopt) {
+                         std::string description = "", std::optional<int64_t> evaluation_num_points = std::nullopt,
+                         std::optional<SuccessCounting> evaluation_success_counting = std::nullopt) {
   FOREDIFF_CHECK(!name.empty() && factory, "register_env: needs a non-empty name and a factory");
   FOREDIFF_CHECK(!evaluation_num_points || *evaluation_num_points >= 1, "register_env: '", name,
                  "': evaluation_num_points must be >= 1, got ", evaluation_num_points.value_or(0));
-  detail::env_registry()[name] =
-      EnvEntry{std::move(factory), std::move(tier), std::move(description), evaluation_num_points};
+  detail::env_registry()[name] = EnvEntry{std::move(factory), std::move(tier), std::move(description),
+                                          evaluation_num_points, evaluation_success_counting};
 }
 
 inline std::vector<std::string> env_names() {

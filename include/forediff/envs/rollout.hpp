@@ -21,6 +21,7 @@
 #include "forediff/core/tensor.hpp"
 #include "forediff/core/threading.hpp"
 #include "forediff/envs/registry.hpp"
+#include "forediff/envs/success_counting.hpp"
 #include "forediff/io/zarr.hpp"
 #include "forediff/models/diffusion_policy.hpp"
 
@@ -70,7 +71,9 @@ inline void record_frame(const Env& env, const std::string& task, DemoSet* d, st
 
 // Runs the task's expert from reset seeds seed, seed + 1, ... and keeps the first `episodes` episodes in
 // which it succeeds, by the environment's DemoRule: by default the frames up to and including the step
-// that first satisfied the success rule; for MetaWorld whole episodes with at least 5 successful steps.
+// that first satisfied the success rule; for MetaWorld whole episodes with at least 5 successful steps;
+// for Adroit 100-step episodes with at least 10 successful simulator steps. An episode a simulator
+// warning ended is never kept.
 // Each frame holds the observation the action was chosen from, as DP3's demo script records, and, with
 // record_frames, the environment's frame record of it (MetaWorld: image, depth, full state). Gives up
 // after 10 * episodes + 10 attempts.
@@ -96,8 +99,10 @@ inline DemoSet collect_demonstrations(const std::string& task, int64_t episodes,
     std::vector<float> pc, st, ac, dep, full;
     std::vector<uint8_t> img;
     const Env::DemoRule rule = env->demo_rule();
+    const int64_t steps = rule.episode_steps > 0 ? rule.episode_steps : env->max_episode_steps();
     int64_t success_steps = 0;
-    for (int64_t t = 0; t < env->max_episode_steps(); ++t) {
+    bool flagged = false;
+    for (int64_t t = 0; t < steps; ++t) {
       auto a = env->expert_action();
       FOREDIFF_CHECK(a.has_value(), "collect_demonstrations: task '", task, "' has no scripted expert");
       FOREDIFF_CHECK(obs.point_cloud.defined() && obs.point_cloud.numel() == num_points * 6,
@@ -112,13 +117,15 @@ inline DemoSet collect_demonstrations(const std::string& task, int64_t episodes,
       if (record_frames) detail::record_frame(*env, task, &d, &img, &dep, &full);
       EnvStep r = env->step(*a);
       obs = r.observation;
-      if (r.info.success) {
-        ++success_steps;
-        if (rule.stop_at_first_success) break;
+      if (r.info.sim_warning) {
+        flagged = true;
+        break;
       }
-      if (r.done) break;
+      success_steps += rule.count_success_substeps ? r.info.success_substeps : (r.info.success ? 1 : 0);
+      if (r.info.success && rule.stop_at_first_success) break;
+      if (r.done && rule.episode_steps == 0) break;
     }
-    if (success_steps < rule.min_success_steps) continue;
+    if (flagged || success_steps < rule.min_success_steps) continue;
     d.point_cloud.insert(d.point_cloud.end(), pc.begin(), pc.end());
     d.state.insert(d.state.end(), st.begin(), st.end());
     d.action.insert(d.action.end(), ac.begin(), ac.end());
@@ -184,18 +191,6 @@ inline void write_dp3_zarr(const std::string& path, const DemoSet& d, const nloh
   }
 }
 
-// Which steps of an episode can make it a success.
-enum class SuccessCounting {
-  // DP3's runner: MultiStepWrapper hands back the info of the last n_obs_steps steps of each executed
-  // chunk only, so a success counts when it holds in one of those (steps 7-8 of an 8-step chunk; the
-  // last steps before the episode ended, where it ended inside a chunk).
-  kLastObservedSteps,
-  // Any step of the episode.
-  kAnyStep,
-};
-inline constexpr detail::EnumNames<SuccessCounting, 2> kSuccessCountingNames{
-    {{SuccessCounting::kLastObservedSteps, "last_observed_steps"}, {SuccessCounting::kAnyStep, "any_step"}}};
-
 struct EvalOptions {
   int64_t episodes = 20;
   uint64_t seed = 0;           // episode i resets with seed + i; the policy's noise comes from seed too
@@ -212,7 +207,10 @@ struct EvalResult {
   double success_rate = 0;
   double mean_episode_length = 0;
   int64_t episodes = 0;
-  std::vector<int> successes;          // per episode, 1 when a success was counted (EvalOptions::success_counting)
+  std::vector<int> successes;          // per episode, 1 when a success was counted (EvalOptions::success_counting;
+                                       // kFinalSteps: when all final steps succeeded)
+  std::vector<double> scores;          // per episode, 0 or 1 (kFinalSteps: the final steps' mean); success_rate
+                                       // is their mean
   std::vector<int64_t> lengths;        // per episode, steps run (until a counted success or the time limit)
   std::vector<double> predict_ms;      // wall time of each predict_action call
   std::vector<int64_t> predict_batch;  // batch size of each call
@@ -220,7 +218,7 @@ struct EvalResult {
 
 // Closed-loop evaluation: all episodes run together, one predict_action call per round with a batch of
 // the episodes still running. An episode ends at its first counted success (the outcome cannot change
-// after it), when the environment says it is done, or at max_episode_steps.
+// after it; with kFinalSteps it runs on), when the environment says it is done, or at max_episode_steps.
 // What evaluation calls for actions: the policy's predict_action by default, or any other path that
 // takes the same raw observations (the planned inference path of infer/, for example).
 template <class T>
@@ -254,6 +252,10 @@ EvalResult evaluate_policy(const DiffusionPolicy<T>& policy, const std::string& 
   res.successes.assign(size_t(E), 0);
   res.lengths.assign(size_t(E), 0);
   std::vector<char> done(size_t(E), 0);
+  res.scores.assign(size_t(E), 0.0);
+  const bool final_steps = o.success_counting == SuccessCounting::kFinalSteps;
+  // kFinalSteps: per episode, the success flags of its last To steps, oldest first.
+  std::vector<std::vector<char>> recent(size_t(E));
   for (int64_t i = 0; i < E; ++i) hist[i].assign(size_t(To), envs[i]->reset(o.seed + uint64_t(i)));
   Generator gen(o.seed);
   for (;;) {
@@ -307,9 +309,20 @@ EvalResult evaluate_policy(const DiffusionPolicy<T>& policy, const std::string& 
             EnvStep r = envs[i]->step(a);
             res.lengths[i] = r.info.step;
             chunk_success.push_back(r.info.success ? 1 : 0);
+            recent[i].push_back(r.info.success ? 1 : 0);
+            if (int64_t(recent[i].size()) > To) recent[i].erase(recent[i].begin());
             if (r.done || r.info.step >= envs[i]->max_episode_steps()) done[i] = 1;
             hist[i].erase(hist[i].begin());
             hist[i].push_back(std::move(r.observation));
+          }
+          if (final_steps) {
+            if (done[i]) {
+              double sum = 0;
+              for (char f : recent[i]) sum += f;
+              res.scores[i] = recent[i].empty() ? 0.0 : sum / double(recent[i].size());
+              res.successes[i] = res.scores[i] == 1.0 ? 1 : 0;
+            }
+            continue;
           }
           const size_t counted = o.success_counting == SuccessCounting::kAnyStep
                                      ? chunk_success.size()
@@ -317,6 +330,7 @@ EvalResult evaluate_policy(const DiffusionPolicy<T>& policy, const std::string& 
           if (std::find(chunk_success.end() - static_cast<std::ptrdiff_t>(counted), chunk_success.end(), 1) !=
               chunk_success.end()) {
             res.successes[i] = 1;
+            res.scores[i] = 1.0;
             done[i] = 1;
           }
         } catch (...) {
@@ -329,7 +343,7 @@ EvalResult evaluate_policy(const DiffusionPolicy<T>& policy, const std::string& 
   }
   double s = 0, l = 0;
   for (int64_t i = 0; i < E; ++i) {
-    s += res.successes[i];
+    s += res.scores[i];
     l += double(res.lengths[i]);
   }
   res.success_rate = s / double(E);

@@ -395,7 +395,7 @@ namespace detail {
 template <class Task>
 EnvEntry builtin_entry(std::string tier, std::string description) {
   return EnvEntry{[](const EnvOptions& o) -> std::unique_ptr<Env> { return std::make_unique<Task>(o); },
-                  std::move(tier), std::move(description), std::nullopt};
+                  std::move(tier), std::move(description), std::nullopt, std::nullopt};
 }
 }  // namespace detail
 

@@ -12,18 +12,17 @@
 #include <cstdint>
 #include <cstdlib>
 #include <memory>
-#include <mutex>
 #include <string>
-#include <sys/stat.h>
 #include <vector>
 
 #include "forediff/core/error.hpp"
 #include "forediff/core/rng.hpp"
+#include "forediff/envs/mujoco/model.hpp"
 
 namespace forediff {
 namespace metaworld {
 
-using Vec3 = std::array<double, 3>;
+using Vec3 = mujoco::Vec3;
 
 inline Vec3 operator+(const Vec3& a, const Vec3& b) { return {a[0] + b[0], a[1] + b[1], a[2] + b[2]}; }
 inline Vec3 operator-(const Vec3& a, const Vec3& b) { return {a[0] - b[0], a[1] - b[1], a[2] - b[2]}; }
@@ -56,28 +55,6 @@ struct Fidelity {
   static Fidelity corrected() { return Fidelity{false, false, false, false, false, true}; }
 };
 
-// MuJoCo's warnings go through one process-wide hook; it records the text per thread (MuJoCo calls it on
-// the thread that steps) instead of MuJoCo's default of printing and appending to MUJOCO_LOG.TXT.
-namespace detail {
-inline std::string& last_mujoco_warning() {
-  thread_local std::string text;
-  return text;
-}
-inline void mujoco_warning_hook(const char* msg) { last_mujoco_warning() = msg ? msg : ""; }
-inline void install_mujoco_hooks() {
-  static std::once_flag once;
-  std::call_once(once, [] { mju_user_warning = &mujoco_warning_hook; });
-}
-inline bool is_dir(const std::string& p) {
-  struct stat st;
-  return ::stat(p.c_str(), &st) == 0 && S_ISDIR(st.st_mode);
-}
-inline bool is_file(const std::string& p) {
-  struct stat st;
-  return ::stat(p.c_str(), &st) == 0 && S_ISREG(st.st_mode);
-}
-}  // namespace detail
-
 // The assets folder: `dir` if given, else $FOREDIFF_METAWORLD_ASSETS. Checked to look like MetaWorld's
 // envs/assets_v2 (sawyer_xyz/, objects/, scene/); the error names the folder and what is missing.
 inline std::string resolve_assets_dir(const std::string& dir) {
@@ -88,73 +65,28 @@ inline std::string resolve_assets_dir(const std::string& dir) {
   }
   FOREDIFF_CHECK(!d.empty(), "metaworld: no assets folder given; pass --assets DIR (MetaWorld's "
                  "metaworld/envs/assets_v2) or set FOREDIFF_METAWORLD_ASSETS");
-  FOREDIFF_CHECK(detail::is_dir(d), "metaworld: assets folder '", d, "' does not exist or is not a folder");
+  FOREDIFF_CHECK(mujoco::is_dir(d), "metaworld: assets folder '", d, "' does not exist or is not a folder");
   for (const char* sub : {"sawyer_xyz", "objects", "scene"}) {
-    FOREDIFF_CHECK(detail::is_dir(d + "/" + sub), "metaworld: assets folder '", d, "' has no ", sub,
+    FOREDIFF_CHECK(mujoco::is_dir(d + "/" + sub), "metaworld: assets folder '", d, "' has no ", sub,
                    "/ subfolder; expected MetaWorld's metaworld/envs/assets_v2");
   }
   return d;
 }
 
-// A compiled scene: one mjModel and one mjData, owned. Each environment owns its own (tasks edit
-// model->body_pos at reset, and the renderer edits cam_pos), so workers never share mutable MuJoCo state.
-class Scene {
+// The path of a task's scene file in the assets folder (resolve_assets_dir), checked to exist.
+inline std::string scene_path(const std::string& assets_dir, const std::string& xml_name) {
+  const std::string dir = resolve_assets_dir(assets_dir);
+  const std::string path = dir + "/sawyer_xyz/" + xml_name;
+  FOREDIFF_CHECK(mujoco::is_file(path), "metaworld: scene file '", path, "' is missing from assets folder '", dir,
+                 "'");
+  return path;
+}
+
+// A compiled MetaWorld scene (envs/mujoco/model.hpp), one per environment.
+class Scene : public mujoco::Scene {
  public:
-  Scene(const std::string& assets_dir, const std::string& xml_name) {
-    detail::install_mujoco_hooks();
-    const std::string dir = resolve_assets_dir(assets_dir);
-    path_ = dir + "/sawyer_xyz/" + xml_name;
-    FOREDIFF_CHECK(detail::is_file(path_), "metaworld: scene file '", path_, "' is missing from assets folder '",
-                   dir, "'");
-    char err[1024] = {0};
-    m_ = mj_loadXML(path_.c_str(), nullptr, err, sizeof(err));
-    FOREDIFF_CHECK(m_ != nullptr, "metaworld: MuJoCo could not load '", path_, "': ", err);
-    d_ = mj_makeData(m_);
-    if (!d_) {
-      mj_deleteModel(m_);
-      fail("metaworld: mj_makeData failed for '", path_, "'");
-    }
-  }
-  ~Scene() {
-    if (d_) mj_deleteData(d_);
-    if (m_) mj_deleteModel(m_);
-  }
-  Scene(const Scene&) = delete;
-  Scene& operator=(const Scene&) = delete;
-
-  mjModel* model() const { return m_; }
-  mjData* data() const { return d_; }
-  const std::string& path() const { return path_; }
-
-  int id(mjtObj type, const std::string& name) const {
-    const int i = mj_name2id(m_, type, name.c_str());
-    FOREDIFF_CHECK(i >= 0, "metaworld: ", path_, " has no ", mju_type2Str(type), " named '", name, "'");
-    return i;
-  }
-  int body(const std::string& n) const { return id(mjOBJ_BODY, n); }
-  int site(const std::string& n) const { return id(mjOBJ_SITE, n); }
-  int geom(const std::string& n) const { return id(mjOBJ_GEOM, n); }
-  int joint(const std::string& n) const { return id(mjOBJ_JOINT, n); }
-  int qpos_of_joint(const std::string& n) const { return m_->jnt_qposadr[joint(n)]; }
-  int dof_of_joint(const std::string& n) const { return m_->jnt_dofadr[joint(n)]; }
-  // The first joint of a body (MetaWorld's objects carry an unnamed <freejoint/>).
-  int body_joint(const std::string& n) const {
-    const int b = body(n);
-    FOREDIFF_CHECK(m_->body_jntnum[b] >= 1, "metaworld: body '", n, "' in ", path_, " has no joint");
-    return m_->body_jntadr[b];
-  }
-
-  Vec3 xpos(int body) const { return {d_->xpos[3 * body], d_->xpos[3 * body + 1], d_->xpos[3 * body + 2]}; }
-  Vec3 site_xpos(int s) const { return {d_->site_xpos[3 * s], d_->site_xpos[3 * s + 1], d_->site_xpos[3 * s + 2]}; }
-  Vec3 geom_xpos(int g) const { return {d_->geom_xpos[3 * g], d_->geom_xpos[3 * g + 1], d_->geom_xpos[3 * g + 2]}; }
-  void set_body_pos(int body, const Vec3& p) const {
-    for (int k = 0; k < 3; ++k) m_->body_pos[3 * body + k] = p[k];
-  }
-
- private:
-  std::string path_;
-  mjModel* m_ = nullptr;
-  mjData* d_ = nullptr;
+  Scene(const std::string& assets_dir, const std::string& xml_name)
+      : mujoco::Scene(scene_path(assets_dir, xml_name), "metaworld") {}
 };
 
 // One environment step's result in MetaWorld terms.
@@ -441,29 +373,15 @@ class SawyerEnv {
     set_mocap(p);
   }
 
-  // Gripper ctrl as given (the engine clamps to ctrlrange), then kFrameSkip mj_step; warnings checked
-  // through mjData's per-warning counters, which are per-data and so thread-safe.
+  // Gripper ctrl as given (the engine clamps to ctrlrange), then kFrameSkip mj_step (a warning ends the
+  // episode).
   void do_simulation(double c0, double c1) {
     mjModel* m = scene_.model();
     mjData* d = scene_.data();
     d->ctrl[0] = c0;
     d->ctrl[1] = c1;
-    for (int s = 0; s < kFrameSkip; ++s) {
-      int before = 0;
-      for (int w = 0; w < mjNWARNING; ++w) before += d->warning[w].number;
-      mj_step(m, d);
-      int after = 0;
-      for (int w = 0; w < mjNWARNING; ++w) after += d->warning[w].number;
-      bool finite = true;
-      for (int i = 0; i < m->nq && finite; ++i) finite = std::isfinite(d->qpos[i]);
-      if (after != before || !finite) {
-        std::string what = detail::last_mujoco_warning();
-        for (int w = 0; w < mjNWARNING && what.empty(); ++w)
-          if (d->warning[w].number) what = mju_warningText(w, d->warning[w].lastinfo);
-        set_warning(finite ? what : "non-finite qpos " + what);
-        return;
-      }
-    }
+    const std::string what = mujoco::step_checked(m, d, kFrameSkip);
+    if (!what.empty()) set_warning(what);
   }
 
   void set_warning(const std::string& what) {
