@@ -22,9 +22,12 @@ namespace {
 
 const char* kAbout =
     "Episode i resets with seed S + i, on an environment that has run i episodes (DP3's runner reuses one), "
-    "and succeeds as DP3's runner counts it: the success rule holds in one of the last n_obs_steps steps of an "
-    "executed chunk (Adroit tasks as DP3's Adroit runner scores them: each episode runs until done and scores the "
-    "mean of its last n_obs_steps steps' flags; success_rate is the mean score). Clouds have --points points, else the checkpoint's eval_num_points, else the task's "
+    "and succeeds as DP3's runner counts it: the success rule holds in one of the last n_obs_steps steps of "
+    "an "
+    "executed chunk (Adroit tasks as DP3's Adroit runner scores them: each episode runs until done and "
+    "scores the "
+    "mean of its last n_obs_steps steps' flags; success_rate is the mean score). Clouds have --points "
+    "points, else the checkpoint's eval_num_points, else the task's "
     "evaluation size (MetaWorld: DP3's 512), else the checkpoint's training size. All running episodes share "
     "one predict_action call.";
 
@@ -45,11 +48,13 @@ void declare_options(forediff::cli::OptionTable& options, Settings& s) {
   forediff::cli::add_threads_option(options, s.threads);
   options.add("--points", "P", "points per cloud", s.points, forediff::cli::at_least(1))
       .default_text("eval_num_points of the checkpoint, the task's evaluation size, the training size");
-  options.add("--success-counting", "RULE",
-              "last_observed_steps (DP3's runner: the last n_obs_steps steps of each executed chunk), any_step, "
-              "or final_steps (DP3's Adroit runner: each episode runs until done and scores the mean of its last "
-              "n_obs_steps steps)",
-              s.success_counting)
+  options
+      .add(
+          "--success-counting", "RULE",
+          "last_observed_steps (DP3's runner: the last n_obs_steps steps of each executed chunk), any_step, "
+          "or final_steps (DP3's Adroit runner: each episode runs until done and scores the mean of its last "
+          "n_obs_steps steps)",
+          s.success_counting)
       .default_text("the task's: final_steps for adroit/<name>, else last_observed_steps");
   options.flag("--fresh-environments",
                "run every episode on a new environment (DP3's runner reuses one: MetaWorld reach's goal grid "
@@ -85,9 +90,10 @@ int run(const Settings& s) {
   forediff::cli::prepare_task(s.task);
   const forediff::SuccessCounting counting =
       s.success_counting.empty()
-          ? forediff::env_entry(s.task.task).evaluation_success_counting.value_or(
-                forediff::SuccessCounting::kLastObservedSteps)
-          : forediff::detail::parse_name(forediff::kSuccessCountingNames, s.success_counting, "--success-counting");
+          ? forediff::env_entry(s.task.task)
+                .evaluation_success_counting.value_or(forediff::SuccessCounting::kLastObservedSteps)
+          : forediff::detail::parse_name(forediff::kSuccessCountingNames, s.success_counting,
+                                         "--success-counting");
 
   const auto file = forediff::SafetensorsFile::read(s.checkpoint);
   auto loaded = forediff::load_policy_checkpoint<float>(file);
@@ -101,8 +107,8 @@ int run(const Settings& s) {
   o.success_counting = counting;
   o.reuse_environment = !s.fresh_environments;
   o.cloud_channels = policy.point_cloud_channels();
-  FOREDIFF_CHECK(o.cloud_channels == 3 || o.cloud_channels == 6, s.checkpoint, ": the point-cloud normaliser has ",
-                 o.cloud_channels, " channels, expected 3 or 6");
+  FOREDIFF_CHECK(o.cloud_channels == 3 || o.cloud_channels == 6, s.checkpoint,
+                 ": the point-cloud normaliser has ", o.cloud_channels, " channels, expected 3 or 6");
   // The planned inference path, built once for the full batch of episodes; while episodes finish, the
   // batch is padded with copies of the last running one (their actions are dropped).
   const int64_t episodes = s.episodes;
@@ -114,33 +120,36 @@ int run(const Settings& s) {
     po.num_points = cfg.uses_point_cloud() ? o.num_points : 0;
     po.weights = *planned;
     plan = std::make_unique<forediff::infer::InferencePlan>(policy, po);
-    predictor = [&plan, episodes](const forediff::Observation<float>& obs, const forediff::SampleOptions<float>& so) {
+    predictor = [&plan, episodes](const forediff::Observation<float>& obs,
+                                  const forediff::SampleOptions<float>& so) {
       const int64_t b = obs.agent_pos.size(0);
       if (b == episodes) return plan->predict(obs, so);
-      const forediff::Observation<float> padded{pad_batch(obs.point_cloud, episodes), pad_batch(obs.agent_pos, episodes)};
+      const forediff::Observation<float> padded{pad_batch(obs.point_cloud, episodes),
+                                                pad_batch(obs.agent_pos, episodes)};
       const auto& full = plan->predict(padded, so);
       return forediff::PolicyOutput<float>{full.action.narrow(0, 0, b).contiguous(),
                                            full.action_pred.narrow(0, 0, b).contiguous()};
     };
   }
   const forediff::EvalResult r = forediff::evaluate_policy(policy, s.task.task, o, predictor);
-  const nlohmann::json j{{"task", s.task.task},
-                         {"policy", cfg.to_json().at("policy")},
-                         {"success_rate", r.success_rate},
-                         {"mean_episode_length", r.mean_episode_length},
-                         {"episodes", r.episodes},
-                         {"successes", int64_t(std::count(r.successes.begin(), r.successes.end(), 1))},
-                         {"seed", s.seed},
-                         {"num_points", o.num_points},
-                         {"train_num_points", forediff::checkpoint_train_points(file)},
-                         {"success_counting", forediff::detail::name_of(forediff::kSuccessCountingNames, counting)},
-                         {"fresh_environments", s.fresh_environments},
-                         {"n_obs_steps", cfg.n_obs_steps},
-                         {"n_action_steps", cfg.n_action_steps},
-                         {"predict_calls", int64_t(r.predict_ms.size())},
-                         {"ms_per_predict_median", forediff::cli::median(r.predict_ms)},
-                         {"threads", forediff::get_num_threads()},
-                         {"weights", s.weights}};
+  const nlohmann::json j{
+      {"task", s.task.task},
+      {"policy", cfg.to_json().at("policy")},
+      {"success_rate", r.success_rate},
+      {"mean_episode_length", r.mean_episode_length},
+      {"episodes", r.episodes},
+      {"successes", int64_t(std::count(r.successes.begin(), r.successes.end(), 1))},
+      {"seed", s.seed},
+      {"num_points", o.num_points},
+      {"train_num_points", forediff::checkpoint_train_points(file)},
+      {"success_counting", forediff::detail::name_of(forediff::kSuccessCountingNames, counting)},
+      {"fresh_environments", s.fresh_environments},
+      {"n_obs_steps", cfg.n_obs_steps},
+      {"n_action_steps", cfg.n_action_steps},
+      {"predict_calls", int64_t(r.predict_ms.size())},
+      {"ms_per_predict_median", forediff::cli::median(r.predict_ms)},
+      {"threads", forediff::get_num_threads()},
+      {"weights", s.weights}};
   forediff::cli::print_json_line(j);
   return 0;
 }

@@ -26,7 +26,7 @@ if(FOREDIFF_WITH_ADROIT)
     message(STATUS "forediff: Adroit tasks enabled")
 
     function(_forediff_adroit_link_consumers)
-      foreach(t test_adroit test_cli_adroit forediff-demos forediff-eval)
+      foreach(t test_adroit forediff-demos forediff-eval)
         if(TARGET ${t})
           target_link_libraries(${t} PRIVATE forediff::adroit)
         endif()

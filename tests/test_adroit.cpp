@@ -11,7 +11,10 @@
 #ifdef FOREDIFF_HAVE_ADROIT
 #include <mujoco/mujoco.h>
 
+#include <algorithm>
 #include <cmath>
+#include <cstdio>
+#include <cstdlib>
 #include <filesystem>
 #include <fstream>
 
@@ -182,14 +185,17 @@ TEST(AdroitExpert, ForwardMatchesHandDapgPyTorch) {
 }
 
 // DP3's protocol (action repeat 2, DP3's goals, the mean goal flag of the last 2 DP3 steps) on a fixed
-// seed set; the rates over 200 episodes per task are in docs/adroit.md.
+// seed set (seeds 100, 101, ...): 4 episodes per task, or $FOREDIFF_ADROIT_EXPERT_EPISODES to measure
+// the rates docs/adroit.md reports (each task's rate is printed).
 TEST(AdroitExpert, SuccessAtLeast90PercentOnFixedSeeds) {
   REQUIRE_ASSETS();
+  const char* episodes = std::getenv("FOREDIFF_ADROIT_EXPERT_EPISODES");
+  const int n = episodes && *episodes ? std::max(1, std::atoi(episodes)) : 4;
   for (const std::string& task : ad::task_names()) {
     ad::AdroitEnv env = state_env(task);
-    const int n = 4;
     double score = 0;
     for (int i = 0; i < n; ++i) score += expert_score(env, uint64_t(100 + i));
+    std::printf("adroit/%s expert, DP3 score over %d episodes: %.4f\n", task.c_str(), n, score / n);
     EXPECT_GE(score / n, 0.9) << task;
   }
 }

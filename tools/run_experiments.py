@@ -1,7 +1,9 @@
 #!/usr/bin/python3
 """The DP3 paper's evaluation protocol (seeds 0-2, 20 episodes every 200 epochs, the mean of the 5
-best; docs/experiments.md) on the built-in task suite and on MetaWorld tasks (metaworld/<task>, with
-forediff built with MuJoCo and the scenes in $FOREDIFF_METAWORLD_ASSETS or --assets).
+best; docs/experiments.md) on the built-in task suite, on MetaWorld tasks (metaworld/<task>, with
+forediff built with MuJoCo and the scenes in $FOREDIFF_METAWORLD_ASSETS or --assets) and on Adroit tasks
+(adroit/<task>: scenes in $FOREDIFF_ADROIT_ASSETS or --adroit-assets; demonstrations at DP3's 512 points,
+scored as DP3's Adroit runner scores, forediff-eval's default for them; docs/adroit.md).
 
 For every (task, variant, number of demonstrations, seed): generate expert demonstrations (once per
 task and demo count), train with a checkpoint kept every --eval-every epochs, evaluate each kept EMA
@@ -39,8 +41,13 @@ TIERS = {"reach": "easy", "push": "easy", "pick-place": "medium", "pick-place-sh
          "push-wall": "hard", "stack": "hard", "peg-insert": "hard",
          # MetaWorld's difficulty tiers as DP3 groups its tasks (docs/metaworld.md).
          "metaworld/push-wall": "medium", "metaworld/hammer": "medium", "metaworld/pick-out-of-hole": "hard",
-         "metaworld/pick-place-wall": "very hard"}
+         "metaworld/pick-place-wall": "very hard",
+         # The paper's Adroit tasks (docs/adroit.md); DP3 gives them no tiers.
+         "adroit/hammer": "adroit", "adroit/door": "adroit", "adroit/pen": "adroit"}
 METAWORLD_PREFIX = "metaworld/"
+ADROIT_PREFIX = "adroit/"
+# DP3 records Adroit demonstrations at 512 points (its Adroit point-cloud wrapper).
+ADROIT_DEMO_POINTS = 512
 # DP3 records MetaWorld demonstrations at 1024 points (its MetaWorldEnv's default).
 METAWORLD_DEMO_POINTS = 1024
 
@@ -222,6 +229,8 @@ class Runner:
         (the configuration's data.num_points, else 512)."""
         if task.startswith(METAWORLD_PREFIX):
             return METAWORLD_DEMO_POINTS
+        if task.startswith(ADROIT_PREFIX):
+            return ADROIT_DEMO_POINTS
         return int(self.base.get("data", {}).get("num_points") or 512)
 
     def ensure_demos(self, task, n):
@@ -241,6 +250,9 @@ class Runner:
             return path
 
     def assets_args(self, task):
+        if task.startswith(ADROIT_PREFIX):
+            return (["--assets", self.a.adroit_assets] if self.a.adroit_assets else []) + \
+                   (["--experts", self.a.adroit_experts] if self.a.adroit_experts else [])
         return ["--assets", self.a.assets] if self.a.assets and task.startswith(METAWORLD_PREFIX) else []
 
     # ---- one run ----
@@ -478,6 +490,10 @@ def main():
                     help="every periodic evaluation on the same reset seeds (default: fresh ones each time, as DP3)")
     ap.add_argument("--assets", default=os.environ.get("FOREDIFF_METAWORLD_ASSETS", ""),
                     help="MetaWorld's metaworld/envs/assets_v2 folder, for metaworld/<task> tasks")
+    ap.add_argument("--adroit-assets", default=os.environ.get("FOREDIFF_ADROIT_ASSETS", ""),
+                    help="the Adroit scene folder (mj_envs/, dependencies/Adroit/), for adroit/<task> tasks")
+    ap.add_argument("--adroit-experts", default=os.environ.get("FOREDIFF_ADROIT_EXPERTS", ""),
+                    help="the DAPG experts' folder (default: experts beside the Adroit scene folder)")
     ap.add_argument("--config", help="base training configuration (default apps/configs/experiments/<budget>.json)")
     ap.add_argument("--tools", default=os.environ.get("FOREDIFF_TOOLS", "build/apps"),
                     help="folder with forediff-demos, forediff-train, forediff-eval")

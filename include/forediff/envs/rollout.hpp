@@ -6,9 +6,9 @@
 #include <algorithm>
 #include <chrono>
 #include <cstdint>
-#include <functional>
 #include <exception>
 #include <filesystem>
+#include <functional>
 #include <optional>
 #include <string>
 #include <vector>
@@ -38,9 +38,9 @@ struct DemoSet {
   int64_t attempts = 0;               // episodes run, kept or not
   // Frame records (Env::frame_record), empty where the environment keeps none or recording was off.
   int64_t image_height = 0, image_width = 0, full_state_dim = 0;
-  std::vector<uint8_t> img;           // [frames, image_height, image_width, 3]
-  std::vector<float> depth;           // [frames, image_height, image_width]
-  std::vector<float> full_state;      // [frames, full_state_dim]
+  std::vector<uint8_t> img;                 // [frames, image_height, image_width, 3]
+  std::vector<float> depth;                 // [frames, image_height, image_width]
+  std::vector<float> full_state;            // [frames, full_state_dim]
   std::optional<CameraCalibration> camera;  // the records' camera (Env::camera_calibration)
   int64_t frames() const { return episode_ends.empty() ? 0 : episode_ends.back(); }
 };
@@ -60,9 +60,9 @@ inline void record_frame(const Env& env, const std::string& task, DemoSet* d, st
   FOREDIFF_CHECK(r->height == d->image_height && r->width == d->image_width &&
                      int64_t(r->image.size()) == pixels * 3 && int64_t(r->depth.size()) == pixels &&
                      int64_t(r->full_state.size()) == d->full_state_dim,
-                 "collect_demonstrations: task '", task, "' gave a frame record of ", r->height, "x", r->width,
-                 " pixels and ", r->full_state.size(), " state values, expected ", d->image_height, "x",
-                 d->image_width, " and ", d->full_state_dim);
+                 "collect_demonstrations: task '", task, "' gave a frame record of ", r->height, "x",
+                 r->width, " pixels and ", r->full_state.size(), " state values, expected ", d->image_height,
+                 "x", d->image_width, " and ", d->full_state_dim);
   img->insert(img->end(), r->image.begin(), r->image.end());
   depth->insert(depth->end(), r->depth.begin(), r->depth.end());
   full->insert(full->end(), r->full_state.begin(), r->full_state.end());
@@ -173,8 +173,10 @@ inline void write_dp3_zarr(const std::string& path, const DemoSet& d, const nloh
     data.create_array("state", Tensor<float>::from_vector({T, d.state_dim}, d.state), opt);
     data.create_array("action", Tensor<float>::from_vector({T, d.action_dim}, d.action), opt);
     if (!d.img.empty()) {
-      data.create_array("img", Tensor<uint8_t>::from_vector({T, d.image_height, d.image_width, 3}, d.img), opt);
-      data.create_array("depth", Tensor<float>::from_vector({T, d.image_height, d.image_width}, d.depth), opt);
+      data.create_array("img", Tensor<uint8_t>::from_vector({T, d.image_height, d.image_width, 3}, d.img),
+                        opt);
+      data.create_array("depth", Tensor<float>::from_vector({T, d.image_height, d.image_width}, d.depth),
+                        opt);
     }
     if (!d.full_state.empty())
       data.create_array("full_state", Tensor<float>::from_vector({T, d.full_state_dim}, d.full_state), opt);
@@ -207,11 +209,11 @@ struct EvalResult {
   double success_rate = 0;
   double mean_episode_length = 0;
   int64_t episodes = 0;
-  std::vector<int> successes;          // per episode, 1 when a success was counted (EvalOptions::success_counting;
-                                       // kFinalSteps: when all final steps succeeded)
-  std::vector<double> scores;          // per episode, 0 or 1 (kFinalSteps: the final steps' mean); success_rate
-                                       // is their mean
-  std::vector<int64_t> lengths;        // per episode, steps run (until a counted success or the time limit)
+  std::vector<int> successes;    // per episode, 1 when a success was counted (EvalOptions::success_counting;
+                                 // kFinalSteps: when all final steps succeeded)
+  std::vector<double> scores;    // per episode, 0 or 1 (kFinalSteps: the final steps' mean); success_rate
+                                 // is their mean
+  std::vector<int64_t> lengths;  // per episode, steps run (until a counted success or the time limit)
   std::vector<double> predict_ms;      // wall time of each predict_action call
   std::vector<int64_t> predict_batch;  // batch size of each call
 };
@@ -255,7 +257,7 @@ EvalResult evaluate_policy(const DiffusionPolicy<T>& policy, const std::string& 
   res.scores.assign(size_t(E), 0.0);
   const bool final_steps = o.success_counting == SuccessCounting::kFinalSteps;
   // kFinalSteps: per episode, the success flags of its last To steps, oldest first.
-  std::vector<std::vector<char>> recent(size_t(E));
+  std::vector<std::vector<char>> recent(static_cast<size_t>(E));
   for (int64_t i = 0; i < E; ++i) hist[i].assign(size_t(To), envs[i]->reset(o.seed + uint64_t(i)));
   Generator gen(o.seed);
   for (;;) {
