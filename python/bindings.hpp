@@ -10,6 +10,7 @@
 #include <pybind11/numpy.h>
 #include <pybind11/pybind11.h>
 
+#include "forediff/models/policy_config.hpp"
 #include "forediff/vision/cloud_pipeline.hpp"
 
 namespace forediff::python {
@@ -49,5 +50,21 @@ pybind11::dict cloud_options_dict(const vision::CloudPipelineOptions& options);
 std::optional<vision::CloudPipelineOptions> pipeline_options(const pybind11::handle& value);
 // CloudStats as {"measured": [...], "kept": [...], "sampled_from": n, "padded": n}.
 pybind11::dict stats_dict(const vision::CloudStats& stats);
+
+// The read-only properties every class holding a policy shows from its PolicyConfig: policy_kind,
+// horizon, n_obs_steps, n_action_steps, action_dim, state_dim, num_inference_steps, uses_point_cloud.
+// `Holder` has `const PolicyConfig& config() const`.
+template <typename Holder, typename... Options>
+void bind_config_properties(pybind11::class_<Holder, Options...>& cls) {
+  cls.def_property_readonly("policy_kind", [](const Holder& h) { return policy_kind_name(h.config().policy); })
+      .def_property_readonly("horizon", [](const Holder& h) { return h.config().horizon; })
+      .def_property_readonly("n_obs_steps", [](const Holder& h) { return h.config().n_obs_steps; })
+      .def_property_readonly("n_action_steps", [](const Holder& h) { return h.config().n_action_steps; })
+      .def_property_readonly("action_dim", [](const Holder& h) { return h.config().action_dim; })
+      .def_property_readonly("state_dim", [](const Holder& h) { return h.config().state_dim; })
+      .def_property_readonly("num_inference_steps",
+                             [](const Holder& h) { return h.config().num_inference_steps; })
+      .def_property_readonly("uses_point_cloud", [](const Holder& h) { return h.config().uses_point_cloud(); });
+}
 
 }  // namespace forediff::python

@@ -66,7 +66,7 @@ py::dict predict(PolicySession& session, const py::dict& obs, const py::object& 
 }  // namespace
 
 void bind_policy(py::module_& m) {
-  py::class_<PolicySession>(m, "Policy", R"(A forediff policy checkpoint, ready for predict.
+  py::class_<PolicySession> policy(m, "Policy", R"(A forediff policy checkpoint, ready for predict.
 
 Policy(checkpoint, weights="f32", threads=0, seed=0)
 
@@ -74,7 +74,9 @@ checkpoint: path of a forediff policy checkpoint (.safetensors).
 weights: the numeric mode: "zoo" (the policy's module forward) or a weight type of the planned path
          ("f32", "bf16", "bf16-amx", "int8-amx", "bf16-avx512", "int8-vnni"; see supported_weight_types()).
 threads: worker threads (0: OMP_NUM_THREADS, else every core). Results do not depend on it.
-seed: seed of the policy's own generator, which draws the initial sample of calls without noise or seed.)")
+seed: seed of the policy's own generator, which draws the initial sample of calls without noise or seed.)");
+  bind_config_properties(policy);
+  policy
       .def(py::init([](const py::object& checkpoint, const std::string& weights, int threads, int64_t seed) {
              const std::string path = py::str(py::module_::import("os").attr("fspath")(checkpoint));
              const uint64_t s = seed_value(seed);
@@ -109,18 +111,6 @@ arrays. Bad shapes, dtypes or non-finite values raise forediff.Error (a ValueErr
           },
           "Which kernels run it (as forediff-infer --benchmark reports).")
       .def_property_readonly("checkpoint", &PolicySession::checkpoint)
-      .def_property_readonly("policy_kind",
-                             [](const PolicySession& s) { return policy_kind_name(s.config().policy); })
-      .def_property_readonly("horizon", [](const PolicySession& s) { return s.config().horizon; })
-      .def_property_readonly("n_obs_steps", [](const PolicySession& s) { return s.config().n_obs_steps; })
-      .def_property_readonly("n_action_steps",
-                             [](const PolicySession& s) { return s.config().n_action_steps; })
-      .def_property_readonly("action_dim", [](const PolicySession& s) { return s.config().action_dim; })
-      .def_property_readonly("state_dim", [](const PolicySession& s) { return s.config().state_dim; })
-      .def_property_readonly("num_inference_steps",
-                             [](const PolicySession& s) { return s.config().num_inference_steps; })
-      .def_property_readonly("uses_point_cloud",
-                             [](const PolicySession& s) { return s.config().uses_point_cloud(); })
       .def_property_readonly(
           "point_cloud_channels",
           [](const PolicySession& s) -> std::optional<int64_t> {

@@ -201,7 +201,9 @@ whole window, as DP3's MultiStepWrapper does).)";
 }  // namespace
 
 void bind_runner(py::module_& m) {
-  py::class_<Runner>(m, "PolicyRunner", kRunnerDoc)
+  py::class_<Runner> runner(m, "PolicyRunner", kRunnerDoc);
+  bind_config_properties(runner);
+  runner
       .def(py::init(&make_runner), py::arg("policy"), py::arg("cloud") = py::none(),
            py::arg("weights") = "f32", py::arg("threads") = 0, py::arg("seed") = 0)
       .def("observe", &observe, py::arg("cameras"), py::arg("state"),
@@ -254,15 +256,6 @@ n_obs_steps observations. Releases the GIL.)")
                              [](const Runner& r) { return infer::plan_kernels_name(r.weight_type()); })
       .def_property_readonly("threads", &Runner::threads)
       .def_property_readonly("seed", &Runner::seed)
-      .def_property_readonly("policy_kind",
-                             [](const Runner& r) { return policy_kind_name(r.config().policy); })
-      .def_property_readonly("horizon", [](const Runner& r) { return r.config().horizon; })
-      .def_property_readonly("n_obs_steps", [](const Runner& r) { return r.config().n_obs_steps; })
-      .def_property_readonly("n_action_steps", [](const Runner& r) { return r.config().n_action_steps; })
-      .def_property_readonly("action_dim", [](const Runner& r) { return r.config().action_dim; })
-      .def_property_readonly("state_dim", [](const Runner& r) { return r.config().state_dim; })
-      .def_property_readonly("uses_point_cloud",
-                             [](const Runner& r) { return r.config().uses_point_cloud(); })
       .def_property_readonly(
           "point_cloud_channels",
           [](const Runner& r) -> std::optional<int64_t> {

@@ -467,6 +467,7 @@ class Runner(unittest.TestCase):
         self.assertEqual((options["num_points"], options["fps_seed"], options["color"]), (20, 1, True))
         self.assertEqual((runner.point_cloud_channels, runner.n_obs_steps, runner.horizon), (6, 2, 8))
         self.assertEqual((runner.policy_kind, runner.seed, runner.threads), ("dp3", 0, 1))
+        self.assertEqual(runner.num_inference_steps, harness.TINY_POLICY["num_inference_steps"])
         self.assertTrue(runner.kernels)
         self.assertIn("dp3", repr(runner))
 
