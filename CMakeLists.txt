@@ -10,6 +10,9 @@ option(FOREDIFF_BUILD_TESTS "Build forediff's tests" ${FOREDIFF_IS_TOP_LEVEL})
 option(FOREDIFF_BUILD_TOOLS "Build forediff's command-line tools (apps/)" ${FOREDIFF_IS_TOP_LEVEL})
 option(FOREDIFF_BUILD_EXAMPLES "Build forediff's example programs (examples/)" ${FOREDIFF_IS_TOP_LEVEL})
 option(FOREDIFF_BUILD_BENCHMARKS "Build forediff's benchmarks" ${FOREDIFF_IS_TOP_LEVEL})
+# Compiles the benchmarks without optimisation: a check that they build, in under half the time (the test
+# command uses it); their timings are then meaningless.
+option(FOREDIFF_BENCHMARKS_COMPILE_CHECK "Build the benchmarks at -O0, as a compile check only" OFF)
 # The libFuzzer targets (tests/fuzz/) are built with their own clang when one links -fsanitize=fuzzer,
 # and skipped with a message otherwise (cmake/fuzzers.cmake); they need FOREDIFF_BUILD_TESTS.
 option(FOREDIFF_BUILD_FUZZERS "Build the libFuzzer targets and run each briefly in CTest" ${FOREDIFF_IS_TOP_LEVEL})

@@ -6,7 +6,13 @@ foreach(src ${FOREDIFF_BENCH_SOURCES})
   add_executable(${name} ${src})
   target_link_libraries(${name} PRIVATE forediff::forediff forediff_build_flags benchmark::benchmark)
   target_include_directories(${name} PRIVATE ${CMAKE_CURRENT_SOURCE_DIR})
+  if(FOREDIFF_BENCHMARKS_COMPILE_CHECK)
+    target_compile_options(${name} PRIVATE -O0)
+  endif()
 endforeach()
+if(FOREDIFF_BENCHMARKS_COMPILE_CHECK)
+  message(STATUS "forediff: benchmarks built at -O0 (FOREDIFF_BENCHMARKS_COMPILE_CHECK): do not time them")
+endif()
 
 # bench_onednn_convs: forediff's GEMMs against oneDNN's convolution primitives on the full-size U-Net's
 # convolutions, built only where oneDNN's CMake package is found (Debian: libdnnl-dev).

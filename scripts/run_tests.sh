@@ -1,11 +1,14 @@
 #!/usr/bin/env bash
 # The test command: installs what is missing, builds forediff (Release) and runs every test with CTest.
 # Usage: scripts/run_tests.sh [build-dir]   (default: build)
+#   FOREDIFF_CMAKE_ARGS  extra CMake arguments for the configure step, split on spaces (CI passes
+#                        -DFOREDIFF_BENCHMARKS_COMPILE_CHECK=ON: it only checks that the benchmarks build)
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 build="${1:-$root/build}"
 "$root/scripts/install_deps.sh" --tests
-cmake -S "$root" -B "$build" -DCMAKE_BUILD_TYPE=Release
+# shellcheck disable=SC2086
+cmake -S "$root" -B "$build" -DCMAKE_BUILD_TYPE=Release ${FOREDIFF_CMAKE_ARGS:-}
 cmake --build "$build" -j"$(nproc)"
 echo "run_tests: installed and built in ${SECONDS} s"
 built_at=$SECONDS
