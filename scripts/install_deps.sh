@@ -22,7 +22,7 @@ case "${1:-}" in
     packages+=(
       libgtest-dev libgmock-dev libbenchmark-dev
       # the reference implementations the tests compare against
-      python3-torch python3-numpy python3-zarr python3-dill
+      python3-torch python3-torchvision python3-numpy python3-zarr python3-dill
       # the fuzz targets (libFuzzer) and the sanitized test build
       clang-14 libclang-rt-14-dev
       # the Python bindings (python/)

@@ -1,8 +1,9 @@
-// Sequential and ModuleList: children named "0", "1", ... in order, parameter-free layers included,
+// Sequential, ModuleList and ModuleDict: children named "0", "1", ... in order, parameter-free layers included,
 // exactly as PyTorch numbers them (so DP3's Conv1dBlock GroupNorm is `block.1`).
 #pragma once
 
 #include <memory>
+#include <utility>
 #include <string>
 #include <vector>
 
@@ -66,6 +67,36 @@ class ModuleList : public Module<T> {
 
  private:
   std::vector<std::shared_ptr<M>> items_;
+};
+
+// Modules of type M by name (torch.nn.ModuleDict), in insertion order; names contain no '.'.
+template <class T, class M = Module<T>>
+class ModuleDict : public Module<T> {
+ public:
+  std::string type_name() const override { return "ModuleDict"; }
+  std::shared_ptr<M> insert(const std::string& name, std::shared_ptr<M> m) {
+    items_.emplace_back(name, m);
+    return this->register_module(name, std::move(m));
+  }
+  const std::shared_ptr<M>& at(const std::string& name) const {
+    for (const auto& [n, m] : items_)
+      if (n == name) return m;
+    fail("ModuleDict: no module named '", name, "'");
+  }
+  size_t size() const { return items_.size(); }
+  using const_iterator = typename std::vector<std::pair<std::string, std::shared_ptr<M>>>::const_iterator;
+  const_iterator begin() const { return items_.begin(); }
+  const_iterator end() const { return items_.end(); }
+
+  std::shared_ptr<Module<T>> clone() const override {
+    auto copy = std::make_shared<ModuleDict>();
+    for (const auto& [n, m] : items_) copy->insert(n, std::static_pointer_cast<M>(m->clone()));
+    copy->train(this->is_training());
+    return copy;
+  }
+
+ private:
+  std::vector<std::pair<std::string, std::shared_ptr<M>>> items_;
 };
 
 }  // namespace forediff

@@ -1,5 +1,6 @@
 // PyTorch's default parameter initialisation, drawn from forediff's seedable Generator:
-// weights kaiming_uniform(a = sqrt(5)), i.e. U(-1/sqrt(fan_in), 1/sqrt(fan_in)); biases the same bound.
+// weights kaiming_uniform(a = sqrt(5)), i.e. U(-1/sqrt(fan_in), 1/sqrt(fan_in)); biases the same bound;
+// and torchvision's ResNet convolution init.
 // fan_in follows torch.nn.init._calculate_fan_in_and_fan_out: size(1) times the receptive field, for
 // every weight layout (so for ConvTranspose1d's [in, out/groups, k] it is out/groups * k).
 #pragma once
@@ -32,6 +33,17 @@ Tensor<T> default_weight(const Shape& shape, Generator& gen) {
 template <class T>
 Tensor<T> default_bias(int64_t size, int64_t weight_fan_in, Generator& gen) {
   return uniform<T>({size}, weight_fan_in > 0 ? 1.0 / std::sqrt(static_cast<double>(weight_fan_in)) : 0.0, gen);
+}
+
+// kaiming_normal_(mode = "fan_out", nonlinearity = "relu"), torchvision's ResNet convolutions:
+// N(0, 2 / fan_out) with fan_out = size(0) times the receptive field.
+template <class T>
+Tensor<T> kaiming_normal_fan_out(const Shape& shape, Generator& gen) {
+  FOREDIFF_CHECK(shape.size() >= 2, "kaiming_normal_fan_out: weight shape ", to_string(shape),
+                 " needs 2+ dims");
+  int64_t fan_out = shape[0];
+  for (size_t d = 2; d < shape.size(); ++d) fan_out *= shape[d];
+  return Tensor<T>::randn(shape, gen, T(0), static_cast<T>(std::sqrt(2.0 / static_cast<double>(fan_out))));
 }
 
 }  // namespace forediff::init

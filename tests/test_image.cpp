@@ -1,0 +1,579 @@
+// Image layers and encoders: finite-difference gradchecks in double of conv2d, max_pool2d,
+// adaptive_avg_pool2d, crop2d and spatial_softmax; PyTorch parity of the layers
+// (tests/reference/gen_image.py: forward, input and parameter gradients, float and double); the crops'
+// offsets; the encoders' state-dict names against robomimic's / diffusion_policy's, a strict load of the
+// PyTorch weights, and the whole ResNet-18-GroupNorm encoders against their PyTorch twins
+// (tests/reference/torch_image_encoders.py); thread-count determinism and error messages.
+#include <gtest/gtest.h>
+
+#include <algorithm>
+#include <cmath>
+#include <cstdio>
+#include <functional>
+#include <map>
+#include <set>
+#include <string>
+#include <vector>
+
+#include <nlohmann/json.hpp>
+
+#include "forediff/autograd/gradcheck.hpp"
+#include "forediff/autograd/image_functions.hpp"
+#include "forediff/io/safetensors.hpp"
+#include "forediff/models/image_encoder.hpp"
+#include "forediff/models/resnet.hpp"
+#include "forediff/nn/image_layers.hpp"
+#include "forediff/nn/safetensors_source.hpp"
+#include "forediff/nn/state_dict.hpp"
+
+namespace forediff {
+namespace {
+
+using VarD = Variable<double>;
+using Inputs = std::vector<VarD>;
+
+Tensor<double> randn(const Shape& s, uint64_t seed) {
+  Generator g(seed);
+  return Tensor<double>::randn(s, g);
+}
+VarD leaf(const Shape& s, uint64_t seed) { return VarD(randn(s, seed), true); }
+
+void expect_gradcheck(const std::function<VarD(const Inputs&)>& f, const Inputs& inputs,
+                      const std::string& what) {
+  const GradcheckResult r = gradcheck(f, inputs);
+  EXPECT_TRUE(r.ok) << what << ": max abs error " << r.max_abs_error << "\n" << r.report;
+}
+
+std::string golden(const std::string& name) {
+  return std::string(FOREDIFF_GOLDEN_DIR) + "/" + name + ".safetensors";
+}
+
+// max |a - b| / max(max |b|, floor): the error relative to the reference's scale, or to `floor` where the
+// reference is smaller (a gradient that is zero in exact arithmetic, such as a keypoint conv's bias: the
+// softmax is invariant to a shift of its plane).
+template <class T>
+double relative_error(const Tensor<T>& a, const Tensor<T>& b, double floor = 1e-300) {
+  EXPECT_EQ(a.shape(), b.shape());
+  if (a.shape() != b.shape()) return 1e300;
+  const std::vector<T> va = a.contiguous().to_vector(), vb = b.contiguous().to_vector();
+  double diff = 0, scale = 0;
+  for (size_t i = 0; i < va.size(); ++i) {
+    diff = std::max(diff, std::abs(double(va[i]) - double(vb[i])));
+    scale = std::max(scale, std::abs(double(vb[i])));
+  }
+  return diff / std::max(scale, floor);
+}
+
+template <class T>
+double max_abs(const Tensor<T>& t) {
+  double m = 0;
+  for (T v : t.contiguous().to_vector()) m = std::max(m, std::abs(double(v)));
+  return m;
+}
+
+// ---------------------------------------------------------------------------------------------------
+// Gradchecks (double, finite differences, random cotangent, accumulation into pre-filled grads).
+
+TEST(ImageGradcheck, Conv2d) {
+  struct Case {
+    const char* name;
+    Shape x, w;
+    bool bias;
+    Conv2dOptions o;
+  };
+  const Case cases[] = {
+      {"3x3 stride 1 padding 1", {2, 3, 5, 4}, {4, 3, 3, 3}, true, Conv2dOptions::square(1, 1)},
+      {"3x3 stride 2 padding 1", {2, 2, 7, 6}, {3, 2, 3, 3}, true, Conv2dOptions::square(2, 1)},
+      {"7x7 stride 2 padding 3, no bias", {1, 2, 9, 8}, {2, 2, 7, 7}, false, Conv2dOptions::square(2, 3)},
+      {"1x1 pointwise", {2, 4, 3, 3}, {3, 4, 1, 1}, true, {}},
+      {"1x1 stride 2 (ResNet shortcut)", {2, 3, 5, 4}, {2, 3, 1, 1}, false, Conv2dOptions::square(2, 0)},
+      {"2x3 kernel, mixed strides and padding", {2, 2, 6, 7}, {3, 2, 2, 3}, true, {2, 1, 1, 2}},
+  };
+  for (const Case& c : cases) {
+    const Conv2dOptions o = c.o;
+    auto f = [o](const Inputs& v) { return conv2d(v[0], v[1], v[2], o); };
+    expect_gradcheck(f, {leaf(c.x, 1), leaf(c.w, 2), c.bias ? leaf({c.w[0]}, 3) : VarD()}, c.name);
+  }
+  auto f = [](const Inputs& v) { return conv2d(v[0], v[1], v[2], Conv2dOptions::square(2, 1)); };
+  // A non-contiguous input (stored [B, C, W, H]) and weight; only the input, or only the weight, needs a
+  // gradient.
+  VarD xt(randn({2, 3, 5, 6}, 4).transpose(2, 3), true);
+  VarD wt(randn({2, 3, 3, 3}, 5).transpose(2, 3), true);
+  expect_gradcheck(f, {xt, wt, leaf({2}, 6)}, "non-contiguous input and weight");
+  expect_gradcheck(f, {leaf({2, 3, 6, 5}, 7), VarD(randn({2, 3, 3, 3}, 8)), VarD()}, "input only");
+  expect_gradcheck(f, {VarD(randn({2, 3, 6, 5}, 9)), leaf({2, 3, 3, 3}, 10), leaf({2}, 11)},
+                   "weight and bias only");
+}
+
+TEST(ImageGradcheck, PoolingAndCrop) {
+  // Distinct values keep the max away from ties, where the finite difference would straddle two branches.
+  expect_gradcheck([](const Inputs& v) { return max_pool2d(v[0], MaxPool2dOptions::square(3, 2, 1)); },
+                   {leaf({2, 2, 7, 6}, 1)}, "max_pool2d 3 / 2 / 1");
+  expect_gradcheck(
+      [](const Inputs& v) {
+        return max_pool2d(v[0], MaxPool2dOptions{2, 3, 2, 1, 0, 1});
+      },
+      {leaf({1, 2, 5, 6}, 2)}, "max_pool2d 2x3, overlapping columns");
+  expect_gradcheck([](const Inputs& v) { return adaptive_avg_pool2d(v[0], 1, 1); }, {leaf({2, 3, 4, 5}, 3)},
+                   "adaptive_avg_pool2d 1x1");
+  expect_gradcheck([](const Inputs& v) { return adaptive_avg_pool2d(v[0], 3, 2); }, {leaf({2, 2, 5, 7}, 4)},
+                   "adaptive_avg_pool2d 3x2 (overlapping bins)");
+  const std::vector<CropOffset> offsets{{0, 2}, {1, 0}};
+  expect_gradcheck([offsets](const Inputs& v) { return crop2d(v[0], offsets, 3, 4); },
+                   {leaf({2, 2, 5, 6}, 5)}, "crop2d");
+}
+
+TEST(ImageGradcheck, SpatialSoftmax) {
+  Tensor<double> px, py;
+  spatial_softmax_grids(3, 4, &px, &py);
+  auto f = [px, py](const Inputs& v) { return spatial_softmax(v[0], v[1], px, py); };
+  VarD t(Tensor<double>::full({1}, 0.7), true);
+  expect_gradcheck(f, {leaf({2, 3, 3, 4}, 1), t}, "features and learnable temperature");
+  expect_gradcheck(f, {leaf({2, 3, 3, 4}, 2), VarD(Tensor<double>::full({1}, 1.3))},
+                   "features, fixed temperature");
+  expect_gradcheck(f, {VarD(randn({1, 2, 3, 4}, 3)), VarD(Tensor<double>::full({1}, 0.9), true)},
+                   "temperature only");
+}
+
+TEST(ImageGradcheck, TrunkChain) {
+  // conv -> group_norm -> relu -> max_pool -> keypoint conv -> spatial softmax: gradients flow through all.
+  Tensor<double> px, py;
+  spatial_softmax_grids(3, 3, &px, &py);
+  auto f = [px, py](const Inputs& v) {
+    VarD h = relu(group_norm(conv2d(v[0], v[1], VarD(), Conv2dOptions::square(2, 1)), 2, v[2], v[3]));
+    h = max_pool2d(h, MaxPool2dOptions::square(3, 2, 1));
+    h = conv2d(h, v[4], v[5]);
+    return spatial_softmax(h, VarD(Tensor<double>::full({1}, 1.0)), px, py);
+  };
+  expect_gradcheck(f,
+                   {leaf({2, 2, 11, 10}, 1), leaf({4, 2, 3, 3}, 2), leaf({4}, 3), leaf({4}, 4),
+                    leaf({3, 4, 1, 1}, 5), leaf({3}, 6)},
+                   "trunk chain");
+}
+
+// ---------------------------------------------------------------------------------------------------
+// Layer parity with torch (gen_image.py).
+
+template <class T>
+std::shared_ptr<UnaryModule<T>> build_layer(const std::string& name) {
+  Generator gen(0);  // values are replaced by the torch state dict
+  if (name == "conv2d_s2p1") return std::make_shared<Conv2d<T>>(Conv2dLayerOptions{3, 4, 3, 2, 1}, gen);
+  if (name == "conv2d_7x7_nobias")
+    return std::make_shared<Conv2d<T>>(Conv2dLayerOptions{3, 6, 7, 2, 3, false}, gen);
+  if (name == "conv2d_1x1") return std::make_shared<Conv2d<T>>(Conv2dLayerOptions{5, 4, 1}, gen);
+  if (name == "conv2d_k2s3") return std::make_shared<Conv2d<T>>(Conv2dLayerOptions{2, 3, 2, 3}, gen);
+  if (name == "max_pool2d_k3s2p1") return std::make_shared<MaxPool2d<T>>(3, 2, 1);
+  if (name == "max_pool2d_k2") return std::make_shared<MaxPool2d<T>>(2, 2, 0);
+  if (name == "group_norm_2d") return std::make_shared<GroupNorm<T>>(2, 8);
+  if (name == "adaptive_avg_pool2d_1") return std::make_shared<AdaptiveAvgPool2d<T>>(1, 1);
+  if (name == "adaptive_avg_pool2d_2x3") return std::make_shared<AdaptiveAvgPool2d<T>>(2, 3);
+  if (name == "spatial_softmax")
+    return std::make_shared<SpatialSoftmax<T>>(SpatialSoftmaxOptions{6, 3, 4, 5, 0.7}, gen);
+  if (name == "spatial_softmax_learnable")
+    return std::make_shared<SpatialSoftmax<T>>(SpatialSoftmaxOptions{6, 3, 4, 5, 1.3, true}, gen);
+  if (name == "spatial_softmax_no_kp")
+    return std::make_shared<SpatialSoftmax<T>>(SpatialSoftmaxOptions{4, 2, 5, 0}, gen);
+  auto eval_crop = [](int64_t h, int64_t w) {
+    auto c = std::make_shared<CropRandomizer<T>>(h, w);
+    c->eval();
+    return c;
+  };
+  if (name == "center_crop") return eval_crop(6, 5);
+  if (name == "center_crop_ties_even") return eval_crop(5, 4);
+  if (name == "basic_block_down") return std::make_shared<BasicBlock<T>>(16, 32, 2, ResNet18Options{}, gen);
+  fail("build_layer: unknown case ", name);
+}
+
+template <class T>
+class ImageParity : public ::testing::Test {};
+using ScalarTypes = ::testing::Types<float, double>;
+TYPED_TEST_SUITE(ImageParity, ScalarTypes);
+
+TYPED_TEST(ImageParity, LayersMatchTorch) {
+  using T = TypeParam;
+  const bool is_float = std::is_same<T, float>::value;
+  const double tol = is_float ? 2e-6 : 1e-12;
+  const std::vector<std::string> cases{
+      "conv2d_s2p1",     "conv2d_7x7_nobias",         "conv2d_1x1",
+      "conv2d_k2s3",     "max_pool2d_k3s2p1",         "max_pool2d_k2",
+      "group_norm_2d",   "adaptive_avg_pool2d_1",     "adaptive_avg_pool2d_2x3",
+      "spatial_softmax", "spatial_softmax_learnable", "spatial_softmax_no_kp",
+      "center_crop",     "center_crop_ties_even",     "basic_block_down"};
+  double worst = 0;
+  for (const std::string& name : cases) {
+    SCOPED_TRACE(name);
+    const SafetensorsFile file =
+        SafetensorsFile::read(golden("image_" + name + (is_float ? "_f32" : "_f64")));
+    auto module = build_layer<T>(name);
+    // The module's own buffers (spatial softmax grids) must equal robomimic's before the load replaces them.
+    for (auto& [n, b] : module->named_buffers()) {
+      if (n != "pos_x" && n != "pos_y") continue;
+      EXPECT_EQ(relative_error(*b, file.get<T>("state." + n)), 0.0) << n;
+    }
+    LoadOptions opt;
+    opt.prefix = "state.";
+    load_state_dict(*module, safetensors_source<T>(file), opt);  // strict
+
+    Variable<T> x(file.get<T>("input"), /*requires_grad=*/true);
+    Variable<T> y = module->forward(x);
+    const double e_out = relative_error(y.value(), file.get<T>("output"));
+    y.backward(file.get<T>("cotangent"));
+    const double e_in = relative_error(x.grad(), file.get<T>("grad.input"));
+    EXPECT_LE(e_out, tol) << "output";
+    EXPECT_LE(e_in, tol) << "grad.input";
+    worst = std::max({worst, e_out, e_in});
+    std::set<std::string> grads_in_file, params;
+    for (const auto& n : file.names())
+      if (n.rfind("grad.", 0) == 0 && n != "grad.input") grads_in_file.insert(n.substr(5));
+    const double grad_scale = max_abs(file.get<T>("grad.input"));
+    for (auto& [n, p] : module->named_parameters()) {
+      params.insert(n);
+      ASSERT_TRUE(p.grad().defined()) << n;
+      const double e = relative_error(p.grad(), file.get<T>("grad." + n), grad_scale);
+      EXPECT_LE(e, tol) << "grad." << n;
+      worst = std::max(worst, e);
+    }
+    EXPECT_EQ(params, grads_in_file);
+  }
+  std::printf("[ parity ] image layers, %s: worst relative error %.3g\n", is_float ? "float" : "double",
+              worst);
+}
+
+TYPED_TEST(ImageParity, CropAtExplicitOffsetsMatchesTorch) {
+  using T = TypeParam;
+  const bool is_float = std::is_same<T, float>::value;
+  const SafetensorsFile file =
+      SafetensorsFile::read(golden(std::string("image_crop_offsets_") + (is_float ? "f32" : "f64")));
+  const Tensor<int64_t> o = file.get<int64_t>("offsets");
+  std::vector<CropOffset> offsets;
+  for (int64_t b = 0; b < o.size(0); ++b) offsets.push_back({o.at({b, 0}), o.at({b, 1})});
+  Variable<T> x(file.get<T>("input"), true);
+  Variable<T> y = crop2d(x, offsets, 4, 5);
+  EXPECT_EQ(relative_error(y.value(), file.get<T>("output")), 0.0);
+  y.backward(file.get<T>("cotangent"));
+  EXPECT_EQ(relative_error(x.grad(), file.get<T>("grad.input")), 0.0);
+}
+
+// ---------------------------------------------------------------------------------------------------
+// Crop offsets.
+
+TEST(ImageCrop, CenterOffsetRoundsHalfToEvenAsTorchvision) {
+  // Python's round((L - l) / 2): 1.5 -> 2, 2.5 -> 2, 3.5 -> 4.
+  EXPECT_EQ(center_crop_offset(84, 76), 4);
+  EXPECT_EQ(center_crop_offset(9, 6), 2);
+  EXPECT_EQ(center_crop_offset(10, 5), 2);
+  EXPECT_EQ(center_crop_offset(11, 4), 4);
+  EXPECT_EQ(center_crop_offset(7, 7), 0);
+  EXPECT_THROW(center_crop_offset(7, 8), Error);
+}
+
+TEST(ImageCrop, RandomOffsetsAreReproducibleAndFollowRobomimic) {
+  Generator a(11), b(11);
+  const auto oa = random_crop_offsets(400, 84, 80, 76, 76, a),
+             ob = random_crop_offsets(400, 84, 80, 76, 76, b);
+  std::set<int64_t> tops, lefts;
+  for (size_t i = 0; i < oa.size(); ++i) {
+    EXPECT_EQ(oa[i].top, ob[i].top);
+    EXPECT_EQ(oa[i].left, ob[i].left);
+    tops.insert(oa[i].top);
+    lefts.insert(oa[i].left);
+  }
+  // floor(u * (L - l)) with u in [0, 1): every offset in [0, L - l), never L - l itself.
+  EXPECT_EQ(tops, (std::set<int64_t>{0, 1, 2, 3, 4, 5, 6, 7}));
+  EXPECT_EQ(lefts, (std::set<int64_t>{0, 1, 2, 3}));
+  // The formula, draw by draw: all tops first, then all lefts.
+  Generator c(5);
+  const auto oc = random_crop_offsets(3, 20, 30, 10, 12, c);
+  Generator d(5);
+  std::vector<double> u;
+  for (int i = 0; i < 6; ++i) u.push_back(d.uniform_double());
+  for (int i = 0; i < 3; ++i) {
+    EXPECT_EQ(oc[i].top, static_cast<int64_t>(10 * u[i]));
+    EXPECT_EQ(oc[i].left, static_cast<int64_t>(18 * u[3 + i]));
+  }
+}
+
+TEST(ImageCrop, RandomizerCropsRandomlyInTrainingAndCentredInEval) {
+  Generator gen(3);
+  Variable<float> x(Tensor<float>::randn({6, 2, 10, 12}, gen));
+  CropRandomizer<float> a(6, 8, /*seed=*/42), b(6, 8, 42);
+  const Tensor<float> ya = a.forward(x).value(), yb = b.forward(x).value();
+  EXPECT_EQ(ya.to_vector(), yb.to_vector());  // one seed, one crop sequence
+  Generator same(42);
+  const auto offsets = random_crop_offsets(6, 10, 12, 6, 8, same);
+  EXPECT_EQ(ya.to_vector(), crop2d(x.value(), offsets, 6, 8).to_vector());
+  a.eval();
+  const std::vector<CropOffset> centre(6, CropOffset{2, 2});
+  EXPECT_EQ(a.forward(x).value().to_vector(), crop2d(x.value(), centre, 6, 8).to_vector());
+}
+
+// ---------------------------------------------------------------------------------------------------
+// Encoders: names, loading, whole-trunk parity.
+
+RobomimicObsEncoderOptions robomimic_options(int64_t image, int64_t crop) {
+  RobomimicObsEncoderOptions o;
+  o.rgb = {RgbKey{"img", 3, image, image}};
+  o.low_dim = {LowDimKey{"agent_pos", 4}};
+  o.order = {"img", "agent_pos"};
+  o.crop_h = o.crop_w = crop;
+  return o;
+}
+MultiImageObsEncoderOptions multi_options() {
+  MultiImageObsEncoderOptions o;
+  o.rgb = {RgbKey{"img", 3, 40, 40}};
+  o.low_dim = {LowDimKey{"agent_pos", 4}};
+  o.crop_h = o.crop_w = 32;
+  return o;
+}
+
+std::map<std::string, Shape> names_in_metadata(const SafetensorsFile& f, const std::string& key) {
+  std::map<std::string, Shape> out;
+  for (const auto& item : nlohmann::json::parse(f.metadata().at(key))) out[item[0]] = item[1].get<Shape>();
+  return out;
+}
+
+TEST(ImageEncoder, StateDictNamesAreRobomimicsAndDiffusionPolicys) {
+  const SafetensorsFile w = SafetensorsFile::read(golden("image_encoder_weights"));
+  Generator gen(1);
+  RobomimicObsEncoder<float> robo(robomimic_options(80, 76), gen);
+  std::map<std::string, Shape> mine;
+  for (auto& [n, t] : robo.state_dict()) mine[n] = t.shape();
+  // PyTorch's state dict also lists VisualCore's backbone / pool aliases; they are what the encoder ignores.
+  std::map<std::string, Shape> torch_names = names_in_metadata(w, "robomimic_names");
+  std::map<std::string, Shape> canonical;
+  const auto aliases = robo.checkpoint_alias_prefixes();
+  ASSERT_EQ(aliases.size(), 2u);
+  size_t alias_count = 0;
+  for (const auto& [n, s] : torch_names) {
+    const bool alias = n.rfind(aliases[0], 0) == 0 || n.rfind(aliases[1], 0) == 0;
+    alias_count += alias;
+    if (!alias) canonical[n] = s;
+  }
+  EXPECT_EQ(alias_count, 65u);  // the trunk's 60 parameters and the pool's 5 tensors
+  EXPECT_EQ(mine, canonical);
+  EXPECT_EQ(mine.count("obs_nets.img.nets.0.nets.0.weight"), 1u);
+  EXPECT_EQ(mine.at("obs_nets.img.nets.0.nets.5.0.downsample.1.weight"), (Shape{128}));
+  EXPECT_EQ(mine.at("obs_nets.img.nets.1.pos_x"), (Shape{1, 9}));
+  EXPECT_EQ(mine.at("obs_nets.img.nets.3.weight"), (Shape{64, 64}));
+  EXPECT_EQ(robo.feature_dim(), 68);
+
+  MultiImageObsEncoder<float> multi(multi_options(), gen);
+  std::map<std::string, Shape> mine_multi;
+  for (auto& [n, t] : multi.state_dict()) mine_multi[n] = t.shape();
+  EXPECT_EQ(mine_multi, names_in_metadata(w, "multi_image_names"));
+  EXPECT_EQ(multi.feature_dim(), 516);
+}
+
+// The robomimic weights file loaded strictly (aliases ignored) into a robomimic encoder.
+template <class T>
+void load_robomimic(RobomimicObsEncoder<T>& enc, bool keep_own_grids) {
+  const SafetensorsFile w = SafetensorsFile::read(golden("image_encoder_weights"));
+  LoadOptions opt;
+  opt.ignore_prefixes = enc.checkpoint_alias_prefixes();
+  if (keep_own_grids) {
+    opt.strict = false;
+    const LoadStateDictReport r = load_state_dict(enc, safetensors_source<T>(w), opt);
+    EXPECT_TRUE(r.missing.empty() && r.unexpected.empty()) << r.summary();
+    EXPECT_EQ(r.mismatched.size(), 2u) << r.summary();  // pos_x and pos_y of another feature-map size
+  } else {
+    const LoadStateDictReport r = load_state_dict(enc, safetensors_source<T>(w), opt);
+    EXPECT_EQ(r.ignored.size(), 5u);  // the pool aliases in the file: nets.weight/bias, temperature, pos_x/y
+  }
+}
+
+// The same trunk weights under torchvision's names (nets.0.nets.<i>.rest -> <child i>.rest).
+template <class T>
+void load_multi(MultiImageObsEncoder<T>& enc) {
+  const SafetensorsFile w = SafetensorsFile::read(golden("image_encoder_weights"));
+  const char* children[] = {"conv1", "bn1", "relu", "maxpool", "layer1", "layer2", "layer3", "layer4"};
+  StateDict<T> sd;
+  const std::string from = "obs_nets.img.nets.0.nets.";
+  for (const auto& n : w.names()) {
+    if (n.rfind(from, 0) != 0) continue;
+    const std::string rest = n.substr(from.size());
+    const size_t dot = rest.find('.');
+    sd["key_model_map.img." + std::string(children[std::stoi(rest.substr(0, dot))]) + rest.substr(dot)] =
+        w.get<T>(n);
+  }
+  load_state_dict(enc, sd);  // strict
+}
+
+// Compares an encoder run with the golden file: output, input gradients and every parameter's gradient
+// (in full, or at the sampled elements plus the whole gradient's norm). Returns the worst error.
+template <class T, class Encoder>
+double expect_encoder_parity(Encoder& enc, const SafetensorsFile& f, double tol) {
+  ObservationBatch<T> obs;
+  for (const std::string k : {"img", "agent_pos"}) obs[k] = Variable<T>(f.get<T>("input." + k), true);
+  Variable<T> y = enc.forward(obs);
+  double worst = relative_error(y.value(), f.get<T>("output"));
+  EXPECT_LE(worst, tol) << "output";
+  y.backward(f.get<T>("cotangent"));
+  for (const std::string k : {"img", "agent_pos"}) {
+    const double e = relative_error(obs[k].grad(), f.get<T>("grad.input." + k));
+    EXPECT_LE(e, tol) << "grad.input." << k;
+    worst = std::max(worst, e);
+  }
+  size_t checked = 0;
+  const double grad_scale = max_abs(f.get<T>("grad.input.img"));  // the floor for gradients that are zero
+  for (auto& [n, p] : enc.named_parameters()) {
+    EXPECT_TRUE(p.grad().defined()) << n;
+    if (!p.grad().defined()) continue;
+    const Tensor<T> g = p.grad().contiguous();
+    double e;
+    if (f.contains("grad." + n)) {
+      e = relative_error(g, f.get<T>("grad." + n), grad_scale);
+    } else {
+      const Tensor<T> ref = f.get<T>("grad_sample." + n);
+      Tensor<T> sample({ref.numel()});
+      for (int64_t j = 0; j < ref.numel(); ++j) sample.data()[j] = g.data()[(j * 7919) % g.numel()];
+      double norm = 0;
+      for (int64_t i = 0; i < g.numel(); ++i) norm += double(g.data()[i]) * double(g.data()[i]);
+      const double ref_norm = f.get<double>("grad_norm." + n).item();
+      e = std::max(relative_error(sample, ref), std::abs(std::sqrt(norm) - ref_norm) / ref_norm);
+    }
+    EXPECT_LE(e, tol) << "grad." << n;
+    worst = std::max(worst, e);
+    ++checked;
+  }
+  EXPECT_EQ(checked, enc.named_parameters().size());
+  return worst;
+}
+
+TEST(ImageEncoder, RobomimicEncoderMatchesTorchFloat) {
+  Generator gen(2);
+  RobomimicObsEncoder<float> enc(robomimic_options(80, 76), gen);
+  load_robomimic(enc, /*keep_own_grids=*/false);
+  enc.eval();  // the centre crop
+  const double worst =
+      expect_encoder_parity<float>(enc, SafetensorsFile::read(golden("image_encoder_robomimic_f32")), 5e-5);
+  std::printf("[ parity ] robomimic encoder (80 -> 76, batch 2), float: worst relative error %.3g\n", worst);
+}
+
+TEST(ImageEncoder, RobomimicEncoderMatchesTorchDouble) {
+  Generator gen(3);
+  RobomimicObsEncoder<double> enc(robomimic_options(40, 36), gen);
+  const SafetensorsFile f = SafetensorsFile::read(golden("image_encoder_robomimic_f64"));
+  // Its own 2 x 2 keypoint grids are robomimic's (float32 values).
+  const auto core = enc.obs_nets->at("img");
+  const auto pool = std::static_pointer_cast<SpatialSoftmax<double>>((*core->nets)[1]);
+  EXPECT_EQ(relative_error(pool->pos_x, f.get<double>("pos_x")), 0.0);
+  EXPECT_EQ(relative_error(pool->pos_y, f.get<double>("pos_y")), 0.0);
+  load_robomimic(enc, /*keep_own_grids=*/true);
+  enc.eval();
+  const double worst = expect_encoder_parity<double>(enc, f, 1e-10);
+  std::printf("[ parity ] robomimic encoder (40 -> 36, batch 1), double: worst relative error %.3g\n", worst);
+}
+
+TYPED_TEST(ImageParity, AveragePoolingEncoderMatchesTorch) {
+  using T = TypeParam;
+  const bool is_float = std::is_same<T, float>::value;
+  Generator gen(4);
+  MultiImageObsEncoder<T> enc(multi_options(), gen);
+  load_multi(enc);
+  enc.eval();
+  const SafetensorsFile f =
+      SafetensorsFile::read(golden(std::string("image_encoder_multi_") + (is_float ? "f32" : "f64")));
+  const double worst = expect_encoder_parity<T>(enc, f, is_float ? 5e-5 : 1e-10);
+  std::printf("[ parity ] average-pooling encoder (40 -> 32), %s: worst relative error %.3g\n",
+              is_float ? "float" : "double", worst);
+}
+
+TEST(ImageEncoder, ImageNormaliserMapsByteRangeToMinusOneOne) {
+  const Tensor<uint8_t> hwc = Tensor<uint8_t>::from_vector({1, 2, 1, 3}, {0, 255, 51, 102, 153, 204});
+  const Tensor<float> x = images_from_hwc_uint8<float>(hwc);
+  EXPECT_EQ(x.shape(), (Shape{1, 3, 2, 1}));
+  // channel-major: c0 = {0, 102}, c1 = {255, 153}, c2 = {51, 204}; (v / 255) * 2 - 1 in float.
+  const std::vector<float> want{-1.0f,
+                                (102.0f / 255.0f) * 2.0f - 1.0f,
+                                1.0f,
+                                (153.0f / 255.0f) * 2.0f - 1.0f,
+                                (51.0f / 255.0f) * 2.0f - 1.0f,
+                                (204.0f / 255.0f) * 2.0f - 1.0f};
+  EXPECT_EQ(x.to_vector(), want);
+}
+
+TEST(ImageEncoder, CloneIsDeepAndKeepsTheCropSequence) {
+  Generator gen(5);
+  RobomimicObsEncoderOptions o = robomimic_options(40, 36);
+  RobomimicObsEncoder<float> enc(o, gen);
+  auto copy = std::static_pointer_cast<RobomimicObsEncoder<float>>(enc.clone());
+  ObservationBatch<float> obs{{"img", Variable<float>(Tensor<float>::rand({2, 3, 40, 40}, gen, -1, 1))},
+                              {"agent_pos", Variable<float>(Tensor<float>::randn({2, 4}, gen))}};
+  EXPECT_EQ(enc.forward(obs).value().to_vector(), copy->forward(obs).value().to_vector());  // training crops
+  copy->named_parameters()[0].second.value().fill_(0.0f);
+  EXPECT_NE(enc.named_parameters()[0].second.value().to_vector(),
+            copy->named_parameters()[0].second.value().to_vector());
+}
+
+// ---------------------------------------------------------------------------------------------------
+// Determinism and errors.
+
+TEST(ImageThreading, ConvAndPoolingAreBitwiseIdenticalForOneAndTwoThreads) {
+  Generator gen(7);
+  const Tensor<float> x = Tensor<float>::randn({3, 8, 21, 19}, gen),
+                      W = Tensor<float>::randn({16, 8, 3, 3}, gen);
+  const Tensor<float> g = Tensor<float>::randn({3, 16, 11, 10}, gen);
+  auto run = [&](int threads) {
+    ThreadCountGuard guard(threads);
+    std::vector<Tensor<float>> out;
+    out.push_back(conv2d(x, W, Tensor<float>(), Conv2dOptions::square(2, 1)));
+    Tensor<float> dx, dW, db;
+    conv2d_backward(g, x, W, x.shape(), W.shape(), Conv2dOptions::square(2, 1), &dx, &dW, &db);
+    out.insert(out.end(), {dx, dW, db});
+    out.push_back(max_pool2d(x, MaxPool2dOptions::square(3, 2, 1)));
+    out.push_back(adaptive_avg_pool2d(x, 1, 1));
+    return out;
+  };
+  const auto one = run(1), two = run(2);
+  for (size_t i = 0; i < one.size(); ++i) EXPECT_EQ(one[i].to_vector(), two[i].to_vector()) << i;
+}
+
+TEST(ImageErrors, BadShapesNameTheOpAndShapes) {
+  Generator gen(8);
+  const Tensor<float> x = Tensor<float>::randn({1, 3, 8, 8}, gen);
+  auto message = [](const std::function<void()>& f) {
+    try {
+      f();
+    } catch (const Error& e) {
+      return std::string(e.what());
+    }
+    return std::string("no error");
+  };
+  EXPECT_NE(message([&] {
+              conv2d(x, Tensor<float>::randn({4, 2, 3, 3}, gen));
+            }).find("conv2d: weight [4, 2, 3, 3]"),
+            std::string::npos);
+  EXPECT_NE(message([&] {
+              conv2d(x.reshape({3, 8, 8}), Tensor<float>::randn({4, 3, 3, 3}, gen));
+            }).find("conv2d"),
+            std::string::npos);
+  EXPECT_NE(message([&] {
+              conv2d(x, Tensor<float>::randn({4, 3, 9, 9}, gen));
+            }).find("smaller than the kernel"),
+            std::string::npos);
+  EXPECT_NE(message([&] { max_pool2d(x, MaxPool2dOptions::square(3, 2, 2)); }).find("max_pool2d: padding"),
+            std::string::npos);
+  EXPECT_NE(message([&] {
+              crop2d(x, {CropOffset{1, 1}}, 8, 8);
+            }).find("leaves the input"),
+            std::string::npos);
+  EXPECT_NE(message([&] { crop2d(x, {}, 4, 4); }).find("0 offsets for a batch of 1"), std::string::npos);
+  EXPECT_NE(message([&] { adaptive_avg_pool2d(x, 0, 1); }).find("adaptive_avg_pool2d"), std::string::npos);
+  RobomimicObsEncoder<float> enc(robomimic_options(40, 36), gen);
+  ObservationBatch<float> obs{{"img", Variable<float>(Tensor<float>::zeros({2, 3, 40, 40}))}};
+  EXPECT_NE(message([&] { enc.forward(obs); }).find("observation 'agent_pos' is missing"), std::string::npos);
+  obs["agent_pos"] = Variable<float>(Tensor<float>::zeros({2, 5}));
+  EXPECT_NE(message([&] { enc.forward(obs); }).find("'agent_pos' [2, 5] must be [B, 4]"), std::string::npos);
+  obs["agent_pos"] = Variable<float>(Tensor<float>::zeros({2, 4}));
+  obs["img"] = Variable<float>(Tensor<float>::zeros({2, 3, 30, 40}));
+  EXPECT_NE(message([&] { enc.forward(obs); }).find("camera 'img' [2, 3, 30, 40]"), std::string::npos);
+  RobomimicObsEncoderOptions dup = robomimic_options(40, 36);
+  dup.low_dim.push_back(LowDimKey{"img", 2});
+  EXPECT_NE(message([&] { RobomimicObsEncoder<float> e(dup, gen); }).find("given twice"), std::string::npos);
+  RobomimicObsEncoderOptions small = robomimic_options(30, 36);
+  EXPECT_NE(message([&] { RobomimicObsEncoder<float> e(small, gen); }).find("smaller than the crop"),
+            std::string::npos);
+}
+
+}  // namespace
+}  // namespace forediff
