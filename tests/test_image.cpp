@@ -25,50 +25,22 @@
 #include "forediff/nn/image_layers.hpp"
 #include "forediff/nn/safetensors_source.hpp"
 #include "forediff/nn/state_dict.hpp"
+#include "gradcheck_cases.hpp"
+#include "layer_parity.hpp"
 
 namespace forediff {
 namespace {
 
-using VarD = Variable<double>;
-using Inputs = std::vector<VarD>;
-
-Tensor<double> randn(const Shape& s, uint64_t seed) {
-  Generator g(seed);
-  return Tensor<double>::randn(s, g);
-}
-VarD leaf(const Shape& s, uint64_t seed) { return VarD(randn(s, seed), true); }
-
-void expect_gradcheck(const std::function<VarD(const Inputs&)>& f, const Inputs& inputs,
-                      const std::string& what) {
-  const GradcheckResult r = gradcheck(f, inputs);
-  EXPECT_TRUE(r.ok) << what << ": max abs error " << r.max_abs_error << "\n" << r.report;
-}
+using test_support::expect_gradcheck;
+using test_support::Inputs;
+using test_support::leaf;
+using test_support::max_abs;
+using test_support::randn;
+using test_support::relative_error;
+using test_support::VarD;
 
 std::string golden(const std::string& name) {
   return std::string(FOREDIFF_GOLDEN_DIR) + "/" + name + ".safetensors";
-}
-
-// max |a - b| / max(max |b|, floor): the error relative to the reference's scale, or to `floor` where the
-// reference is smaller (a gradient that is zero in exact arithmetic, such as a keypoint conv's bias: the
-// softmax is invariant to a shift of its plane).
-template <class T>
-double relative_error(const Tensor<T>& a, const Tensor<T>& b, double floor = 1e-300) {
-  EXPECT_EQ(a.shape(), b.shape());
-  if (a.shape() != b.shape()) return 1e300;
-  const std::vector<T> va = a.contiguous().to_vector(), vb = b.contiguous().to_vector();
-  double diff = 0, scale = 0;
-  for (size_t i = 0; i < va.size(); ++i) {
-    diff = std::max(diff, std::abs(double(va[i]) - double(vb[i])));
-    scale = std::max(scale, std::abs(double(vb[i])));
-  }
-  return diff / std::max(scale, floor);
-}
-
-template <class T>
-double max_abs(const Tensor<T>& t) {
-  double m = 0;
-  for (T v : t.contiguous().to_vector()) m = std::max(m, std::abs(double(v)));
-  return m;
 }
 
 // ---------------------------------------------------------------------------------------------------
@@ -210,30 +182,8 @@ TYPED_TEST(ImageParity, LayersMatchTorch) {
       if (n != "pos_x" && n != "pos_y") continue;
       EXPECT_EQ(relative_error(*b, file.get<T>("state." + n)), 0.0) << n;
     }
-    LoadOptions opt;
-    opt.prefix = "state.";
-    load_state_dict(*module, safetensors_source<T>(file), opt);  // strict
-
-    Variable<T> x(file.get<T>("input"), /*requires_grad=*/true);
-    Variable<T> y = module->forward(x);
-    const double e_out = relative_error(y.value(), file.get<T>("output"));
-    y.backward(file.get<T>("cotangent"));
-    const double e_in = relative_error(x.grad(), file.get<T>("grad.input"));
-    EXPECT_LE(e_out, tol) << "output";
-    EXPECT_LE(e_in, tol) << "grad.input";
-    worst = std::max({worst, e_out, e_in});
-    std::set<std::string> grads_in_file, params;
-    for (const auto& n : file.names())
-      if (n.rfind("grad.", 0) == 0 && n != "grad.input") grads_in_file.insert(n.substr(5));
-    const double grad_scale = max_abs(file.get<T>("grad.input"));
-    for (auto& [n, p] : module->named_parameters()) {
-      params.insert(n);
-      ASSERT_TRUE(p.grad().defined()) << n;
-      const double e = relative_error(p.grad(), file.get<T>("grad." + n), grad_scale);
-      EXPECT_LE(e, tol) << "grad." << n;
-      worst = std::max(worst, e);
-    }
-    EXPECT_EQ(params, grads_in_file);
+    worst = std::max(worst,
+                     test_support::expect_layer_parity(*module, file, tol, /*floor_at_input_gradient=*/true));
   }
   std::printf("[ parity ] image layers, %s: worst relative error %.3g\n", is_float ? "float" : "double",
               worst);

@@ -21,31 +21,18 @@
 #include "forediff/ops/linear.hpp"
 #include "forediff/ops/loss.hpp"
 #include "forediff/ops/norm.hpp"
+#include "gradcheck_cases.hpp"
 
 using namespace forediff;
 
 namespace {
 
-using VarD = Variable<double>;
-using Inputs = std::vector<VarD>;
-
-Tensor<double> randn(const Shape& s, uint64_t seed) {
-  Generator g(seed);
-  return Tensor<double>::randn(s, g);
-}
-VarD leaf(const Shape& s, uint64_t seed) { return VarD(randn(s, seed), true); }
-// A leaf whose value is a non-contiguous view: stored [d0, d2, d1], seen as [d0, d1, d2].
-VarD transposed_leaf(const Shape& s, uint64_t seed) {
-  const Tensor<double> base = randn({s[0], s[2], s[1]}, seed);
-  const Tensor<double> view = base.transpose(1, 2);
-  EXPECT_FALSE(view.is_contiguous());
-  return VarD(view, true);
-}
-
-void expect_gradcheck(const std::function<VarD(const Inputs&)>& f, const Inputs& inputs, const std::string& what) {
-  const GradcheckResult r = gradcheck(f, inputs);
-  EXPECT_TRUE(r.ok) << what << ": max abs error " << r.max_abs_error << "\n" << r.report;
-}
+using test_support::expect_gradcheck;
+using test_support::Inputs;
+using test_support::leaf;
+using test_support::randn;
+using test_support::transposed_leaf;
+using test_support::VarD;
 
 Conv1dOptions conv_opts(int64_t stride, int64_t padding, int64_t dilation, int64_t groups, int64_t output_padding = 0) {
   Conv1dOptions o;

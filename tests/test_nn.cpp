@@ -18,6 +18,7 @@
 #include "forediff/nn/module.hpp"
 #include "forediff/nn/safetensors_source.hpp"
 #include "forediff/nn/state_dict.hpp"
+#include "layer_parity.hpp"
 
 namespace forediff {
 namespace {
@@ -543,20 +544,6 @@ std::shared_ptr<UnaryModule<T>> build(const std::string& name) {
   fail("build: unknown case ", name);
 }
 
-// max |a - b| / max |b|: the error relative to the reference's scale.
-template <class T>
-double relative_error(const Tensor<T>& a, const Tensor<T>& b) {
-  EXPECT_EQ(a.shape(), b.shape());
-  if (a.shape() != b.shape()) return 1e300;
-  const std::vector<T> va = a.to_vector(), vb = b.to_vector();
-  double diff = 0, scale = 0;
-  for (size_t i = 0; i < va.size(); ++i) {
-    diff = std::max(diff, std::abs(double(va[i]) - double(vb[i])));
-    scale = std::max(scale, std::abs(double(vb[i])));
-  }
-  return diff / std::max(scale, 1e-300);
-}
-
 template <class T>
 class LayerParity : public ::testing::Test {};
 using ScalarTypes = ::testing::Types<float, double>;
@@ -574,32 +561,8 @@ TYPED_TEST(LayerParity, ForwardAndGradientsMatchTorch) {
     SCOPED_TRACE(name);
     const std::string path =
         std::string(FOREDIFF_GOLDEN_DIR) + "/nn_" + name + (is_float ? "_f32" : "_f64") + ".safetensors";
-    const SafetensorsFile file = SafetensorsFile::read(path);
     auto module = build<T>(name);
-    LoadOptions opt;
-    opt.prefix = "state.";  // input, output and grad.* are other components of the file
-    load_state_dict(*module, safetensors_source<T>(file), opt);  // strict
-
-    Variable<T> x(file.get<T>("input"), /*requires_grad=*/true);
-    Variable<T> y = module->forward(x);
-    const double e_out = relative_error(y.value(), file.get<T>("output"));
-    y.backward(file.get<T>("cotangent"));
-    const double e_in = relative_error(x.grad(), file.get<T>("grad.input"));
-    EXPECT_LE(e_out, tol) << "output";
-    EXPECT_LE(e_in, tol) << "grad.input";
-    worst = std::max({worst, e_out, e_in});
-    std::set<std::string> grads_in_file;
-    for (const auto& n : file.names())
-      if (n.rfind("grad.", 0) == 0 && n != "grad.input") grads_in_file.insert(n.substr(5));
-    std::set<std::string> params;
-    for (auto& [n, p] : module->named_parameters()) {
-      params.insert(n);
-      ASSERT_TRUE(p.grad().defined()) << n;
-      const double e = relative_error(p.grad(), file.get<T>("grad." + n));
-      EXPECT_LE(e, tol) << "grad." << n;
-      worst = std::max(worst, e);
-    }
-    EXPECT_EQ(params, grads_in_file);
+    worst = std::max(worst, test_support::expect_layer_parity(*module, SafetensorsFile::read(path), tol));
   }
   std::printf("[ parity ] %s: worst relative error %.3g\n", is_float ? "float" : "double", worst);
 }

@@ -85,4 +85,12 @@ void parallel_for_chunks(int64_t n, int64_t chunk, F&& body, double work = -1) {
   for (int64_t c = 0; c < nchunks; ++c) body(c * chunk, std::min(n, (c + 1) * chunk));
 }
 
+// parallel_for_chunks with a body for one item: body(i) for every i in [0, n), in order within a chunk.
+template <class F>
+void parallel_for_each(int64_t n, int64_t chunk, F&& body, double work = -1) {
+  parallel_for_chunks(n, chunk, [&body](int64_t i0, int64_t i1) {
+    for (int64_t i = i0; i < i1; ++i) body(i);
+  }, work);
+}
+
 }  // namespace forediff

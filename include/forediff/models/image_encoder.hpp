@@ -154,6 +154,16 @@ Variable<T> low_dim_feature(const Variable<T>& x, const LowDimKey& k, const char
   return x;
 }
 template <class T>
+void check_camera(const Variable<T>& x, const RgbKey& k, const char* who) {
+  FOREDIFF_CHECK(x.dim() == 4 && x.size(1) == k.channels && x.size(2) == k.height && x.size(3) == k.width, who,
+                 ": camera '", k.name, "' ", to_string(x.shape()), " must be [B, ", k.channels, ", ", k.height, ", ",
+                 k.width, "]");
+}
+inline void check_crop_fits(const RgbKey& k, int64_t crop_h, int64_t crop_w, const char* who) {
+  FOREDIFF_CHECK(k.height >= crop_h && k.width >= crop_w, who, ": camera '", k.name, "' ", k.height, " x ", k.width,
+                 " is smaller than the crop ", crop_h, " x ", crop_w);
+}
+template <class T>
 void check_batch(const Variable<T>& x, int64_t* batch, const std::string& key, const char* who) {
   if (*batch < 0) *batch = x.size(0);
   FOREDIFF_CHECK(x.size(0) == *batch, who, ": observation '", key, "' has batch ", x.size(0), ", others ",
@@ -216,9 +226,7 @@ class RobomimicObsEncoder : public Module<T> {
         FOREDIFF_CHECK(find_low_dim(name), "RobomimicObsEncoder: order names unknown key '", name, "'");
         continue;
       }
-      FOREDIFF_CHECK(k->height >= o.crop_h && k->width >= o.crop_w, "RobomimicObsEncoder: camera '", name,
-                     "' ", k->height, " x ", k->width, " is smaller than the crop ", o.crop_h, " x ",
-                     o.crop_w);
+      detail::check_crop_fits(*k, o.crop_h, o.crop_w, "RobomimicObsEncoder");
       obs_randomizers->insert(name, std::make_shared<CropRandomizer<T>>(o.crop_h, o.crop_w, seed++));
       VisualCoreOptions v;
       v.input_channels = k->channels;
@@ -243,10 +251,7 @@ class RobomimicObsEncoder : public Module<T> {
         continue;
       }
       const RgbKey* k = find_rgb(name);
-      FOREDIFF_CHECK(
-          x.dim() == 4 && x.size(1) == k->channels && x.size(2) == k->height && x.size(3) == k->width,
-          "RobomimicObsEncoder: camera '", name, "' ", to_string(x.shape()), " must be [B, ", k->channels,
-          ", ", k->height, ", ", k->width, "]");
+      detail::check_camera(x, *k, "RobomimicObsEncoder");
       Variable<T> h = obs_nets->at(name)->forward(obs_randomizers->at(name)->forward(x));
       feats.push_back(options_.feature_activation ? relu(h) : h);
     }
@@ -317,9 +322,7 @@ class MultiImageObsEncoder : public Module<T> {
     // Upstream builds the models in shape_meta order; the names do not depend on it.
     uint64_t seed = o.crop_seed;
     for (const auto& k : options_.rgb) {
-      FOREDIFF_CHECK(o.crop_h == 0 || (k.height >= o.crop_h && k.width >= o.crop_w),
-                     "MultiImageObsEncoder: camera '", k.name, "' ", k.height, " x ", k.width,
-                     " is smaller than the crop ", o.crop_h, " x ", o.crop_w);
+      if (o.crop_h > 0) detail::check_crop_fits(k, o.crop_h, o.crop_w, "MultiImageObsEncoder");
       ResNet18Options r;
       r.input_channels = k.channels;
       key_model_map->insert(k.name, std::make_shared<ResNet18<T>>(r, gen));
@@ -339,9 +342,7 @@ class MultiImageObsEncoder : public Module<T> {
       const RgbKey& k = options_.rgb[i];
       const Variable<T>& x = detail::observation(obs, k.name, "MultiImageObsEncoder");
       detail::check_batch(x, &batch, k.name, "MultiImageObsEncoder");
-      FOREDIFF_CHECK(x.dim() == 4 && x.size(1) == k.channels && x.size(2) == k.height && x.size(3) == k.width,
-                     "MultiImageObsEncoder: camera '", k.name, "' ", to_string(x.shape()), " must be [B, ",
-                     k.channels, ", ", k.height, ", ", k.width, "]");
+      detail::check_camera(x, k, "MultiImageObsEncoder");
       Variable<T> h = crops_[i] ? crops_[i]->forward(x) : x;
       if (options_.imagenet_norm) h = imagenet_normalize(h);
       feats.push_back(key_model_map->at(k.name)->forward(h));

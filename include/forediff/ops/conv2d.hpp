@@ -46,35 +46,29 @@ inline Conv2dGeometry conv2d_geometry(int64_t H, int64_t W, int64_t KH, int64_t 
 template <class T>
 void im2col2d(const T* src, int64_t C, int64_t b0, int64_t nb, const Conv2dGeometry& g, T* col) {
   const int64_t P = g.out_plane(), ld = nb * P, Wo = g.w.cols, Ho = g.h.cols;
-  parallel_for_chunks(
-      C * g.taps(), 16,
-      [&](int64_t r0, int64_t r1) {
-        for (int64_t r = r0; r < r1; ++r) {
-          const int64_t c = r / g.taps(), kh = (r / g.w.K) % g.h.K, kw = r % g.w.K;
-          int64_t h_lo, h_hi, w_lo, w_hi;
-          g.h.valid_range(kh, &h_lo, &h_hi);
-          g.w.valid_range(kw, &w_lo, &w_hi);
-          const int64_t wshift = kw - g.w.padding;
-          for (int64_t j = 0; j < nb; ++j) {
-            T* dst = col + r * ld + j * P;
-            const T* plane = src + ((b0 + j) * C + c) * g.in_plane();
-            std::fill(dst, dst + h_lo * Wo, T(0));
-            for (int64_t oh = h_lo; oh < h_hi; ++oh) {
-              T* d = dst + oh * Wo;
-              const T* s = plane + (oh * g.h.stride - g.h.padding + kh) * g.w.len + wshift;
-              std::fill(d, d + w_lo, T(0));
-              if (g.w.stride == 1) {
-                std::memcpy(d + w_lo, s + w_lo, static_cast<size_t>(w_hi - w_lo) * sizeof(T));
-              } else {
-                for (int64_t ow = w_lo; ow < w_hi; ++ow) d[ow] = s[ow * g.w.stride];
-              }
-              std::fill(d + w_hi, d + Wo, T(0));
-            }
-            std::fill(dst + h_hi * Wo, dst + Ho * Wo, T(0));
-          }
+  parallel_for_each(C * g.taps(), 16, [&](int64_t r) {
+    const int64_t c = r / g.taps(), kh = (r / g.w.K) % g.h.K, kw = r % g.w.K;
+    int64_t h_lo, h_hi, w_lo, w_hi;
+    g.h.valid_range(kh, &h_lo, &h_hi);
+    g.w.valid_range(kw, &w_lo, &w_hi);
+    for (int64_t j = 0; j < nb; ++j) {
+      T* dst = col + r * ld + j * P;
+      const T* plane = src + ((b0 + j) * C + c) * g.in_plane();
+      std::fill(dst, dst + h_lo * Wo, T(0));
+      for (int64_t oh = h_lo; oh < h_hi; ++oh) {
+        T* d = dst + oh * Wo;
+        const T* s = plane + (oh * g.h.stride - g.h.padding + kh) * g.w.len + kw - g.w.padding;
+        std::fill(d, d + w_lo, T(0));
+        if (g.w.stride == 1) {
+          std::memcpy(d + w_lo, s + w_lo, static_cast<size_t>(w_hi - w_lo) * sizeof(T));
+        } else {
+          for (int64_t ow = w_lo; ow < w_hi; ++ow) d[ow] = s[ow * g.w.stride];
         }
-      },
-      static_cast<double>(nb * C * g.taps()) * static_cast<double>(P));
+        std::fill(d + w_hi, d + Wo, T(0));
+      }
+      std::fill(dst + h_hi * Wo, dst + Ho * Wo, T(0));
+    }
+  }, static_cast<double>(nb * C * g.taps()) * static_cast<double>(P));
 }
 
 // The adjoint of im2col2d: dst[b0 + j, c, position] += col[tap row, column]. Each (batch, channel) plane
@@ -82,33 +76,28 @@ void im2col2d(const T* src, int64_t C, int64_t b0, int64_t nb, const Conv2dGeome
 template <class T>
 void col2im2d(const T* col, int64_t C, int64_t b0, int64_t nb, const Conv2dGeometry& g, T* dst) {
   const int64_t P = g.out_plane(), ld = nb * P, Wo = g.w.cols;
-  parallel_for_chunks(
-      nb * C, 4,
-      [&](int64_t i0, int64_t i1) {
-        for (int64_t i = i0; i < i1; ++i) {
-          const int64_t j = i / C, c = i % C;
-          T* plane = dst + ((b0 + j) * C + c) * g.in_plane();
-          for (int64_t kh = 0; kh < g.h.K; ++kh) {
-            int64_t h_lo, h_hi;
-            g.h.valid_range(kh, &h_lo, &h_hi);
-            for (int64_t kw = 0; kw < g.w.K; ++kw) {
-              int64_t w_lo, w_hi;
-              g.w.valid_range(kw, &w_lo, &w_hi);
-              const T* s = col + ((c * g.h.K + kh) * g.w.K + kw) * ld + j * P;
-              for (int64_t oh = h_lo; oh < h_hi; ++oh) {
-                T* d = plane + (oh * g.h.stride - g.h.padding + kh) * g.w.len + kw - g.w.padding;
-                const T* so = s + oh * Wo;
-                if (g.w.stride == 1) {
-                  for (int64_t ow = w_lo; ow < w_hi; ++ow) d[ow] += so[ow];
-                } else {
-                  for (int64_t ow = w_lo; ow < w_hi; ++ow) d[ow * g.w.stride] += so[ow];
-                }
-              }
-            }
+  parallel_for_each(nb * C, 4, [&](int64_t i) {
+    const int64_t j = i / C, c = i % C;
+    T* plane = dst + ((b0 + j) * C + c) * g.in_plane();
+    for (int64_t kh = 0; kh < g.h.K; ++kh) {
+      int64_t h_lo, h_hi;
+      g.h.valid_range(kh, &h_lo, &h_hi);
+      for (int64_t kw = 0; kw < g.w.K; ++kw) {
+        int64_t w_lo, w_hi;
+        g.w.valid_range(kw, &w_lo, &w_hi);
+        const T* s = col + ((c * g.h.K + kh) * g.w.K + kw) * ld + j * P;
+        for (int64_t oh = h_lo; oh < h_hi; ++oh) {
+          T* d = plane + (oh * g.h.stride - g.h.padding + kh) * g.w.len + kw - g.w.padding;
+          const T* so = s + oh * Wo;
+          if (g.w.stride == 1) {
+            for (int64_t ow = w_lo; ow < w_hi; ++ow) d[ow] += so[ow];
+          } else {
+            for (int64_t ow = w_lo; ow < w_hi; ++ow) d[ow * g.w.stride] += so[ow];
           }
         }
-      },
-      static_cast<double>(nb * C * g.taps()) * static_cast<double>(P));
+      }
+    }
+  }, static_cast<double>(nb * C * g.taps()) * static_cast<double>(P));
 }
 
 // A 1x1 kernel at stride 1 without padding needs no im2col: the columns are the input planes.

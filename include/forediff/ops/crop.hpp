@@ -9,6 +9,7 @@
 
 #include "forediff/core/rng.hpp"
 #include "forediff/core/tensor.hpp"
+#include "forediff/ops/image_planes.hpp"
 
 namespace forediff {
 
@@ -40,60 +41,51 @@ inline std::vector<CropOffset> random_crop_offsets(int64_t batch, int64_t H, int
 template <class T>
 void check_crop_args(const Tensor<T>& x, const std::vector<CropOffset>& offsets, int64_t h, int64_t w) {
   const char* op = "crop2d";
-  FOREDIFF_CHECK(x.defined() && x.dim() == 4, op, ": input must be [batch, channels, height, width], got ",
-                 x.defined() ? to_string(x.shape()) : std::string("undefined"));
+  detail::check_image_batch(x, op);
   FOREDIFF_CHECK(static_cast<int64_t>(offsets.size()) == x.size(0), op, ": ", offsets.size(),
                  " offsets for a batch of ", x.size(0));
   FOREDIFF_CHECK(h > 0 && w > 0, op, ": crop size must be positive, got ", h, " x ", w);
   for (size_t i = 0; i < offsets.size(); ++i)
     FOREDIFF_CHECK(offsets[i].top >= 0 && offsets[i].left >= 0 && offsets[i].top + h <= x.size(2) &&
                        offsets[i].left + w <= x.size(3),
-                   op, ": crop ", h, " x ", w, " at (", offsets[i].top, ", ", offsets[i].left, ") of image ",
-                   i, " leaves the input ", to_string(x.shape()));
+                   op, ": crop ", h, " x ", w, " at (", offsets[i].top, ", ", offsets[i].left, ") of image ", i,
+                   " leaves the input ", to_string(x.shape()));
 }
+
+namespace detail {
+// Copies each plane's crop rows between the image [B, C, H, W] and the crops [B, C, h, w]: into the crops,
+// or (to_image) back into the image (whose other elements are left as they are).
+template <class T>
+void copy_crops(const Shape& image_shape, const std::vector<CropOffset>& offsets, int64_t h, int64_t w, bool to_image,
+                const T* from, T* to) {
+  const int64_t C = image_shape[1], H = image_shape[2], W = image_shape[3];
+  for_each_plane(image_shape[0] * C, static_cast<double>(image_shape[0] * C * h * w), [&](int64_t p) {
+    const CropOffset& o = offsets[static_cast<size_t>(p / C)];
+    for (int64_t i = 0; i < h; ++i) {
+      const int64_t image_at = (p * H + o.top + i) * W + o.left, crop_at = (p * h + i) * w;
+      std::memcpy(to + (to_image ? image_at : crop_at), from + (to_image ? crop_at : image_at),
+                  static_cast<size_t>(w) * sizeof(T));
+    }
+  });
+}
+}  // namespace detail
 
 // out[b, c, i, j] = x[b, c, top_b + i, left_b + j]: [B, C, h, w].
 template <class T>
 Tensor<T> crop2d(const Tensor<T>& x, const std::vector<CropOffset>& offsets, int64_t h, int64_t w) {
   check_crop_args(x, offsets, h, w);
-  const int64_t B = x.size(0), C = x.size(1), H = x.size(2), W = x.size(3);
   const Tensor<T> xc = x.contiguous();
-  Tensor<T> out = Tensor<T>::uninitialized({B, C, h, w});
-  const T* xp = xc.data();
-  T* yp = out.data();
-  parallel_for_chunks(
-      B * C, 16,
-      [&](int64_t p0, int64_t p1) {
-        for (int64_t p = p0; p < p1; ++p) {
-          const CropOffset& o = offsets[static_cast<size_t>(p / C)];
-          for (int64_t i = 0; i < h; ++i)
-            std::memcpy(yp + (p * h + i) * w, xp + (p * H + o.top + i) * W + o.left,
-                        static_cast<size_t>(w) * sizeof(T));
-        }
-      },
-      static_cast<double>(out.numel()));
+  Tensor<T> out = Tensor<T>::uninitialized({x.size(0), x.size(1), h, w});
+  detail::copy_crops(x.shape(), offsets, h, w, /*to_image=*/false, xc.data(), out.data());
   return out;
 }
 
 // Gradient of crop2d: the cotangent placed back at the crop, zero elsewhere.
 template <class T>
 Tensor<T> crop2d_backward(const Tensor<T>& g, const std::vector<CropOffset>& offsets, const Shape& x_shape) {
-  const int64_t B = x_shape[0], C = x_shape[1], H = x_shape[2], W = x_shape[3], h = g.size(2), w = g.size(3);
   const Tensor<T> gc = g.contiguous();
   Tensor<T> dx(x_shape);
-  const T* gp = gc.data();
-  T* dp = dx.data();
-  parallel_for_chunks(
-      B * C, 16,
-      [&](int64_t p0, int64_t p1) {
-        for (int64_t p = p0; p < p1; ++p) {
-          const CropOffset& o = offsets[static_cast<size_t>(p / C)];
-          for (int64_t i = 0; i < h; ++i)
-            std::memcpy(dp + (p * H + o.top + i) * W + o.left, gp + (p * h + i) * w,
-                        static_cast<size_t>(w) * sizeof(T));
-        }
-      },
-      static_cast<double>(g.numel()));
+  detail::copy_crops(x_shape, offsets, g.size(2), g.size(3), /*to_image=*/true, gc.data(), dx.data());
   return dx;
 }
 

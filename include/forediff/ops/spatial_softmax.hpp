@@ -10,6 +10,7 @@
 #include <vector>
 
 #include "forediff/core/tensor.hpp"
+#include "forediff/ops/image_planes.hpp"
 
 namespace forediff {
 
@@ -40,10 +41,7 @@ template <class T>
 void check_spatial_softmax_args(const Tensor<T>& features, const Tensor<T>& temperature,
                                 const Tensor<T>& pos_x, const Tensor<T>& pos_y) {
   const char* op = "spatial_softmax";
-  FOREDIFF_CHECK(features.defined() && features.dim() == 4, op,
-                 ": features must be [batch, keypoints, height, "
-                 "width], got ",
-                 features.defined() ? to_string(features.shape()) : std::string("undefined"));
+  detail::check_image_batch(features, op, "features");
   const int64_t P = features.size(2) * features.size(3);
   FOREDIFF_CHECK(P > 0, op, ": features ", to_string(features.shape()), " have an empty plane");
   FOREDIFF_CHECK(temperature.defined() && temperature.numel() == 1, op, ": temperature must hold one value");
@@ -66,31 +64,26 @@ Tensor<T> spatial_softmax(const Tensor<T>& features, const Tensor<T>& temperatur
   const T* fp = fc.data();
   T* ap = att.data();
   T* yp = out.data();
-  parallel_for_chunks(
-      B * K, 16,
-      [&](int64_t r0, int64_t r1) {
-        for (int64_t r = r0; r < r1; ++r) {
-          const T* f = fp + r * P;
-          T* a = ap + r * P;
-          T m = f[0] / t;
-          for (int64_t i = 1; i < P; ++i) m = std::max(m, f[i] / t);
-          A s = 0;
-          for (int64_t i = 0; i < P; ++i) {
-            a[i] = std::exp(f[i] / t - m);
-            s += static_cast<A>(a[i]);
-          }
-          const T inv = static_cast<T>(A(1) / s);
-          A ex = 0, ey = 0;
-          for (int64_t i = 0; i < P; ++i) {
-            a[i] *= inv;
-            ex += static_cast<A>(a[i]) * static_cast<A>(px.data()[i]);
-            ey += static_cast<A>(a[i]) * static_cast<A>(py.data()[i]);
-          }
-          yp[2 * r] = static_cast<T>(ex);
-          yp[2 * r + 1] = static_cast<T>(ey);
-        }
-      },
-      8.0 * static_cast<double>(B * K * P));
+  detail::for_each_plane(B * K, 8.0 * static_cast<double>(B * K * P), [&](int64_t r) {
+    const T* f = fp + r * P;
+    T* a = ap + r * P;
+    T m = f[0] / t;
+    for (int64_t i = 1; i < P; ++i) m = std::max(m, f[i] / t);
+    A s = 0;
+    for (int64_t i = 0; i < P; ++i) {
+      a[i] = std::exp(f[i] / t - m);
+      s += static_cast<A>(a[i]);
+    }
+    const T inv = static_cast<T>(A(1) / s);
+    A ex = 0, ey = 0;
+    for (int64_t i = 0; i < P; ++i) {
+      a[i] *= inv;
+      ex += static_cast<A>(a[i]) * static_cast<A>(px.data()[i]);
+      ey += static_cast<A>(a[i]) * static_cast<A>(py.data()[i]);
+    }
+    yp[2 * r] = static_cast<T>(ex);
+    yp[2 * r + 1] = static_cast<T>(ey);
+  });
   if (attention) *attention = att;
   return out;
 }
@@ -114,25 +107,20 @@ void spatial_softmax_backward(const Tensor<T>& g, const Tensor<T>& features, con
   std::vector<A> dt_rows(static_cast<size_t>(R), A(0));
   const T* ap = attention.data();
   const T* fp = dtemperature ? fc.data() : nullptr;
-  parallel_for_chunks(
-      R, 16,
-      [&](int64_t r0, int64_t r1) {
-        for (int64_t r = r0; r < r1; ++r) {
-          const A gx = static_cast<A>(gc.data()[2 * r]), gy = static_cast<A>(gc.data()[2 * r + 1]);
-          const A ex = static_cast<A>(yc.data()[2 * r]), ey = static_cast<A>(yc.data()[2 * r + 1]);
-          const T* a = ap + r * P;
-          const T* f = fp ? fp + r * P : nullptr;
-          A dt = 0;
-          for (int64_t i = 0; i < P; ++i) {
-            const A dz = static_cast<A>(a[i]) * (gx * (static_cast<A>(px.data()[i]) - ex) +
-                                                 gy * (static_cast<A>(py.data()[i]) - ey));
-            if (dfeatures) dfeatures->data()[r * P + i] = static_cast<T>(dz / static_cast<A>(t));
-            if (f) dt += static_cast<A>(f[i]) * dz;
-          }
-          dt_rows[static_cast<size_t>(r)] = dt;
-        }
-      },
-      8.0 * static_cast<double>(R * P));
+  detail::for_each_plane(R, 8.0 * static_cast<double>(R * P), [&](int64_t r) {
+    const A gx = static_cast<A>(gc.data()[2 * r]), gy = static_cast<A>(gc.data()[2 * r + 1]);
+    const A ex = static_cast<A>(yc.data()[2 * r]), ey = static_cast<A>(yc.data()[2 * r + 1]);
+    const T* a = ap + r * P;
+    const T* f = fp ? fp + r * P : nullptr;
+    A dt = 0;
+    for (int64_t i = 0; i < P; ++i) {
+      const A dz = static_cast<A>(a[i]) *
+                   (gx * (static_cast<A>(px.data()[i]) - ex) + gy * (static_cast<A>(py.data()[i]) - ey));
+      if (dfeatures) dfeatures->data()[r * P + i] = static_cast<T>(dz / static_cast<A>(t));
+      if (f) dt += static_cast<A>(f[i]) * dz;
+    }
+    dt_rows[static_cast<size_t>(r)] = dt;
+  });
   if (dtemperature) {
     A s = 0;
     for (A v : dt_rows) s += v;
