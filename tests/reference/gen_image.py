@@ -23,17 +23,8 @@ import torch
 from torch import nn
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from golden import save_safetensors  # noqa: E402
+from golden import perturb_affine, save_safetensors, write_layer_cases  # noqa: E402
 import torch_image_encoders as tie  # noqa: E402
-
-
-def perturb(module):
-    """Norm layers start at weight 1, bias 0; move them so a wrong use of either shows."""
-    with torch.no_grad():
-        for m in module.modules():
-            if isinstance(m, nn.GroupNorm):
-                m.weight.add_(0.3 * torch.randn_like(m.weight))
-                m.bias.add_(0.3 * torch.randn_like(m.bias))
 
 
 def layer_cases():
@@ -63,23 +54,7 @@ def layer_cases():
 
 
 def write_layers(out):
-    for index, (name, factory, in_shape) in enumerate(layer_cases()):
-        for dtype, tag in ((torch.float32, "f32"), (torch.float64, "f64")):
-            torch.manual_seed(2000 + index)
-            module = factory()
-            perturb(module)
-            module = module.to(dtype)
-            x = torch.randn(*in_shape, dtype=dtype, requires_grad=True)
-            y = module(x)
-            cot = torch.randn_like(y)
-            (y * cot).sum().backward()
-            tensors = {"input": x, "cotangent": cot, "output": y, "grad.input": x.grad}
-            for k, v in module.state_dict().items():
-                tensors["state." + k] = v
-            for k, p in module.named_parameters():
-                tensors["grad." + k] = p.grad
-            save_safetensors(os.path.join(out, f"image_{name}_{tag}.safetensors"), tensors,
-                             {"module": repr(module)})
+    write_layer_cases(out, "image", layer_cases(), 2000)
     # A crop at explicit per-image offsets (what a random crop applies).
     for dtype, tag in ((torch.float32, "f32"), (torch.float64, "f64")):
         torch.manual_seed(2100)
@@ -141,7 +116,7 @@ def write_encoders(out):
     torch.manual_seed(3000)
     rgb = {"img": (3, 80, 80)}
     robo = tie.ObservationEncoder(["img", "agent_pos"], rgb, (76, 76))
-    perturb(robo)
+    perturb_affine(robo)
     with torch.no_grad():
         robo.obs_nets["img"].pool.temperature.fill_(0.8)
     robo.eval()

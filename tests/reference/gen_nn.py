@@ -11,20 +11,10 @@ tests/test_nn.cpp builds the same module, loads state.* by name (strict) and com
 import os
 import sys
 
-import torch
 from torch import nn
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from golden import save_safetensors  # noqa: E402
-
-
-def perturb_affine(module):
-    """Norm layers start at weight 1, bias 0; move them so a wrong use of either shows."""
-    with torch.no_grad():
-        for m in module.modules():
-            if isinstance(m, (nn.GroupNorm, nn.LayerNorm)):
-                m.weight.add_(0.3 * torch.randn_like(m.weight))
-                m.bias.add_(0.3 * torch.randn_like(m.bias))
+from golden import write_layer_cases  # noqa: E402
 
 
 def cases():
@@ -52,23 +42,7 @@ def cases():
 def main():
     out = sys.argv[1]
     os.makedirs(out, exist_ok=True)
-    for index, (name, factory, in_shape) in enumerate(cases()):
-        for dtype, tag in ((torch.float32, "f32"), (torch.float64, "f64")):
-            torch.manual_seed(1000 + index)
-            module = factory()
-            perturb_affine(module)
-            module = module.to(dtype)
-            x = torch.randn(*in_shape, dtype=dtype, requires_grad=True)
-            y = module(x)
-            cot = torch.randn_like(y)
-            (y * cot).sum().backward()
-            tensors = {"input": x, "cotangent": cot, "output": y, "grad.input": x.grad}
-            for k, v in module.state_dict().items():
-                tensors["state." + k] = v
-            for k, p in module.named_parameters():
-                tensors["grad." + k] = p.grad
-            save_safetensors(os.path.join(out, f"nn_{name}_{tag}.safetensors"), tensors,
-                             {"module": repr(module)})
+    write_layer_cases(out, "nn", cases(), 1000)
 
 
 if __name__ == "__main__":

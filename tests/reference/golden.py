@@ -1,7 +1,8 @@
 #!/usr/bin/python3
 """Shared helpers for the golden-file generators: a minimal safetensors writer (Debian ships no
-safetensors package for Python), so each generator can save torch/numpy arrays by name, and the arrays
-of the conversion-policy cases that every forediff reader is tested on."""
+safetensors package for Python), so each generator can save torch/numpy arrays by name, the arrays
+of the conversion-policy cases that every forediff reader is tested on, and the per-layer parity files
+(write_layer_cases) of gen_nn.py and gen_image.py."""
 import json
 import os
 import struct
@@ -80,3 +81,39 @@ def conversion_policy_arrays():
         "huge_f64": np.array([1e300], dtype=np.float64),  # past float32's largest finite value
         "integral_f16": np.array([3.0, -2048.0], dtype=np.float16),  # exact in int16
     }
+
+
+def perturb_affine(module):
+    """Norm layers start at weight 1, bias 0; move them so a wrong use of either shows."""
+    import torch
+    from torch import nn
+    with torch.no_grad():
+        for m in module.modules():
+            if isinstance(m, (nn.GroupNorm, nn.LayerNorm)):
+                m.weight.add_(0.3 * torch.randn_like(m.weight))
+                m.bias.add_(0.3 * torch.randn_like(m.bias))
+
+
+def write_layer_cases(out, prefix, cases, seed_base):
+    """For each (name, module factory, input shape) and dtype, <prefix>_<name>_<f32|f64>.safetensors with
+    state.<name> (the state_dict), input, cotangent, output, grad.input and grad.<param name>: the module
+    built under torch.manual_seed(seed_base + case index), its norm layers perturbed, run on a random input,
+    and the gradients of sum(out * cotangent)."""
+    import torch
+    for index, (name, factory, in_shape) in enumerate(cases):
+        for dtype, tag in ((torch.float32, "f32"), (torch.float64, "f64")):
+            torch.manual_seed(seed_base + index)
+            module = factory()
+            perturb_affine(module)
+            module = module.to(dtype)
+            x = torch.randn(*in_shape, dtype=dtype, requires_grad=True)
+            y = module(x)
+            cot = torch.randn_like(y)
+            (y * cot).sum().backward()
+            tensors = {"input": x, "cotangent": cot, "output": y, "grad.input": x.grad}
+            for k, v in module.state_dict().items():
+                tensors["state." + k] = v
+            for k, p in module.named_parameters():
+                tensors["grad." + k] = p.grad
+            save_safetensors(os.path.join(out, f"{prefix}_{name}_{tag}.safetensors"), tensors,
+                             {"module": repr(module)})
