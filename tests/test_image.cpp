@@ -10,6 +10,7 @@
 #include <cmath>
 #include <cstdio>
 #include <functional>
+#include <limits>
 #include <map>
 #include <set>
 #include <string>
@@ -476,6 +477,41 @@ TEST(ImageThreading, ConvAndPoolingAreBitwiseIdenticalForOneAndTwoThreads) {
   };
   const auto one = run(1), two = run(2);
   for (size_t i = 0; i < one.size(); ++i) EXPECT_EQ(one[i].to_vector(), two[i].to_vector()) << i;
+}
+
+TEST(ImageNaN, PropagatesThroughConvPoolingAndSoftmax) {
+  const float nan = std::numeric_limits<float>::quiet_NaN();
+  Generator gen(9);
+  Tensor<float> x = Tensor<float>::randn({1, 1, 4, 4}, gen);
+  x.data()[5] = nan;  // (1, 1)
+  const Tensor<float> pooled = max_pool2d(x, MaxPool2dOptions::square(2, 2, 0));
+  EXPECT_TRUE(std::isnan(pooled.data()[0]));  // the window holding the NaN
+  for (int i = 1; i < 4; ++i) EXPECT_FALSE(std::isnan(pooled.data()[i])) << i;
+  const Tensor<float> y =
+      conv2d(x, Tensor<float>::ones({1, 1, 3, 3}), Tensor<float>(), Conv2dOptions::square(1, 1));
+  EXPECT_TRUE(std::isnan(y.data()[0]));
+  EXPECT_FALSE(std::isnan(y.data()[15]));  // (3, 3) does not see (1, 1)
+  Tensor<float> px, py;
+  spatial_softmax_grids(4, 4, &px, &py);
+  const Tensor<float> k = spatial_softmax(x, Tensor<float>::ones({1}), px, py);
+  EXPECT_TRUE(std::isnan(k.data()[0]) && std::isnan(k.data()[1]));
+  EXPECT_TRUE(std::isnan(adaptive_avg_pool2d(x, 1, 1).data()[0]));
+}
+
+TEST(ImageEncoder, ResNetStartsFromTorchvisionInit) {
+  Generator gen(10);
+  ResNet18<double> net(ResNet18Options{}, gen);
+  // kaiming_normal(fan_out, relu): std sqrt(2 / (out * k * k)); norms at 1 and 0.
+  const Tensor<double> w = net.child("layer3")->child("0")->child("conv1")->state_dict().at("weight");
+  double s2 = 0;
+  for (double v : w.to_vector()) s2 += v * v;
+  EXPECT_NEAR(std::sqrt(s2 / double(w.numel())), std::sqrt(2.0 / (256 * 9)),
+              0.01 * std::sqrt(2.0 / (256 * 9)));
+  EXPECT_EQ(net.state_dict().at("layer3.0.bn1.weight").to_vector(), std::vector<double>(256, 1.0));
+  EXPECT_EQ(net.state_dict().at("layer3.0.bn1.bias").to_vector(), std::vector<double>(256, 0.0));
+  EXPECT_EQ(resnet18_feature_size(76), 3);
+  EXPECT_EQ(resnet18_feature_size(84), 3);
+  EXPECT_EQ(resnet18_feature_size(32), 1);
 }
 
 TEST(ImageErrors, BadShapesNameTheOpAndShapes) {
