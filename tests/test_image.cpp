@@ -500,15 +500,19 @@ TEST(ImageNaN, PropagatesThroughConvPoolingAndSoftmax) {
 
 TEST(ImageEncoder, ResNetStartsFromTorchvisionInit) {
   Generator gen(10);
-  ResNet18<double> net(ResNet18Options{}, gen);
+  BasicBlock<double> block(128, 256, 2, ResNet18Options{}, gen);  // layer3.0
   // kaiming_normal(fan_out, relu): std sqrt(2 / (out * k * k)); norms at 1 and 0.
-  const Tensor<double> w = net.child("layer3")->child("0")->child("conv1")->state_dict().at("weight");
-  double s2 = 0;
-  for (double v : w.to_vector()) s2 += v * v;
-  EXPECT_NEAR(std::sqrt(s2 / double(w.numel())), std::sqrt(2.0 / (256 * 9)),
-              0.01 * std::sqrt(2.0 / (256 * 9)));
-  EXPECT_EQ(net.state_dict().at("layer3.0.bn1.weight").to_vector(), std::vector<double>(256, 1.0));
-  EXPECT_EQ(net.state_dict().at("layer3.0.bn1.bias").to_vector(), std::vector<double>(256, 0.0));
+  auto rms = [](const Tensor<double>& w) {
+    double s2 = 0;
+    for (double v : w.to_vector()) s2 += v * v;
+    return std::sqrt(s2 / double(w.numel()));
+  };
+  const StateDict<double> sd = block.state_dict();
+  EXPECT_NEAR(rms(sd.at("conv1.weight")), std::sqrt(2.0 / (256 * 9)), 0.01 * std::sqrt(2.0 / (256 * 9)));
+  EXPECT_NEAR(rms(sd.at("downsample.0.weight")), std::sqrt(2.0 / 256), 0.02 * std::sqrt(2.0 / 256));
+  EXPECT_EQ(sd.at("bn1.weight").to_vector(), std::vector<double>(256, 1.0));
+  EXPECT_EQ(sd.at("downsample.1.bias").to_vector(), std::vector<double>(256, 0.0));
+  EXPECT_EQ(block.bn1->options().num_groups, 16);  // GroupNorm(C / 16, C)
   EXPECT_EQ(resnet18_feature_size(76), 3);
   EXPECT_EQ(resnet18_feature_size(84), 3);
   EXPECT_EQ(resnet18_feature_size(32), 1);
