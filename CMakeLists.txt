@@ -78,10 +78,15 @@ endif()
 include(cmake/metaworld.cmake)
 # Optional Adroit component (forediff::adroit), likewise.
 include(cmake/adroit.cmake)
+# Optional MPI component (forediff::mpi) when MPI is found.
+include(cmake/mpi.cmake)
 
 # ---- install and package config ----
 install(DIRECTORY include/ DESTINATION ${CMAKE_INSTALL_INCLUDEDIR})
 install(TARGETS forediff EXPORT forediffTargets)
+if(FOREDIFF_HAVE_MPI)
+  install(TARGETS forediff_mpi EXPORT forediffTargets)
+endif()
 install(EXPORT forediffTargets NAMESPACE forediff:: DESTINATION ${CMAKE_INSTALL_LIBDIR}/cmake/forediff)
 include(CMakePackageConfigHelpers)
 configure_package_config_file(cmake/forediffConfig.cmake.in
