@@ -71,10 +71,9 @@ if(FOREDIFF_NATIVE)
   endif()
 endif()
 
-# Optional MetaWorld component (forediff::metaworld) when MuJoCo and EGL are found.
-include(cmake/metaworld.cmake)
-# Optional Adroit component (forediff::adroit), likewise.
-include(cmake/adroit.cmake)
+# Optional MetaWorld and Adroit components (forediff::metaworld, forediff::adroit) when MuJoCo and EGL
+# are found.
+include(cmake/mujoco.cmake)
 
 # ---- install and package config ----
 install(DIRECTORY include/ DESTINATION ${CMAKE_INSTALL_INCLUDEDIR})

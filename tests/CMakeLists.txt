@@ -7,8 +7,8 @@ set(FOREDIFF_GOLDEN_DIR ${CMAKE_CURRENT_BINARY_DIR}/golden CACHE PATH "Folder of
 # Reference data the tests compare against lives in tests/data/ (its README names each file's source).
 # Scene files are not shipped: the MetaWorld tests read MetaWorld's metaworld/envs/assets_v2 folder from
 # $FOREDIFF_METAWORLD_ASSETS when they run, else from FOREDIFF_METAWORLD_ASSETS as configured
-# (cmake/metaworld.cmake), and skip with the reason when neither names one (tests/scene_files.hpp); the
-# Adroit tests likewise read $FOREDIFF_ADROIT_ASSETS (cmake/adroit.cmake).
+# (cmake/mujoco.cmake), and skip with the reason when neither names one (tests/scene_files.hpp); the
+# Adroit tests likewise read $FOREDIFF_ADROIT_ASSETS.
 
 # One executable per layer; each test becomes its own CTest entry.
 # forediff_add_test(name source... [TEST_PREFIX p]): TEST_PREFIX names the tests p<Suite>.<Test>, for
