@@ -20,6 +20,7 @@
 
 #include <nlohmann/json.hpp>
 
+#include "error_text.hpp"
 #include "forediff/envs/adroit/adroit_env.hpp"
 #include "forediff/envs/registry.hpp"
 #include "scene_files.hpp"
@@ -34,15 +35,7 @@ std::string experts_dir() { return ad::resolve_experts_dir("", assets_dir()); }
 #define REQUIRE_ASSETS() \
   if (!forediff_test::have_adroit_assets()) GTEST_SKIP() << forediff_test::adroit_assets_missing()
 
-template <class F>
-std::string error_of(F&& f) {
-  try {
-    f();
-  } catch (const forediff::Error& e) {
-    return e.what();
-  }
-  return "";
-}
+using forediff_test::error_of;
 
 ad::AdroitEnv state_env(const std::string& task, ad::Fidelity f = ad::Fidelity::dp3()) {
   ad::AdroitEnvOptions o;

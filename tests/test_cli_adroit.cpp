@@ -17,7 +17,7 @@ namespace fs = std::filesystem;
 
 namespace {
 
-forediff_test::CommandResult run(const std::string& cmd) { return forediff_test::run_command(cmd + " 2>&1"); }
+using forediff_test::run_with_stderr;
 
 TEST(AdroitDemos, StoreReadsLikeDp3AdroitDemonstrations) {
   if (!forediff_test::have_adroit_assets()) GTEST_SKIP() << forediff_test::adroit_assets_missing();
@@ -25,19 +25,19 @@ TEST(AdroitDemos, StoreReadsLikeDp3AdroitDemonstrations) {
   const fs::path dir = fs::temp_directory_path() / ("forediff_cli_adroit_" + std::to_string(::getpid()));
   fs::create_directories(dir);
   const std::string store = (dir / "hammer.zarr").string();
-  const auto demos = run(forediff_test::tool_path("forediff-demos") +
-                         " --task adroit/hammer --episodes 1 "
-                         "--points 512 --seed 0 --out " +
-                         store + " --assets " + assets);
+  const auto demos = run_with_stderr(forediff_test::tool_path("forediff-demos") +
+                                     " --task adroit/hammer --episodes 1 "
+                                     "--points 512 --seed 0 --out " +
+                                     store + " --assets " + assets);
   if (demos.status == 2 && demos.output.find("needs the Adroit component") != std::string::npos) {
     fs::remove_all(dir);
     GTEST_SKIP() << "the tools were built without MuJoCo: " << demos.output;
   }
   ASSERT_EQ(demos.status, 0) << demos.output;
   EXPECT_NE(demos.output.find("\"mean_episode_length\":100"), std::string::npos) << demos.output;
-  const auto check =
-      run(std::string(FOREDIFF_PYTHON) + " " + FOREDIFF_SOURCE_DIR + "/tests/reference/check_dp3_demos.py " +
-          store + " 1 512 100 --frame-records --adroit 26");
+  const auto check = run_with_stderr(std::string(FOREDIFF_PYTHON) + " " + FOREDIFF_SOURCE_DIR +
+                                     "/tests/reference/check_dp3_demos.py " + store +
+                                     " 1 512 100 --frame-records --adroit 26");
   EXPECT_EQ(check.status, 0) << check.output;
 
   const std::string config = (dir / "train.json").string(), run_dir = (dir / "run").string();
@@ -47,12 +47,12 @@ TEST(AdroitDemos, StoreReadsLikeDp3AdroitDemonstrations) {
       "diffusion_step_embed_dim": 8, "num_inference_steps": 2},
       "training": {"batch_size": 8, "max_steps": 2, "val_ratio": 0.5, "lr_warmup_steps": 1}})";
   }
-  const auto train = run(forediff_test::tool_path("forediff-train") + " --config " + config + " --data " +
-                         store + " --out " + run_dir + " --threads 1");
+  const auto train = run_with_stderr(forediff_test::tool_path("forediff-train") + " --config " + config +
+                                     " --data " + store + " --out " + run_dir + " --threads 1");
   ASSERT_EQ(train.status, 0) << train.output;
-  const auto eval =
-      run(forediff_test::tool_path("forediff-eval") + " --checkpoint " + run_dir +
-          "/checkpoint.safetensors --task adroit/hammer --episodes 1 --threads 1 --assets " + assets);
+  const auto eval = run_with_stderr(
+      forediff_test::tool_path("forediff-eval") + " --checkpoint " + run_dir +
+      "/checkpoint.safetensors --task adroit/hammer --episodes 1 --threads 1 --assets " + assets);
   ASSERT_EQ(eval.status, 0) << eval.output;
   const auto j = nlohmann::json::parse(eval.output.substr(eval.output.rfind('{')));
   EXPECT_EQ(j["success_counting"], "final_steps") << eval.output;
@@ -63,14 +63,15 @@ TEST(AdroitDemos, StoreReadsLikeDp3AdroitDemonstrations) {
 
 TEST(AdroitDemos, MissingAssetsAndExpertsAreNamed) {
   const std::string tool = forediff_test::tool_path("forediff-demos");
-  const auto bad =
-      run(tool + " --task adroit/door --episodes 1 --out /tmp/x.zarr --assets /nonexistent/assets");
+  const auto bad = run_with_stderr(
+      tool + " --task adroit/door --episodes 1 --out /tmp/x.zarr --assets /nonexistent/assets");
   EXPECT_EQ(bad.status, 2) << bad.output;
   if (bad.output.find("needs the Adroit component") != std::string::npos) return;
   EXPECT_NE(bad.output.find("/nonexistent/assets"), std::string::npos) << bad.output;
   if (!forediff_test::have_adroit_assets()) return;
-  const auto no_expert = run(tool + " --task adroit/door --episodes 1 --out /tmp/x.zarr --assets " +
-                             forediff_test::adroit_assets_dir() + " --experts /nonexistent/experts");
+  const auto no_expert =
+      run_with_stderr(tool + " --task adroit/door --episodes 1 --out /tmp/x.zarr --assets " +
+                      forediff_test::adroit_assets_dir() + " --experts /nonexistent/experts");
   EXPECT_EQ(no_expert.status, 2) << no_expert.output;
   EXPECT_NE(no_expert.output.find("/nonexistent/experts/door.safetensors"), std::string::npos)
       << no_expert.output;

@@ -27,7 +27,7 @@ using namespace forediff;
 namespace {
 
 forediff_test::CommandResult run_tool(const std::string& args) {
-  return forediff_test::run_command(forediff_test::tool_path("forediff-infer") + " " + args + " 2>&1");
+  return forediff_test::run_with_stderr(forediff_test::tool_path("forediff-infer") + " " + args);
 }
 
 class InferCli : public ::testing::Test {

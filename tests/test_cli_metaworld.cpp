@@ -18,7 +18,7 @@ namespace fs = std::filesystem;
 
 namespace {
 
-forediff_test::CommandResult run(const std::string& cmd) { return forediff_test::run_command(cmd + " 2>&1"); }
+using forediff_test::run_with_stderr;
 
 TEST(MetaWorldDemos, StoreReadsLikeDp3Demonstrations) {
   if (!forediff_test::have_metaworld_assets()) GTEST_SKIP() << forediff_test::metaworld_assets_missing();
@@ -26,16 +26,19 @@ TEST(MetaWorldDemos, StoreReadsLikeDp3Demonstrations) {
   const fs::path dir = fs::temp_directory_path() / ("forediff_cli_metaworld_" + std::to_string(::getpid()));
   fs::create_directories(dir);
   const std::string store = (dir / "reach.zarr").string();
-  const auto demos = run(forediff_test::tool_path("forediff-demos") + " --task metaworld/reach --episodes 2 "
-                         "--points 1024 --seed 0 --out " + store + " --assets " + assets);
+  const auto demos = run_with_stderr(forediff_test::tool_path("forediff-demos") +
+                                     " --task metaworld/reach --episodes 2 "
+                                     "--points 1024 --seed 0 --out " +
+                                     store + " --assets " + assets);
   if (demos.status == 2 && demos.output.find("needs the MetaWorld component") != std::string::npos) {
     fs::remove_all(dir);
     GTEST_SKIP() << "the tools were built without MuJoCo: " << demos.output;
   }
   ASSERT_EQ(demos.status, 0) << demos.output;
   EXPECT_NE(demos.output.find("\"mean_episode_length\":200"), std::string::npos) << demos.output;
-  const auto check = run(std::string(FOREDIFF_PYTHON) + " " + FOREDIFF_SOURCE_DIR +
-                         "/tests/reference/check_dp3_demos.py " + store + " 2 1024 200 --frame-records");
+  const auto check =
+      run_with_stderr(std::string(FOREDIFF_PYTHON) + " " + FOREDIFF_SOURCE_DIR +
+                      "/tests/reference/check_dp3_demos.py " + store + " 2 1024 200 --frame-records");
   EXPECT_EQ(check.status, 0) << check.output;
 
   // DP3's published setting: a policy trained on the stored 1024-point clouds is evaluated on 512.
@@ -46,11 +49,12 @@ TEST(MetaWorldDemos, StoreReadsLikeDp3Demonstrations) {
       "diffusion_step_embed_dim": 8, "num_inference_steps": 2},
       "training": {"batch_size": 8, "max_steps": 2, "val_ratio": 0.5, "lr_warmup_steps": 1}})";
   }
-  const auto train = run(forediff_test::tool_path("forediff-train") + " --config " + config + " --data " + store +
-                         " --out " + run_dir + " --threads 1");
+  const auto train = run_with_stderr(forediff_test::tool_path("forediff-train") + " --config " + config +
+                                     " --data " + store + " --out " + run_dir + " --threads 1");
   ASSERT_EQ(train.status, 0) << train.output;
-  const auto eval = run(forediff_test::tool_path("forediff-eval") + " --checkpoint " + run_dir +
-                        "/checkpoint.safetensors --task metaworld/reach --episodes 1 --threads 1 --assets " + assets);
+  const auto eval = run_with_stderr(
+      forediff_test::tool_path("forediff-eval") + " --checkpoint " + run_dir +
+      "/checkpoint.safetensors --task metaworld/reach --episodes 1 --threads 1 --assets " + assets);
   ASSERT_EQ(eval.status, 0) << eval.output;
   const auto j = nlohmann::json::parse(eval.output.substr(eval.output.rfind('{')));
   EXPECT_EQ(j["train_num_points"], 1024) << eval.output;
@@ -60,10 +64,12 @@ TEST(MetaWorldDemos, StoreReadsLikeDp3Demonstrations) {
 
 TEST(MetaWorldDemos, UnknownTaskAndBadAssetsAreNamed) {
   const std::string tool = forediff_test::tool_path("forediff-demos");
-  const auto unknown = run(tool + " --task metaworld/juggle --episodes 1 --out /tmp/x.zarr --assets /tmp");
+  const auto unknown =
+      run_with_stderr(tool + " --task metaworld/juggle --episodes 1 --out /tmp/x.zarr --assets /tmp");
   EXPECT_EQ(unknown.status, 2) << unknown.output;
   EXPECT_NE(unknown.output.find("juggle"), std::string::npos) << unknown.output;
-  const auto bad = run(tool + " --task metaworld/reach --episodes 1 --out /tmp/x.zarr --assets /nonexistent/assets");
+  const auto bad = run_with_stderr(
+      tool + " --task metaworld/reach --episodes 1 --out /tmp/x.zarr --assets /nonexistent/assets");
   EXPECT_EQ(bad.status, 2) << bad.output;
   if (bad.output.find("needs the MetaWorld component") == std::string::npos) {
     EXPECT_NE(bad.output.find("/nonexistent/assets"), std::string::npos) << bad.output;

@@ -10,6 +10,7 @@
 #include <vector>
 
 #include "counting_allocator.hpp"
+#include "error_text.hpp"
 #include "forediff/deploy/policy_runner.hpp"
 
 namespace forediff {
@@ -19,14 +20,7 @@ using deploy::ObservationHistory;
 using deploy::PolicyRunner;
 using deploy::RunnerOptions;
 
-std::string error_of(const std::function<void()>& f) {
-  try {
-    f();
-  } catch (const Error& e) {
-    return e.what();
-  }
-  return "";
-}
+using forediff_test::error_of;
 
 TEST(ObservationHistory, RepeatsTheFirstObservationThenSlides) {
   ObservationHistory h(3, 2, 1);

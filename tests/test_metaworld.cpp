@@ -15,6 +15,7 @@
 #include <cstdio>
 #include <filesystem>
 
+#include "error_text.hpp"
 #include "forediff/envs/metaworld/metaworld_env.hpp"
 #include "forediff/envs/registry.hpp"
 #include "scene_files.hpp"
@@ -28,15 +29,7 @@ std::string assets_dir() { return forediff_test::metaworld_assets_dir(); }
 #define REQUIRE_ASSETS() \
   if (!forediff_test::have_metaworld_assets()) GTEST_SKIP() << forediff_test::metaworld_assets_missing()
 
-template <class F>
-std::string error_of(F&& f) {
-  try {
-    f();
-  } catch (const forediff::Error& e) {
-    return e.what();
-  }
-  return "";
-}
+using forediff_test::error_of;
 
 // Runs one expert episode of `len` steps; returns the number of successful steps (-1 on a warning).
 int expert_episode(mw::SawyerEnv& env, uint64_t seed, int len = 200) {

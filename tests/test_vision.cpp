@@ -10,6 +10,7 @@
 #include <string>
 #include <vector>
 
+#include "error_text.hpp"
 #include "forediff/core/threading.hpp"
 #include "forediff/vision/cloud_pipeline.hpp"
 
@@ -24,15 +25,7 @@ using vision::DepthImage;
 using vision::PinholeIntrinsics;
 using vision::RigidTransform;
 
-template <class F>
-std::string error_of(F&& f) {
-  try {
-    f();
-  } catch (const Error& e) {
-    return e.what();
-  }
-  return "";
-}
+using forediff_test::error_of;
 
 void expect_error(const std::function<void()>& f, const std::vector<std::string>& parts) {
   const std::string msg = error_of(f);

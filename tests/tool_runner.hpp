@@ -25,6 +25,9 @@ inline CommandResult run_command(const std::string& command) {
   return r;
 }
 
+// Runs `command` with /bin/sh and captures its stdout and stderr together.
+inline CommandResult run_with_stderr(const std::string& command) { return run_command(command + " 2>&1"); }
+
 // The path of the built tool `name` ("forediff-infer").
 inline std::string tool_path(const std::string& name) { return std::string(FOREDIFF_TOOLS_DIR) + "/" + name; }
 
