@@ -24,6 +24,7 @@
 #include "forediff/envs/adroit/adroit_env.hpp"
 #include "forediff/envs/registry.hpp"
 #include "scene_files.hpp"
+#include "scratch_dir.hpp"
 
 namespace ad = forediff::adroit;
 
@@ -75,6 +76,27 @@ TEST(AdroitLoad, ClearErrors) {
   EXPECT_NE(x.find("pen.safetensors"), std::string::npos) << x;
   EXPECT_NE(error_of([] { ad::make_task("relocate", "/tmp"); }).find("unknown task 'relocate'"),
             std::string::npos);
+}
+
+// step_checked() reports only what the step it ran raised: after a warning on this thread, a later
+// state that turns non-finite without any warning is not reported with the earlier warning's text.
+TEST(MujocoStep, WarningTextNeverOutlivesItsStep) {
+  const forediff_test::ScratchDir dir("mujoco_step");
+  const std::string xml = dir / "slider.xml";
+  // No force acts on the slider, so a huge timestep drives qpos to infinity without a MuJoCo warning.
+  std::ofstream(xml) << "<mujoco><option timestep='1e300' gravity='0 0 0'/><worldbody><body>"
+                        "<joint name='x' type='slide' axis='1 0 0'/><geom size='0.1' mass='1'/>"
+                        "</body></worldbody></mujoco>";
+  forediff::mujoco::Scene warned(xml, "test"), runaway(xml, "test");
+
+  warned.data()->qpos[0] = std::nan("");
+  const std::string first = forediff::mujoco::step_checked(warned.model(), warned.data(), 1);
+  EXPECT_NE(first.find("QPOS"), std::string::npos) << first;
+
+  runaway.data()->qvel[0] = 1e9;
+  EXPECT_EQ(forediff::mujoco::step_checked(runaway.model(), runaway.data(), 1), "non-finite qpos");
+  mj_resetData(runaway.model(), runaway.data());
+  EXPECT_EQ(forediff::mujoco::step_checked(runaway.model(), runaway.data(), 1), "");
 }
 
 TEST(AdroitLoad, ModelSizesObservationsAndActions) {

@@ -11,6 +11,7 @@
 #include <cmath>
 #include <mutex>
 #include <string>
+#include <utility>
 
 #include "forediff/core/error.hpp"
 
@@ -21,9 +22,16 @@ using Vec3 = std::array<double, 3>;
 
 namespace detail {
 // MuJoCo's warnings go through one process-wide hook; it records the text per thread (MuJoCo calls it
-// on the thread that steps).
+// on the thread that steps). step_checked() clears it before each mj_step and takes it when read, so a
+// message never outlives the step that raised it (MuJoCo calls the hook only on the first warning of a
+// kind per mjData, and not at all for a state that turns non-finite without a warning).
 inline std::string& last_mujoco_warning() {
   thread_local std::string text;
+  return text;
+}
+inline std::string take_last_mujoco_warning() {
+  std::string text = std::move(last_mujoco_warning());
+  last_mujoco_warning().clear();
   return text;
 }
 inline void mujoco_warning_hook(const char* msg) { last_mujoco_warning() = msg ? msg : ""; }
@@ -108,21 +116,23 @@ class Scene {
 
 // `substeps` mj_step calls with the current ctrl. Returns "" when all went well, else what went wrong
 // (MuJoCo's warning text, or a non-finite qpos) after the substep that raised it; warnings are read from
-// mjData's per-warning counters, which are per-data and so thread-safe.
+// mjData's per-warning counters, which are per-data and so thread-safe, and the text is only ever the one
+// this substep raised.
 inline std::string step_checked(const mjModel* m, mjData* d, int substeps) {
   for (int s = 0; s < substeps; ++s) {
-    int before = 0;
-    for (int w = 0; w < mjNWARNING; ++w) before += d->warning[w].number;
+    std::array<int, mjNWARNING> before;
+    for (int w = 0; w < mjNWARNING; ++w) before[w] = d->warning[w].number;
+    detail::last_mujoco_warning().clear();
     mj_step(m, d);
-    int after = 0;
-    for (int w = 0; w < mjNWARNING; ++w) after += d->warning[w].number;
+    int raised = -1;  // a warning kind this substep raised
+    for (int w = 0; w < mjNWARNING && raised < 0; ++w)
+      if (d->warning[w].number != before[w]) raised = w;
     bool finite = true;
     for (int i = 0; i < m->nq && finite; ++i) finite = std::isfinite(d->qpos[i]);
-    if (after != before || !finite) {
-      std::string what = detail::last_mujoco_warning();
-      for (int w = 0; w < mjNWARNING && what.empty(); ++w)
-        if (d->warning[w].number) what = mju_warningText(w, d->warning[w].lastinfo);
-      if (!finite) return "non-finite qpos " + what;
+    if (raised >= 0 || !finite) {
+      std::string what = detail::take_last_mujoco_warning();
+      if (what.empty() && raised >= 0) what = mju_warningText(raised, d->warning[raised].lastinfo);
+      if (!finite) return what.empty() ? std::string("non-finite qpos") : "non-finite qpos: " + what;
       return what.empty() ? std::string("MuJoCo warning") : what;
     }
   }
