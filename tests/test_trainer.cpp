@@ -17,6 +17,7 @@
 #include <optional>
 #include <set>
 
+#include "error_text.hpp"
 #include "forediff/models/checkpoint.hpp"
 #include "forediff/train/trainer.hpp"
 #include "scratch_dir.hpp"
@@ -26,6 +27,8 @@ using namespace forediff;
 namespace fs = std::filesystem;
 
 namespace {
+
+using forediff_test::error_of;
 
 // A path `name` inside this process's scratch folder, which is removed when the process exits.
 std::string temp_dir(const std::string& name) {
@@ -99,14 +102,7 @@ TEST(TrainConfig, EmptyObjectTakesDp3Defaults) {
 }
 
 TEST(TrainConfig, ErrorsNameTheKey) {
-  auto message = [](const nlohmann::json& j) -> std::string {
-    try {
-      TrainConfig::from_json(j);
-    } catch (const Error& e) {
-      return e.what();
-    }
-    return "no error";
-  };
+  auto message = [](const nlohmann::json& j) { return error_of([&] { TrainConfig::from_json(j); }); };
   EXPECT_NE(message({{"trainig", nlohmann::json::object()}}).find("trainig"), std::string::npos);
   EXPECT_NE(message({{"training", {{"lr", "fast"}}}}).find("training.lr"), std::string::npos);
   EXPECT_NE(message({{"training", {{"batch_size", 0}}}}).find("training.batch_size"), std::string::npos);
@@ -310,13 +306,10 @@ TEST_F(SingleThread, DamagedResumeFilesAreNamed) {
     meta["format"] = format;
     w.write(resume, meta);
   };
-  auto resume_error = [&]() -> std::string {
-    try {
+  auto resume_error = [&] {
+    return error_of([&] {
       Trainer(TrainConfig::from_json(r.config), r.data, r.run, quiet_options()).run(/*resume=*/true);
-    } catch (const Error& e) {
-      return e.what();
-    }
-    return "no error";
+    });
   };
   rewrite("counter.epoch", "", kResumeFormat);
   EXPECT_NE(resume_error().find("missing counter 'counter.epoch'"), std::string::npos) << resume_error();
@@ -327,7 +320,7 @@ TEST_F(SingleThread, DamagedResumeFilesAreNamed) {
   rewrite("", "", "forediff-train-resume/0");
   EXPECT_NE(resume_error().find("not a forediff resume file"), std::string::npos) << resume_error();
   rewrite("", "", kResumeFormat);  // the same tensors again: resumes
-  EXPECT_EQ(resume_error(), "no error");
+  EXPECT_EQ(resume_error(), "");
 }
 
 // Runs a small DP3 training whose options `o` make step 5 non-finite (2 steps per epoch, a checkpoint
