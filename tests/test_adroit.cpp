@@ -275,8 +275,9 @@ TEST(AdroitEnv, CloudsHave512FinitePointsInsideTheCropBox) {
       const forediff::CameraCalibration c = *env.camera_calibration();
       EXPECT_EQ(c.intrinsics.width, 84);
       EXPECT_NEAR(c.intrinsics.fx, 101.39697, 1e-4);
-      if (task == "door" && dp3_pose) EXPECT_NEAR(c.camera_to_world.translation[2], 1.0, 1e-9);
-      if (task == "door" && !dp3_pose) EXPECT_NEAR(c.camera_to_world.translation[2], 1.5, 1e-9);
+      if (task == "door") {
+        EXPECT_NEAR(c.camera_to_world.translation[2], dp3_pose ? 1.0 : 1.5, 1e-9);
+      }
       ASSERT_TRUE(env.frame_record().has_value());
       const forediff::FrameRecord r = *env.frame_record();
       EXPECT_EQ(r.height, 84);
