@@ -119,8 +119,10 @@ class AdroitEnv : public Env {
     return c;
   }
 
-  // DP3's data/img and data/depth for the current observation, bottom-up rows as mujoco-py returns
-  // them (DP3's Adroit image is the unflipped render), from the cloud's own render.
+  // DP3's data/img and data/depth for the current observation, from the cloud's own render, both in
+  // bottom-up rows as mujoco-py returns them (the order camera_calibration() states). That is DP3's
+  // order for the image (its unflipped render); DP3 records its cloud generator's top-down depth
+  // (docs/adroit.md).
   std::optional<FrameRecord> frame_record() const override {
     if (frame_.depth.empty() || !render_) return std::nullopt;
     FrameRecord r;
