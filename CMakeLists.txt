@@ -74,10 +74,9 @@ if(FOREDIFF_NATIVE)
   endif()
 endif()
 
-# Optional MetaWorld component (forediff::metaworld) when MuJoCo and EGL are found.
-include(cmake/metaworld.cmake)
-# Optional Adroit component (forediff::adroit), likewise.
-include(cmake/adroit.cmake)
+# Optional MetaWorld and Adroit components (forediff::metaworld, forediff::adroit) when MuJoCo and EGL
+# are found.
+include(cmake/mujoco.cmake)
 # Optional MPI component (forediff::mpi) when MPI is found.
 include(cmake/mpi.cmake)
 

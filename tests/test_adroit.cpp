@@ -20,9 +20,11 @@
 
 #include <nlohmann/json.hpp>
 
+#include "error_text.hpp"
 #include "forediff/envs/adroit/adroit_env.hpp"
 #include "forediff/envs/registry.hpp"
 #include "scene_files.hpp"
+#include "scratch_dir.hpp"
 
 namespace ad = forediff::adroit;
 
@@ -34,15 +36,7 @@ std::string experts_dir() { return ad::resolve_experts_dir("", assets_dir()); }
 #define REQUIRE_ASSETS() \
   if (!forediff_test::have_adroit_assets()) GTEST_SKIP() << forediff_test::adroit_assets_missing()
 
-template <class F>
-std::string error_of(F&& f) {
-  try {
-    f();
-  } catch (const forediff::Error& e) {
-    return e.what();
-  }
-  return "";
-}
+using forediff_test::error_of;
 
 ad::AdroitEnv state_env(const std::string& task, ad::Fidelity f = ad::Fidelity::dp3()) {
   ad::AdroitEnvOptions o;
@@ -82,6 +76,27 @@ TEST(AdroitLoad, ClearErrors) {
   EXPECT_NE(x.find("pen.safetensors"), std::string::npos) << x;
   EXPECT_NE(error_of([] { ad::make_task("relocate", "/tmp"); }).find("unknown task 'relocate'"),
             std::string::npos);
+}
+
+// step_checked() reports only what the step it ran raised: after a warning on this thread, a later
+// state that turns non-finite without any warning is not reported with the earlier warning's text.
+TEST(MujocoStep, WarningTextNeverOutlivesItsStep) {
+  const forediff_test::ScratchDir dir("mujoco_step");
+  const std::string xml = dir / "slider.xml";
+  // No force acts on the slider, so a huge timestep drives qpos to infinity without a MuJoCo warning.
+  std::ofstream(xml) << "<mujoco><option timestep='1e300' gravity='0 0 0'/><worldbody><body>"
+                        "<joint name='x' type='slide' axis='1 0 0'/><geom size='0.1' mass='1'/>"
+                        "</body></worldbody></mujoco>";
+  forediff::mujoco::Scene warned(xml, "test"), runaway(xml, "test");
+
+  warned.data()->qpos[0] = std::nan("");
+  const std::string first = forediff::mujoco::step_checked(warned.model(), warned.data(), 1);
+  EXPECT_NE(first.find("QPOS"), std::string::npos) << first;
+
+  runaway.data()->qvel[0] = 1e9;
+  EXPECT_EQ(forediff::mujoco::step_checked(runaway.model(), runaway.data(), 1), "non-finite qpos");
+  mj_resetData(runaway.model(), runaway.data());
+  EXPECT_EQ(forediff::mujoco::step_checked(runaway.model(), runaway.data(), 1), "");
 }
 
 TEST(AdroitLoad, ModelSizesObservationsAndActions) {
@@ -260,8 +275,9 @@ TEST(AdroitEnv, CloudsHave512FinitePointsInsideTheCropBox) {
       const forediff::CameraCalibration c = *env.camera_calibration();
       EXPECT_EQ(c.intrinsics.width, 84);
       EXPECT_NEAR(c.intrinsics.fx, 101.39697, 1e-4);
-      if (task == "door" && dp3_pose) EXPECT_NEAR(c.camera_to_world.translation[2], 1.0, 1e-9);
-      if (task == "door" && !dp3_pose) EXPECT_NEAR(c.camera_to_world.translation[2], 1.5, 1e-9);
+      if (task == "door") {
+        EXPECT_NEAR(c.camera_to_world.translation[2], dp3_pose ? 1.0 : 1.5, 1e-9);
+      }
       ASSERT_TRUE(env.frame_record().has_value());
       const forediff::FrameRecord r = *env.frame_record();
       EXPECT_EQ(r.height, 84);
