@@ -124,8 +124,9 @@ int run(const Settings& s) {
                                   const forediff::SampleOptions<float>& so) {
       const int64_t b = obs.agent_pos.size(0);
       if (b == episodes) return plan->predict(obs, so);
-      const forediff::Observation<float> padded{pad_batch(obs.point_cloud, episodes),
-                                                pad_batch(obs.agent_pos, episodes)};
+      forediff::Observation<float> padded;
+      padded.point_cloud = pad_batch(obs.point_cloud, episodes);
+      padded.agent_pos = pad_batch(obs.agent_pos, episodes);
       const auto& full = plan->predict(padded, so);
       return forediff::PolicyOutput<float>{full.action.narrow(0, 0, b).contiguous(),
                                            full.action_pred.narrow(0, 0, b).contiguous()};

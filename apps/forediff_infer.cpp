@@ -24,8 +24,9 @@ namespace {
 
 const char* kAbout =
     "Runs the policy on the observations (point_cloud [B, n_obs_steps, N, C], agent_pos [B, n_obs_steps, D], "
+    "for the image policy one tensor per camera key [B, n_obs_steps, C, H, W] of pixel values in [0, 255], "
     "optional noise [B, horizon, action_dim]) and writes action and action_pred. Without noise the initial "
-    "sample is drawn from --seed.";
+    "sample is drawn from --seed. The image policy runs on --weights zoo (it has no planned path).";
 
 struct Settings {
   std::string checkpoint, obs, out;
@@ -72,6 +73,8 @@ int run(const Settings& s) {
   forediff::Observation<float> obs;
   obs.agent_pos = read_observation(obs_file, "agent_pos", true);
   obs.point_cloud = read_observation(obs_file, "point_cloud", cfg.uses_point_cloud());
+  if (cfg.uses_images())
+    for (const std::string& key : cfg.image.keys) obs.images[key] = read_observation(obs_file, key, true);
   const Tensor<float> noise = read_observation(obs_file, "noise", false);
   forediff::check_observation(policy, obs, &noise, obs_file.source());
   const int64_t batch = obs.agent_pos.size(0);

@@ -139,7 +139,9 @@ class PolicySession {
     copy_into(in.agent_pos, st.agent_pos);
     if (cloud) copy_into(*in.point_cloud, st.point_cloud);
     if (in.noise) copy_into(*in.noise, st.noise);
-    const Observation<float> obs{cloud ? st.point_cloud : Tensor<float>(), st.agent_pos};
+    Observation<float> obs;
+    obs.point_cloud = cloud ? st.point_cloud : Tensor<float>();
+    obs.agent_pos = st.agent_pos;
     check_observation(*policy_, obs, in.noise ? &st.noise : nullptr, "obs");
 
     SampleOptions<float> so;

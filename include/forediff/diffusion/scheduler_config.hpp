@@ -127,11 +127,11 @@ struct SchedulerConfig {
                           {"variance_type", variance_type_name(variance_type)}};
   }
 
-  // Absent keys keep the defaults above. Throws forediff::Error naming the key for an unknown key, a
-  // value of the wrong JSON type, an unknown name or a value out of range.
-  static SchedulerConfig from_json(const nlohmann::json& j) {
+  // Absent keys keep their values in `c` (by default the defaults above). Throws forediff::Error naming
+  // the key for an unknown key, a value of the wrong JSON type, an unknown name or a value out of range.
+  static SchedulerConfig from_json(const nlohmann::json& j) { return from_json(j, SchedulerConfig()); }
+  static SchedulerConfig from_json(const nlohmann::json& j, SchedulerConfig c) {
     FOREDIFF_CHECK(j.is_object(), "noise_scheduler: expected a JSON object, got ", j.type_name());
-    SchedulerConfig c;
     for (auto it = j.begin(); it != j.end(); ++it) {
       const std::string& key = it.key();
       const nlohmann::json& v = it.value();

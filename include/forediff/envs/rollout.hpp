@@ -24,6 +24,7 @@
 #include "forediff/envs/success_counting.hpp"
 #include "forediff/io/zarr.hpp"
 #include "forediff/models/diffusion_policy.hpp"
+#include "forediff/vision/image_resize.hpp"
 
 namespace forediff {
 
@@ -226,6 +227,23 @@ struct EvalResult {
 template <class T>
 using ActionPredictor = std::function<PolicyOutput<T>(const Observation<T>&, const SampleOptions<T>&)>;
 
+namespace detail {
+// The image policy's view of an environment's current observation: the colour image of its frame record
+// (rows as the demonstrations store data/img) at the policy's input size, by the resize its training data
+// had (vision/image_resize.hpp), uint8 [H, W, C].
+inline Tensor<uint8_t> policy_camera_image(const Env& env, const std::string& task, const ImageConfig& im) {
+  const std::optional<FrameRecord> r = env.frame_record();
+  FOREDIFF_CHECK(r && r->height > 0 && r->width > 0 && int64_t(r->image.size()) == r->height * r->width * 3,
+                 "evaluate_policy: task '", task, "' gives no colour image (Env::frame_record), which the image "
+                 "policy observes");
+  FOREDIFF_CHECK(im.channels() == 3, "evaluate_policy: task '", task, "' renders 3 colour channels, the policy's "
+                 "image.shape has ", im.channels());
+  const Tensor<uint8_t> frame = Tensor<uint8_t>::from_vector({1, r->height, r->width, 3}, r->image);
+  return vision::resize_images_area(frame, im.height(), im.width(), "evaluate_policy: task '" + task + "' image")
+      .reshape({im.height(), im.width(), 3});
+}
+}  // namespace detail
+
 template <class T>
 EvalResult evaluate_policy(const DiffusionPolicy<T>& policy, const std::string& task, const EvalOptions& o,
                            const ActionPredictor<T>& predictor = {}) {
@@ -233,9 +251,16 @@ EvalResult evaluate_policy(const DiffusionPolicy<T>& policy, const std::string& 
   FOREDIFF_CHECK(o.episodes >= 1, "evaluate_policy: episodes must be >= 1, got ", o.episodes);
   FOREDIFF_CHECK(o.cloud_channels == 3 || o.cloud_channels == 6,
                  "evaluate_policy: cloud_channels must be 3 or 6, got ", o.cloud_channels);
-  const bool clouds = cfg.uses_point_cloud();
+  const bool clouds = cfg.uses_point_cloud(), images = cfg.uses_images();
+  // The image policy's camera comes with the cloud's render (MetaWorld renders both at once); the
+  // environments give one camera.
+  const bool render = clouds || images;
+  FOREDIFF_CHECK(!images || cfg.image.keys.size() == 1, "evaluate_policy: the environments render one camera, the "
+                 "policy observes ", cfg.image.keys.size(), " (", cfg.image.key_list(), ")");
+  FOREDIFF_CHECK(!images || o.num_points > 0, "evaluate_policy: the image policy's camera is rendered with the "
+                 "cloud; num_points must be positive, got ", o.num_points);
   EnvOptions eo;
-  eo.num_points = clouds ? o.num_points : 0;
+  eo.num_points = render ? o.num_points : 0;
   eo.noise_std = o.noise_std;
   const int64_t E = o.episodes, To = cfg.n_obs_steps, Ta = cfg.n_action_steps, P = o.num_points,
                 C = o.cloud_channels;
@@ -258,7 +283,12 @@ EvalResult evaluate_policy(const DiffusionPolicy<T>& policy, const std::string& 
   const bool final_steps = o.success_counting == SuccessCounting::kFinalSteps;
   // kFinalSteps: per episode, the success flags of its last To steps, oldest first.
   std::vector<std::vector<char>> recent(static_cast<size_t>(E));
-  for (int64_t i = 0; i < E; ++i) hist[i].assign(size_t(To), envs[i]->reset(o.seed + uint64_t(i)));
+  // Per episode, the camera images of those observations (image policies).
+  std::vector<std::vector<Tensor<uint8_t>>> img_hist(static_cast<size_t>(E));
+  for (int64_t i = 0; i < E; ++i) {
+    hist[i].assign(size_t(To), envs[i]->reset(o.seed + uint64_t(i)));
+    if (images) img_hist[i].assign(size_t(To), detail::policy_camera_image(*envs[i], task, cfg.image));
+  }
   Generator gen(o.seed);
   for (;;) {
     std::vector<int64_t> run;
@@ -269,6 +299,20 @@ EvalResult evaluate_policy(const DiffusionPolicy<T>& policy, const std::string& 
     Observation<T> obs;
     obs.agent_pos = Tensor<T>({B, To, Ds});
     if (clouds) obs.point_cloud = Tensor<T>({B, To, P, C});
+    if (images) {
+      const ImageConfig& im = cfg.image;
+      const int64_t H = im.height(), W = im.width(), IC = im.channels();
+      Tensor<T> x = Tensor<T>::uninitialized({B, To, IC, H, W});
+      for (int64_t b = 0; b < B; ++b)
+        for (int64_t t = 0; t < To; ++t) {
+          const uint8_t* s = img_hist[run[b]][t].data();
+          T* d = x.data() + (b * To + t) * IC * H * W;
+          for (int64_t y = 0; y < H; ++y)
+            for (int64_t w = 0; w < W; ++w)
+              for (int64_t c = 0; c < IC; ++c) d[(c * H + y) * W + w] = T(s[(y * W + w) * IC + c]);
+        }
+      obs.images[im.keys[0]] = std::move(x);
+    }
     for (int64_t b = 0; b < B; ++b)
       for (int64_t t = 0; t < To; ++t) {
         const EnvObservation& ob = hist[run[b]][t];
@@ -305,7 +349,8 @@ EvalResult evaluate_policy(const DiffusionPolicy<T>& policy, const std::string& 
           std::vector<char> chunk_success;
           for (int64_t k = 0; k < Ta && !done[i]; ++k) {
             // Only the last To observations of the chunk are read by the next call.
-            envs[i]->set_render_cloud(clouds && k >= Ta - To);
+            const bool observed = k >= Ta - To;
+            envs[i]->set_render_cloud(render && observed);
             std::vector<float> a(static_cast<size_t>(Da));
             for (int64_t j = 0; j < Da; ++j) a[j] = float(act.data()[(b * Ta + k) * Da + j]);
             EnvStep r = envs[i]->step(a);
@@ -316,6 +361,11 @@ EvalResult evaluate_policy(const DiffusionPolicy<T>& policy, const std::string& 
             if (r.done || r.info.step >= envs[i]->max_episode_steps()) done[i] = 1;
             hist[i].erase(hist[i].begin());
             hist[i].push_back(std::move(r.observation));
+            if (images) {
+              img_hist[i].erase(img_hist[i].begin());
+              img_hist[i].push_back(observed ? detail::policy_camera_image(*envs[i], task, cfg.image)
+                                             : Tensor<uint8_t>());
+            }
           }
           if (final_steps) {
             if (done[i]) {

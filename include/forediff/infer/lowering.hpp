@@ -379,6 +379,8 @@ class Lowering {
         buffers.state = arena_.floats(BT * buffers.state_ld);
         lower_point_cloud_encoder(*policy_.obs_encoder, cfg.n_obs_steps);
         break;
+      case ObservationKind::kImage:  // InferencePlan refuses the image policy before lowering
+        fail("InferencePlan: the image encoder has no lowering");
     }
   }
 

@@ -5,6 +5,7 @@
 // reported, not fatal.
 #pragma once
 
+#include <cmath>
 #include <cstdint>
 #include <memory>
 #include <string>
@@ -80,6 +81,22 @@ uint64_t checkpoint_build_budget(const SafetensorsFile& file) {
   return kCheckpointBuildFactor * elements * sizeof(T) + kCheckpointBuildAllowanceBytes;
 }
 
+// The image policy maps pixels to [-1, 1] by the fixed image range (normalize_image_range); a checkpoint
+// exported from diffusion_policy carries that map as the cameras' normaliser fields (scale 2, offset -1 on
+// images in [0, 1]). Any other map there would mean images the policy was not trained on.
+template <class T>
+void check_image_normalizer_fields(const DiffusionPolicy<T>& policy, const std::string& source) {
+  for (const std::string& key : policy.config().image.keys) {
+    if (!policy.normalizer().has(key)) continue;
+    const NormalizerField<T>& f = policy.normalizer().field(key);
+    for (int64_t c = 0; c < f.channels(); ++c)
+      FOREDIFF_CHECK(std::abs(static_cast<double>(f.scale.data()[c]) - 2.0) < 1e-6 &&
+                         std::abs(static_cast<double>(f.offset.data()[c]) + 1.0) < 1e-6,
+                     source, ": normalizer.params_dict.", key, " is not the image range normaliser (scale 2, offset "
+                     "-1): channel ", c, " has scale ", f.scale.data()[c], " and offset ", f.offset.data()[c]);
+  }
+}
+
 // Builds the policy its config describes and loads every tensor (converted to T), within the build
 // budget above.
 template <class T>
@@ -97,6 +114,7 @@ LoadedPolicy<T> load_policy_checkpoint(const SafetensorsFile& file) {
   src.get = [&file](const std::string& n) { return checkpoint_tensor<T>(file, n); };
   LoadOptions opt;
   opt.ignore_prefixes = unused_release_prefixes();
+  for (const std::string& p : out.policy->checkpoint_alias_prefixes()) opt.ignore_prefixes.push_back(p);
   opt.ignore_suffixes = unused_release_suffixes();
   try {
     out.report = load_state_dict(*out.policy, src, opt);
@@ -113,6 +131,7 @@ LoadedPolicy<T> load_policy_checkpoint(const SafetensorsFile& file) {
   } catch (const Error& e) {
     fail(file.source(), ": ", e.what());
   }
+  if (config.uses_images()) check_image_normalizer_fields(*out.policy, file.source());
   out.policy->eval();
   return out;
 }

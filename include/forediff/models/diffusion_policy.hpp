@@ -1,12 +1,15 @@
 // DiffusionPolicy: the members of the policy family (policy_family.hpp) behind one interface, assembled
-// from the config's parts: the observation encoder (none for low-dim, DP3's for point clouds), the
+// from the config's parts: the observation encoder (none for low-dim, DP3's for point clouds, robomimic's or
+// diffusion_policy's for images), the
 // conditioning (the U-Net's condition widths, the foresight head), the generator (a diffusion sampler
 // from diffusion/sampling.hpp or the flow sampler of diffusion/flow_matching.hpp, as one sampling loop) and
 // the training objective.
 // Parameter names are those of the PyTorch policies: obs_encoder.*, model.* (model.feature_predictor.*
-// for ForeDiffusion); the normaliser is saved beside them under normalizer.params_dict.*.
+// for ForeDiffusion; obs_encoder.obs_nets.<camera>.* for the image policy, as diffusion_policy's hybrid
+// image policy names them); the normaliser is saved beside them under normalizer.params_dict.*.
 #pragma once
 
+#include <map>
 #include <memory>
 #include <string>
 #include <vector>
@@ -19,6 +22,7 @@
 #include "forediff/diffusion/score_distilled.hpp"
 #include "forediff/models/dp3_encoder.hpp"
 #include "forediff/models/foresight.hpp"
+#include "forediff/models/image_encoder.hpp"
 #include "forediff/models/normalizer.hpp"
 #include "forediff/models/policy_config.hpp"
 
@@ -29,12 +33,16 @@ inline constexpr const char* kActionField = "action";
 inline constexpr const char* kAgentPosField = "agent_pos";
 inline constexpr const char* kPointCloudField = "point_cloud";
 
-// Raw (unnormalised) observations: point_cloud [B, frames, N, C] (C = 3 or 6; ignored by lowdim),
-// agent_pos [B, frames, state_dim]. predict_action reads frames [0, n_obs_steps).
+// Raw (unnormalised) observations: point_cloud [B, frames, N, C] (C = 3 or 6; point-cloud policies),
+// agent_pos [B, frames, state_dim], and for the image policy per camera key of config.image.keys its
+// images [B, frames, C, H, W] (config.image.shape) of pixel values in [0, 255] (images_from_hwc_uint8's
+// input; vision/image_resize.hpp brings other sizes to the policy's). predict_action reads frames
+// [0, n_obs_steps).
 template <class T>
 struct Observation {
   Tensor<T> point_cloud;
   Tensor<T> agent_pos;
+  std::map<std::string, Tensor<T>> images;
 };
 
 // A training window: observations over the window (at least n_obs_steps frames, n_obs_steps + 1 for
@@ -122,6 +130,10 @@ class DiffusionPolicy : public Module<T> {
         obs_encoder = this->register_module("obs_encoder", std::make_shared<Dp3Encoder<T>>(eo, gen));
         break;
       }
+      case ObservationKind::kImage:
+        image_encoder = std::static_pointer_cast<ImageObsEncoder<T>>(
+            this->register_module("obs_encoder", make_image_encoder(config_, gen)));
+        break;
       case ObservationKind::kLowDim: break;  // G is the normalised state itself
     }
     const ConditioningSpec& cond = parts.conditioning;
@@ -194,6 +206,10 @@ class DiffusionPolicy : public Module<T> {
     Condition c;
     if (config_.parts().observation == ObservationKind::kLowDim) {
       c.global_cond = Variable<T>(state.narrow(1, 0, to).reshape({batch, to * config_.state_dim}));
+      return c;
+    }
+    if (config_.parts().observation == ObservationKind::kImage) {
+      c.global_cond = encode_images(obs, state, batch, frames);
       return c;
     }
     const Tensor<T>& pc = obs.point_cloud;
@@ -284,7 +300,8 @@ class DiffusionPolicy : public Module<T> {
   // ---- training ----
   // The generator's objective (denoising or consistency flow matching) plus, with a foresight head,
   // beta * L_cons. Noise, timesteps (diffusion) or times (flow) not given in `opt` are drawn from its
-  // generator: the noise first, then one timestep or time per sample.
+  // generator: the noise first, then one timestep or time per sample (the image policy first draws one
+  // seed per random crop).
   LossTerms<T> compute_loss(const PolicyBatch<T>& batch, const LossOptions<T>& opt = {}) const {
     FOREDIFF_CHECK(config_.parts().objective != TrainingObjective::kConsistencyDistillation, "compute_loss: ",
                    policy_kind_name(config_.policy), " with the consistency generator is trained by distillation "
@@ -299,6 +316,10 @@ class DiffusionPolicy : public Module<T> {
     const int64_t b = act.size(0);
     const PolicyParts parts = config_.parts();
     const bool foresight = parts.conditioning.foresight_head;
+    // The image policy's random crops draw from the loss's generator (one seed per crop, before anything
+    // else), so that a training run, resumed or not, is a function of its seed.
+    if (image_encoder && opt.generator)
+      for (CropRandomizer<T>* crop : image_encoder->crops()) crop->generator() = Generator(opt.generator->next_u64());
     const Condition cond = encode(batch.obs, /*with_future=*/foresight);
     FOREDIFF_CHECK(cond.global_cond.size(0) == b, "compute_loss: observations have batch ", cond.global_cond.size(0),
                    ", actions ", b);
@@ -333,7 +354,17 @@ class DiffusionPolicy : public Module<T> {
     return c;
   }
 
-  std::shared_ptr<Dp3Encoder<T>> obs_encoder;  // null for lowdim
+  // The image policy's camera key for agent_pos in the encoder's observation dict.
+  static constexpr const char* kImageStateKey = kAgentPosField;
+
+  // The names under obs_encoder. that a PyTorch checkpoint holds twice (robomimic's VisualCore aliases):
+  // a checkpoint load ignores them.
+  std::vector<std::string> checkpoint_alias_prefixes() const {
+    return image_encoder ? image_encoder->checkpoint_alias_prefixes("obs_encoder.") : std::vector<std::string>{};
+  }
+
+  std::shared_ptr<Dp3Encoder<T>> obs_encoder;        // point-cloud policies only
+  std::shared_ptr<ImageObsEncoder<T>> image_encoder;  // the image policy only (registered as obs_encoder)
   std::shared_ptr<ConditionalUnet1D<T>> model;
 
  private:
@@ -382,6 +413,55 @@ class DiffusionPolicy : public Module<T> {
       return denoise(Variable<T>(x), time, cond).detach();
     };
     return consistency_flow_loss(fc, trajectory, noise, times, velocity).loss;
+  }
+
+  static std::shared_ptr<ImageObsEncoder<T>> make_image_encoder(const PolicyConfig& cfg, Generator& gen) {
+    const ImageConfig& im = cfg.image;
+    std::vector<RgbKey> rgb;
+    for (const std::string& k : im.keys) rgb.push_back(RgbKey{k, im.channels(), im.height(), im.width()});
+    const std::vector<LowDimKey> low_dim{LowDimKey{kImageStateKey, cfg.state_dim}};
+    if (im.encoder == ImageEncoderType::kMultiImage) {
+      MultiImageObsEncoderOptions o;
+      o.rgb = rgb;
+      o.low_dim = low_dim;
+      o.crop_h = im.crop_shape[0], o.crop_w = im.crop_shape[1];
+      o.imagenet_norm = im.imagenet_norm;
+      return std::make_shared<MultiImageObsEncoder<T>>(o, gen);
+    }
+    RobomimicObsEncoderOptions o;
+    o.rgb = rgb;
+    o.low_dim = low_dim;
+    o.crop_h = im.crop_shape[0], o.crop_w = im.crop_shape[1];
+    o.num_kp = im.num_kp, o.feature_dim = im.feature_dim;
+    return std::make_shared<RobomimicObsEncoder<T>>(o, gen);
+  }
+
+  // The image policy's G: every camera's frames [0, frames) mapped to [-1, 1] and the normalised states,
+  // folded into one batch of B * frames for the encoder (diffusion_policy's reshape), back to [B, To * F].
+  Variable<T> encode_images(const Observation<T>& obs, const Tensor<T>& state, int64_t batch, int64_t frames) const {
+    const ImageConfig& im = config_.image;
+    const int64_t to = config_.n_obs_steps;
+    ObservationBatch<T> in;
+    for (const std::string& key : im.keys) {
+      const auto it = obs.images.find(key);
+      FOREDIFF_CHECK(it != obs.images.end() && it->second.defined(), "DiffusionPolicy: the observation has no images '",
+                     key, "' (the policy's cameras: ", im.key_list(), ")");
+      const Tensor<T>& x = it->second;
+      FOREDIFF_CHECK(x.dim() == 5 && x.size(0) == batch && x.size(1) >= frames && x.size(2) == im.channels() &&
+                         x.size(3) == im.height() && x.size(4) == im.width(),
+                     "DiffusionPolicy: images '", key, "' ", to_string(x.shape()), " must be [", batch, ", >= ", frames,
+                     ", ", im.channels(), ", ", im.height(), ", ", im.width(), "]");
+      const Tensor<T> window = x.narrow(1, 0, frames).contiguous();
+      in[key] = Variable<T>(
+          normalize_image_range(window.reshape({batch * frames, im.channels(), im.height(), im.width()})));
+    }
+    in[kImageStateKey] = Variable<T>(state.reshape({batch * frames, config_.state_dim}));
+    Variable<T> feats = image_encoder->forward(in);
+    const int64_t f = config_.frame_feature_dim();
+    FOREDIFF_CHECK(feats.size(1) == f, "DiffusionPolicy: the image encoder gives ", feats.size(1),
+                   " features per frame, the config ", f);
+    feats = reshape(feats, {batch, frames, f});
+    return reshape(contiguous(narrow(feats, 1, 0, to)), {batch, to * f});
   }
 
   PolicyConfig config_;

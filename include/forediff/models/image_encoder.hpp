@@ -191,6 +191,21 @@ inline void check_keys(const std::vector<RgbKey>& rgb, const std::vector<LowDimK
 template <class T>
 using ObservationBatch = std::map<std::string, Variable<T>>;
 
+// What an image policy needs of its encoder, whichever it is: the features of one frame per batch element,
+// their width, the checkpoint names to ignore, and the crops (so that a training step can draw their
+// offsets from its own generator).
+template <class T>
+class ImageObsEncoder : public Module<T> {
+ public:
+  virtual Variable<T> forward(const ObservationBatch<T>& obs) = 0;
+  virtual int64_t feature_dim() const = 0;
+  virtual std::vector<std::string> checkpoint_alias_prefixes(const std::string& prefix = "") const {
+    (void)prefix;
+    return {};
+  }
+  virtual std::vector<CropRandomizer<T>*> crops() = 0;
+};
+
 struct RobomimicObsEncoderOptions {
   // Keys in robomimic's obs_shapes order (diffusion_policy's shape_meta order), rgb and low-dim interleaved
   // as `order` lists them; empty `order`: the rgb keys, then the low-dim keys.
@@ -205,7 +220,7 @@ struct RobomimicObsEncoderOptions {
 };
 
 template <class T>
-class RobomimicObsEncoder : public Module<T> {
+class RobomimicObsEncoder : public ImageObsEncoder<T> {
  public:
   RobomimicObsEncoder(const RobomimicObsEncoderOptions& o, Generator& gen) : options_(o) {
     detail::check_keys(o.rgb, o.low_dim, "RobomimicObsEncoder");
@@ -240,7 +255,7 @@ class RobomimicObsEncoder : public Module<T> {
   }
   std::string type_name() const override { return "RobomimicObsEncoder"; }
   // -> [B, feature_dim()], the keys' features concatenated in order.
-  Variable<T> forward(const ObservationBatch<T>& obs) {
+  Variable<T> forward(const ObservationBatch<T>& obs) override {
     std::vector<Variable<T>> feats;
     int64_t batch = -1;
     for (const std::string& name : options_.order) {
@@ -257,7 +272,7 @@ class RobomimicObsEncoder : public Module<T> {
     }
     return concat(feats, 1);
   }
-  int64_t feature_dim() const {
+  int64_t feature_dim() const override {
     int64_t d = static_cast<int64_t>(options_.rgb.size()) * options_.feature_dim;
     for (const auto& k : options_.low_dim) d += k.dim;
     return d;
@@ -265,12 +280,17 @@ class RobomimicObsEncoder : public Module<T> {
   // robomimic's VisualCore also holds its backbone and pool as attributes, so a PyTorch state dict names
   // them twice: `obs_nets.<key>.backbone.*` and `obs_nets.<key>.pool.*` repeat `nets.0.*` and `nets.1.*`.
   // These are the prefixes (after `prefix`) a checkpoint load should ignore.
-  std::vector<std::string> checkpoint_alias_prefixes(const std::string& prefix = "") const {
+  std::vector<std::string> checkpoint_alias_prefixes(const std::string& prefix = "") const override {
     std::vector<std::string> out;
     for (const auto& [name, m] : *obs_nets) {
       out.push_back(prefix + "obs_nets." + name + ".backbone.");
       out.push_back(prefix + "obs_nets." + name + ".pool.");
     }
+    return out;
+  }
+  std::vector<CropRandomizer<T>*> crops() override {
+    std::vector<CropRandomizer<T>*> out;
+    for (const auto& [name, m] : *obs_randomizers) out.push_back(m.get());
     return out;
   }
   std::shared_ptr<Module<T>> clone() const override {
@@ -309,7 +329,7 @@ struct MultiImageObsEncoderOptions {
 
 // diffusion_policy's MultiImageObsEncoder (share_rgb_model false, resize none, GroupNorm resnet18).
 template <class T>
-class MultiImageObsEncoder : public Module<T> {
+class MultiImageObsEncoder : public ImageObsEncoder<T> {
  public:
   MultiImageObsEncoder(const MultiImageObsEncoderOptions& o, Generator& gen) : options_(o) {
     detail::check_keys(o.rgb, o.low_dim, "MultiImageObsEncoder");
@@ -335,7 +355,7 @@ class MultiImageObsEncoder : public Module<T> {
     }
   }
   std::string type_name() const override { return "MultiImageObsEncoder"; }
-  Variable<T> forward(const ObservationBatch<T>& obs) {
+  Variable<T> forward(const ObservationBatch<T>& obs) override {
     std::vector<Variable<T>> feats;
     int64_t batch = -1;
     for (size_t i = 0; i < options_.rgb.size(); ++i) {
@@ -354,10 +374,16 @@ class MultiImageObsEncoder : public Module<T> {
     }
     return concat(feats, 1);
   }
-  int64_t feature_dim() const {
+  int64_t feature_dim() const override {
     int64_t d = static_cast<int64_t>(options_.rgb.size()) * ResNet18<T>::kOutputChannels;
     for (const auto& k : options_.low_dim) d += k.dim;
     return d;
+  }
+  std::vector<CropRandomizer<T>*> crops() override {
+    std::vector<CropRandomizer<T>*> out;
+    for (const auto& c : crops_)
+      if (c) out.push_back(c.get());
+    return out;
   }
   std::shared_ptr<Module<T>> clone() const override {
     Generator unused(0);

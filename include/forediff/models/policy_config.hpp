@@ -1,8 +1,9 @@
 // PolicyConfig: the `config` JSON object of a policy checkpoint (docs/checkpoint_format.md), shared by
 // every member of the policy family (policy_family.hpp). Reading is strict: unknown keys, wrong JSON
 // types and sizes that do not fit give forediff::Error naming the key. Absent keys take the member's
-// defaults (PolicyConfig::defaults_for): DP3's MetaWorld settings, and for flowpolicy, manicm and sdm
-// their lineage's horizon 4 (and one step for flowpolicy and manicm).
+// defaults (PolicyConfig::defaults_for): DP3's MetaWorld settings, for flowpolicy, manicm and sdm
+// their lineage's horizon 4 (and one step for flowpolicy and manicm), and for image diffusion_policy's
+// hybrid image policy (DDPM, 100 steps, epsilon).
 #pragma once
 
 #include <algorithm>
@@ -49,6 +50,73 @@ struct ForesightConfig {
   }
 };
 
+// The image policy's encoders (models/image_encoder.hpp): robomimic's, with the spatial softmax (the
+// hybrid image policy every diffusion_policy paper result uses), or diffusion_policy's MultiImageObsEncoder
+// with ResNet-18's global average pooling.
+enum class ImageEncoderType { kRobomimic, kMultiImage };
+inline constexpr detail::EnumNames<ImageEncoderType, 2> kImageEncoderTypeNames{
+    {{ImageEncoderType::kRobomimic, "robomimic"}, {ImageEncoderType::kMultiImage, "multi_image"}}};
+inline const char* image_encoder_type_name(ImageEncoderType t) { return detail::name_of(kImageEncoderTypeNames, t); }
+inline std::ostream& operator<<(std::ostream& os, ImageEncoderType t) { return os << image_encoder_type_name(t); }
+
+// The image policy's `image` object: its cameras, the image size it takes and its encoder. Images reach
+// the policy as [C, H, W] = shape (a dataset or renderer of another size is resized to it by area
+// averaging, once: vision/image_resize.hpp); the encoder crops them to crop_shape, at random in training
+// and at the centre in evaluation.
+struct ImageConfig {
+  std::vector<std::string> keys{"image"};  // the cameras: obs_encoder.obs_nets.<key> (robomimic)
+  std::vector<int64_t> shape{3, 84, 84};   // [C, H, W], robomimic's image size
+  std::vector<int64_t> crop_shape{76, 76};  // [H, W]
+  ImageEncoderType encoder = ImageEncoderType::kRobomimic;
+  int64_t num_kp = 32, feature_dim = 64;  // robomimic's SpatialSoftmax keypoints and Linear(2 num_kp, feature_dim)
+  bool imagenet_norm = true;              // multi_image: ImageNet's mean and std after the crop, as upstream
+
+  std::string key_list() const {
+    std::string out;
+    for (const std::string& k : keys) out += (out.empty() ? "" : ", ") + k;
+    return out;
+  }
+  int64_t channels() const { return shape[0]; }
+  int64_t height() const { return shape[1]; }
+  int64_t width() const { return shape[2]; }
+  // One camera's feature: robomimic's feature_dim, or ResNet-18's 512 average-pooled channels.
+  int64_t camera_feature_dim() const { return encoder == ImageEncoderType::kRobomimic ? feature_dim : 512; }
+
+  void validate() const {
+    FOREDIFF_CHECK(!keys.empty(), "config.image.keys: at least one camera is needed");
+    for (size_t i = 0; i < keys.size(); ++i) {
+      FOREDIFF_CHECK(!keys[i].empty() && keys[i].find('.') == std::string::npos && keys[i] != "agent_pos",
+                     "config.image.keys: invalid camera key '", keys[i], "' (non-empty, no '.', not agent_pos)");
+      for (size_t j = 0; j < i; ++j)
+        FOREDIFF_CHECK(keys[i] != keys[j], "config.image.keys: camera '", keys[i], "' given twice");
+    }
+    FOREDIFF_CHECK(shape.size() == 3, "config.image.shape: expected [C, H, W], got ", shape.size(), " values");
+    FOREDIFF_CHECK(crop_shape.size() == 2, "config.image.crop_shape: expected [H, W], got ", crop_shape.size(),
+                   " values");
+    for (int64_t d : shape) check_config_size(d, "config.image.shape");
+    for (int64_t d : crop_shape) check_config_size(d, "config.image.crop_shape");
+    check_config_size(num_kp, "config.image.num_kp");
+    check_config_size(feature_dim, "config.image.feature_dim");
+    FOREDIFF_CHECK(shape[0] > 0 && shape[1] > 0 && shape[2] > 0, "config.image.shape: must be positive, got [",
+                   shape[0], ", ", shape[1], ", ", shape[2], "]");
+    FOREDIFF_CHECK(crop_shape[0] > 0 && crop_shape[1] > 0 && crop_shape[0] <= shape[1] && crop_shape[1] <= shape[2],
+                   "config.image.crop_shape: [", crop_shape[0], ", ", crop_shape[1],
+                   "] must be positive and fit the image ", shape[1], " x ", shape[2]);
+    FOREDIFF_CHECK(num_kp > 0 && feature_dim > 0, "config.image.num_kp and feature_dim: must be positive, got ",
+                   num_kp, " and ", feature_dim);
+    FOREDIFF_CHECK(encoder != ImageEncoderType::kMultiImage || !imagenet_norm || shape[0] == 3,
+                   "config.image.imagenet_norm: ImageNet normalisation needs 3 channels, the images have ", shape[0]);
+  }
+
+  nlohmann::json to_json() const {
+    nlohmann::json j{{"keys", keys}, {"shape", shape}, {"crop_shape", crop_shape},
+                     {"encoder", image_encoder_type_name(encoder)}};
+    if (encoder == ImageEncoderType::kRobomimic) j["num_kp"] = num_kp, j["feature_dim"] = feature_dim;
+    else j["imagenet_norm"] = imagenet_norm;
+    return j;
+  }
+};
+
 // The conditioning part of a policy: what the U-Net's residual blocks receive besides the step embedding.
 struct ConditioningSpec {
   int64_t global_cond_dim = 0;  // G
@@ -90,6 +158,7 @@ struct PolicyConfig {
   ConsistencyConfig consistency;                                        // the consistency generator's
   ScoreDistillationConfig score_distillation;                           // the score-distilled generator's
   ForesightConfig foresight;
+  ImageConfig image;  // the image member's
 
   // A member's config before any key is read. flowpolicy, manicm and sdm take their lineage's settings
   // (flowpolicy.yaml, dp3_cm.yaml, dp3_sdm.yaml): horizon 4 and n_obs_steps 2, one step for flowpolicy
@@ -100,7 +169,14 @@ struct PolicyConfig {
     PolicyConfig c;
     c.policy = kind;
     c.generator = policy_kind_info(kind).generator;
-    c.num_inference_steps = default_inference_steps(c.generator, c.score_distillation);
+    if (kind == PolicyKind::kImage) {
+      // train_diffusion_unet_hybrid_workspace.yaml: DDPM, 100 steps, squaredcos_cap_v2, fixed_small,
+      // clip_sample, epsilon, sampled in all 100 steps.
+      c.noise_scheduler = SchedulerConfig();
+      c.noise_scheduler.type = SchedulerType::DDPM;
+      c.noise_scheduler.prediction_type = PredictionType::Epsilon;
+    }
+    c.num_inference_steps = c.default_inference_steps();
     if (kind == PolicyKind::kFlowPolicy || kind == PolicyKind::kManiCM || kind == PolicyKind::kSdm) {
       c.horizon = 4;
       c.n_action_steps = 3;
@@ -110,24 +186,36 @@ struct PolicyConfig {
   }
 
   // The steps a generator samples in unless num_inference_steps says otherwise: 10 for a diffusion
-  // sampler (and the score-distilled generator's released DDIM rollouts), 1 for the rest.
-  static int64_t default_inference_steps(GeneratorKind g, const ScoreDistillationConfig& sd) {
+  // sampler (and the score-distilled generator's released DDIM rollouts), 1 for the rest; the image
+  // member as diffusion_policy's workspaces: every DDPM step, or 8 DDIM steps.
+  int64_t default_inference_steps() const {
+    const GeneratorKind g = generator;
+    if (policy == PolicyKind::kImage && g == GeneratorKind::kDiffusion)
+      return noise_scheduler.type == SchedulerType::DDPM ? noise_scheduler.num_train_timesteps : 8;
     if (g == GeneratorKind::kDiffusion) return 10;
-    if (g == GeneratorKind::kScoreDistilled && sd.sampler == ScoreDistilledSampler::kDdim) return 10;
+    if (g == GeneratorKind::kScoreDistilled && score_distillation.sampler == ScoreDistilledSampler::kDdim) return 10;
     return 1;
   }
 
   const PolicyKindInfo& kind_info() const { return policy_kind_info(policy); }
   bool uses_point_cloud() const { return kind_info().observation == ObservationKind::kPointCloud; }
+  bool uses_images() const { return kind_info().observation == ObservationKind::kImage; }
   // ForeDiffusion always has the future-view predictor (and L_cons); injection "none" only keeps G_hat
   // out of the U-Net, which is the paper's "no injection" ablation.
   bool uses_foresight() const { return kind_info().foresight_head; }
+  // One frame's encoder feature: DP3's point and state features, or per camera its feature and then the
+  // state (the image encoders append agent_pos raw, after the normaliser).
   int64_t frame_feature_dim() const {
+    if (uses_images())
+      return checked_add(checked_mul(static_cast<int64_t>(image.keys.size()), image.camera_feature_dim(),
+                                     "config.image: the cameras' features"),
+                         state_dim, "config.image: the frame feature");
     return checked_add(encoder_output_dim, state_mlp_size.back(), "config: encoder_output_dim + state_mlp_size[-1]");
   }
   int64_t global_cond_dim() const {
-    return uses_point_cloud() ? checked_mul(n_obs_steps, frame_feature_dim(), "config: the global condition's width")
-                              : checked_mul(n_obs_steps, state_dim, "config: the global condition's width");
+    return uses_point_cloud() || uses_images()
+               ? checked_mul(n_obs_steps, frame_feature_dim(), "config: the global condition's width")
+               : checked_mul(n_obs_steps, state_dim, "config: the global condition's width");
   }
   // Frames an observation window needs at training time (the foresight objective also reads frame
   // n_obs_steps, the target of G_hat).
@@ -169,6 +257,7 @@ struct PolicyConfig {
       check_config_size(value, key);
     for (int64_t s : state_mlp_size) check_config_size(s, "config.state_mlp_size");
     for (int64_t d : down_dims) check_config_size(d, "config.down_dims");
+    if (uses_images()) image.validate();
     FOREDIFF_CHECK(horizon > 0 && n_obs_steps > 0 && n_action_steps > 0, "config.horizon/n_obs_steps/n_action_steps: ",
                    "must be positive, got ", horizon, ", ", n_obs_steps, ", ", n_action_steps);
     FOREDIFF_CHECK(n_obs_steps - 1 + n_action_steps <= horizon, "config.n_action_steps: executing steps ",
@@ -257,6 +346,7 @@ struct PolicyConfig {
     if (generator == GeneratorKind::kFlow) j["flow"] = flow.to_json();
     if (generator == GeneratorKind::kConsistency) j["consistency"] = consistency.to_json();
     if (generator == GeneratorKind::kScoreDistilled) j["score_distillation"] = score_distillation.to_json();
+    if (uses_images()) j["image"] = image.to_json();
     if (uses_foresight())
       j["foresight"] = {{"injection", foresight.injection},     {"beta", foresight.beta},
                         {"beta_schedule", foresight.beta_schedule}, {"beta_start", foresight.beta_start},
@@ -274,6 +364,7 @@ struct PolicyConfig {
     }
     PolicyConfig c = defaults_for(kind);
     bool steps_given = false, flow_given = false, consistency_given = false, score_distillation_given = false;
+    bool image_given = false;
     auto get_int = [](const nlohmann::json& v, const std::string& key) {
       FOREDIFF_CHECK(v.is_number_integer(), "config.", key, ": expected an integer, got ", v.type_name(), " ", json_excerpt(v));
       return v.get<int64_t>();
@@ -315,13 +406,17 @@ struct PolicyConfig {
       else if (k == "cond_predict_scale") c.cond_predict_scale = get_bool(v, k);
       else if (k == "num_inference_steps") c.num_inference_steps = get_int(v, k), steps_given = true;
       else if (k == "generator") c.generator = parse_generator_kind(get_string(v, k));
-      else if (k == "noise_scheduler") c.noise_scheduler = SchedulerConfig::from_json(v);
+      // The image member's scheduler keys default to its own (diffusion_policy's DDPM, epsilon); the
+      // others' to SchedulerConfig's.
+      else if (k == "noise_scheduler")
+        c.noise_scheduler = SchedulerConfig::from_json(v, c.uses_images() ? c.noise_scheduler : SchedulerConfig());
       else if (k == "flow") c.flow = FlowMatchingConfig::from_json(v, c.flow), flow_given = true;
       else if (k == "consistency")
         c.consistency = ConsistencyConfig::from_json(v, c.consistency), consistency_given = true;
       else if (k == "score_distillation")
         c.score_distillation = ScoreDistillationConfig::from_json(v, c.score_distillation),
         score_distillation_given = true;
+      else if (k == "image") c.image = image_from_json(v, c.image), image_given = true;
       else if (k == "foresight") {
         FOREDIFF_CHECK(v.is_object(), "config.foresight: expected a JSON object, got ", v.type_name());
         for (auto f = v.begin(); f != v.end(); ++f) {
@@ -341,7 +436,9 @@ struct PolicyConfig {
     }
     // Without num_inference_steps, the generator (chosen by key, or its sampler) picks the count: a flow
     // or consistency generator samples in one step, as flowpolicy and manicm do.
-    if (!steps_given) c.num_inference_steps = default_inference_steps(c.generator, c.score_distillation);
+    if (!steps_given) c.num_inference_steps = c.default_inference_steps();
+    FOREDIFF_CHECK(!image_given || c.uses_images(), "config.image: only the image policy reads it (config.policy is \"",
+                   c.policy, "\")");
     FOREDIFF_CHECK(!flow_given || c.generator == GeneratorKind::kFlow,
                    "config.flow: only a flow generator reads it (config.generator is \"", c.generator, "\")");
     FOREDIFF_CHECK(!consistency_given || c.generator == GeneratorKind::kConsistency,
@@ -351,6 +448,52 @@ struct PolicyConfig {
                    "config.score_distillation: only the score_distilled generator reads it (config.generator is \"",
                    c.generator, "\")");
     c.validate();
+    return c;
+  }
+
+ private:
+  static ImageConfig image_from_json(const nlohmann::json& j, ImageConfig c) {
+    FOREDIFF_CHECK(j.is_object(), "config.image: expected a JSON object, got ", j.type_name());
+    auto ints = [](const nlohmann::json& v, const std::string& key) {
+      FOREDIFF_CHECK(v.is_array(), "config.image.", key, ": expected a list of integers, got ", v.type_name(), " ",
+                     json_excerpt(v));
+      std::vector<int64_t> out;
+      for (const auto& e : v) {
+        FOREDIFF_CHECK(e.is_number_integer(), "config.image.", key, ": expected integers, got ", json_excerpt(v));
+        out.push_back(e.get<int64_t>());
+      }
+      return out;
+    };
+    auto integer = [](const nlohmann::json& v, const std::string& key) {
+      FOREDIFF_CHECK(v.is_number_integer(), "config.image.", key, ": expected an integer, got ", v.type_name(), " ",
+                     json_excerpt(v));
+      return v.get<int64_t>();
+    };
+    for (auto it = j.begin(); it != j.end(); ++it) {
+      const std::string& k = it.key();
+      const nlohmann::json& v = it.value();
+      if (k == "keys") {
+        FOREDIFF_CHECK(v.is_array(), "config.image.keys: expected a list of camera names, got ", v.type_name());
+        c.keys.clear();
+        for (const auto& e : v) {
+          FOREDIFF_CHECK(e.is_string(), "config.image.keys: expected strings, got ", json_excerpt(v));
+          c.keys.push_back(e.get<std::string>());
+        }
+      } else if (k == "shape") c.shape = ints(v, k);
+      else if (k == "crop_shape") c.crop_shape = ints(v, k);
+      else if (k == "encoder") {
+        FOREDIFF_CHECK(v.is_string(), "config.image.encoder: expected a string, got ", v.type_name());
+        c.encoder = detail::parse_name(kImageEncoderTypeNames, v.get<std::string>(), "config.image.encoder");
+      } else if (k == "num_kp") c.num_kp = integer(v, k);
+      else if (k == "feature_dim") c.feature_dim = integer(v, k);
+      else if (k == "imagenet_norm") {
+        FOREDIFF_CHECK(v.is_boolean(), "config.image.imagenet_norm: expected true or false, got ", json_excerpt(v));
+        c.imagenet_norm = v.get<bool>();
+      } else {
+        fail("config.image.", k, ": unknown key (known: keys, shape, crop_shape, encoder, num_kp, feature_dim, "
+             "imagenet_norm)");
+      }
+    }
     return c;
   }
 };

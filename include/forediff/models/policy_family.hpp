@@ -1,5 +1,6 @@
 // The zoo's policies as one family. A member is a combination of four parts:
-//   - an observation encoder: the robot state alone, or DP3's point-cloud encoder (plus the state MLP);
+//   - an observation encoder: the robot state alone, DP3's point-cloud encoder (plus the state MLP), or
+//     diffusion_policy's image encoder (one ResNet-18 per camera, the state appended);
 //   - a conditioning: the global condition G, optionally with ForeDiffusion's foresight head G_hat and
 //     the residual blocks it enters;
 //   - a generator: a diffusion sampler (the one the scheduler config names), FlowPolicy's flow,
@@ -24,11 +25,12 @@
 
 namespace forediff {
 
-enum class PolicyKind { kLowDim, kDp3, kForeDiffusion, kFlowPolicy, kManiCM, kSdm };
+enum class PolicyKind { kLowDim, kDp3, kForeDiffusion, kFlowPolicy, kManiCM, kSdm, kImage };
 
 enum class ObservationKind {
   kLowDim,      // G = the n_obs_steps normalised states
   kPointCloud,  // G = DP3 encoder features (PointNet over the cloud + state MLP) of the n_obs_steps frames
+  kImage,       // G = image encoder features (per camera, the normalised state appended) of the frames
 };
 
 // How actions are generated from noise: reverse diffusion with the noise_scheduler's sampler, the Euler
@@ -66,8 +68,8 @@ struct PolicyKindInfo {
   const char* summary;
 };
 
-inline const std::array<PolicyKindInfo, 6>& policy_kinds() {
-  static const std::array<PolicyKindInfo, 6> kinds{{
+inline const std::array<PolicyKindInfo, 7>& policy_kinds() {
+  static const std::array<PolicyKindInfo, 7> kinds{{
       {PolicyKind::kLowDim, "lowdim", ObservationKind::kLowDim, false, GeneratorKind::kDiffusion,
        "Diffusion Policy on the robot state only"},
       {PolicyKind::kDp3, "dp3", ObservationKind::kPointCloud, false, GeneratorKind::kDiffusion,
@@ -80,6 +82,8 @@ inline const std::array<PolicyKindInfo, 6>& policy_kinds() {
        "ManiCM: a DP3 teacher distilled into a consistency model, sampled in one LCM step"},
       {PolicyKind::kSdm, "sdm", ObservationKind::kPointCloud, false, GeneratorKind::kScoreDistilled,
        "SDM Policy: a DP3 teacher distilled by score and distribution matching into a one-call generator"},
+      {PolicyKind::kImage, "image", ObservationKind::kImage, false, GeneratorKind::kDiffusion,
+       "Diffusion Policy on camera images: diffusion_policy's hybrid image policy (robomimic's encoder)"},
   }};
   return kinds;
 }

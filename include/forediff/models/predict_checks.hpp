@@ -5,6 +5,7 @@
 // or "obs") and name the tensor, its shape and what the policy expects.
 #pragma once
 
+#include <map>
 #include <string>
 
 #include "forediff/core/error.hpp"
@@ -48,6 +49,22 @@ void check_observation_shapes(const DiffusionPolicy<T>& policy, const Shape& age
                    to_string(*noise), " must be [", batch, ", ", cfg.horizon, ", ", cfg.action_dim, "]");
 }
 
+// The image policy's cameras: every key of config.image.keys present as [B, n_obs_steps, C, H, W]
+// (config.image.shape), `batch` the agent_pos batch; `images` maps each camera to its shape.
+inline void check_observation_images(const PolicyConfig& cfg, const std::map<std::string, Shape>& images,
+                                     int64_t batch, const std::string& source) {
+  if (!cfg.uses_images()) return;
+  const ImageConfig& im = cfg.image;
+  for (const std::string& key : im.keys) {
+    const auto it = images.find(key);
+    FOREDIFF_CHECK(it != images.end(), source, ": policy 'image' observes camera '", key,
+                   "' [B, n_obs_steps, C, H, W] and the observation has none (its cameras: ", im.key_list(), ")");
+    const Shape want{batch, cfg.n_obs_steps, im.channels(), im.height(), im.width()};
+    FOREDIFF_CHECK(it->second == want, source, ": images '", key, "' ", to_string(it->second), " must be ",
+                   to_string(want), " (config.image.shape; vision/image_resize.hpp resizes other sizes)");
+  }
+}
+
 // Shapes as above, then every value finite.
 template <class T>
 void check_observation(const DiffusionPolicy<T>& policy, const Observation<T>& obs, const Tensor<T>* noise,
@@ -56,6 +73,11 @@ void check_observation(const DiffusionPolicy<T>& policy, const Observation<T>& o
   const Shape* pc = obs.point_cloud.defined() ? &obs.point_cloud.shape() : nullptr;
   const Shape* nz = noise && noise->defined() ? &noise->shape() : nullptr;
   check_observation_shapes(policy, obs.agent_pos.shape(), pc, nz, source);
+  std::map<std::string, Shape> image_shapes;
+  for (const auto& [key, t] : obs.images)
+    if (t.defined()) image_shapes[key] = t.shape();
+  check_observation_images(policy.config(), image_shapes, obs.agent_pos.size(0), source);
+  for (const auto& [key, t] : obs.images) check_finite(t, source + ": images '" + key + "'");
   check_finite(obs.agent_pos, source + ": 'agent_pos'");
   check_finite(obs.point_cloud, source + ": 'point_cloud'");
   if (nz) check_finite(*noise, source + ": 'noise'");

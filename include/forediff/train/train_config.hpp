@@ -74,6 +74,12 @@ struct TrainConfig {
     spec.max_train_episodes = training.max_train_episodes;
     spec.point_clouds = policy.uses_point_cloud();
     spec.cloud_channels = policy.use_pc_color ? 6 : 3;
+    if (policy.uses_images()) {
+      spec.cameras = policy.image.keys;
+      spec.image_channels = policy.image.channels();
+      spec.image_height = policy.image.height();
+      spec.image_width = policy.image.width();
+    }
     if (state_dim_given) spec.state_dim = policy.state_dim;
     if (action_dim_given) spec.action_dim = policy.action_dim;
     spec.horizon = policy.horizon;
@@ -144,6 +150,7 @@ struct TrainConfig {
                       {"point_cloud_key", data.point_cloud_key},
                       {"state_key", data.state_key},
                       {"action_key", data.action_key},
+                      {"image_keys", data.image_keys},
                       {"missing_chunks", detail::name_of(kZarrMissingChunksNames, data.missing_chunks)}};
     const nlohmann::json ej{
         {"num_points", evaluation.num_points ? nlohmann::json(*evaluation.num_points) : nlohmann::json()}};
@@ -302,9 +309,14 @@ struct TrainConfig {
       else if (n == "point_cloud_key") d.point_cloud_key = get_string(v, k);
       else if (n == "state_key") d.state_key = get_string(v, k);
       else if (n == "action_key") d.action_key = get_string(v, k);
+      else if (n == "image_keys") {
+        check_object(v, k);
+        d.image_keys.clear();
+        for (auto e = v.begin(); e != v.end(); ++e) d.image_keys[e.key()] = get_string(e.value(), k + "." + e.key());
+      }
       else if (n == "missing_chunks") d.missing_chunks = detail::parse_name(kZarrMissingChunksNames, get_string(v, k), "training config: " + k);
       else fail("training config: ", k,
-                ": unknown key (known: num_points, point_cloud_key, state_key, action_key, missing_chunks)");
+                ": unknown key (known: num_points, point_cloud_key, state_key, action_key, image_keys, missing_chunks)");
     }
   }
 };

@@ -69,6 +69,7 @@ inline PolicyBatch<float> policy_batch(WindowBatch b) {
   PolicyBatch<float> out;
   out.obs.point_cloud = std::move(b.point_cloud);
   out.obs.agent_pos = std::move(b.agent_pos);
+  out.obs.images = std::move(b.images);
   out.action = std::move(b.action);
   return out;
 }
