@@ -77,6 +77,12 @@ VARIANTS = {
     "sdm-ddim": {"policy": "sdm", "score_distillation": {"sampler": "ddim"}},
     "fd-cd": {"policy": "foresight", "generator": "consistency", "horizon": 4, "n_action_steps": 3,
               "foresight": {"injection": "early", "beta_schedule": "fixed"}},
+    # The paper's image baseline: diffusion_policy's hybrid image policy (robomimic's encoder, 84 x 84 images
+    # cropped to 76) sampled as its DDIM workspace samples (8 steps), the same with the average-pooling
+    # encoder, and the hybrid workspace's own 100 DDPM steps.
+    "image-dp": {"policy": "image", "noise_scheduler": {"type": "ddim"}},
+    "image-dp-avgpool": {"policy": "image", "noise_scheduler": {"type": "ddim"}, "image": {"encoder": "multi_image"}},
+    "image-dp-ddpm": {"policy": "image"},
 }
 # Distilled variants: their teacher variant, and what the distillation changes in "training" (ManiCM's
 # recipe: the raw student evaluated, gradient clipping at 1).
@@ -90,7 +96,11 @@ VARIANT_LABELS = {
     "dp3-h4": "DP3 horizon 4", "fd-h4": "ForeDiff early horizon 4",
     "manicm": "ManiCM (1 step, from DP3 h4)", "sdm": "SDM (1 step, from DP3 h4)",
     "sdm-ddim": "SDM as shipped (10 DDIM steps, from DP3 h4)", "fd-cd": "ForeDiff distilled (1 step, from ForeDiff h4)",
+    "image-dp": "Image DP (8 DDIM steps)", "image-dp-avgpool": "Image DP avg-pool (8 DDIM steps)",
+    "image-dp-ddpm": "Image DP (100 DDPM steps)",
 }
+# The image policy has no planned inference path: forediff-eval runs it on its module forward.
+MODULE_FORWARD_POLICIES = {"image"}
 
 # --budget presets; any flag given on the command line wins over its preset value.
 BUDGETS = {
@@ -106,6 +116,10 @@ BUDGETS = {
     # final episodes.
     "cpu": {"config": "cpu.json", "epochs": 27, "eval_every": 4, "eval_episodes": 20,
             "final_episodes": 50, "demos": "10", "topk": 5},
+    # The image variants beside DP3 on a 2-core machine: the cpu budget's U-Net, epochs and evaluations; the
+    # images at robomimic's 84 x 84 (cropped to 76), batch 16 (a ResNet-18 per frame is most of a step's cost).
+    "image-cpu": {"config": "image_cpu.json", "epochs": 27, "eval_every": 4, "eval_episodes": 20,
+                  "final_episodes": 50, "demos": "10", "topk": 5},
 }
 
 # Reset seeds: demonstrations use 0, 1, ...; periodic evaluation and the final evaluation use their
@@ -312,12 +326,13 @@ class Runner:
         log(f"trained {task} demos={n} {variant} seed={seed}: {steps} steps in {seconds:.0f} s")
         return info
 
-    def evaluate(self, ckpt, task, episodes, seed, out_json):
+    def evaluate(self, ckpt, task, episodes, seed, out_json, variant):
         if os.path.exists(out_json):
             return read_json(out_json)
         self.check_stop()
+        weights = ["--weights", "zoo"] if VARIANTS[variant]["policy"] in MODULE_FORWARD_POLICIES else []
         out = self.cmd([self.tool("forediff-eval"), "--checkpoint", ckpt, "--task", task, "--episodes",
-                        str(episodes), "--seed", str(seed), "--threads", str(self.a.threads)] +
+                        str(episodes), "--seed", str(seed), "--threads", str(self.a.threads)] + weights +
                        self.assets_args(task))
         res = json.loads(out.strip().splitlines()[-1])
         write_json(out_json, res)
@@ -350,10 +365,10 @@ class Runner:
         periods = []
         for epoch, p in sorted(ckpts):
             r = self.evaluate(p, task, self.a.eval_episodes, periodic_eval_seed(epoch, self.a),
-                              os.path.join(ev, f"epoch_{epoch}.json"))
+                              os.path.join(ev, f"epoch_{epoch}.json"), variant)
             periods.append((epoch, r))
         final = self.evaluate(os.path.join(d, "checkpoint.safetensors"), task, self.a.final_episodes,
-                              FINAL_EVAL_SEED, os.path.join(ev, "final.json"))
+                              FINAL_EVAL_SEED, os.path.join(ev, "final.json"), variant)
         if time.time() - t0 > 1:
             log(f"evaluated {task} demos={n} {variant} seed={seed}: final {final['success_rate']:.2f} "
                 f"({time.time() - t0:.0f} s)")
