@@ -6,6 +6,7 @@
 #include <gtest/gtest.h>
 
 #include <cmath>
+#include <cstdlib>
 #include <csignal>
 #include <cstring>
 #include <filesystem>
@@ -282,14 +283,13 @@ TEST(ImagePolicy, CheckpointRoundTripsAndIgnoresRobomimicAliases) {
             std::string::npos);
 }
 
-// tests/reference/gen_image_policy.py: a PyTorch twin of the hybrid image policy (robomimic's encoder, the U-Net,
-// DDIM with epsilon) wrote its checkpoint under diffusion_policy's names; the module forward forediff-infer runs
-// (--weights zoo) gives its actions within 1e-4 of the action scale.
-TEST_F(ImagePolicyInference, ReproducesThePyTorchTwinsActions) {
-  const auto loaded = load_policy_checkpoint<float>(golden("image_policy_checkpoint"));
+// The twin's files in `dir` (tests/reference/gen_image_policy.py): its checkpoint loaded by name and run on its
+// observations give its actions within 1e-4 of the action scale.
+void expect_twins_actions(const std::string& dir) {
+  const auto loaded = load_policy_checkpoint<float>(dir + "/image_policy_checkpoint.safetensors");
   EXPECT_FALSE(loaded.report.ignored.empty());  // robomimic's pool. aliases
-  const SafetensorsFile obs_file = SafetensorsFile::read(golden("image_policy_obs"));
-  const SafetensorsFile expected = SafetensorsFile::read(golden("image_policy_expected"));
+  const SafetensorsFile obs_file = SafetensorsFile::read(dir + "/image_policy_obs.safetensors");
+  const SafetensorsFile expected = SafetensorsFile::read(dir + "/image_policy_expected.safetensors");
   Observation<float> obs;
   obs.agent_pos = obs_file.get<float>("agent_pos");
   obs.images["image"] = obs_file.get<float>("image");
@@ -303,6 +303,20 @@ TEST_F(ImagePolicyInference, ReproducesThePyTorchTwinsActions) {
   for (int64_t i = 0; i < want.numel(); ++i) scale = std::max(scale, std::abs(want.data()[i]));
   EXPECT_LE(max_abs_diff(out.action_pred, want), 1e-4f * scale);
   EXPECT_LE(max_abs_diff(out.action, expected.get<float>("action")), 1e-4f * scale);
+}
+
+// A PyTorch twin of the hybrid image policy (robomimic's encoder, the U-Net, DDIM with epsilon), small: 40 x 40
+// images cropped to 36, 8 keypoints, U-Net [16, 32], 4 steps.
+TEST_F(ImagePolicyInference, ReproducesThePyTorchTwinsActions) { expect_twins_actions(FOREDIFF_GOLDEN_DIR); }
+
+// The full-size twin (84 x 84 cropped to 76, 32 keypoints, U-Net [512, 1024, 2048], 8 DDIM steps), too large for
+// CI: run where $FOREDIFF_IMAGE_POLICY_FULL_DIR names the folder `gen_image_policy.py --full DIR` wrote.
+TEST(ImagePolicy, ReproducesTheFullSizePyTorchTwinsActions) {
+  const char* dir = std::getenv("FOREDIFF_IMAGE_POLICY_FULL_DIR");
+  if (!dir || !*dir)
+    GTEST_SKIP() << "set FOREDIFF_IMAGE_POLICY_FULL_DIR to a folder written by tests/reference/gen_image_policy.py "
+                    "--full";
+  expect_twins_actions(dir);
 }
 
 // The planned inference path has no lowering of the image encoder: it refuses the policy by name.

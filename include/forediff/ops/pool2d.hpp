@@ -10,6 +10,7 @@
 
 #include "forediff/core/tensor.hpp"
 #include "forediff/ops/image_planes.hpp"
+#include "forediff/ops/reduce.hpp"
 
 namespace forediff {
 
