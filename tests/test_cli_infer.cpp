@@ -239,10 +239,12 @@ TEST(InferCliImagePolicy, ReproducesThePyTorchTwinOnTheModuleForward) {
   const fs::path dir = fs::temp_directory_path() / ("forediff_cli_infer_image_" + std::to_string(::getpid()));
   fs::create_directories(dir);
   const std::string out = (dir / "actions.safetensors").string();
-  const std::string base = "--checkpoint " + image_golden("checkpoint") + " --obs " + image_golden("obs") + " --out " + out;
+  const std::string base =
+      "--checkpoint " + image_golden("checkpoint") + " --obs " + image_golden("obs") + " --out " + out;
   const auto r = run_tool(base + " --weights zoo");
   ASSERT_EQ(r.status, 0) << r.output;
-  const SafetensorsFile got = SafetensorsFile::read(out), want = SafetensorsFile::read(image_golden("expected"));
+  const SafetensorsFile got = SafetensorsFile::read(out),
+                        want = SafetensorsFile::read(image_golden("expected"));
   const Tensor<float> a = got.get<float>("action_pred"), b = want.get<float>("action_pred");
   ASSERT_EQ(a.shape(), b.shape());
   float scale = 0, err = 0;
@@ -264,8 +266,8 @@ TEST(InferCliImagePolicy, ReproducesThePyTorchTwinOnTheModuleForward) {
   w.add("noise", obs.get<float>("noise"));
   const std::string no_camera = (dir / "no_camera.safetensors").string();
   w.write(no_camera);
-  const auto missing = run_tool("--checkpoint " + image_golden("checkpoint") + " --obs " + no_camera + " --out " + out +
-                                " --weights zoo");
+  const auto missing = run_tool("--checkpoint " + image_golden("checkpoint") + " --obs " + no_camera +
+                                " --out " + out + " --weights zoo");
   EXPECT_EQ(missing.status, 2) << missing.output;
   EXPECT_NE(missing.output.find("has no 'image' tensor"), std::string::npos) << missing.output;
   fs::remove_all(dir);

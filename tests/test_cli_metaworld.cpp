@@ -58,17 +58,20 @@ TEST(MetaWorldDemos, StoreReadsLikeDp3Demonstrations) {
   fs::remove_all(dir);
 }
 
-// The image policy on MetaWorld: trained on the demonstrations' data/img (128 x 128, resized by area averaging
-// to the policy's 40 x 40 once, at load), evaluated for one episode on the renderer's colour image through the
-// same resize, on the module forward (--weights zoo; the planned path refuses the policy).
+// The image policy on MetaWorld: trained on the demonstrations' data/img (128 x 128, resized by area
+// averaging to the policy's 40 x 40 once, at load), evaluated for one episode on the renderer's colour image
+// through the same resize, on the module forward (--weights zoo; the planned path refuses the policy).
 TEST(MetaWorldImagePolicy, TrainsOnRecordedImagesAndEvaluatesInClosedLoop) {
   if (!forediff_test::have_metaworld_assets()) GTEST_SKIP() << forediff_test::metaworld_assets_missing();
   const std::string assets = forediff_test::metaworld_assets_dir();
-  const fs::path dir = fs::temp_directory_path() / ("forediff_cli_metaworld_image_" + std::to_string(::getpid()));
+  const fs::path dir =
+      fs::temp_directory_path() / ("forediff_cli_metaworld_image_" + std::to_string(::getpid()));
   fs::create_directories(dir);
   const std::string store = (dir / "reach.zarr").string();
-  const auto demos = run(forediff_test::tool_path("forediff-demos") + " --task metaworld/reach --episodes 2 "
-                         "--points 256 --seed 0 --out " + store + " --assets " + assets);
+  const auto demos = run(forediff_test::tool_path("forediff-demos") +
+                         " --task metaworld/reach --episodes 2 "
+                         "--points 256 --seed 0 --out " +
+                         store + " --assets " + assets);
   if (demos.status == 2 && demos.output.find("needs the MetaWorld component") != std::string::npos) {
     fs::remove_all(dir);
     GTEST_SKIP() << "the tools were built without MuJoCo: " << demos.output;
@@ -82,12 +85,12 @@ TEST(MetaWorldImagePolicy, TrainsOnRecordedImagesAndEvaluatesInClosedLoop) {
       "image": {"shape": [3, 40, 40], "crop_shape": [36, 36], "num_kp": 8, "feature_dim": 16}},
       "training": {"batch_size": 4, "max_steps": 2, "val_ratio": 0.5, "lr_warmup_steps": 1}})";
   }
-  const auto train = run(forediff_test::tool_path("forediff-train") + " --config " + config + " --data " + store +
-                         " --out " + run_dir + " --threads 1");
+  const auto train = run(forediff_test::tool_path("forediff-train") + " --config " + config + " --data " +
+                         store + " --out " + run_dir + " --threads 1");
   ASSERT_EQ(train.status, 0) << train.output;
-  const std::string eval_cmd = forediff_test::tool_path("forediff-eval") + " --checkpoint " + run_dir +
-                               "/checkpoint.safetensors --task metaworld/reach --episodes 1 --threads 1 --assets " +
-                               assets;
+  const std::string eval_cmd =
+      forediff_test::tool_path("forediff-eval") + " --checkpoint " + run_dir +
+      "/checkpoint.safetensors --task metaworld/reach --episodes 1 --threads 1 --assets " + assets;
   const auto planned = run(eval_cmd);
   EXPECT_EQ(planned.status, 2) << planned.output;
   EXPECT_NE(planned.output.find("--weights zoo"), std::string::npos) << planned.output;

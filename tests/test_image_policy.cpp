@@ -1,13 +1,14 @@
 // The image policy (diffusion_policy's hybrid image policy as the zoo's member "image"): its config and
 // defaults, its state-dict names, predict_action's shapes and errors, the checkpoint round trip (robomimic's
-// aliases ignored), a PyTorch twin's checkpoint reproduced (tests/reference/gen_image_policy.py), the area resize
-// against torch's interpolate(mode="area"), the planned path's refusal, and training from a zarr with data/img:
-// images resized once and kept as uint8, the loss falling, the checkpoint loading and the resume bit-identical.
+// aliases ignored), a PyTorch twin's checkpoint reproduced (tests/reference/gen_image_policy.py), the area
+// resize against torch's interpolate(mode="area"), the planned path's refusal, and training from a zarr with
+// data/img: images resized once and kept as uint8, the loss falling, the checkpoint loading and the resume
+// bit-identical.
 #include <gtest/gtest.h>
 
 #include <cmath>
-#include <cstdlib>
 #include <csignal>
+#include <cstdlib>
 #include <cstring>
 #include <filesystem>
 #include <limits>
@@ -27,7 +28,9 @@ namespace fs = std::filesystem;
 
 namespace {
 
-std::string golden(const std::string& name) { return std::string(FOREDIFF_GOLDEN_DIR) + "/" + name + ".safetensors"; }
+std::string golden(const std::string& name) {
+  return std::string(FOREDIFF_GOLDEN_DIR) + "/" + name + ".safetensors";
+}
 
 std::string temp_dir(const std::string& name) {
   static const forediff_test::ScratchDir root("test_image_policy");
@@ -36,8 +39,8 @@ std::string temp_dir(const std::string& name) {
   return p.string();
 }
 
-// A small image policy: 40 x 40 images cropped to 36 (a 2 x 2 trunk output, so that the keypoints depend on the
-// image), 8 keypoints, a two-level U-Net, 4 DDIM steps.
+// A small image policy: 40 x 40 images cropped to 36 (a 2 x 2 trunk output, so that the keypoints depend on
+// the image), 8 keypoints, a two-level U-Net, 4 DDIM steps.
 nlohmann::json tiny_policy_json() {
   return {{"policy", "image"},
           {"horizon", 8},
@@ -141,46 +144,55 @@ TEST(ImagePolicyConfig, DefaultsAreDiffusionPolicysHybridWorkspace) {
 // train_diffusion_unet_ddim_hybrid_workspace.yaml: DDIM, 100 train and 8 inference steps, epsilon; a partial
 // noise_scheduler keeps the member's other settings.
 TEST(ImagePolicyConfig, DdimVariantSamplesInEightStepsWithEpsilon) {
-  const PolicyConfig c = PolicyConfig::from_json({{"policy", "image"}, {"noise_scheduler", {{"type", "ddim"}}}});
+  const PolicyConfig c =
+      PolicyConfig::from_json({{"policy", "image"}, {"noise_scheduler", {{"type", "ddim"}}}});
   EXPECT_EQ(c.noise_scheduler.type, SchedulerType::DDIM);
   EXPECT_EQ(c.noise_scheduler.prediction_type, PredictionType::Epsilon);
   EXPECT_TRUE(c.noise_scheduler.set_alpha_to_one);
   EXPECT_EQ(c.num_inference_steps, 8);
   // Other members keep SchedulerConfig's own defaults for the keys a partial object leaves out.
-  const PolicyConfig d = PolicyConfig::from_json({{"policy", "dp3"}, {"noise_scheduler", {{"type", "ddim"}}}});
+  const PolicyConfig d =
+      PolicyConfig::from_json({{"policy", "dp3"}, {"noise_scheduler", {{"type", "ddim"}}}});
   EXPECT_EQ(d.noise_scheduler.prediction_type, PredictionType::Sample);
 }
 
 TEST(ImagePolicyConfig, ErrorsNameTheKey) {
   auto err = [](const nlohmann::json& j) { return error_of([&] { PolicyConfig::from_json(j); }); };
-  EXPECT_NE(err({{"policy", "dp3"}, {"image", nlohmann::json::object()}}).find("config.image: only the image policy"),
+  EXPECT_NE(err({{"policy", "dp3"}, {"image", nlohmann::json::object()}})
+                .find("config.image: only the image policy"),
             std::string::npos);
   EXPECT_NE(err({{"policy", "image"}, {"image", {{"crop_shape", {90, 76}}}}}).find("config.image.crop_shape"),
             std::string::npos);
-  EXPECT_NE(err({{"policy", "image"}, {"image", {{"shape", {84, 84}}}}}).find("config.image.shape: expected [C, H, W]"),
+  EXPECT_NE(err({{"policy", "image"}, {"image", {{"shape", {84, 84}}}}})
+                .find("config.image.shape: expected [C, H, W]"),
             std::string::npos);
-  EXPECT_NE(err({{"policy", "image"}, {"image", {{"encoder", "vit"}}}}).find("config.image.encoder"), std::string::npos);
-  EXPECT_NE(err({{"policy", "image"}, {"image", {{"keys", {"a", "a"}}}}}).find("given twice"), std::string::npos);
+  EXPECT_NE(err({{"policy", "image"}, {"image", {{"encoder", "vit"}}}}).find("config.image.encoder"),
+            std::string::npos);
+  EXPECT_NE(err({{"policy", "image"}, {"image", {{"keys", {"a", "a"}}}}}).find("given twice"),
+            std::string::npos);
   EXPECT_NE(err({{"policy", "image"}, {"image", {{"keys", {"agent_pos"}}}}}).find("invalid camera key"),
             std::string::npos);
-  EXPECT_NE(err({{"policy", "image"}, {"image", {{"colour", true}}}}).find("config.image.colour: unknown key"),
-            std::string::npos);
-  EXPECT_NE(err({{"policy", "image"}, {"image", {{"keys", "image"}}}}).find("config.image.keys: expected a list"),
-            std::string::npos);
+  EXPECT_NE(
+      err({{"policy", "image"}, {"image", {{"colour", true}}}}).find("config.image.colour: unknown key"),
+      std::string::npos);
+  EXPECT_NE(
+      err({{"policy", "image"}, {"image", {{"keys", "image"}}}}).find("config.image.keys: expected a list"),
+      std::string::npos);
 }
 
-// diffusion_policy's DiffusionUnetHybridImagePolicy: obs_encoder is robomimic's ObservationEncoder, model the U-Net.
+// diffusion_policy's DiffusionUnetHybridImagePolicy: obs_encoder is robomimic's ObservationEncoder, model the
+// U-Net.
 TEST(ImagePolicy, StateDictNamesAreDiffusionPolicys) {
   const auto p = tiny_policy();
   const StateDict<float> sd = p->state_dict();
   for (const char* name :
        {"obs_encoder.obs_nets.image.nets.0.nets.0.weight", "obs_encoder.obs_nets.image.nets.0.nets.1.weight",
-        "obs_encoder.obs_nets.image.nets.0.nets.5.0.downsample.1.bias", "obs_encoder.obs_nets.image.nets.1.nets.weight",
-        "obs_encoder.obs_nets.image.nets.1.pos_x", "obs_encoder.obs_nets.image.nets.3.weight",
-        "model.final_conv.1.weight"})
+        "obs_encoder.obs_nets.image.nets.0.nets.5.0.downsample.1.bias",
+        "obs_encoder.obs_nets.image.nets.1.nets.weight", "obs_encoder.obs_nets.image.nets.1.pos_x",
+        "obs_encoder.obs_nets.image.nets.3.weight", "model.final_conv.1.weight"})
     EXPECT_EQ(sd.count(name), 1u) << name;
-  EXPECT_EQ(p->checkpoint_alias_prefixes(),
-            (std::vector<std::string>{"obs_encoder.obs_nets.image.backbone.", "obs_encoder.obs_nets.image.pool."}));
+  EXPECT_EQ(p->checkpoint_alias_prefixes(), (std::vector<std::string>{"obs_encoder.obs_nets.image.backbone.",
+                                                                      "obs_encoder.obs_nets.image.pool."}));
   nlohmann::json j = tiny_policy_json();
   j["image"]["encoder"] = "multi_image";
   Generator gen(0);
@@ -214,7 +226,8 @@ TEST_F(ImagePolicyInference, PredictActionShapesAndErrors) {
   EXPECT_NE(error_of([&] { p->predict_action(missing, so); }).find("no images 'image'"), std::string::npos);
   Observation<float> wrong = obs;
   wrong.images["image"] = Tensor<float>({2, 2, 3, 36, 36});
-  EXPECT_NE(error_of([&] { p->predict_action(wrong, so); }).find("must be [2, >= 2, 3, 40, 40]"), std::string::npos);
+  EXPECT_NE(error_of([&] { p->predict_action(wrong, so); }).find("must be [2, >= 2, 3, 40, 40]"),
+            std::string::npos);
 }
 
 // predict_action's trust boundary (forediff-infer's files): the camera present, its shape, finite values.
@@ -224,13 +237,15 @@ TEST(ImagePolicy, ObservationChecksNameTheCamera) {
   EXPECT_NO_THROW(check_observation<float>(*p, obs, nullptr, "obs"));
   Observation<float> missing = obs;
   missing.images.erase("image");
-  EXPECT_NE(error_of([&] { check_observation<float>(*p, missing, nullptr, "obs"); })
-                .find("obs: policy 'image' observes camera 'image'"),
+  EXPECT_NE(error_of([&] {
+              check_observation<float>(*p, missing, nullptr, "obs");
+            }).find("obs: policy 'image' observes camera 'image'"),
             std::string::npos);
   Observation<float> wrong = obs;
   wrong.images["image"] = Tensor<float>({2, 2, 3, 40, 39});
-  EXPECT_NE(error_of([&] { check_observation<float>(*p, wrong, nullptr, "obs"); })
-                .find("images 'image' [2, 2, 3, 40, 39] must be [2, 2, 3, 40, 40]"),
+  EXPECT_NE(error_of([&] {
+              check_observation<float>(*p, wrong, nullptr, "obs");
+            }).find("images 'image' [2, 2, 3, 40, 39] must be [2, 2, 3, 40, 40]"),
             std::string::npos);
   Observation<float> nan = obs;
   nan.images["image"] = obs.images["image"].clone();
@@ -250,14 +265,17 @@ TEST(ImagePolicy, CheckpointRoundTripsAndIgnoresRobomimicAliases) {
   so.initial_noise = &noise;
   const auto loaded = load_policy_checkpoint<float>(path);
   EXPECT_EQ(loaded.policy->config().to_json(), p->config().to_json());
-  EXPECT_EQ(max_abs_diff(loaded.policy->predict_action(obs, so).action, p->predict_action(obs, so).action), 0.0f);
+  EXPECT_EQ(max_abs_diff(loaded.policy->predict_action(obs, so).action, p->predict_action(obs, so).action),
+            0.0f);
 
   // A PyTorch export repeats the backbone and pool under their attribute names, and carries the camera's
   // image range normaliser: both load; any other camera normaliser is refused.
   SafetensorsWriter w;
   for (const auto& [name, t] : p->full_state_dict()) w.add(name, t);
-  w.add("obs_encoder.obs_nets.image.backbone.nets.0.weight", p->state_dict().at("obs_encoder.obs_nets.image.nets.0.nets.0.weight"));
-  w.add("obs_encoder.obs_nets.image.pool.nets.weight", p->state_dict().at("obs_encoder.obs_nets.image.nets.1.nets.weight"));
+  w.add("obs_encoder.obs_nets.image.backbone.nets.0.weight",
+        p->state_dict().at("obs_encoder.obs_nets.image.nets.0.nets.0.weight"));
+  w.add("obs_encoder.obs_nets.image.pool.nets.weight",
+        p->state_dict().at("obs_encoder.obs_nets.image.nets.1.nets.weight"));
   auto add_image_field = [](SafetensorsWriter& writer, float scale) {
     const std::string base = "normalizer.params_dict.image.";
     writer.add(base + "scale", Tensor<float>::from_vector({1}, {scale}));
@@ -267,7 +285,8 @@ TEST(ImagePolicy, CheckpointRoundTripsAndIgnoresRobomimicAliases) {
     writer.add(base + "input_stats.mean", Tensor<float>::from_vector({1}, {0.5f}));
     writer.add(base + "input_stats.std", Tensor<float>::from_vector({1}, {0.3f}));
   };
-  const std::map<std::string, std::string> meta{{"format", kPolicyFormat}, {"config", p->config().to_json().dump()}};
+  const std::map<std::string, std::string> meta{{"format", kPolicyFormat},
+                                                {"config", p->config().to_json().dump()}};
   SafetensorsWriter exported = w;
   add_image_field(exported, 2.0f);
   const std::string exported_path = temp_dir("exported.safetensors");
@@ -279,12 +298,13 @@ TEST(ImagePolicy, CheckpointRoundTripsAndIgnoresRobomimicAliases) {
   add_image_field(bad, 3.0f);
   const std::string bad_path = temp_dir("bad_normalizer.safetensors");
   bad.write(bad_path, meta);
-  EXPECT_NE(error_of([&] { load_policy_checkpoint<float>(bad_path); }).find("is not the image range normaliser"),
-            std::string::npos);
+  EXPECT_NE(
+      error_of([&] { load_policy_checkpoint<float>(bad_path); }).find("is not the image range normaliser"),
+      std::string::npos);
 }
 
-// The twin's files in `dir` (tests/reference/gen_image_policy.py): its checkpoint loaded by name and run on its
-// observations give its actions within 1e-4 of the action scale.
+// The twin's files in `dir` (tests/reference/gen_image_policy.py): its checkpoint loaded by name and run on
+// its observations give its actions within 1e-4 of the action scale.
 void expect_twins_actions(const std::string& dir) {
   const auto loaded = load_policy_checkpoint<float>(dir + "/image_policy_checkpoint.safetensors");
   EXPECT_FALSE(loaded.report.ignored.empty());  // robomimic's pool. aliases
@@ -305,17 +325,18 @@ void expect_twins_actions(const std::string& dir) {
   EXPECT_LE(max_abs_diff(out.action, expected.get<float>("action")), 1e-4f * scale);
 }
 
-// A PyTorch twin of the hybrid image policy (robomimic's encoder, the U-Net, DDIM with epsilon), small: 40 x 40
-// images cropped to 36, 8 keypoints, U-Net [16, 32], 4 steps.
+// A PyTorch twin of the hybrid image policy (robomimic's encoder, the U-Net, DDIM with epsilon), small: 40 x
+// 40 images cropped to 36, 8 keypoints, U-Net [16, 32], 4 steps.
 TEST_F(ImagePolicyInference, ReproducesThePyTorchTwinsActions) { expect_twins_actions(FOREDIFF_GOLDEN_DIR); }
 
-// The full-size twin (84 x 84 cropped to 76, 32 keypoints, U-Net [512, 1024, 2048], 8 DDIM steps), too large for
-// CI: run where $FOREDIFF_IMAGE_POLICY_FULL_DIR names the folder `gen_image_policy.py --full DIR` wrote.
+// The full-size twin (84 x 84 cropped to 76, 32 keypoints, U-Net [512, 1024, 2048], 8 DDIM steps), too large
+// for CI: run where $FOREDIFF_IMAGE_POLICY_FULL_DIR names the folder `gen_image_policy.py --full DIR` wrote.
 TEST(ImagePolicy, ReproducesTheFullSizePyTorchTwinsActions) {
   const char* dir = std::getenv("FOREDIFF_IMAGE_POLICY_FULL_DIR");
   if (!dir || !*dir)
-    GTEST_SKIP() << "set FOREDIFF_IMAGE_POLICY_FULL_DIR to a folder written by tests/reference/gen_image_policy.py "
-                    "--full";
+    GTEST_SKIP()
+        << "set FOREDIFF_IMAGE_POLICY_FULL_DIR to a folder written by tests/reference/gen_image_policy.py "
+           "--full";
   expect_twins_actions(dir);
 }
 
@@ -342,7 +363,9 @@ TEST(ImageResize, MatchesTorchAreaInterpolation) {
   }
   const Tensor<uint8_t> same = vision::resize_images_area(in, 128, 128);
   EXPECT_EQ(std::memcmp(same.data(), in.contiguous().data(), static_cast<size_t>(in.numel())), 0);
-  EXPECT_NE(error_of([&] { vision::resize_images_area(Tensor<uint8_t>({4, 4, 3}), 2, 2); }).find("[N, H, W, C]"),
+  EXPECT_NE(error_of([&] {
+              vision::resize_images_area(Tensor<uint8_t>({4, 4, 3}), 2, 2);
+            }).find("[N, H, W, C]"),
             std::string::npos);
 }
 
@@ -377,8 +400,15 @@ nlohmann::json tiny_training_json(int64_t max_steps) {
   p.erase("state_dim");
   return {{"policy", p},
           {"training",
-           {{"seed", 3}, {"batch_size", 4}, {"num_epochs", 1000}, {"max_steps", max_steps}, {"lr", 3e-3},
-            {"lr_warmup_steps", 1}, {"val_ratio", 0.25}, {"checkpoint_every_epochs", 1000}, {"val_every_epochs", 1000},
+           {{"seed", 3},
+            {"batch_size", 4},
+            {"num_epochs", 1000},
+            {"max_steps", max_steps},
+            {"lr", 3e-3},
+            {"lr_warmup_steps", 1},
+            {"val_ratio", 0.25},
+            {"checkpoint_every_epochs", 1000},
+            {"val_every_epochs", 1000},
             {"ema", {{"enabled", false}}}}}};
 }
 
@@ -392,28 +422,34 @@ TEST_F(ImagePolicyTraining, DatasetResizesImagesOnceAndKeepsThemAsUint8) {
   const Tensor<uint8_t>& img = d.images.at("image");
   EXPECT_EQ(img.shape(), (Shape{64, 40, 40, 3}));
   const Tensor<uint8_t> stored = ZarrGroup::open(data).group("data").array("img").read<uint8_t>();
-  EXPECT_EQ(std::memcmp(img.data(), vision::resize_images_area(stored, 40, 40).data(), static_cast<size_t>(img.numel())), 0);
+  EXPECT_EQ(std::memcmp(img.data(), vision::resize_images_area(stored, 40, 40).data(),
+                        static_cast<size_t>(img.numel())),
+            0);
   // A batch holds [B, frames, C, H, W] floats in [0, 255] of the window's frames.
   const int64_t idx[] = {0, 5};
   const WindowBatch b = gather_batch(d, d.train_windows, idx, 2);
   const Tensor<float>& x = b.images.at("image");
   EXPECT_EQ(x.shape(), (Shape{2, 2, 3, 40, 40}));
   const SequenceWindow& w = d.train_windows[5];
-  EXPECT_EQ(x.data()[(((1 * 2 + 1) * 3 + 2) * 40 + 7) * 40 + 9], float(img.data()[((w.frame(1) * 40 + 7) * 40 + 9) * 3 + 2]));
+  EXPECT_EQ(x.data()[(((1 * 2 + 1) * 3 + 2) * 40 + 7) * 40 + 9],
+            float(img.data()[((w.frame(1) * 40 + 7) * 40 + 9) * 3 + 2]));
 
   nlohmann::json j = tiny_training_json(1);
   j["data"] = {{"image_keys", {{"image", "rgb"}}}};
-  EXPECT_NE(error_of([&] { prepare_dataset(data, TrainConfig::from_json(j).dataset_spec()); }).find("has no data/rgb"),
+  EXPECT_NE(error_of([&] {
+              prepare_dataset(data, TrainConfig::from_json(j).dataset_spec());
+            }).find("has no data/rgb"),
             std::string::npos);
   j["data"] = {{"image_keys", {{"image", "state"}}}};
-  EXPECT_NE(error_of([&] { prepare_dataset(data, TrainConfig::from_json(j).dataset_spec()); })
-                .find("data/state must be uint8 images [T, H, W, C]"),
+  EXPECT_NE(error_of([&] {
+              prepare_dataset(data, TrainConfig::from_json(j).dataset_spec());
+            }).find("data/state must be uint8 images [T, H, W, C]"),
             std::string::npos);
 }
 
-// A few training steps: the denoising loss of a fixed batch (fixed noise and timesteps, the evaluation crop) falls,
-// the checkpoint loads and acts, and a resumed run is bit-identical to a straight one (the random crops draw from
-// the training generator).
+// A few training steps: the denoising loss of a fixed batch (fixed noise and timesteps, the evaluation crop)
+// falls, the checkpoint loads and acts, and a resumed run is bit-identical to a straight one (the random
+// crops draw from the training generator).
 TEST_F(ImagePolicyTraining, TrainsFromZarrImagesAndResumesBitIdentically) {
   const std::string data = write_image_dataset("train", 4, 12);
   TrainerOptions quiet;
@@ -431,8 +467,8 @@ TEST_F(ImagePolicyTraining, TrainsFromZarrImagesAndResumesBitIdentically) {
   auto& before = dynamic_cast<DiffusionPolicy<float>&>(*initial);
   std::vector<int64_t> idx(8);
   for (int64_t i = 0; i < 8; ++i) idx[static_cast<size_t>(i)] = 3 * i;
-  const PolicyBatch<float> batch = policy_batch(gather_batch(straight.dataset(), straight.dataset().train_windows,
-                                                             idx.data(), 8));
+  const PolicyBatch<float> batch =
+      policy_batch(gather_batch(straight.dataset(), straight.dataset().train_windows, idx.data(), 8));
   Generator gen(9);
   const Tensor<float> noise = Tensor<float>::randn({8, 8, 2}, gen);
   const std::vector<int64_t> timesteps{5, 17, 30, 44, 58, 71, 85, 96};
@@ -466,10 +502,13 @@ TEST_F(ImagePolicyTraining, TrainsFromZarrImagesAndResumesBitIdentically) {
     if (step == 4) stop_flag = 1;
   };
   EXPECT_EQ(Trainer(TrainConfig::from_json(tiny_training_json(steps)), data, b, stop).run().steps, 5);
-  EXPECT_EQ(Trainer(TrainConfig::from_json(tiny_training_json(steps)), data, b, quiet).run(/*resume=*/true).steps,
-            steps);
-  const StateDict<float> sa = load_policy_checkpoint<float>(a + "/checkpoint.safetensors").policy->full_state_dict();
-  const StateDict<float> sb = load_policy_checkpoint<float>(b + "/checkpoint.safetensors").policy->full_state_dict();
+  EXPECT_EQ(
+      Trainer(TrainConfig::from_json(tiny_training_json(steps)), data, b, quiet).run(/*resume=*/true).steps,
+      steps);
+  const StateDict<float> sa =
+      load_policy_checkpoint<float>(a + "/checkpoint.safetensors").policy->full_state_dict();
+  const StateDict<float> sb =
+      load_policy_checkpoint<float>(b + "/checkpoint.safetensors").policy->full_state_dict();
   ASSERT_EQ(sa.size(), sb.size());
   for (const auto& [name, t] : sa) EXPECT_EQ(max_abs_diff(t, sb.at(name)), 0.0f) << name;
 }

@@ -81,7 +81,8 @@ VARIANTS = {
     # cropped to 76) sampled as its DDIM workspace samples (8 steps), the same with the average-pooling
     # encoder, and the hybrid workspace's own 100 DDPM steps.
     "image-dp": {"policy": "image", "noise_scheduler": {"type": "ddim"}},
-    "image-dp-avgpool": {"policy": "image", "noise_scheduler": {"type": "ddim"}, "image": {"encoder": "multi_image"}},
+    "image-dp-avgpool": {"policy": "image", "noise_scheduler": {"type": "ddim"},
+                         "image": {"encoder": "multi_image"}},
     "image-dp-ddpm": {"policy": "image"},
 }
 # Distilled variants: their teacher variant, and what the distillation changes in "training" (ManiCM's
@@ -117,7 +118,8 @@ BUDGETS = {
     "cpu": {"config": "cpu.json", "epochs": 27, "eval_every": 4, "eval_episodes": 20,
             "final_episodes": 50, "demos": "10", "topk": 5},
     # The image variants beside DP3 on a 2-core machine: the cpu budget's U-Net, epochs and evaluations; the
-    # images at robomimic's 84 x 84 (cropped to 76), batch 16 (a ResNet-18 per frame is most of a step's cost).
+    # images at robomimic's 84 x 84 (cropped to 76), batch 16 (a ResNet-18 per frame is most of a step's
+    # cost).
     "image-cpu": {"config": "image_cpu.json", "epochs": 27, "eval_every": 4, "eval_episodes": 20,
                   "final_episodes": 50, "demos": "10", "topk": 5},
 }

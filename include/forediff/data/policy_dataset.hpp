@@ -85,19 +85,21 @@ struct WindowBatch {
 };
 
 // One camera's images, data/<array> uint8 [T, H, W, C], at the spec's size (vision/image_resize.hpp).
-inline Tensor<uint8_t> load_camera_images(const std::string& store, const std::string& array, const DatasetSpec& spec,
-                                          int64_t frames) {
+inline Tensor<uint8_t> load_camera_images(const std::string& store, const std::string& array,
+                                          const DatasetSpec& spec, int64_t frames) {
   const ZarrGroup data = ZarrGroup::open(store).group("data");
   FOREDIFF_CHECK(data.has_array(array), "train: dataset '", store, "' has no data/", array,
                  " (the image policy's camera images; data.image_keys names the array of each camera)");
   const ZarrArray a = data.array(array);
-  FOREDIFF_CHECK(a.dtype() == DType::U8 && a.dim() == 4, "train: data/", array, " must be uint8 images [T, H, W, C], is ",
-                 numpy_typestr(a.dtype()), " ", to_string(a.shape()));
-  FOREDIFF_CHECK(a.shape()[0] == frames, "train: data/", array, " has ", a.shape()[0], " frames, the dataset ", frames);
+  FOREDIFF_CHECK(a.dtype() == DType::U8 && a.dim() == 4, "train: data/", array,
+                 " must be uint8 images [T, H, W, C], is ", numpy_typestr(a.dtype()), " ",
+                 to_string(a.shape()));
+  FOREDIFF_CHECK(a.shape()[0] == frames, "train: data/", array, " has ", a.shape()[0],
+                 " frames, the dataset ", frames);
   FOREDIFF_CHECK(a.shape()[3] == spec.image_channels, "train: data/", array, " has ", a.shape()[3],
                  " channels, the policy's image.shape ", spec.image_channels);
-  return vision::resize_images_area(a.read<uint8_t>(spec.data.missing_chunks), spec.image_height, spec.image_width,
-                                    "train: data/" + array);
+  return vision::resize_images_area(a.read<uint8_t>(spec.data.missing_chunks), spec.image_height,
+                                    spec.image_width, "train: data/" + array);
 }
 
 // Reads the store's arrays the spec names. Every problem (no frames, wrong ranks, too few cloud channels,
@@ -192,7 +194,8 @@ inline WindowBatch gather_batch(const PreparedDataset& d, const std::vector<Sequ
         float* o = out.data() + (b * rows + r) * C * H * W;
         for (int64_t y = 0; y < H; ++y)
           for (int64_t x = 0; x < W; ++x)
-            for (int64_t c = 0; c < C; ++c) o[(c * H + y) * W + x] = static_cast<float>(s[(y * W + x) * C + c]);
+            for (int64_t c = 0; c < C; ++c)
+              o[(c * H + y) * W + x] = static_cast<float>(s[(y * W + x) * C + c]);
       }
     }
     batch.images[camera] = std::move(out);

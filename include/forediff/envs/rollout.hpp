@@ -234,12 +234,13 @@ namespace detail {
 inline Tensor<uint8_t> policy_camera_image(const Env& env, const std::string& task, const ImageConfig& im) {
   const std::optional<FrameRecord> r = env.frame_record();
   FOREDIFF_CHECK(r && r->height > 0 && r->width > 0 && int64_t(r->image.size()) == r->height * r->width * 3,
-                 "evaluate_policy: task '", task, "' gives no colour image (Env::frame_record), which the image "
-                 "policy observes");
-  FOREDIFF_CHECK(im.channels() == 3, "evaluate_policy: task '", task, "' renders 3 colour channels, the policy's "
-                 "image.shape has ", im.channels());
+                 "evaluate_policy: task '", task,
+                 "' gives no colour image (Env::frame_record), which the image policy observes");
+  FOREDIFF_CHECK(im.channels() == 3, "evaluate_policy: task '", task,
+                 "' renders 3 colour channels, the policy's image.shape has ", im.channels());
   const Tensor<uint8_t> frame = Tensor<uint8_t>::from_vector({1, r->height, r->width, 3}, r->image);
-  return vision::resize_images_area(frame, im.height(), im.width(), "evaluate_policy: task '" + task + "' image")
+  return vision::resize_images_area(frame, im.height(), im.width(),
+                                    "evaluate_policy: task '" + task + "' image")
       .reshape({im.height(), im.width(), 3});
 }
 }  // namespace detail
@@ -255,10 +256,12 @@ EvalResult evaluate_policy(const DiffusionPolicy<T>& policy, const std::string& 
   // The image policy's camera comes with the cloud's render (MetaWorld renders both at once); the
   // environments give one camera.
   const bool render = clouds || images;
-  FOREDIFF_CHECK(!images || cfg.image.keys.size() == 1, "evaluate_policy: the environments render one camera, the "
-                 "policy observes ", cfg.image.keys.size(), " (", cfg.image.key_list(), ")");
-  FOREDIFF_CHECK(!images || o.num_points > 0, "evaluate_policy: the image policy's camera is rendered with the "
-                 "cloud; num_points must be positive, got ", o.num_points);
+  FOREDIFF_CHECK(!images || cfg.image.keys.size() == 1,
+                 "evaluate_policy: the environments render one camera, the policy observes ",
+                 cfg.image.keys.size(), " (", cfg.image.key_list(), ")");
+  FOREDIFF_CHECK(!images || o.num_points > 0,
+                 "evaluate_policy: the image policy's camera is rendered with the cloud; num_points must be ",
+                 "positive, got ", o.num_points);
   EnvOptions eo;
   eo.num_points = render ? o.num_points : 0;
   eo.noise_std = o.noise_std;

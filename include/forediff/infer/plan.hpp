@@ -49,8 +49,9 @@ class InferencePlan {
         opt_(options),
         schedule_(std::move(schedule)),
         executor_(options.threads > 0 ? options.threads : get_num_threads(), options.reference, options.profile) {
-    FOREDIFF_CHECK(!cfg_.uses_images(), "InferencePlan: policy 'image' has no planned path yet; it runs on its "
-                   "module forward (DiffusionPolicy::predict_action; --weights zoo in forediff-infer and forediff-eval)");
+    FOREDIFF_CHECK(!cfg_.uses_images(),
+                   "InferencePlan: policy 'image' has no planned path yet; it runs on its module forward ",
+                   "(DiffusionPolicy::predict_action; --weights zoo in forediff-infer and forediff-eval)");
     FOREDIFF_CHECK(opt_.batch > 0, "InferencePlan: batch must be positive, got ", opt_.batch);
     FOREDIFF_CHECK(schedule_.size() > 0 && schedule_.factors.size() == schedule_.size(),
                    "InferencePlan: the sampling schedule has ", schedule_.times.size(), " times and ",

@@ -92,8 +92,9 @@ void check_image_normalizer_fields(const DiffusionPolicy<T>& policy, const std::
     for (int64_t c = 0; c < f.channels(); ++c)
       FOREDIFF_CHECK(std::abs(static_cast<double>(f.scale.data()[c]) - 2.0) < 1e-6 &&
                          std::abs(static_cast<double>(f.offset.data()[c]) + 1.0) < 1e-6,
-                     source, ": normalizer.params_dict.", key, " is not the image range normaliser (scale 2, offset "
-                     "-1): channel ", c, " has scale ", f.scale.data()[c], " and offset ", f.offset.data()[c]);
+                     source, ": normalizer.params_dict.", key,
+                     " is not the image range normaliser (scale 2, offset -1): channel ", c, " has scale ",
+                     f.scale.data()[c], " and offset ", f.offset.data()[c]);
   }
 }
 

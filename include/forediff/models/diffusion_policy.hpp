@@ -319,7 +319,8 @@ class DiffusionPolicy : public Module<T> {
     // The image policy's random crops draw from the loss's generator (one seed per crop, before anything
     // else), so that a training run, resumed or not, is a function of its seed.
     if (image_encoder && opt.generator)
-      for (CropRandomizer<T>* crop : image_encoder->crops()) crop->generator() = Generator(opt.generator->next_u64());
+      for (CropRandomizer<T>* crop : image_encoder->crops())
+        crop->generator() = Generator(opt.generator->next_u64());
     const Condition cond = encode(batch.obs, /*with_future=*/foresight);
     FOREDIFF_CHECK(cond.global_cond.size(0) == b, "compute_loss: observations have batch ", cond.global_cond.size(0),
                    ", actions ", b);
@@ -360,10 +361,11 @@ class DiffusionPolicy : public Module<T> {
   // The names under obs_encoder. that a PyTorch checkpoint holds twice (robomimic's VisualCore aliases):
   // a checkpoint load ignores them.
   std::vector<std::string> checkpoint_alias_prefixes() const {
-    return image_encoder ? image_encoder->checkpoint_alias_prefixes("obs_encoder.") : std::vector<std::string>{};
+    return image_encoder ? image_encoder->checkpoint_alias_prefixes("obs_encoder.")
+                         : std::vector<std::string>{};
   }
 
-  std::shared_ptr<Dp3Encoder<T>> obs_encoder;        // point-cloud policies only
+  std::shared_ptr<Dp3Encoder<T>> obs_encoder;         // point-cloud policies only
   std::shared_ptr<ImageObsEncoder<T>> image_encoder;  // the image policy only (registered as obs_encoder)
   std::shared_ptr<ConditionalUnet1D<T>> model;
 
@@ -438,19 +440,21 @@ class DiffusionPolicy : public Module<T> {
 
   // The image policy's G: every camera's frames [0, frames) mapped to [-1, 1] and the normalised states,
   // folded into one batch of B * frames for the encoder (diffusion_policy's reshape), back to [B, To * F].
-  Variable<T> encode_images(const Observation<T>& obs, const Tensor<T>& state, int64_t batch, int64_t frames) const {
+  Variable<T> encode_images(const Observation<T>& obs, const Tensor<T>& state, int64_t batch,
+                            int64_t frames) const {
     const ImageConfig& im = config_.image;
     const int64_t to = config_.n_obs_steps;
     ObservationBatch<T> in;
     for (const std::string& key : im.keys) {
       const auto it = obs.images.find(key);
-      FOREDIFF_CHECK(it != obs.images.end() && it->second.defined(), "DiffusionPolicy: the observation has no images '",
-                     key, "' (the policy's cameras: ", im.key_list(), ")");
+      FOREDIFF_CHECK(it != obs.images.end() && it->second.defined(),
+                     "DiffusionPolicy: the observation has no images '", key,
+                     "' (the policy's cameras: ", im.key_list(), ")");
       const Tensor<T>& x = it->second;
-      FOREDIFF_CHECK(x.dim() == 5 && x.size(0) == batch && x.size(1) >= frames && x.size(2) == im.channels() &&
-                         x.size(3) == im.height() && x.size(4) == im.width(),
-                     "DiffusionPolicy: images '", key, "' ", to_string(x.shape()), " must be [", batch, ", >= ", frames,
-                     ", ", im.channels(), ", ", im.height(), ", ", im.width(), "]");
+      FOREDIFF_CHECK(x.dim() == 5 && x.size(0) == batch && x.size(1) >= frames &&
+                         x.size(2) == im.channels() && x.size(3) == im.height() && x.size(4) == im.width(),
+                     "DiffusionPolicy: images '", key, "' ", to_string(x.shape()), " must be [", batch,
+                     ", >= ", frames, ", ", im.channels(), ", ", im.height(), ", ", im.width(), "]");
       const Tensor<T> window = x.narrow(1, 0, frames).contiguous();
       in[key] = Variable<T>(
           normalize_image_range(window.reshape({batch * frames, im.channels(), im.height(), im.width()})));

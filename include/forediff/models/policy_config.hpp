@@ -56,20 +56,25 @@ struct ForesightConfig {
 enum class ImageEncoderType { kRobomimic, kMultiImage };
 inline constexpr detail::EnumNames<ImageEncoderType, 2> kImageEncoderTypeNames{
     {{ImageEncoderType::kRobomimic, "robomimic"}, {ImageEncoderType::kMultiImage, "multi_image"}}};
-inline const char* image_encoder_type_name(ImageEncoderType t) { return detail::name_of(kImageEncoderTypeNames, t); }
-inline std::ostream& operator<<(std::ostream& os, ImageEncoderType t) { return os << image_encoder_type_name(t); }
+inline const char* image_encoder_type_name(ImageEncoderType t) {
+  return detail::name_of(kImageEncoderTypeNames, t);
+}
+inline std::ostream& operator<<(std::ostream& os, ImageEncoderType t) {
+  return os << image_encoder_type_name(t);
+}
 
 // The image policy's `image` object: its cameras, the image size it takes and its encoder. Images reach
 // the policy as [C, H, W] = shape (a dataset or renderer of another size is resized to it by area
 // averaging, once: vision/image_resize.hpp); the encoder crops them to crop_shape, at random in training
 // and at the centre in evaluation.
 struct ImageConfig {
-  std::vector<std::string> keys{"image"};  // the cameras: obs_encoder.obs_nets.<key> (robomimic)
-  std::vector<int64_t> shape{3, 84, 84};   // [C, H, W], robomimic's image size
+  std::vector<std::string> keys{"image"};   // the cameras: obs_encoder.obs_nets.<key> (robomimic)
+  std::vector<int64_t> shape{3, 84, 84};    // [C, H, W], robomimic's image size
   std::vector<int64_t> crop_shape{76, 76};  // [H, W]
   ImageEncoderType encoder = ImageEncoderType::kRobomimic;
-  int64_t num_kp = 32, feature_dim = 64;  // robomimic's SpatialSoftmax keypoints and Linear(2 num_kp, feature_dim)
-  bool imagenet_norm = true;              // multi_image: ImageNet's mean and std after the crop, as upstream
+  int64_t num_kp = 32;        // robomimic's SpatialSoftmax keypoints
+  int64_t feature_dim = 64;   // robomimic's Linear(2 num_kp, feature_dim)
+  bool imagenet_norm = true;  // multi_image: ImageNet's mean and std after the crop, as upstream
 
   std::string key_list() const {
     std::string out;
@@ -86,33 +91,43 @@ struct ImageConfig {
     FOREDIFF_CHECK(!keys.empty(), "config.image.keys: at least one camera is needed");
     for (size_t i = 0; i < keys.size(); ++i) {
       FOREDIFF_CHECK(!keys[i].empty() && keys[i].find('.') == std::string::npos && keys[i] != "agent_pos",
-                     "config.image.keys: invalid camera key '", keys[i], "' (non-empty, no '.', not agent_pos)");
+                     "config.image.keys: invalid camera key '", keys[i],
+                     "' (non-empty, no '.', not agent_pos)");
       for (size_t j = 0; j < i; ++j)
         FOREDIFF_CHECK(keys[i] != keys[j], "config.image.keys: camera '", keys[i], "' given twice");
     }
-    FOREDIFF_CHECK(shape.size() == 3, "config.image.shape: expected [C, H, W], got ", shape.size(), " values");
-    FOREDIFF_CHECK(crop_shape.size() == 2, "config.image.crop_shape: expected [H, W], got ", crop_shape.size(),
+    FOREDIFF_CHECK(shape.size() == 3, "config.image.shape: expected [C, H, W], got ", shape.size(),
                    " values");
+    FOREDIFF_CHECK(crop_shape.size() == 2, "config.image.crop_shape: expected [H, W], got ",
+                   crop_shape.size(), " values");
     for (int64_t d : shape) check_config_size(d, "config.image.shape");
     for (int64_t d : crop_shape) check_config_size(d, "config.image.crop_shape");
     check_config_size(num_kp, "config.image.num_kp");
     check_config_size(feature_dim, "config.image.feature_dim");
-    FOREDIFF_CHECK(shape[0] > 0 && shape[1] > 0 && shape[2] > 0, "config.image.shape: must be positive, got [",
-                   shape[0], ", ", shape[1], ", ", shape[2], "]");
-    FOREDIFF_CHECK(crop_shape[0] > 0 && crop_shape[1] > 0 && crop_shape[0] <= shape[1] && crop_shape[1] <= shape[2],
-                   "config.image.crop_shape: [", crop_shape[0], ", ", crop_shape[1],
-                   "] must be positive and fit the image ", shape[1], " x ", shape[2]);
-    FOREDIFF_CHECK(num_kp > 0 && feature_dim > 0, "config.image.num_kp and feature_dim: must be positive, got ",
-                   num_kp, " and ", feature_dim);
+    FOREDIFF_CHECK(shape[0] > 0 && shape[1] > 0 && shape[2] > 0,
+                   "config.image.shape: must be positive, got [", shape[0], ", ", shape[1], ", ", shape[2],
+                   "]");
+    FOREDIFF_CHECK(
+        crop_shape[0] > 0 && crop_shape[1] > 0 && crop_shape[0] <= shape[1] && crop_shape[1] <= shape[2],
+        "config.image.crop_shape: [", crop_shape[0], ", ", crop_shape[1],
+        "] must be positive and fit the image ", shape[1], " x ", shape[2]);
+    FOREDIFF_CHECK(num_kp > 0 && feature_dim > 0,
+                   "config.image.num_kp and feature_dim: must be positive, got ", num_kp, " and ",
+                   feature_dim);
     FOREDIFF_CHECK(encoder != ImageEncoderType::kMultiImage || !imagenet_norm || shape[0] == 3,
-                   "config.image.imagenet_norm: ImageNet normalisation needs 3 channels, the images have ", shape[0]);
+                   "config.image.imagenet_norm: ImageNet normalisation needs 3 channels, the images have ",
+                   shape[0]);
   }
 
   nlohmann::json to_json() const {
-    nlohmann::json j{{"keys", keys}, {"shape", shape}, {"crop_shape", crop_shape},
+    nlohmann::json j{{"keys", keys},
+                     {"shape", shape},
+                     {"crop_shape", crop_shape},
                      {"encoder", image_encoder_type_name(encoder)}};
-    if (encoder == ImageEncoderType::kRobomimic) j["num_kp"] = num_kp, j["feature_dim"] = feature_dim;
-    else j["imagenet_norm"] = imagenet_norm;
+    if (encoder == ImageEncoderType::kRobomimic)
+      j["num_kp"] = num_kp, j["feature_dim"] = feature_dim;
+    else
+      j["imagenet_norm"] = imagenet_norm;
     return j;
   }
 };
@@ -193,7 +208,8 @@ struct PolicyConfig {
     if (policy == PolicyKind::kImage && g == GeneratorKind::kDiffusion)
       return noise_scheduler.type == SchedulerType::DDPM ? noise_scheduler.num_train_timesteps : 8;
     if (g == GeneratorKind::kDiffusion) return 10;
-    if (g == GeneratorKind::kScoreDistilled && score_distillation.sampler == ScoreDistilledSampler::kDdim) return 10;
+    if (g == GeneratorKind::kScoreDistilled && score_distillation.sampler == ScoreDistilledSampler::kDdim)
+      return 10;
     return 1;
   }
 
@@ -409,7 +425,8 @@ struct PolicyConfig {
       // The image member's scheduler keys default to its own (diffusion_policy's DDPM, epsilon); the
       // others' to SchedulerConfig's.
       else if (k == "noise_scheduler")
-        c.noise_scheduler = SchedulerConfig::from_json(v, c.uses_images() ? c.noise_scheduler : SchedulerConfig());
+        c.noise_scheduler =
+            SchedulerConfig::from_json(v, c.uses_images() ? c.noise_scheduler : SchedulerConfig());
       else if (k == "flow") c.flow = FlowMatchingConfig::from_json(v, c.flow), flow_given = true;
       else if (k == "consistency")
         c.consistency = ConsistencyConfig::from_json(v, c.consistency), consistency_given = true;
@@ -437,8 +454,8 @@ struct PolicyConfig {
     // Without num_inference_steps, the generator (chosen by key, or its sampler) picks the count: a flow
     // or consistency generator samples in one step, as flowpolicy and manicm do.
     if (!steps_given) c.num_inference_steps = c.default_inference_steps();
-    FOREDIFF_CHECK(!image_given || c.uses_images(), "config.image: only the image policy reads it (config.policy is \"",
-                   c.policy, "\")");
+    FOREDIFF_CHECK(!image_given || c.uses_images(),
+                   "config.image: only the image policy reads it (config.policy is \"", c.policy, "\")");
     FOREDIFF_CHECK(!flow_given || c.generator == GeneratorKind::kFlow,
                    "config.flow: only a flow generator reads it (config.generator is \"", c.generator, "\")");
     FOREDIFF_CHECK(!consistency_given || c.generator == GeneratorKind::kConsistency,
@@ -455,43 +472,50 @@ struct PolicyConfig {
   static ImageConfig image_from_json(const nlohmann::json& j, ImageConfig c) {
     FOREDIFF_CHECK(j.is_object(), "config.image: expected a JSON object, got ", j.type_name());
     auto ints = [](const nlohmann::json& v, const std::string& key) {
-      FOREDIFF_CHECK(v.is_array(), "config.image.", key, ": expected a list of integers, got ", v.type_name(), " ",
-                     json_excerpt(v));
+      FOREDIFF_CHECK(v.is_array(), "config.image.", key, ": expected a list of integers, got ", v.type_name(),
+                     " ", json_excerpt(v));
       std::vector<int64_t> out;
       for (const auto& e : v) {
-        FOREDIFF_CHECK(e.is_number_integer(), "config.image.", key, ": expected integers, got ", json_excerpt(v));
+        FOREDIFF_CHECK(e.is_number_integer(), "config.image.", key, ": expected integers, got ",
+                       json_excerpt(v));
         out.push_back(e.get<int64_t>());
       }
       return out;
     };
     auto integer = [](const nlohmann::json& v, const std::string& key) {
-      FOREDIFF_CHECK(v.is_number_integer(), "config.image.", key, ": expected an integer, got ", v.type_name(), " ",
-                     json_excerpt(v));
+      FOREDIFF_CHECK(v.is_number_integer(), "config.image.", key, ": expected an integer, got ",
+                     v.type_name(), " ", json_excerpt(v));
       return v.get<int64_t>();
     };
     for (auto it = j.begin(); it != j.end(); ++it) {
       const std::string& k = it.key();
       const nlohmann::json& v = it.value();
       if (k == "keys") {
-        FOREDIFF_CHECK(v.is_array(), "config.image.keys: expected a list of camera names, got ", v.type_name());
+        FOREDIFF_CHECK(v.is_array(), "config.image.keys: expected a list of camera names, got ",
+                       v.type_name());
         c.keys.clear();
         for (const auto& e : v) {
           FOREDIFF_CHECK(e.is_string(), "config.image.keys: expected strings, got ", json_excerpt(v));
           c.keys.push_back(e.get<std::string>());
         }
-      } else if (k == "shape") c.shape = ints(v, k);
-      else if (k == "crop_shape") c.crop_shape = ints(v, k);
-      else if (k == "encoder") {
+      } else if (k == "shape") {
+        c.shape = ints(v, k);
+      } else if (k == "crop_shape") {
+        c.crop_shape = ints(v, k);
+      } else if (k == "encoder") {
         FOREDIFF_CHECK(v.is_string(), "config.image.encoder: expected a string, got ", v.type_name());
         c.encoder = detail::parse_name(kImageEncoderTypeNames, v.get<std::string>(), "config.image.encoder");
-      } else if (k == "num_kp") c.num_kp = integer(v, k);
-      else if (k == "feature_dim") c.feature_dim = integer(v, k);
-      else if (k == "imagenet_norm") {
-        FOREDIFF_CHECK(v.is_boolean(), "config.image.imagenet_norm: expected true or false, got ", json_excerpt(v));
+      } else if (k == "num_kp") {
+        c.num_kp = integer(v, k);
+      } else if (k == "feature_dim") {
+        c.feature_dim = integer(v, k);
+      } else if (k == "imagenet_norm") {
+        FOREDIFF_CHECK(v.is_boolean(), "config.image.imagenet_norm: expected true or false, got ",
+                       json_excerpt(v));
         c.imagenet_norm = v.get<bool>();
       } else {
-        fail("config.image.", k, ": unknown key (known: keys, shape, crop_shape, encoder, num_kp, feature_dim, "
-             "imagenet_norm)");
+        fail("config.image.", k,
+             ": unknown key (known: keys, shape, crop_shape, encoder, num_kp, feature_dim, imagenet_norm)");
       }
     }
     return c;

@@ -58,7 +58,8 @@ inline void check_observation_images(const PolicyConfig& cfg, const std::map<std
   for (const std::string& key : im.keys) {
     const auto it = images.find(key);
     FOREDIFF_CHECK(it != images.end(), source, ": policy 'image' observes camera '", key,
-                   "' [B, n_obs_steps, C, H, W] and the observation has none (its cameras: ", im.key_list(), ")");
+                   "' [B, n_obs_steps, C, H, W] and the observation has none (its cameras: ",
+                   im.key_list(), ")");
     const Shape want{batch, cfg.n_obs_steps, im.channels(), im.height(), im.width()};
     FOREDIFF_CHECK(it->second == want, source, ": images '", key, "' ", to_string(it->second), " must be ",
                    to_string(want), " (config.image.shape; vision/image_resize.hpp resizes other sizes)");

@@ -312,11 +312,15 @@ struct TrainConfig {
       else if (n == "image_keys") {
         check_object(v, k);
         d.image_keys.clear();
-        for (auto e = v.begin(); e != v.end(); ++e) d.image_keys[e.key()] = get_string(e.value(), k + "." + e.key());
-      }
-      else if (n == "missing_chunks") d.missing_chunks = detail::parse_name(kZarrMissingChunksNames, get_string(v, k), "training config: " + k);
-      else fail("training config: ", k,
-                ": unknown key (known: num_points, point_cloud_key, state_key, action_key, image_keys, missing_chunks)");
+        for (auto e = v.begin(); e != v.end(); ++e)
+          d.image_keys[e.key()] = get_string(e.value(), k + "." + e.key());
+      } else if (n == "missing_chunks")
+        d.missing_chunks =
+            detail::parse_name(kZarrMissingChunksNames, get_string(v, k), "training config: " + k);
+      else
+        fail("training config: ", k,
+             ": unknown key (known: num_points, point_cloud_key, state_key, action_key, image_keys, "
+             "missing_chunks)");
     }
   }
 };

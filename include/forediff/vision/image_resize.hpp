@@ -20,10 +20,11 @@ namespace vision {
 // pooling: bin i of L -> n reads [floor(i L / n), ceil((i + 1) L / n))), rounded half up to an integer.
 inline Tensor<uint8_t> resize_images_area(const Tensor<uint8_t>& hwc, int64_t out_h, int64_t out_w,
                                           const std::string& what = "images") {
-  FOREDIFF_CHECK(hwc.defined() && hwc.dim() == 4 && hwc.size(1) > 0 && hwc.size(2) > 0 && hwc.size(3) > 0, what,
-                 ": expected uint8 images [N, H, W, C], got ",
+  FOREDIFF_CHECK(hwc.defined() && hwc.dim() == 4 && hwc.size(1) > 0 && hwc.size(2) > 0 && hwc.size(3) > 0,
+                 what, ": expected uint8 images [N, H, W, C], got ",
                  hwc.defined() ? to_string(hwc.shape()) : std::string("undefined"));
-  FOREDIFF_CHECK(out_h > 0 && out_w > 0, what, ": the output size must be positive, got ", out_h, " x ", out_w);
+  FOREDIFF_CHECK(out_h > 0 && out_w > 0, what, ": the output size must be positive, got ", out_h, " x ",
+                 out_w);
   const int64_t N = hwc.size(0), H = hwc.size(1), W = hwc.size(2), C = hwc.size(3);
   if (H == out_h && W == out_w) return hwc.contiguous();
   const Tensor<uint8_t> src = hwc.contiguous();
