@@ -20,11 +20,13 @@
 #include "forediff/models/predict_checks.hpp"
 #include "forediff/train/trainer.hpp"
 #include "forediff/vision/image_resize.hpp"
+#include "error_of.hpp"
 #include "scratch_dir.hpp"
 #include "synthetic_dataset.hpp"
 
 using namespace forediff;
 namespace fs = std::filesystem;
+using forediff_test::error_of;
 
 namespace {
 
@@ -75,16 +77,6 @@ Observation<float> tiny_observation(int64_t batch, uint64_t seed = 3) {
   for (int64_t i = 0; i < img.numel(); ++i) img.data()[i] = static_cast<float>(gen.randint(0, 256));
   obs.images["image"] = img;
   return obs;
-}
-
-template <class F>
-std::string error_of(F&& f) {
-  try {
-    f();
-  } catch (const Error& e) {
-    return e.what();
-  }
-  return "(no error)";
 }
 
 float max_abs_diff(const Tensor<float>& a, const Tensor<float>& b) {

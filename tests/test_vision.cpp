@@ -12,6 +12,7 @@
 
 #include "forediff/core/threading.hpp"
 #include "forediff/vision/cloud_pipeline.hpp"
+#include "error_of.hpp"
 
 namespace forediff {
 namespace {
@@ -24,15 +25,7 @@ using vision::DepthImage;
 using vision::PinholeIntrinsics;
 using vision::RigidTransform;
 
-template <class F>
-std::string error_of(F&& f) {
-  try {
-    f();
-  } catch (const Error& e) {
-    return e.what();
-  }
-  return "";
-}
+using forediff_test::error_of;
 
 void expect_error(const std::function<void()>& f, const std::vector<std::string>& parts) {
   const std::string msg = error_of(f);
