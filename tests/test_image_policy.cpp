@@ -20,7 +20,7 @@
 #include "forediff/models/predict_checks.hpp"
 #include "forediff/train/trainer.hpp"
 #include "forediff/vision/image_resize.hpp"
-#include "error_of.hpp"
+#include "error_text.hpp"
 #include "scratch_dir.hpp"
 #include "synthetic_dataset.hpp"
 

@@ -13,7 +13,6 @@
 #include "error_text.hpp"
 #include "forediff/core/threading.hpp"
 #include "forediff/vision/cloud_pipeline.hpp"
-#include "error_of.hpp"
 
 namespace forediff {
 namespace {
