@@ -26,6 +26,7 @@
 #include "forediff/nn/image_layers.hpp"
 #include "forediff/nn/safetensors_source.hpp"
 #include "forediff/nn/state_dict.hpp"
+#include "forediff/ops/panel_gemm.hpp"
 #include "gradcheck_cases.hpp"
 #include "layer_parity.hpp"
 
@@ -477,6 +478,47 @@ TEST(ImageThreading, ConvAndPoolingAreBitwiseIdenticalForOneAndTwoThreads) {
   };
   const auto one = run(1), two = run(2);
   for (size_t i = 0; i < one.size(); ++i) EXPECT_EQ(one[i].to_vector(), two[i].to_vector()) << i;
+}
+
+// The panel GEMM of the float convolutions against a plain double loop: every transpose, beta 0 and 1,
+// row / column / depth tails (depths beyond one depth block, row counts beyond one row block), and
+// bitwise equal results for one and two threads.
+TEST(ImageGemm, PanelGemmMatchesPlainLoopAndIsThreadCountIndependent) {
+  if (!detail::panel_gemm_available()) GTEST_SKIP() << "no AVX-512 on this CPU: conv2d runs gemm_tiled";
+  Generator gen(21);
+  struct Case {
+    int64_t M, N, K;
+  };
+  for (const Case c : {Case{1, 1, 1}, Case{29, 37, 600}, Case{64, 300, 147}, Case{130, 20, 9}, Case{7, 700, 16}}) {
+    for (int ta = 0; ta < 2; ++ta)
+      for (int tb = 0; tb < 2; ++tb)
+        for (const float beta : {0.0f, 1.0f}) {
+          const Tensor<float> A = Tensor<float>::randn(ta ? Shape{c.K, c.M} : Shape{c.M, c.K}, gen);
+          const Tensor<float> B = Tensor<float>::randn(tb ? Shape{c.N, c.K} : Shape{c.K, c.N}, gen);
+          const Tensor<float> C0 = Tensor<float>::randn({c.M, c.N}, gen);
+          auto run = [&](int threads) {
+            ThreadCountGuard guard(threads);
+            Tensor<float> C = C0.clone();
+            detail::panel_gemm(ta, tb, c.M, c.N, c.K, A.data(), ta ? c.M : c.K, B.data(), tb ? c.K : c.N, beta,
+                               C.data(), c.N);
+            return C;
+          };
+          const Tensor<float> one = run(1), two = run(2);
+          EXPECT_EQ(one.to_vector(), two.to_vector()) << c.M << "x" << c.N << "x" << c.K;
+          double worst = 0, scale = 0;
+          for (int64_t m = 0; m < c.M; ++m)
+            for (int64_t n = 0; n < c.N; ++n) {
+              double s = beta * C0.data()[m * c.N + n];
+              for (int64_t k = 0; k < c.K; ++k)
+                s += static_cast<double>(ta ? A.data()[k * c.M + m] : A.data()[m * c.K + k]) *
+                     (tb ? B.data()[n * c.K + k] : B.data()[k * c.N + n]);
+              worst = std::max(worst, std::fabs(s - one.data()[m * c.N + n]));
+              scale = std::max(scale, std::fabs(s));
+            }
+          EXPECT_LE(worst, 1e-5 * std::max(1.0, scale))
+              << c.M << "x" << c.N << "x" << c.K << " trans " << ta << tb << " beta " << beta;
+        }
+  }
 }
 
 TEST(ImageNaN, PropagatesThroughConvPoolingAndSoftmax) {

@@ -1,5 +1,6 @@
 // 2-D convolution on plain tensors: conv2d (torch.nn.functional.conv2d's layouts and output-size rule,
-// dilation 1, groups 1) with its backward pass, built like conv1d on im2col / col2im and the tiled GEMM.
+// dilation 1, groups 1) with its backward pass, built like conv1d on im2col / col2im and a GEMM (float on
+// the AVX-512 panel kernels where the CPU has them, ops/panel_gemm.hpp; else the tiled Eigen GEMM).
 // Batches are processed in fixed blocks laid side by side as GEMM columns, so the blocking depends on the
 // shapes only and results do not depend on the thread count.
 #pragma once
@@ -10,6 +11,7 @@
 #include "forediff/core/tensor.hpp"
 #include "forediff/ops/conv.hpp"
 #include "forediff/ops/linear.hpp"
+#include "forediff/ops/panel_gemm.hpp"
 
 namespace forediff {
 
@@ -154,7 +156,7 @@ Tensor<T> conv2d(const Tensor<T>& x, const Tensor<T>& W, const Tensor<T>& b = Te
       detail::batch_to_columns(xc.data(), Cin, P, b0, nb, col.get());
     else
       detail::im2col2d(xc.data(), Cin, b0, nb, geo, col.get());
-    detail::gemm_tiled<T>(false, false, Cout, N, R, T(1), Wc.data(), R, col.get(), N, T(0), res.get(), N);
+    detail::gemm_fast<T>(false, false, Cout, N, R, Wc.data(), R, col.get(), N, T(0), res.get(), N);
     detail::columns_to_batch(res.get(), Cout, P, b0, nb, bc.defined() ? bc.data() : nullptr, out.data());
   }
   return out;
@@ -190,12 +192,12 @@ void conv2d_backward(const Tensor<T>& g, const Tensor<T>& x, const Tensor<T>& W,
         detail::batch_to_columns(xc.data(), Cin, P, b0, nb, col.get());
       else
         detail::im2col2d(xc.data(), Cin, b0, nb, geo, col.get());
-      detail::gemm_tiled<T>(false, true, Cout, R, N, T(1), gcol.get(), N, col.get(), N, b0 == 0 ? T(0) : T(1),
-                            dW->data(), R);
+      detail::gemm_fast<T>(false, true, Cout, R, N, gcol.get(), N, col.get(), N, b0 == 0 ? T(0) : T(1),
+                           dW->data(), R);
     }
     if (dx) {
       // dcol = W^T G, scattered back onto the input positions.
-      detail::gemm_tiled<T>(true, false, R, N, Cout, T(1), Wc.data(), R, gcol.get(), N, T(0), col.get(), N);
+      detail::gemm_fast<T>(true, false, R, N, Cout, Wc.data(), R, gcol.get(), N, T(0), col.get(), N);
       if (pointwise)
         detail::columns_to_batch<T>(col.get(), Cin, P, b0, nb, nullptr, dx->data());
       else

@@ -1,0 +1,161 @@
+// A float GEMM for the training kernels on the AVX-512 panel micro-kernel of the inference plan
+// (infer/avx512_panels.hpp), chosen at run time where the CPU has AVX-512; elsewhere, and for double, the
+// Eigen tiles of gemm_tiled. C = beta C + op(A) op(B), beta 0 or 1.
+//
+// The micro-kernel multiplies panels (16 values of one depth per 64-byte line) by broadcast scalars of
+// columns contiguous in depth. Here the panels hold B (16 output columns of C per line, so a result
+// vector is 16 consecutive values of a row of C) and the broadcast columns are A's rows. A is packed once
+// per call into rows padded to whole depth chunks (the weight of a convolution: packed once, not once
+// per tile); each task packs its own block of B, a depth block at a time, into panels that stay in cache
+// while every row of A streams past them.
+//
+// Tasks are (row block, column block) tiles fixed by the shapes; each output value is summed over the
+// depth in order, a depth block after the other, by one task: results are bitwise identical for any
+// thread count.
+#pragma once
+
+#include <algorithm>
+#include <cstdint>
+#include <cstring>
+#include <type_traits>
+
+#include "forediff/core/aligned_buffer.hpp"
+#include "forediff/core/threading.hpp"
+#include "forediff/infer/avx512_panels.hpp"
+#include "forediff/ops/linear.hpp"
+
+namespace forediff {
+namespace detail {
+
+// Depth of one block of B packed by a task, and the most output columns a task takes.
+inline constexpr int64_t kPanelGemmDepthBlock = 256;
+inline constexpr int64_t kPanelGemmMaxCols = 256;
+
+// Whether float GEMMs run on the panel kernels on this CPU.
+inline bool panel_gemm_available() {
+#if defined(FOREDIFF_AVX512_PANELS_COMPILED)
+  return infer::avx512_features().foundation;
+#else
+  return false;
+#endif
+}
+
+#if defined(FOREDIFF_AVX512_PANELS_COMPILED)
+// The panel GEMM itself (panel_gemm_available() must hold).
+inline void panel_gemm(bool trans_a, bool trans_b, int64_t M, int64_t N, int64_t K, const float* A,
+                       int64_t lda, const float* B, int64_t ldb, float beta, float* C, int64_t ldc) {
+  using infer::panel_detail::block_columns;
+  using infer::panel_detail::Float32Kernel;
+  constexpr int64_t kLane = 16, kPairCols = 2 * kLane;
+  constexpr int kRowsPerCall = infer::panel_detail::max_columns<Float32Kernel>(2);
+  if (M == 0 || N == 0) return;
+  if (K == 0) {  // an empty sum
+    if (beta == 0.0f)
+      for (int64_t m = 0; m < M; ++m) std::fill(C + m * ldc, C + m * ldc + N, 0.0f);
+    return;
+  }
+  // A's rows, padded with zeros to whole depth chunks.
+  const int64_t Kp = infer::round_up(K, kLane);
+  AlignedBuffer<float> a_rows(static_cast<size_t>(M * Kp), Uninitialized{});
+  parallel_for_each(
+      M, 16,
+      [&](int64_t m) {
+        float* dst = a_rows.data() + m * Kp;
+        if (trans_a)
+          for (int64_t k = 0; k < K; ++k) dst[k] = A[k * lda + m];
+        else
+          std::memcpy(dst, A + m * lda, static_cast<size_t>(K) * sizeof(float));
+        std::fill(dst + K, dst + Kp, 0.0f);
+      },
+      static_cast<double>(M) * static_cast<double>(K));
+
+  // Tiles: columns in blocks of whole panel pairs, enough of them to feed the threads; rows split as
+  // gemm_tiled does when the column blocks are few.
+  const int64_t nb = std::min(
+      kPanelGemmMaxCols,
+      std::max<int64_t>(2 * kPairCols, infer::round_up((N + kTileTarget - 1) / kTileTarget, kPairCols)));
+  const int64_t col_tiles = (N + nb - 1) / nb;
+  int64_t mb = M;
+  if (col_tiles < kTileTarget && M > kTileMinRows) {
+    const int64_t want_rows = (kTileTarget + col_tiles - 1) / col_tiles;
+    mb = std::max<int64_t>(kTileMinRows, ((M + want_rows - 1) / want_rows + 15) / 16 * 16);
+  }
+  const int64_t row_tiles = (M + mb - 1) / mb;
+  parallel_for_chunks(
+      row_tiles * col_tiles, 1,
+      [&](int64_t t0, int64_t t1) {
+        AlignedBuffer<float> panels(static_cast<size_t>(kPanelGemmDepthBlock * nb), Uninitialized{});
+        alignas(64) float result[kLane * 24];
+        for (int64_t t = t0; t < t1; ++t) {
+          const int64_t m0 = (t / col_tiles) * mb, n0 = (t % col_tiles) * nb;
+          const int64_t m1 = std::min(M, m0 + mb), n = std::min(nb, N - n0);
+          const int64_t npanels = (n + kLane - 1) / kLane;
+          for (int64_t k0 = 0; k0 < K; k0 += kPanelGemmDepthBlock) {
+            const int64_t kb = std::min(kPanelGemmDepthBlock, K - k0), chunks = (kb + kLane - 1) / kLane;
+            const int64_t panel_floats = chunks * kLane * kLane;
+            // B[k0 .. k0 + kb) x [n0, n0 + n) into panels: line k of panel p holds columns 16 p .. 16 p + 15.
+            for (int64_t p = 0; p < npanels; ++p) {
+              float* dst = panels.data() + p * panel_floats;
+              const int64_t c0 = n0 + p * kLane, valid = std::min(kLane, n0 + n - c0);
+              if (valid < kLane || kb < chunks * kLane) std::fill(dst, dst + panel_floats, 0.0f);
+              if (trans_b) {
+                for (int64_t l = 0; l < valid; ++l) {
+                  const float* src = B + (c0 + l) * ldb + k0;
+                  for (int64_t k = 0; k < kb; ++k) dst[k * kLane + l] = src[k];
+                }
+              } else {
+                for (int64_t k = 0; k < kb; ++k)
+                  std::memcpy(dst + k * kLane, B + (k0 + k) * ldb + c0,
+                              static_cast<size_t>(valid) * sizeof(float));
+              }
+            }
+            const bool overwrite = k0 == 0 && beta == 0.0f;
+            const auto* cols = reinterpret_cast<const unsigned char*>(a_rows.data() + k0);
+            for (int64_t p = 0; p < npanels; p += 2) {
+              const int np = static_cast<int>(std::min<int64_t>(2, npanels - p));
+              const auto* w = reinterpret_cast<const unsigned char*>(panels.data() + p * panel_floats);
+              for (int64_t r = m0; r < m1; r += kRowsPerCall) {
+                const int nc = static_cast<int>(std::min<int64_t>(kRowsPerCall, m1 - r));
+                const unsigned char* rows = cols + r * Kp * static_cast<int64_t>(sizeof(float));
+                const int64_t row_bytes = Kp * static_cast<int64_t>(sizeof(float));
+                if (np == 2)
+                  block_columns<Float32Kernel, 2>(nc, w, panel_floats * 4, chunks, rows, row_bytes, nullptr,
+                                                  result);
+                else
+                  block_columns<Float32Kernel, 1>(nc, w, panel_floats * 4, chunks, rows, row_bytes, nullptr,
+                                                  result);
+                for (int q = 0; q < np; ++q) {
+                  const int64_t c0 = n0 + (p + q) * kLane, valid = std::min(kLane, n0 + n - c0);
+                  for (int c = 0; c < nc; ++c) {
+                    const float* v = result + kLane * (nc * q + c);
+                    float* dst = C + (r + c) * ldc + c0;
+                    if (overwrite)
+                      std::memcpy(dst, v, static_cast<size_t>(valid) * sizeof(float));
+                    else
+                      for (int64_t l = 0; l < valid; ++l) dst[l] += v[l];
+                  }
+                }
+              }
+            }
+          }
+        }
+      },
+      2.0 * static_cast<double>(M) * static_cast<double>(N) * static_cast<double>(K));
+}
+#endif
+
+// C = beta C + op(A) op(B) (beta 0 or 1) for the training kernels: float on the panel kernels where the
+// CPU has AVX-512, else (and for double) gemm_tiled.
+template <class T>
+void gemm_fast(bool trans_a, bool trans_b, int64_t M, int64_t N, int64_t K, const T* A, int64_t lda,
+               const T* B, int64_t ldb, T beta, T* C, int64_t ldc) {
+#if defined(FOREDIFF_AVX512_PANELS_COMPILED)
+  if constexpr (std::is_same_v<T, float>) {
+    if (panel_gemm_available()) return panel_gemm(trans_a, trans_b, M, N, K, A, lda, B, ldb, beta, C, ldc);
+  }
+#endif
+  gemm_tiled<T>(trans_a, trans_b, M, N, K, T(1), A, lda, B, ldb, beta, C, ldc);
+}
+
+}  // namespace detail
+}  // namespace forediff
