@@ -5,12 +5,14 @@
 // number of threads.
 #pragma once
 
+#include <algorithm>
 #include <chrono>
 #include <cstdint>
 #include <functional>
 #include <vector>
 
 #include "forediff/core/threading.hpp"
+#include "forediff/infer/arena.hpp"
 #include "forediff/infer/avx512_panels.hpp"
 #include "forediff/infer/kernels.hpp"
 
@@ -51,6 +53,31 @@ inline std::vector<Phase> side_by_side(std::vector<Phase> a, std::vector<Phase> 
 struct Program {
   std::vector<Phase> prologue, denoiser, update;
 };
+
+// Points every GEMM of a program on weights in panels (AMX tiles or AVX-512 panel kernels) at its part of
+// one staging area in the arena for its converted columns: the GEMMs of one phase side by side; phases
+// reuse it, since a phase stages its columns after the barrier ending the previous one.
+inline void point_staged_columns(Program& program, PlanArena& arena) {
+  size_t need = 0;
+  for (std::vector<Phase>* phases : {&program.prologue, &program.denoiser})
+    for (const Phase& ph : *phases) {
+      size_t bytes = 0;
+      for (const GemmTask& g : ph.gemms)
+        if (g.w->panels) bytes += static_cast<size_t>(staging_bytes(g));  // multiples of 64 bytes
+      need = std::max(need, bytes);
+    }
+  if (need == 0) return;
+  unsigned char* base = arena.bytes(need);
+  for (std::vector<Phase>* phases : {&program.prologue, &program.denoiser})
+    for (Phase& ph : *phases) {
+      size_t offset = 0;
+      for (GemmTask& g : ph.gemms) {
+        if (!g.w->panels) continue;
+        g.staged = base + offset;
+        offset += static_cast<size_t>(staging_bytes(g));
+      }
+    }
+}
 
 // Time spent in one denoiser phase (summed over the evaluations since the last reset), with what the
 // phase streams: its GEMMs' weight bytes and their column count (0: no GEMM, a norm or update pass).

@@ -72,7 +72,7 @@ class InferencePlan {
     Phase update;
     update.loops.push_back(RowLoop{1, [this](int64_t, int64_t, int step) { sampler_update(step); }});
     program_.update.push_back(std::move(update));
-    point_staged_columns();
+    point_staged_columns(program_, arena_);
     executor_.attach_profile(program_);
 
     const int64_t B = opt_.batch;
@@ -122,31 +122,6 @@ class InferencePlan {
 
  private:
   int64_t steps() const { return static_cast<int64_t>(schedule_.size()); }
-
-  // Points every GEMM on weights in panels (AMX tiles or AVX-512 panel kernels) at its part of one staging area for its converted columns (the GEMMs of one
-  // phase side by side; phases reuse it, since a phase stages its columns after the barrier ending the
-  // previous one).
-  void point_staged_columns() {
-    size_t need = 0;
-    for (std::vector<Phase>* phases : {&program_.prologue, &program_.denoiser})
-      for (const Phase& ph : *phases) {
-        size_t bytes = 0;
-        for (const GemmTask& g : ph.gemms)
-          if (g.w->panels) bytes += static_cast<size_t>(staging_bytes(g));  // multiples of 64 bytes
-        need = std::max(need, bytes);
-      }
-    if (need == 0) return;
-    unsigned char* base = arena_.bytes(need);
-    for (std::vector<Phase>* phases : {&program_.prologue, &program_.denoiser})
-      for (Phase& ph : *phases) {
-        size_t offset = 0;
-        for (GemmTask& g : ph.gemms) {
-          if (!g.w->panels) continue;
-          g.staged = base + offset;
-          offset += static_cast<size_t>(staging_bytes(g));
-        }
-      }
-  }
 
   void stage_inputs(const Observation<float>& obs, const SampleOptions<float>& so) {
     const int64_t B = opt_.batch, To = cfg_.n_obs_steps, H = cfg_.horizon, Da = cfg_.action_dim, Ds = cfg_.state_dim;

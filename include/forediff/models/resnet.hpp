@@ -164,6 +164,8 @@ class ResNet18 : public UnaryModule<T> {
   }
   std::shared_ptr<Module<T>> clone() const override { return detail::clone_by_options<ResNet18, T>(*this); }
   const ResNet18Options& options() const { return options_; }
+  // conv1, bn1, relu, maxpool, layer1..layer4 (what runs before the pool), in order.
+  const std::vector<std::shared_ptr<UnaryModule<T>>>& trunk() const { return trunk_; }
   static constexpr int64_t kOutputChannels = 512;
 
   std::shared_ptr<AdaptiveAvgPool2d<T>> avgpool;

@@ -54,6 +54,7 @@ class MaxPool2d : public UnaryModule<T> {
       : options_(MaxPool2dOptions::square(kernel_size, stride, padding)) {}
   std::string type_name() const override { return "MaxPool2d"; }
   Variable<T> forward(const Variable<T>& x) override { return max_pool2d(x, options_); }
+  const MaxPool2dOptions& options() const { return options_; }
   std::shared_ptr<Module<T>> clone() const override {
     auto copy = std::make_shared<MaxPool2d>(options_.kernel_h, options_.stride_h, options_.padding_h);
     copy->train(this->is_training());
@@ -73,6 +74,8 @@ class AdaptiveAvgPool2d : public UnaryModule<T> {
   }
   std::string type_name() const override { return "AdaptiveAvgPool2d"; }
   Variable<T> forward(const Variable<T>& x) override { return adaptive_avg_pool2d(x, out_h_, out_w_); }
+  int64_t output_h() const { return out_h_; }
+  int64_t output_w() const { return out_w_; }
   std::shared_ptr<Module<T>> clone() const override {
     auto copy = std::make_shared<AdaptiveAvgPool2d>(out_h_, out_w_);
     copy->train(this->is_training());

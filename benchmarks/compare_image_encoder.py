@@ -1,0 +1,158 @@
+#!/usr/bin/python3
+"""Side-by-side speed of robomimic's image encoder (the hybrid image policy's VisualCore: ResNet-18 with
+GroupNorm, spatial softmax with 32 keypoints, Linear(64, 64), ReLU feature activation, 76 x 76 images)
+in forediff (bench_image) and PyTorch on the same weights, in the same run:
+
+- training: forward + backward through every parameter at 64 windows x 2 frames = 128 images (the loss
+  is the sum of the features); forediff's module path (conv2d on the panel GEMM);
+- inference at batch 1 (2 frames): forediff's planned forward (infer/image_lowering.hpp) against
+  PyTorch's eager forward under no_grad and its TorchScript-frozen forward, 1 and 2 threads.
+
+The PyTorch twin is tests/reference/torch_image_encoders.py; its weights go to a safetensors file that
+bench_image loads (FOREDIFF_BENCH_IMAGE_WEIGHTS). Rounds alternate forediff and PyTorch so both see the
+same machine load; the summary is the median over rounds and PyTorch's time over forediff's.
+
+  compare_image_encoder.py --bench BUILD/benchmarks/bench_image [--rounds 3] [--threads 1,2]
+                           [--torch-steps 3] [--cxx-repetitions 3] [--convs]
+
+--convs also times every ResNet-18 convolution of bench_image's conv/train cases (batch 64, forward +
+input and weight gradients) in PyTorch beside forediff."""
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+
+import torch
+import torch.nn.functional as F
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests", "reference"))
+import torch_image_encoders as tie  # noqa: E402
+from golden import save_safetensors  # noqa: E402
+
+TRAIN_IMAGES, FRAMES, SIZE = 128, 2, 76
+# bench_image's conv cases: (name, in, out, kernel, stride, padding, size).
+CONVS = [("conv1_3x64_k7s2_76", 3, 64, 7, 2, 3, 76), ("layer1_64x64_k3_19", 64, 64, 3, 1, 1, 19),
+         ("layer2.0_64x128_k3s2_19", 64, 128, 3, 2, 1, 19), ("layer2_128x128_k3_10", 128, 128, 3, 1, 1, 10),
+         ("layer2.ds_64x128_k1s2_19", 64, 128, 1, 2, 0, 19), ("layer3.0_128x256_k3s2_10", 128, 256, 3, 2, 1, 10),
+         ("layer3_256x256_k3_5", 256, 256, 3, 1, 1, 5), ("layer3.ds_128x256_k1s2_10", 128, 256, 1, 2, 0, 10),
+         ("layer4.0_256x512_k3s2_5", 256, 512, 3, 2, 1, 5), ("layer4_512x512_k3_3", 512, 512, 3, 1, 1, 3),
+         ("layer4.ds_256x512_k1s2_5", 256, 512, 1, 2, 0, 5)]
+
+
+def median_time(fn, steps, warmup=1):
+    for _ in range(warmup):
+        fn()
+    ts = []
+    for _ in range(steps):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return statistics.median(ts)
+
+
+def run_cxx(bench, weights, threads, reps, convs):
+    env = dict(os.environ, FOREDIFF_BENCH_IMAGE_WEIGHTS=weights)
+    filt = "encoder/(train|plan)" + ("|conv/train" if convs else "")
+    out = subprocess.run([bench, "--benchmark_filter=" + filt, "--benchmark_format=json",
+                          "--benchmark_repetitions=%d" % reps, "--benchmark_min_time=0.01"],
+                         env=env, check=True, capture_output=True, text=True).stdout
+    res = {}
+    for b in json.loads(out)["benchmarks"]:
+        if b.get("aggregate_name") != "median":
+            continue
+        name, ms = b["run_name"], b["real_time"]  # milliseconds (the benchmarks' unit)
+        if name.startswith("encoder/plan/"):
+            t = int(name.split("/")[2])
+            if t in threads:
+                res["plan_t%d" % t] = ms
+        elif name.startswith("encoder/train/%d/2" % TRAIN_IMAGES):
+            res["train"] = ms
+        elif name.startswith("conv/train/"):
+            res["conv_" + CONVS[int(name.split("/")[2])][0]] = ms
+    return res
+
+
+def run_torch(core, threads, steps, convs):
+    res = {}
+    gen = torch.Generator().manual_seed(5)
+    x_train = torch.rand(TRAIN_IMAGES, 3, SIZE, SIZE, generator=gen) * 2 - 1
+    x_infer = torch.rand(FRAMES, 3, SIZE, SIZE, generator=gen) * 2 - 1
+
+    def train_step():
+        core.zero_grad()
+        torch.relu(core(x_train)).sum().backward()
+
+    torch.set_num_threads(2)  # bench_image's encoder/train runs 2 threads
+    core.train()
+    res["train"] = 1e3 * median_time(train_step, steps)
+    core.eval()
+    with torch.no_grad():
+        frozen = torch.jit.freeze(torch.jit.trace(core.eval(), x_infer))
+        for t in threads:
+            torch.set_num_threads(t)
+            res["eager_t%d" % t] = 1e3 * median_time(lambda: torch.relu(core(x_infer)), 5 * steps, warmup=2)
+            res["frozen_t%d" % t] = 1e3 * median_time(lambda: torch.relu(frozen(x_infer)), 5 * steps, warmup=3)
+    if convs:
+        torch.set_num_threads(2)  # as bench_image's conv/train (the process's default team)
+        for name, cin, cout, k, s, p, n in CONVS:
+            x = torch.randn(64, cin, n, n, requires_grad=True)
+            w = torch.randn(cout, cin, k, k, requires_grad=True)
+            y0 = F.conv2d(x, w, None, s, p)
+            g = torch.randn_like(y0)
+
+            def step():
+                y = F.conv2d(x, w, None, s, p)
+                torch.autograd.grad(y, (x, w), g)
+
+            res["conv_" + name] = 1e3 * median_time(step, steps)
+    return res
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--bench", required=True, help="path of the bench_image program")
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--threads", default="1,2")
+    ap.add_argument("--torch-steps", type=int, default=3)
+    ap.add_argument("--cxx-repetitions", type=int, default=3)
+    ap.add_argument("--convs", action="store_true")
+    args = ap.parse_args()
+    threads = [int(t) for t in args.threads.split(",")]
+
+    torch.manual_seed(0)
+    core = tie.VisualCore((3, SIZE, SIZE))
+    with tempfile.TemporaryDirectory() as tmp:
+        weights = os.path.join(tmp, "visual_core.safetensors")
+        save_safetensors(weights, {k: v.detach().numpy() for k, v in core.state_dict().items()})
+        cxx, pt = [], []
+        for r in range(args.rounds):
+            cxx.append(run_cxx(args.bench, weights, threads, args.cxx_repetitions, args.convs))
+            pt.append(run_torch(core, threads, args.torch_steps, args.convs))
+            print("round %d: forediff %s, pytorch %s" % (r + 1, json.dumps(cxx[-1]), json.dumps(pt[-1])), flush=True)
+
+    def med(rows, key):
+        return statistics.median(row[key] for row in rows)
+
+    print("\nmilliseconds, median over %d rounds; speed-up = PyTorch's time / forediff's" % args.rounds)
+    print("%-48s %-12s %-12s %s" % ("what", "pytorch", "forediff", "speed-up"))
+    tr_t, tr_f = med(pt, "train"), med(cxx, "train")
+    print("%-48s %-12.1f %-12.1f %.2fx" % ("train fwd+bwd, %d images, 2 threads" % TRAIN_IMAGES,
+                                           tr_t, tr_f, tr_t / tr_f))
+    for t in threads:
+        f = med(cxx, "plan_t%d" % t)
+        for kind in ("eager", "frozen"):
+            p = med(pt, "%s_t%d" % (kind, t))
+            print("%-48s %-12.2f %-12.2f %.2fx" % ("forward %d frames, %d threads (pytorch %s)" % (FRAMES, t, kind),
+                                                   p, f, p / f))
+    if args.convs:
+        for name, *_ in CONVS:
+            p, f = med(pt, "conv_" + name), med(cxx, "conv_" + name)
+            print("%-48s %-12.1f %-12.1f %.2fx" % ("conv " + name + " fwd+bwd b64", p, f, p / f))
+
+
+if __name__ == "__main__":
+    main()
