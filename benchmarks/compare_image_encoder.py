@@ -62,7 +62,7 @@ def run_cxx(bench, weights, threads, reps, convs):
                          env=env, check=True, capture_output=True, text=True).stdout
     res = {}
     for b in json.loads(out)["benchmarks"]:
-        if b.get("aggregate_name") != "median":
+        if b.get("aggregate_name") != "median" and not (reps == 1 and b.get("run_type") == "iteration"):
             continue
         name, ms = b["run_name"], b["real_time"]  # milliseconds (the benchmarks' unit)
         if name.startswith("encoder/plan/"):

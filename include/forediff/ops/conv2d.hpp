@@ -8,6 +8,7 @@
 #include <algorithm>
 #include <cstring>
 
+#include "forediff/core/aligned_buffer.hpp"
 #include "forediff/core/tensor.hpp"
 #include "forediff/ops/conv.hpp"
 #include "forediff/ops/linear.hpp"
@@ -102,6 +103,21 @@ void col2im2d(const T* col, int64_t C, int64_t b0, int64_t nb, const Conv2dGeome
   }, static_cast<double>(nb * C * g.taps()) * static_cast<double>(P));
 }
 
+// The two work buffers of conv2d and conv2d_backward (the columns and the GEMM's result), kept by the
+// calling thread between calls and grown as needed: a training step runs the same convolutions every
+// step, and buffers of this size freshly allocated are fresh pages each call, which the OS zeroes on
+// first touch at a cost comparable to the GEMMs (each is at most a few times kConvColumnBudget
+// elements). Every element is written before it is read. conv2d is not re-entered while they are in
+// use (the parallel loops inside only read and write through the pointers).
+template <class T>
+T* conv2d_scratch(int slot, int64_t n) {
+  thread_local AlignedBuffer<T> buffers[2];
+  AlignedBuffer<T>& b = buffers[slot];
+  const size_t need = static_cast<size_t>(std::max<int64_t>(1, n));
+  if (b.size() < need) b = AlignedBuffer<T>(need, Uninitialized{});
+  return b.data();
+}
+
 // A 1x1 kernel at stride 1 without padding needs no im2col: the columns are the input planes.
 inline bool is_pointwise(const Conv2dGeometry& g) {
   return g.taps() == 1 && g.h.stride == 1 && g.w.stride == 1 && g.h.padding == 0 && g.w.padding == 0;
@@ -146,18 +162,19 @@ Tensor<T> conv2d(const Tensor<T>& x, const Tensor<T>& W, const Tensor<T>& b = Te
   const int64_t B = x.size(0), Cin = x.size(1), Cout = W.size(0), R = Cin * geo.taps(), P = geo.out_plane();
   const Tensor<T> xc = x.contiguous(), Wc = W.contiguous();
   const Tensor<T> bc = b.defined() ? b.contiguous() : Tensor<T>();
-  Tensor<T> out({B, Cout, geo.h.cols, geo.w.cols});
+  Tensor<T> out = Tensor<T>::uninitialized({B, Cout, geo.h.cols, geo.w.cols});  // every value is written below
   if (B == 0 || Cout == 0 || P == 0) return out;
   const int64_t nbmax = detail::conv_batch_block(B, R * P);
-  const auto col = detail::scratch<T>(R * nbmax * P), res = detail::scratch<T>(Cout * nbmax * P);
+  T* col = detail::conv2d_scratch<T>(0, R * nbmax * P);
+  T* res = detail::conv2d_scratch<T>(1, Cout * nbmax * P);
   for (int64_t b0 = 0; b0 < B; b0 += nbmax) {
     const int64_t nb = std::min(nbmax, B - b0), N = nb * P;
     if (detail::is_pointwise(geo))
-      detail::batch_to_columns(xc.data(), Cin, P, b0, nb, col.get());
+      detail::batch_to_columns(xc.data(), Cin, P, b0, nb, col);
     else
-      detail::im2col2d(xc.data(), Cin, b0, nb, geo, col.get());
-    detail::gemm_fast<T>(false, false, Cout, N, R, Wc.data(), R, col.get(), N, T(0), res.get(), N);
-    detail::columns_to_batch(res.get(), Cout, P, b0, nb, bc.defined() ? bc.data() : nullptr, out.data());
+      detail::im2col2d(xc.data(), Cin, b0, nb, geo, col);
+    detail::gemm_fast<T>(false, false, Cout, N, R, Wc.data(), R, col, N, T(0), res, N);
+    detail::columns_to_batch(res, Cout, P, b0, nb, bc.defined() ? bc.data() : nullptr, out.data());
   }
   return out;
 }
@@ -182,26 +199,27 @@ void conv2d_backward(const Tensor<T>& g, const Tensor<T>& x, const Tensor<T>& W,
   if (B == 0 || P == 0) return;
   const bool pointwise = detail::is_pointwise(geo);
   const int64_t nbmax = detail::conv_batch_block(B, R * P);
-  const auto col = detail::scratch<T>(R * nbmax * P), gcol = detail::scratch<T>(Cout * nbmax * P);
+  T* col = detail::conv2d_scratch<T>(0, R * nbmax * P);
+  T* gcol = detail::conv2d_scratch<T>(1, Cout * nbmax * P);
   for (int64_t b0 = 0; b0 < B; b0 += nbmax) {
     const int64_t nb = std::min(nbmax, B - b0), N = nb * P;
-    detail::batch_to_columns(gc.data(), Cout, P, b0, nb, gcol.get());
+    detail::batch_to_columns(gc.data(), Cout, P, b0, nb, gcol);
     if (dW) {
       // dW += G [Cout, N] col^T; batch blocks are added in order (beta = 1 after the first).
       if (pointwise)
-        detail::batch_to_columns(xc.data(), Cin, P, b0, nb, col.get());
+        detail::batch_to_columns(xc.data(), Cin, P, b0, nb, col);
       else
-        detail::im2col2d(xc.data(), Cin, b0, nb, geo, col.get());
-      detail::gemm_fast<T>(false, true, Cout, R, N, gcol.get(), N, col.get(), N, b0 == 0 ? T(0) : T(1),
+        detail::im2col2d(xc.data(), Cin, b0, nb, geo, col);
+      detail::gemm_fast<T>(false, true, Cout, R, N, gcol, N, col, N, b0 == 0 ? T(0) : T(1),
                            dW->data(), R);
     }
     if (dx) {
       // dcol = W^T G, scattered back onto the input positions.
-      detail::gemm_fast<T>(true, false, R, N, Cout, Wc.data(), R, gcol.get(), N, T(0), col.get(), N);
+      detail::gemm_fast<T>(true, false, R, N, Cout, Wc.data(), R, gcol, N, T(0), col, N);
       if (pointwise)
-        detail::columns_to_batch<T>(col.get(), Cin, P, b0, nb, nullptr, dx->data());
+        detail::columns_to_batch<T>(col, Cin, P, b0, nb, nullptr, dx->data());
       else
-        detail::col2im2d(col.get(), Cin, b0, nb, geo, dx->data());
+        detail::col2im2d(col, Cin, b0, nb, geo, dx->data());
     }
   }
 }

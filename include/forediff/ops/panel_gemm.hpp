@@ -41,13 +41,15 @@ inline bool panel_gemm_available() {
 }
 
 #if defined(FOREDIFF_AVX512_PANELS_COMPILED)
-// The panel GEMM itself (panel_gemm_available() must hold).
-inline void panel_gemm(bool trans_a, bool trans_b, int64_t M, int64_t N, int64_t K, const float* A,
-                       int64_t lda, const float* B, int64_t ldb, float beta, float* C, int64_t ldc) {
+// The panel GEMM itself (panel_gemm_available() must hold), kNP panels per micro-kernel call.
+template <int kNP = 2>
+inline void panel_gemm_impl(bool trans_a, bool trans_b, int64_t M, int64_t N, int64_t K, const float* A,
+                            int64_t lda, const float* B, int64_t ldb, float beta, float* C, int64_t ldc,
+                            int64_t kc = kPanelGemmDepthBlock) {
   using infer::panel_detail::block_columns;
   using infer::panel_detail::Float32Kernel;
-  constexpr int64_t kLane = 16, kPairCols = 2 * kLane;
-  constexpr int kRowsPerCall = infer::panel_detail::max_columns<Float32Kernel>(2);
+  constexpr int64_t kLane = 16, kPairCols = kNP * kLane;
+  constexpr int kRowsPerCall = 8;
   if (M == 0 || N == 0) return;
   if (K == 0) {  // an empty sum
     if (beta == 0.0f)
@@ -72,7 +74,7 @@ inline void panel_gemm(bool trans_a, bool trans_b, int64_t M, int64_t N, int64_t
   // Tiles: columns in blocks of whole panel pairs, enough of them to feed the threads; rows split as
   // gemm_tiled does when the column blocks are few.
   const int64_t nb = std::min(
-      kPanelGemmMaxCols,
+      kPanelGemmMaxCols / kPairCols * kPairCols,
       std::max<int64_t>(2 * kPairCols, infer::round_up((N + kTileTarget - 1) / kTileTarget, kPairCols)));
   const int64_t col_tiles = (N + nb - 1) / nb;
   int64_t mb = M;
@@ -84,14 +86,14 @@ inline void panel_gemm(bool trans_a, bool trans_b, int64_t M, int64_t N, int64_t
   parallel_for_chunks(
       row_tiles * col_tiles, 1,
       [&](int64_t t0, int64_t t1) {
-        AlignedBuffer<float> panels(static_cast<size_t>(kPanelGemmDepthBlock * nb), Uninitialized{});
+        AlignedBuffer<float> panels(static_cast<size_t>(kc * nb), Uninitialized{});
         alignas(64) float result[kLane * 24];
         for (int64_t t = t0; t < t1; ++t) {
           const int64_t m0 = (t / col_tiles) * mb, n0 = (t % col_tiles) * nb;
           const int64_t m1 = std::min(M, m0 + mb), n = std::min(nb, N - n0);
           const int64_t npanels = (n + kLane - 1) / kLane;
-          for (int64_t k0 = 0; k0 < K; k0 += kPanelGemmDepthBlock) {
-            const int64_t kb = std::min(kPanelGemmDepthBlock, K - k0), chunks = (kb + kLane - 1) / kLane;
+          for (int64_t k0 = 0; k0 < K; k0 += kc) {
+            const int64_t kb = std::min(kc, K - k0), chunks = (kb + kLane - 1) / kLane;
             const int64_t panel_floats = chunks * kLane * kLane;
             // B[k0 .. k0 + kb) x [n0, n0 + n) into panels: line k of panel p holds columns 16 p .. 16 p + 15.
             for (int64_t p = 0; p < npanels; ++p) {
@@ -111,19 +113,38 @@ inline void panel_gemm(bool trans_a, bool trans_b, int64_t M, int64_t N, int64_t
             }
             const bool overwrite = k0 == 0 && beta == 0.0f;
             const auto* cols = reinterpret_cast<const unsigned char*>(a_rows.data() + k0);
-            for (int64_t p = 0; p < npanels; p += 2) {
-              const int np = static_cast<int>(std::min<int64_t>(2, npanels - p));
+            // Rows in the fewest calls of near-equal width (64 rows as 8 x 8, not 5 x 12 + 4).
+            const int64_t calls = (m1 - m0 + kRowsPerCall - 1) / kRowsPerCall;
+            const int64_t row_bytes = Kp * static_cast<int64_t>(sizeof(float)),
+                          panel_bytes = panel_floats * 4;
+            for (int64_t p = 0; p < npanels; p += kNP) {
+              const int np = static_cast<int>(std::min<int64_t>(kNP, npanels - p));
               const auto* w = reinterpret_cast<const unsigned char*>(panels.data() + p * panel_floats);
-              for (int64_t r = m0; r < m1; r += kRowsPerCall) {
-                const int nc = static_cast<int>(std::min<int64_t>(kRowsPerCall, m1 - r));
-                const unsigned char* rows = cols + r * Kp * static_cast<int64_t>(sizeof(float));
-                const int64_t row_bytes = Kp * static_cast<int64_t>(sizeof(float));
-                if (np == 2)
-                  block_columns<Float32Kernel, 2>(nc, w, panel_floats * 4, chunks, rows, row_bytes, nullptr,
-                                                  result);
-                else
-                  block_columns<Float32Kernel, 1>(nc, w, panel_floats * 4, chunks, rows, row_bytes, nullptr,
-                                                  result);
+              for (int64_t call = 0; call < calls; ++call) {
+                const int64_t r = m0 + (m1 - m0) * call / calls;
+                const int nc = static_cast<int>(m0 + (m1 - m0) * (call + 1) / calls - r);
+                const unsigned char* rows = cols + r * row_bytes;
+                switch (np) {
+                  case 4:
+                    if constexpr (kNP >= 4)
+                      block_columns<Float32Kernel, 4>(nc, w, panel_bytes, chunks, rows, row_bytes, nullptr,
+                                                      result);
+                    break;
+                  case 3:
+                    if constexpr (kNP >= 3)
+                      block_columns<Float32Kernel, 3>(nc, w, panel_bytes, chunks, rows, row_bytes, nullptr,
+                                                      result);
+                    break;
+                  case 2:
+                    if constexpr (kNP >= 2)
+                      block_columns<Float32Kernel, 2>(nc, w, panel_bytes, chunks, rows, row_bytes, nullptr,
+                                                      result);
+                    break;
+                  default:
+                    block_columns<Float32Kernel, 1>(nc, w, panel_bytes, chunks, rows, row_bytes, nullptr,
+                                                    result);
+                    break;
+                }
                 for (int q = 0; q < np; ++q) {
                   const int64_t c0 = n0 + (p + q) * kLane, valid = std::min(kLane, n0 + n - c0);
                   for (int c = 0; c < nc; ++c) {
@@ -141,6 +162,10 @@ inline void panel_gemm(bool trans_a, bool trans_b, int64_t M, int64_t N, int64_t
         }
       },
       2.0 * static_cast<double>(M) * static_cast<double>(N) * static_cast<double>(K));
+}
+inline void panel_gemm(bool trans_a, bool trans_b, int64_t M, int64_t N, int64_t K, const float* A,
+                       int64_t lda, const float* B, int64_t ldb, float beta, float* C, int64_t ldc) {
+  panel_gemm_impl<2>(trans_a, trans_b, M, N, K, A, lda, B, ldb, beta, C, ldc);
 }
 #endif
 
