@@ -154,7 +154,11 @@ BENCHMARK(BM_ConvTrain)->Name("conv/train")->Apply([](auto* b) {
 BENCHMARK(BM_ConvForward)->Name("conv/forward")->Apply([](auto* b) {
                                                  conv_args(b, {1, 2});
                                                }) -> Unit(benchmark::kMillisecond);
-BENCHMARK(BM_EncoderTrain)->Name("encoder/train")->Args({128, 2})->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_EncoderTrain)
+    ->Name("encoder/train")
+    ->Args({128, 1})
+    ->Args({128, 2})
+    ->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_EncoderModuleForward)->Name("encoder/module")->Arg(1)->Arg(2)->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_EncoderPlan)->Name("encoder/plan")->Arg(1)->Arg(2)->Unit(benchmark::kMillisecond);
 

@@ -4,7 +4,7 @@ GroupNorm, spatial softmax with 32 keypoints, Linear(64, 64), ReLU feature activ
 in forediff (bench_image) and PyTorch on the same weights, in the same run:
 
 - training: forward + backward through every parameter at 64 windows x 2 frames = 128 images (the loss
-  is the sum of the features); forediff's module path (conv2d on the panel GEMM);
+  is the sum of the features), 1 and 2 threads; forediff's module path (conv2d on the panel GEMM);
 - inference at batch 1 (2 frames): forediff's planned forward (infer/image_lowering.hpp) against
   PyTorch's eager forward under no_grad and its TorchScript-frozen forward, 1 and 2 threads.
 
@@ -16,7 +16,9 @@ same machine load; the summary is the median over rounds and PyTorch's time over
                            [--torch-steps 3] [--cxx-repetitions 3] [--convs]
 
 --convs also times every ResNet-18 convolution of bench_image's conv/train cases (batch 64, forward +
-input and weight gradients) in PyTorch beside forediff."""
+input and weight gradients, the process's default thread count: run with OMP_NUM_THREADS=1 or 2 to
+pin it) in PyTorch beside forediff. On a machine shared with other work, run with
+OMP_WAIT_POLICY=passive (OpenMP's spinning threads otherwise lose most of a 2-thread run)."""
 import argparse
 import json
 import os
@@ -69,8 +71,10 @@ def run_cxx(bench, weights, threads, reps, convs):
             t = int(name.split("/")[2])
             if t in threads:
                 res["plan_t%d" % t] = ms
-        elif name.startswith("encoder/train/%d/2" % TRAIN_IMAGES):
-            res["train"] = ms
+        elif name.startswith("encoder/train/%d/" % TRAIN_IMAGES):
+            t = int(name.split("/")[3])
+            if t in threads:
+                res["train_t%d" % t] = ms
         elif name.startswith("conv/train/"):
             res["conv_" + CONVS[int(name.split("/")[2])][0]] = ms
     return res
@@ -86,9 +90,10 @@ def run_torch(core, threads, steps, convs):
         core.zero_grad()
         torch.relu(core(x_train)).sum().backward()
 
-    torch.set_num_threads(2)  # bench_image's encoder/train runs 2 threads
     core.train()
-    res["train"] = 1e3 * median_time(train_step, steps)
+    for t in threads:
+        torch.set_num_threads(t)
+        res["train_t%d" % t] = 1e3 * median_time(train_step, steps)
     core.eval()
     with torch.no_grad():
         frozen = torch.jit.freeze(torch.jit.trace(core.eval(), x_infer))
@@ -97,7 +102,7 @@ def run_torch(core, threads, steps, convs):
             res["eager_t%d" % t] = 1e3 * median_time(lambda: torch.relu(core(x_infer)), 5 * steps, warmup=2)
             res["frozen_t%d" % t] = 1e3 * median_time(lambda: torch.relu(frozen(x_infer)), 5 * steps, warmup=3)
     if convs:
-        torch.set_num_threads(2)  # as bench_image's conv/train (the process's default team)
+        torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", os.cpu_count())))  # as bench_image's team
         for name, cin, cout, k, s, p, n in CONVS:
             x = torch.randn(64, cin, n, n, requires_grad=True)
             w = torch.randn(cout, cin, k, k, requires_grad=True)
@@ -139,9 +144,10 @@ def main():
 
     print("\nmilliseconds, median over %d rounds; speed-up = PyTorch's time / forediff's" % args.rounds)
     print("%-48s %-12s %-12s %s" % ("what", "pytorch", "forediff", "speed-up"))
-    tr_t, tr_f = med(pt, "train"), med(cxx, "train")
-    print("%-48s %-12.1f %-12.1f %.2fx" % ("train fwd+bwd, %d images, 2 threads" % TRAIN_IMAGES,
-                                           tr_t, tr_f, tr_t / tr_f))
+    for t in threads:
+        tr_t, tr_f = med(pt, "train_t%d" % t), med(cxx, "train_t%d" % t)
+        print("%-48s %-12.1f %-12.1f %.2fx" % ("train fwd+bwd, %d images, %d threads" % (TRAIN_IMAGES, t),
+                                               tr_t, tr_f, tr_t / tr_f))
     for t in threads:
         f = med(cxx, "plan_t%d" % t)
         for kind in ("eager", "frozen"):

@@ -49,6 +49,7 @@ inline void panel_gemm_impl(bool trans_a, bool trans_b, int64_t M, int64_t N, in
   using infer::panel_detail::block_columns;
   using infer::panel_detail::Float32Kernel;
   constexpr int64_t kLane = 16, kPairCols = kNP * kLane;
+  constexpr size_t kLineBytes = kLane * sizeof(float);
   constexpr int kRowsPerCall = 8;
   if (M == 0 || N == 0) return;
   if (K == 0) {  // an empty sum
@@ -105,10 +106,12 @@ inline void panel_gemm_impl(bool trans_a, bool trans_b, int64_t M, int64_t N, in
                   const float* src = B + (c0 + l) * ldb + k0;
                   for (int64_t k = 0; k < kb; ++k) dst[k * kLane + l] = src[k];
                 }
+              } else if (valid == kLane) {  // a copy of constant size: inlined, not a library call per line
+                for (int64_t k = 0; k < kb; ++k)
+                  std::memcpy(dst + k * kLane, B + (k0 + k) * ldb + c0, kLineBytes);
               } else {
                 for (int64_t k = 0; k < kb; ++k)
-                  std::memcpy(dst + k * kLane, B + (k0 + k) * ldb + c0,
-                              static_cast<size_t>(valid) * sizeof(float));
+                  std::copy(B + (k0 + k) * ldb + c0, B + (k0 + k) * ldb + c0 + valid, dst + k * kLane);
               }
             }
             const bool overwrite = k0 == 0 && beta == 0.0f;
@@ -150,8 +153,10 @@ inline void panel_gemm_impl(bool trans_a, bool trans_b, int64_t M, int64_t N, in
                   for (int c = 0; c < nc; ++c) {
                     const float* v = result + kLane * (nc * q + c);
                     float* dst = C + (r + c) * ldc + c0;
-                    if (overwrite)
-                      std::memcpy(dst, v, static_cast<size_t>(valid) * sizeof(float));
+                    if (overwrite && valid == kLane)
+                      std::memcpy(dst, v, kLineBytes);
+                    else if (overwrite)
+                      std::copy(v, v + valid, dst);
                     else
                       for (int64_t l = 0; l < valid; ++l) dst[l] += v[l];
                   }
