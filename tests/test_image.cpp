@@ -484,6 +484,9 @@ TEST(ImageThreading, ConvAndPoolingAreBitwiseIdenticalForOneAndTwoThreads) {
 // row / column / depth tails (depths beyond one depth block, row counts beyond one row block), and
 // bitwise equal results for one and two threads.
 TEST(ImageGemm, PanelGemmMatchesPlainLoopAndIsThreadCountIndependent) {
+#if !defined(FOREDIFF_AVX512_PANELS_COMPILED)
+  GTEST_SKIP() << "not an x86-64 build: conv2d runs gemm_tiled";
+#else
   if (!detail::panel_gemm_available()) GTEST_SKIP() << "no AVX-512 on this CPU: conv2d runs gemm_tiled";
   Generator gen(21);
   struct Case {
@@ -519,6 +522,7 @@ TEST(ImageGemm, PanelGemmMatchesPlainLoopAndIsThreadCountIndependent) {
               << c.M << "x" << c.N << "x" << c.K << " trans " << ta << tb << " beta " << beta;
         }
   }
+#endif
 }
 
 TEST(ImageNaN, PropagatesThroughConvPoolingAndSoftmax) {

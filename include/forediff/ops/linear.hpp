@@ -18,6 +18,14 @@ inline constexpr int64_t kTileCols = 256;     // gemm's own column chunk
 inline constexpr int64_t kTileMinRows = 64;   // never split M below this
 inline constexpr int64_t kTileTarget = 16;    // enough tiles to feed a many-core machine
 
+// Rows per tile of a GEMM's (row block, column block) grid: all M rows, unless the col_tiles column
+// blocks alone are too few to feed the threads; then blocks of at least kTileMinRows, a multiple of 16.
+inline int64_t tile_row_block(int64_t M, int64_t col_tiles) {
+  if (col_tiles >= kTileTarget || M <= kTileMinRows) return M;
+  const int64_t want_rows = (kTileTarget + col_tiles - 1) / col_tiles;
+  return std::max<int64_t>(kTileMinRows, ((M + want_rows - 1) / want_rows + 15) / 16 * 16);
+}
+
 // gemm with the work split over a fixed grid of (row block, column block) tiles; each tile is one
 // serial Eigen product. Row blocks are only used when the column blocks alone are too few (the DP3
 // U-Net has short sequences, so N is often small while M is large). The grid depends on M, N only.
@@ -26,11 +34,7 @@ void gemm_tiled(bool trans_a, bool trans_b, int64_t M, int64_t N, int64_t K, T a
                 const T* B, int64_t ldb, T beta, T* C, int64_t ldc) {
   if (M == 0 || N == 0) return;
   const int64_t col_tiles = (N + kTileCols - 1) / kTileCols;
-  int64_t mb = M;
-  if (col_tiles < kTileTarget && M > kTileMinRows) {
-    const int64_t want_rows = (kTileTarget + col_tiles - 1) / col_tiles;
-    mb = std::max<int64_t>(kTileMinRows, ((M + want_rows - 1) / want_rows + 15) / 16 * 16);
-  }
+  const int64_t mb = tile_row_block(M, col_tiles);
   const int64_t row_tiles = (M + mb - 1) / mb;
   parallel_for_chunks(row_tiles * col_tiles, 1, [&](int64_t t0, int64_t t1) {
     for (int64_t t = t0; t < t1; ++t) {

@@ -78,11 +78,7 @@ inline void panel_gemm_impl(bool trans_a, bool trans_b, int64_t M, int64_t N, in
       kPanelGemmMaxCols / kPairCols * kPairCols,
       std::max<int64_t>(2 * kPairCols, infer::round_up((N + kTileTarget - 1) / kTileTarget, kPairCols)));
   const int64_t col_tiles = (N + nb - 1) / nb;
-  int64_t mb = M;
-  if (col_tiles < kTileTarget && M > kTileMinRows) {
-    const int64_t want_rows = (kTileTarget + col_tiles - 1) / col_tiles;
-    mb = std::max<int64_t>(kTileMinRows, ((M + want_rows - 1) / want_rows + 15) / 16 * 16);
-  }
+  const int64_t mb = tile_row_block(M, col_tiles);
   const int64_t row_tiles = (M + mb - 1) / mb;
   parallel_for_chunks(
       row_tiles * col_tiles, 1,
