@@ -170,7 +170,13 @@ class ImageLowering {
   // The images [F][C][H][W] into a channel-last activation (one phase).
   ImageActivation stage_images(const ImageShape& in, LoweredImageEncoder* r) {
     r->images = arena_.floats(in.frames * in.channels * in.height * in.width);
-    ImageActivation a = activation(in.frames, in.height, in.width, in.channels);
+    // Rows of exactly C values (not padded): the first convolution's im2col copies whole runs of taps.
+    ImageActivation a{arena_.floats(in.frames * in.height * in.width * in.channels),
+                      in.frames,
+                      in.height,
+                      in.width,
+                      in.channels,
+                      in.channels};
     const float* src = r->images;
     Phase ph;
     ph.loops.push_back(RowLoop{in.frames * in.height, [a, src](int64_t i0, int64_t i1, int) {
@@ -274,25 +280,36 @@ class ImageLowering {
       const int64_t used = k * k * cin, depth = round_up(used, kDepthAlign);
       float* col = arena_.floats(y.positions() * depth);  // the padding depths stay zero
       Phase gather;
-      gather.loops.push_back(
-          RowLoop{x.frames * Ho, [x, col, depth, k, s, p, Ho, Wo](int64_t i0, int64_t i1, int) {
-                    for (int64_t i = i0; i < i1; ++i) {
-                      const int64_t f = i / Ho, oh = i % Ho;
-                      for (int64_t ow = 0; ow < Wo; ++ow) {
-                        float* dst = col + (i * Wo + ow) * depth;
-                        for (int64_t kh = 0; kh < k; ++kh) {
-                          const int64_t ih = oh * s - p + kh;
-                          for (int64_t kw = 0; kw < k; ++kw, dst += x.C) {
-                            const int64_t iw = ow * s - p + kw;
-                            if (ih < 0 || ih >= x.H || iw < 0 || iw >= x.W)
-                              std::fill(dst, dst + x.C, 0.0f);
-                            else
-                              std::memcpy(dst, x.at(f, ih, iw), static_cast<size_t>(x.C) * 4);
-                          }
-                        }
-                      }
-                    }
-                  }});
+      gather.loops.push_back(RowLoop{
+          x.frames * Ho, [x, col, depth, k, s, p, Ho, Wo](int64_t i0, int64_t i1, int) {
+            for (int64_t i = i0; i < i1; ++i) {
+              const int64_t f = i / Ho, oh = i % Ho;
+              for (int64_t ow = 0; ow < Wo; ++ow) {
+                float* dst = col + (i * Wo + ow) * depth;
+                // Per kernel row, the valid taps in one copy where the input's rows are
+                // packed (ld == C: consecutive positions are adjacent), zeros elsewhere.
+                const int64_t kw_lo = std::clamp<int64_t>(p - ow * s, 0, k);
+                const int64_t kw_hi = std::clamp<int64_t>(x.W + p - ow * s, kw_lo, k);
+                for (int64_t kh = 0; kh < k; ++kh, dst += k * x.C) {
+                  const int64_t ih = oh * s - p + kh;
+                  if (ih < 0 || ih >= x.H) {
+                    std::fill(dst, dst + k * x.C, 0.0f);
+                    continue;
+                  }
+                  std::fill(dst, dst + kw_lo * x.C, 0.0f);
+                  if (kw_hi > kw_lo) {
+                    const float* src = x.at(f, ih, ow * s - p + kw_lo);
+                    if (x.ld == x.C)
+                      std::memcpy(dst + kw_lo * x.C, src, static_cast<size_t>((kw_hi - kw_lo) * x.C) * 4);
+                    else
+                      for (int64_t kw = kw_lo; kw < kw_hi; ++kw)
+                        std::memcpy(dst + kw * x.C, src + (kw - kw_lo) * x.ld, static_cast<size_t>(x.C) * 4);
+                  }
+                  std::fill(dst + kw_hi * x.C, dst + k * x.C, 0.0f);
+                }
+              }
+            }
+          }});
       phases.push_back(std::move(gather));
       g.w = pack(
           cout, depth,
@@ -386,7 +403,8 @@ class ImageLowering {
                                          if (iw < 0 || iw >= x.W) continue;
                                          const float* v = x.at(f, ih, iw);
                                          for (int64_t c = 0; c < x.C; ++c)
-                                           if (v[c] > best[c] || std::isnan(v[c])) best[c] = v[c];
+                                           best[c] =
+                                               v[c] > best[c] || v[c] != v[c] ? v[c] : best[c];  // NaN wins
                                        }
                                      }
                                    }
