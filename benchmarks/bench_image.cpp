@@ -113,12 +113,14 @@ void BM_EncoderTrain(benchmark::State& state) {
   const Tensor<float> images = Tensor<float>::rand({state.range(0), 3, 76, 76}, gen, -1.0f, 1.0f);
   auto& enc = core();
   enc.train();
-  for (auto _ : state) {
+  auto step = [&] {
     enc.zero_grad();
     Variable<float> y = forediff::relu(enc.forward(Variable<float>(images)));
     forediff::sum(y).backward();
     benchmark::DoNotOptimize(y.value().data());
-  }
+  };
+  step();  // warm-up: the first step also grows the heap and conv2d's work buffers
+  for (auto _ : state) step();
   state.SetItemsProcessed(state.iterations() * state.range(0));
 }
 

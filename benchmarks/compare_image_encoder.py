@@ -13,7 +13,11 @@ bench_image loads (FOREDIFF_BENCH_IMAGE_WEIGHTS). Rounds alternate forediff and 
 same machine load; the summary is the median over rounds and PyTorch's time over forediff's.
 
   compare_image_encoder.py --bench BUILD/benchmarks/bench_image [--rounds 3] [--threads 1,2]
-                           [--torch-steps 3] [--cxx-repetitions 3] [--convs]
+                           [--torch-steps 3] [--cxx-repetitions 3] [--convs] [--keep-heap]
+
+--keep-heap runs forediff with glibc told to keep freed memory (GLIBC_TUNABLES mmap_max=0 and a large
+trim_threshold, as compare_training_step.py --keep-heap): the training step's large activations are
+otherwise fresh, zero-filled pages every step, which on a loaded VM cost about as much as its GEMMs.
 
 --convs also times every ResNet-18 convolution of bench_image's conv/train cases (batch 64, forward +
 input and weight gradients, the process's default thread count: run with OMP_NUM_THREADS=1 or 2 to
@@ -56,8 +60,13 @@ def median_time(fn, steps, warmup=1):
     return statistics.median(ts)
 
 
-def run_cxx(bench, weights, threads, reps, convs):
+KEEP_HEAP = "glibc.malloc.mmap_max=0:glibc.malloc.trim_threshold=68719476736"
+
+
+def run_cxx(bench, weights, threads, reps, convs, keep_heap):
     env = dict(os.environ, FOREDIFF_BENCH_IMAGE_WEIGHTS=weights)
+    if keep_heap:
+        env["GLIBC_TUNABLES"] = KEEP_HEAP
     filt = "encoder/(train|plan)" + ("|conv/train" if convs else "")
     out = subprocess.run([bench, "--benchmark_filter=" + filt, "--benchmark_format=json",
                           "--benchmark_repetitions=%d" % reps, "--benchmark_min_time=0.01"],
@@ -125,6 +134,7 @@ def main():
     ap.add_argument("--torch-steps", type=int, default=3)
     ap.add_argument("--cxx-repetitions", type=int, default=3)
     ap.add_argument("--convs", action="store_true")
+    ap.add_argument("--keep-heap", action="store_true")
     args = ap.parse_args()
     threads = [int(t) for t in args.threads.split(",")]
 
@@ -135,14 +145,15 @@ def main():
         save_safetensors(weights, {k: v.detach().numpy() for k, v in core.state_dict().items()})
         cxx, pt = [], []
         for r in range(args.rounds):
-            cxx.append(run_cxx(args.bench, weights, threads, args.cxx_repetitions, args.convs))
+            cxx.append(run_cxx(args.bench, weights, threads, args.cxx_repetitions, args.convs, args.keep_heap))
             pt.append(run_torch(core, threads, args.torch_steps, args.convs))
             print("round %d: forediff %s, pytorch %s" % (r + 1, json.dumps(cxx[-1]), json.dumps(pt[-1])), flush=True)
 
     def med(rows, key):
         return statistics.median(row[key] for row in rows)
 
-    print("\nmilliseconds, median over %d rounds; speed-up = PyTorch's time / forediff's" % args.rounds)
+    print("\nmilliseconds, median over %d rounds; speed-up = PyTorch's time / forediff's%s"
+          % (args.rounds, " (forediff with --keep-heap)" if args.keep_heap else ""))
     print("%-48s %-12s %-12s %s" % ("what", "pytorch", "forediff", "speed-up"))
     for t in threads:
         tr_t, tr_f = med(pt, "train_t%d" % t), med(cxx, "train_t%d" % t)
