@@ -72,7 +72,7 @@ TEST(MetaWorldImagePolicy, TrainsOnRecordedImagesAndEvaluatesInClosedLoop) {
       fs::temp_directory_path() / ("forediff_cli_metaworld_image_" + std::to_string(::getpid()));
   fs::create_directories(dir);
   const std::string store = (dir / "reach.zarr").string();
-  const auto demos = run(forediff_test::tool_path("forediff-demos") +
+  const auto demos = run_with_stderr(forediff_test::tool_path("forediff-demos") +
                          " --task metaworld/reach --episodes 2 "
                          "--points 256 --seed 0 --out " +
                          store + " --assets " + assets);
@@ -89,16 +89,16 @@ TEST(MetaWorldImagePolicy, TrainsOnRecordedImagesAndEvaluatesInClosedLoop) {
       "image": {"shape": [3, 40, 40], "crop_shape": [36, 36], "num_kp": 8, "feature_dim": 16}},
       "training": {"batch_size": 4, "max_steps": 2, "val_ratio": 0.5, "lr_warmup_steps": 1}})";
   }
-  const auto train = run(forediff_test::tool_path("forediff-train") + " --config " + config + " --data " +
-                         store + " --out " + run_dir + " --threads 1");
+  const auto train = run_with_stderr(forediff_test::tool_path("forediff-train") + " --config " + config +
+                                     " --data " + store + " --out " + run_dir + " --threads 1");
   ASSERT_EQ(train.status, 0) << train.output;
   const std::string eval_cmd =
       forediff_test::tool_path("forediff-eval") + " --checkpoint " + run_dir +
       "/checkpoint.safetensors --task metaworld/reach --episodes 1 --threads 1 --assets " + assets;
-  const auto planned = run(eval_cmd);
+  const auto planned = run_with_stderr(eval_cmd);
   EXPECT_EQ(planned.status, 2) << planned.output;
   EXPECT_NE(planned.output.find("--weights zoo"), std::string::npos) << planned.output;
-  const auto eval = run(eval_cmd + " --weights zoo");
+  const auto eval = run_with_stderr(eval_cmd + " --weights zoo");
   ASSERT_EQ(eval.status, 0) << eval.output;
   const auto j = nlohmann::json::parse(eval.output.substr(eval.output.rfind('{')));
   EXPECT_EQ(j["episodes"], 1) << eval.output;

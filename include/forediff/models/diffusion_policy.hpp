@@ -42,7 +42,7 @@ template <class T>
 struct Observation {
   Tensor<T> point_cloud;
   Tensor<T> agent_pos;
-  std::map<std::string, Tensor<T>> images;
+  std::map<std::string, Tensor<T>> images = {};
 };
 
 // A training window: observations over the window (at least n_obs_steps frames, n_obs_steps + 1 for
