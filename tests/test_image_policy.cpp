@@ -172,6 +172,25 @@ TEST(ImagePolicyConfig, ErrorsNameTheKey) {
       std::string::npos);
 }
 
+// ResNet-18 maps a crop side under 33 to one cell, where robomimic's spatial softmax has a single grid
+// position: the config refuses such a crop for the robomimic encoder, naming both sizes; the average-pooling
+// encoder takes it.
+TEST(ImagePolicyConfig, CropTooSmallForKeypointsIsRefused) {
+  for (int64_t L = 1; L <= 200; ++L)
+    EXPECT_EQ(ImageConfig::feature_map_side(L), resnet18_feature_size(L)) << L;
+  auto err = [](const nlohmann::json& j) { return error_of([&] { PolicyConfig::from_json(j); }); };
+  const std::string e = err({{"policy", "image"}, {"image", {{"crop_shape", {32, 76}}}}});
+  EXPECT_NE(e.find("config.image.crop_shape: [32, 76] gives the spatial softmax a 1 x 3 feature map"),
+            std::string::npos)
+      << e;
+  EXPECT_NE(e.find("a crop of at least 33 x 33"), std::string::npos) << e;
+  EXPECT_NE(err({{"policy", "image"}, {"image", {{"crop_shape", {76, 20}}}}}).find("3 x 1 feature map"),
+            std::string::npos);
+  EXPECT_NO_THROW(PolicyConfig::from_json({{"policy", "image"}, {"image", {{"crop_shape", {33, 33}}}}}));
+  EXPECT_NO_THROW(PolicyConfig::from_json(
+      {{"policy", "image"}, {"image", {{"encoder", "multi_image"}, {"crop_shape", {16, 16}}}}}));
+}
+
 // diffusion_policy's DiffusionUnetHybridImagePolicy: obs_encoder is robomimic's ObservationEncoder, model the
 // U-Net.
 TEST(ImagePolicy, StateDictNamesAreDiffusionPolicys) {

@@ -86,6 +86,13 @@ struct ImageConfig {
   int64_t width() const { return shape[2]; }
   // One camera's feature: robomimic's feature_dim, or ResNet-18's 512 average-pooled channels.
   int64_t camera_feature_dim() const { return encoder == ImageEncoderType::kRobomimic ? feature_dim : 512; }
+  // The side of ResNet-18's feature map for a crop side L: its five stride-2 stages each halve a side,
+  // rounding up, so ceil(L / 32) (models/resnet.hpp's resnet18_feature_size; tests hold the two equal).
+  static int64_t feature_map_side(int64_t L) { return (L + 31) / 32; }
+  // robomimic's spatial softmax places a side of n cells at linspace(-1, 1, n): a side of 1 is the single
+  // position -1, so every keypoint's coordinate along it is that constant whatever the image shows. Both
+  // sides need at least 2 cells (a crop of at least 33 x 33).
+  static constexpr int64_t kMinKeypointMapSide = 2;
 
   void validate() const {
     FOREDIFF_CHECK(!keys.empty(), "config.image.keys: at least one camera is needed");
@@ -111,6 +118,15 @@ struct ImageConfig {
         crop_shape[0] > 0 && crop_shape[1] > 0 && crop_shape[0] <= shape[1] && crop_shape[1] <= shape[2],
         "config.image.crop_shape: [", crop_shape[0], ", ", crop_shape[1],
         "] must be positive and fit the image ", shape[1], " x ", shape[2]);
+    const int64_t map_h = feature_map_side(crop_shape[0]), map_w = feature_map_side(crop_shape[1]);
+    const int64_t min_crop = 32 * (kMinKeypointMapSide - 1) + 1;
+    FOREDIFF_CHECK(encoder != ImageEncoderType::kRobomimic ||
+                       (map_h >= kMinKeypointMapSide && map_w >= kMinKeypointMapSide),
+                   "config.image.crop_shape: [", crop_shape[0], ", ", crop_shape[1],
+                   "] gives the spatial softmax a ", map_h, " x ", map_w,
+                   " feature map, whose keypoints ignore the image along a side of 1; it needs at least ",
+                   kMinKeypointMapSide, " x ", kMinKeypointMapSide, ", a crop of at least ", min_crop, " x ",
+                   min_crop);
     FOREDIFF_CHECK(num_kp > 0 && feature_dim > 0,
                    "config.image.num_kp and feature_dim: must be positive, got ", num_kp, " and ",
                    feature_dim);
