@@ -142,10 +142,35 @@ TEST(ImagePolicyConfig, DdimVariantSamplesInEightStepsWithEpsilon) {
   EXPECT_EQ(c.noise_scheduler.prediction_type, PredictionType::Epsilon);
   EXPECT_TRUE(c.noise_scheduler.set_alpha_to_one);
   EXPECT_EQ(c.num_inference_steps, 8);
-  // Other members keep SchedulerConfig's own defaults for the keys a partial object leaves out.
-  const PolicyConfig d =
-      PolicyConfig::from_json({{"policy", "dp3"}, {"noise_scheduler", {{"type", "ddim"}}}});
-  EXPECT_EQ(d.noise_scheduler.prediction_type, PredictionType::Sample);
+}
+
+// Every member: a partial noise_scheduler keeps the member's defaults for the keys it leaves out, so an
+// empty object is the key left out. DP3's lineage predicts the sample (DP3's dp3.yaml) with the published
+// DDIM update, the image member the noise (diffusion_policy's hybrid workspace).
+TEST(PolicyConfigScheduler, PartialObjectKeepsTheMembersDefaults) {
+  for (const PolicyKindInfo& k : policy_kinds()) {
+    SCOPED_TRACE(k.name);
+    const nlohmann::json left_out = PolicyConfig::from_json({{"policy", k.name}}).to_json();
+    EXPECT_EQ(PolicyConfig::from_json({{"policy", k.name}, {"noise_scheduler", nlohmann::json::object()}})
+                  .to_json(),
+              left_out);
+    const SchedulerConfig ddpm =
+        PolicyConfig::from_json({{"policy", k.name}, {"noise_scheduler", {{"type", "ddpm"}}}})
+            .noise_scheduler;
+    SchedulerConfig want = PolicyConfig::defaults_for(k.kind).noise_scheduler;
+    want.type = SchedulerType::DDPM;
+    EXPECT_EQ(ddpm.to_json(), want.to_json());
+    EXPECT_EQ(ddpm.prediction_type,
+              k.kind == PolicyKind::kImage ? PredictionType::Epsilon : PredictionType::Sample);
+  }
+  const SchedulerConfig dp3 =
+      PolicyConfig::from_json({{"policy", "dp3"}, {"noise_scheduler", {{"num_train_timesteps", 50}}}})
+          .noise_scheduler;
+  EXPECT_EQ(dp3.num_train_timesteps, 50);
+  EXPECT_TRUE(dp3.legacy_sample_direction);  // the published update, as with the key left out
+  EXPECT_FALSE(
+      PolicyConfig::from_json({{"policy", "dp3"}, {"noise_scheduler", {{"legacy_sample_direction", false}}}})
+          .noise_scheduler.legacy_sample_direction);
 }
 
 TEST(ImagePolicyConfig, ErrorsNameTheKey) {

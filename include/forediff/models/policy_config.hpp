@@ -438,11 +438,10 @@ struct PolicyConfig {
       else if (k == "cond_predict_scale") c.cond_predict_scale = get_bool(v, k);
       else if (k == "num_inference_steps") c.num_inference_steps = get_int(v, k), steps_given = true;
       else if (k == "generator") c.generator = parse_generator_kind(get_string(v, k));
-      // The image member's scheduler keys default to its own (diffusion_policy's DDPM, epsilon); the
-      // others' to SchedulerConfig's.
+      // A partial object keeps the member's defaults for the keys it leaves out (DP3's published DDIM
+      // with sample prediction, the image member's DDPM with epsilon), so {} is the key left out.
       else if (k == "noise_scheduler")
-        c.noise_scheduler =
-            SchedulerConfig::from_json(v, c.uses_images() ? c.noise_scheduler : SchedulerConfig());
+        c.noise_scheduler = SchedulerConfig::from_json(v, c.noise_scheduler);
       else if (k == "flow") c.flow = FlowMatchingConfig::from_json(v, c.flow), flow_given = true;
       else if (k == "consistency")
         c.consistency = ConsistencyConfig::from_json(v, c.consistency), consistency_given = true;
