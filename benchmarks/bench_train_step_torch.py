@@ -10,8 +10,8 @@ import json
 import os
 import statistics
 import sys
-import time
 
+import side_by_side as sbs
 import torch
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests", "reference"))
@@ -58,13 +58,7 @@ def main():
 
     for threads in [int(t) for t in args.threads.split(",")]:
         torch.set_num_threads(threads)
-        for _ in range(args.warmup):
-            step()
-        times = []
-        for _ in range(args.steps):
-            t0 = time.perf_counter()
-            step()
-            times.append(time.perf_counter() - t0)
+        times = sbs.step_times(step, args.steps, args.warmup)
         med = statistics.median(times)
         print(json.dumps({"threads": threads, "median_s": med, "samples_per_s": BATCH / med, "steps": args.steps,
                           "times_s": times, "torch": torch.__version__}), flush=True)

@@ -23,15 +23,13 @@ otherwise fresh, zero-filled pages every step, which on a loaded VM cost about a
 input and weight gradients, the process's default thread count: run with OMP_NUM_THREADS=1 or 2 to
 pin it) in PyTorch beside forediff. On a machine shared with other work, run with
 OMP_WAIT_POLICY=passive (OpenMP's spinning threads otherwise lose most of a 2-thread run)."""
-import argparse
 import json
 import os
 import statistics
-import subprocess
 import sys
 import tempfile
-import time
 
+import side_by_side as sbs
 import torch
 import torch.nn.functional as F
 
@@ -49,30 +47,12 @@ CONVS = [("conv1_3x64_k7s2_76", 3, 64, 7, 2, 3, 76), ("layer1_64x64_k3_19", 64, 
          ("layer4.ds_256x512_k1s2_5", 256, 512, 1, 2, 0, 5)]
 
 
-def median_time(fn, steps, warmup=1):
-    for _ in range(warmup):
-        fn()
-    ts = []
-    for _ in range(steps):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
-    return statistics.median(ts)
-
-
-KEEP_HEAP = "glibc.malloc.mmap_max=0:glibc.malloc.trim_threshold=68719476736"
-
-
 def run_cxx(bench, weights, threads, reps, convs, keep_heap):
-    env = dict(os.environ, FOREDIFF_BENCH_IMAGE_WEIGHTS=weights)
-    if keep_heap:
-        env["GLIBC_TUNABLES"] = KEEP_HEAP
     filt = "encoder/(train|plan)" + ("|conv/train" if convs else "")
-    out = subprocess.run([bench, "--benchmark_filter=" + filt, "--benchmark_format=json",
-                          "--benchmark_repetitions=%d" % reps, "--benchmark_min_time=0.01"],
-                         env=env, check=True, capture_output=True, text=True).stdout
+    env = dict(os.environ, FOREDIFF_BENCH_IMAGE_WEIGHTS=weights)
+    rows = sbs.run_benchmark(bench, filt, reps, keep_heap, env)
     res = {}
-    for b in json.loads(out)["benchmarks"]:
+    for b in rows:
         if b.get("aggregate_name") != "median" and not (reps == 1 and b.get("run_type") == "iteration"):
             continue
         name, ms = b["run_name"], b["real_time"]  # milliseconds (the benchmarks' unit)
@@ -102,14 +82,21 @@ def run_torch(core, threads, steps, convs):
     core.train()
     for t in threads:
         torch.set_num_threads(t)
-        res["train_t%d" % t] = 1e3 * median_time(train_step, steps)
+        res["train_t%d" % t] = 1e3 * sbs.median_seconds(train_step, steps)
     core.eval()
     with torch.no_grad():
         frozen = torch.jit.freeze(torch.jit.trace(core.eval(), x_infer))
+
+        def eager():
+            return torch.relu(core(x_infer))
+
+        def frozen_forward():
+            return torch.relu(frozen(x_infer))
+
         for t in threads:
             torch.set_num_threads(t)
-            res["eager_t%d" % t] = 1e3 * median_time(lambda: torch.relu(core(x_infer)), 5 * steps, warmup=2)
-            res["frozen_t%d" % t] = 1e3 * median_time(lambda: torch.relu(frozen(x_infer)), 5 * steps, warmup=3)
+            res["eager_t%d" % t] = 1e3 * sbs.median_seconds(eager, 5 * steps, warmup=2)
+            res["frozen_t%d" % t] = 1e3 * sbs.median_seconds(frozen_forward, 5 * steps, warmup=3)
     if convs:
         torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", os.cpu_count())))  # as bench_image's team
         for name, cin, cout, k, s, p, n in CONVS:
@@ -122,21 +109,15 @@ def run_torch(core, threads, steps, convs):
                 y = F.conv2d(x, w, None, s, p)
                 torch.autograd.grad(y, (x, w), g)
 
-            res["conv_" + name] = 1e3 * median_time(step, steps)
+            res["conv_" + name] = 1e3 * sbs.median_seconds(step, steps)
     return res
 
 
 def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--bench", required=True, help="path of the bench_image program")
-    ap.add_argument("--rounds", type=int, default=3)
-    ap.add_argument("--threads", default="1,2")
-    ap.add_argument("--torch-steps", type=int, default=3)
-    ap.add_argument("--cxx-repetitions", type=int, default=3)
+    ap = sbs.comparison_parser(__doc__, "path of the bench_image program")
     ap.add_argument("--convs", action="store_true")
-    ap.add_argument("--keep-heap", action="store_true")
     args = ap.parse_args()
-    threads = [int(t) for t in args.threads.split(",")]
+    threads = sbs.thread_counts(args.threads)
 
     torch.manual_seed(0)
     core = tie.VisualCore((3, SIZE, SIZE))

@@ -18,12 +18,11 @@ usage: compare_pytorch_inference.py BENCH_INFERENCE FOREDIFF_INFER [--threads 2]
 import argparse
 import json
 import os
-import statistics
 import subprocess
 import sys
 import tempfile
-import time
 
+import side_by_side as sbs
 import torch
 
 REFERENCE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests", "reference")
@@ -36,13 +35,8 @@ POINTS = 512
 
 
 def time_fn(fn, repeats):
-    fn()  # warm-up
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
-    return statistics.median(ts) * 1e3
+    """Milliseconds, the median of `repeats` calls after one warm-up call."""
+    return sbs.median_seconds(fn, repeats, warmup=1) * 1e3
 
 
 def full_config(policy):

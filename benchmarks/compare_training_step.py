@@ -11,27 +11,21 @@ per thread count.
 --keep-heap also runs forediff with glibc told to keep freed memory (GLIBC_TUNABLES mmap_max=0 and a
 large trim_threshold): forediff's large activations are otherwise fresh mmap pages each step, and the
 page faults and zeroing then cost a fifth of the step."""
-import argparse
 import json
 import os
 import statistics
 import subprocess
 import sys
 
+import side_by_side as sbs
+
 HERE = os.path.dirname(os.path.abspath(__file__))
-KEEP_HEAP = "glibc.malloc.mmap_max=0:glibc.malloc.trim_threshold=68719476736"
 
 
 def run_cxx(bench, threads, reps, keep_heap):
-    env = dict(os.environ)
-    if keep_heap:
-        env["GLIBC_TUNABLES"] = KEEP_HEAP
     filt = "BM_TrainStep/threads:(" + "|".join(str(t) for t in threads) + ")/"
-    out = subprocess.run([bench, "--benchmark_filter=" + filt, "--benchmark_format=json",
-                          "--benchmark_repetitions=%d" % reps, "--benchmark_min_time=0.01"],
-                         env=env, check=True, capture_output=True, text=True).stdout
     res = {}
-    for b in json.loads(out)["benchmarks"]:
+    for b in sbs.run_benchmark(bench, filt, reps, keep_heap):
         if b.get("aggregate_name") == "median":
             res[int(b["threads"])] = b["samples_per_s"]
     return res
@@ -45,15 +39,8 @@ def run_torch(threads, steps):
 
 
 def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--bench", required=True, help="path of the bench_train_step program")
-    ap.add_argument("--rounds", type=int, default=3)
-    ap.add_argument("--threads", default="1,2")
-    ap.add_argument("--torch-steps", type=int, default=3)
-    ap.add_argument("--cxx-repetitions", type=int, default=3)
-    ap.add_argument("--keep-heap", action="store_true")
-    args = ap.parse_args()
-    threads = [int(t) for t in args.threads.split(",")]
+    args = sbs.comparison_parser(__doc__, "path of the bench_train_step program").parse_args()
+    threads = sbs.thread_counts(args.threads)
     variants = ["forediff"] + (["forediff_keep_heap"] if args.keep_heap else [])
     samples = {v: {t: [] for t in threads} for v in variants + ["torch"]}
     for r in range(args.rounds):
