@@ -14,6 +14,7 @@
 #include <cmath>
 #include <cstdint>
 #include <cstdlib>
+#include <initializer_list>
 #include <memory>
 #include <string>
 #include <vector>
@@ -200,6 +201,18 @@ class HandEnv {
   virtual void reset_task() = 0;
 
   double uniform(double lo, double hi) { return lo + (hi - lo) * rng_.uniform_double(); }
+  // One coordinate (axis 0, 1, 2: x, y, z) of a body's model position that a reset draws from [lo, hi).
+  struct BodyPositionDraw {
+    int body, axis;
+    double lo, hi;
+  };
+  // The tasks' reset noise: each draw in the order given, into the model's body positions, then
+  // mj_forward (the task's reset_model).
+  void draw_body_positions(std::initializer_list<BodyPositionDraw> draws) {
+    for (const BodyPositionDraw& d : draws)
+      scene_.model()->body_pos[3 * d.body + d.axis] = uniform(d.lo, d.hi);
+    mj_forward(scene_.model(), scene_.data());
+  }
   void zero_state_and_forward() {
     mjData* d = scene_.data();
     for (int i = 0; i < scene_.model()->nq; ++i) d->qpos[i] = 0;  // init_qpos: qpos0, all zeros here

@@ -74,9 +74,7 @@ class Door : public HandEnv {
  protected:
   void reset_task() override {
     zero_state_and_forward();
-    const double x = uniform(-0.3, -0.2), y = uniform(0.25, 0.35), z = uniform(0.252, 0.35);
-    scene_.set_body_pos(frame_, {x, y, z});
-    mj_forward(scene_.model(), scene_.data());
+    draw_body_positions({{frame_, 0, -0.3, -0.2}, {frame_, 1, 0.25, 0.35}, {frame_, 2, 0.252, 0.35}});
   }
 
  private:
@@ -113,8 +111,7 @@ class Hammer : public HandEnv {
  protected:
   void reset_task() override {
     mj_resetData(scene_.model(), scene_.data());
-    scene_.model()->body_pos[3 * board_ + 2] = uniform(0.1, 0.25);
-    mj_forward(scene_.model(), scene_.data());
+    draw_body_positions({{board_, 2, 0.1, 0.25}});
   }
 
  private:
