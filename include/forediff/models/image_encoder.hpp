@@ -204,6 +204,26 @@ class ImageObsEncoder : public Module<T> {
     return {};
   }
   virtual std::vector<CropRandomizer<T>*> crops() = 0;
+
+ protected:
+  // One camera's features: its observation, checked against the key and the batch so far (*batch, -1
+  // before the first key), cropped by `crop` (null: uncropped), then run through `trunk` (the camera's
+  // network with what the encoder applies around it).
+  template <class Trunk>
+  static Variable<T> camera_feature(const ObservationBatch<T>& obs, const RgbKey& k, CropRandomizer<T>* crop,
+                                    int64_t* batch, const char* who, Trunk&& trunk) {
+    const Variable<T>& x = detail::observation(obs, k.name, who);
+    detail::check_batch(x, batch, k.name, who);
+    detail::check_camera(x, k, who);
+    return trunk(crop ? crop->forward(x) : x);
+  }
+  // One low-dim key's features: its observation as it is, checked against the key and the batch so far.
+  static Variable<T> low_dim_feature(const ObservationBatch<T>& obs, const LowDimKey& k, int64_t* batch,
+                                     const char* who) {
+    const Variable<T>& x = detail::observation(obs, k.name, who);
+    detail::check_batch(x, batch, k.name, who);
+    return detail::low_dim_feature(x, k, who);
+  }
 };
 
 struct RobomimicObsEncoderOptions {
@@ -259,16 +279,15 @@ class RobomimicObsEncoder : public ImageObsEncoder<T> {
     std::vector<Variable<T>> feats;
     int64_t batch = -1;
     for (const std::string& name : options_.order) {
-      const Variable<T>& x = detail::observation(obs, name, "RobomimicObsEncoder");
-      detail::check_batch(x, &batch, name, "RobomimicObsEncoder");
       if (const LowDimKey* k = find_low_dim(name)) {
-        feats.push_back(detail::low_dim_feature(x, *k, "RobomimicObsEncoder"));
+        feats.push_back(this->low_dim_feature(obs, *k, &batch, "RobomimicObsEncoder"));
         continue;
       }
-      const RgbKey* k = find_rgb(name);
-      detail::check_camera(x, *k, "RobomimicObsEncoder");
-      Variable<T> h = obs_nets->at(name)->forward(obs_randomizers->at(name)->forward(x));
-      feats.push_back(options_.feature_activation ? relu(h) : h);
+      feats.push_back(this->camera_feature(obs, *find_rgb(name), obs_randomizers->at(name).get(), &batch,
+                                           "RobomimicObsEncoder", [&](const Variable<T>& x) {
+                                             Variable<T> h = obs_nets->at(name)->forward(x);
+                                             return options_.feature_activation ? relu(h) : h;
+                                           }));
     }
     return concat(feats, 1);
   }
@@ -360,18 +379,13 @@ class MultiImageObsEncoder : public ImageObsEncoder<T> {
     int64_t batch = -1;
     for (size_t i = 0; i < options_.rgb.size(); ++i) {
       const RgbKey& k = options_.rgb[i];
-      const Variable<T>& x = detail::observation(obs, k.name, "MultiImageObsEncoder");
-      detail::check_batch(x, &batch, k.name, "MultiImageObsEncoder");
-      detail::check_camera(x, k, "MultiImageObsEncoder");
-      Variable<T> h = crops_[i] ? crops_[i]->forward(x) : x;
-      if (options_.imagenet_norm) h = imagenet_normalize(h);
-      feats.push_back(key_model_map->at(k.name)->forward(h));
+      feats.push_back(this->camera_feature(
+          obs, k, crops_[i].get(), &batch, "MultiImageObsEncoder", [&](const Variable<T>& x) {
+            return key_model_map->at(k.name)->forward(options_.imagenet_norm ? imagenet_normalize(x) : x);
+          }));
     }
-    for (const auto& k : options_.low_dim) {
-      const Variable<T>& x = detail::observation(obs, k.name, "MultiImageObsEncoder");
-      detail::check_batch(x, &batch, k.name, "MultiImageObsEncoder");
-      feats.push_back(detail::low_dim_feature(x, k, "MultiImageObsEncoder"));
-    }
+    for (const auto& k : options_.low_dim)
+      feats.push_back(this->low_dim_feature(obs, k, &batch, "MultiImageObsEncoder"));
     return concat(feats, 1);
   }
   int64_t feature_dim() const override {
