@@ -7,14 +7,20 @@
 
 #include <algorithm>
 #include <cmath>
+#include <cstdio>
 #include <set>
 #include <string>
+#include <type_traits>
 #include <vector>
 
 #include "forediff/io/safetensors.hpp"
 #include "forediff/nn/module.hpp"
 #include "forediff/nn/safetensors_source.hpp"
 #include "forediff/nn/state_dict.hpp"
+
+#ifndef FOREDIFF_GOLDEN_DIR
+#error "layer_parity.hpp needs FOREDIFF_GOLDEN_DIR (tests/CMakeLists.txt defines it)"
+#endif
 
 namespace forediff::test_support {
 
@@ -71,6 +77,28 @@ double expect_layer_parity(UnaryModule<T>& module, const SafetensorsFile& file, 
     worst = std::max(worst, e);
   }
   EXPECT_EQ(params, grads_in_file);
+  return worst;
+}
+
+// expect_layer_parity on each case of a golden set: the file <prefix><case>_f32 (or _f64 for double)
+// .safetensors in the golden folder against the module build(case), after check(module, file) has run
+// (`check` may test what the module holds before the load). Prints the set's worst relative error under
+// `what` and returns it.
+template <class T, class Build, class Check>
+double expect_cases_parity(const std::vector<std::string>& cases, const std::string& prefix, Build build,
+                           Check check, double tol, bool floor_at_input_gradient, const std::string& what) {
+  const bool is_float = std::is_same<T, float>::value;
+  double worst = 0;
+  for (const std::string& name : cases) {
+    SCOPED_TRACE(name);
+    const SafetensorsFile file = SafetensorsFile::read(std::string(FOREDIFF_GOLDEN_DIR) + "/" + prefix +
+                                                       name + (is_float ? "_f32" : "_f64") + ".safetensors");
+    auto module = build(name);
+    check(*module, file);
+    worst = std::max(worst, expect_layer_parity(*module, file, tol, floor_at_input_gradient));
+  }
+  std::printf("[ parity ] %s, %s: worst relative error %.3g\n", what.c_str(), is_float ? "float" : "double",
+              worst);
   return worst;
 }
 

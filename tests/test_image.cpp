@@ -173,22 +173,15 @@ TYPED_TEST(ImageParity, LayersMatchTorch) {
       "group_norm_2d",   "adaptive_avg_pool2d_1",     "adaptive_avg_pool2d_2x3",
       "spatial_softmax", "spatial_softmax_learnable", "spatial_softmax_no_kp",
       "center_crop",     "center_crop_ties_even",     "basic_block_down"};
-  double worst = 0;
-  for (const std::string& name : cases) {
-    SCOPED_TRACE(name);
-    const SafetensorsFile file =
-        SafetensorsFile::read(golden("image_" + name + (is_float ? "_f32" : "_f64")));
-    auto module = build_layer<T>(name);
-    // The module's own buffers (spatial softmax grids) must equal robomimic's before the load replaces them.
-    for (auto& [n, b] : module->named_buffers()) {
+  // The module's own buffers (spatial softmax grids) must equal robomimic's before the load replaces them.
+  const auto grids_match = [](UnaryModule<T>& module, const SafetensorsFile& file) {
+    for (auto& [n, b] : module.named_buffers()) {
       if (n != "pos_x" && n != "pos_y") continue;
       EXPECT_EQ(relative_error(*b, file.get<T>("state." + n)), 0.0) << n;
     }
-    worst = std::max(worst,
-                     test_support::expect_layer_parity(*module, file, tol, /*floor_at_input_gradient=*/true));
-  }
-  std::printf("[ parity ] image layers, %s: worst relative error %.3g\n", is_float ? "float" : "double",
-              worst);
+  };
+  test_support::expect_cases_parity<T>(cases, "image_", build_layer<T>, grids_match, tol,
+                                       /*floor_at_input_gradient=*/true, "image layers");
 }
 
 TYPED_TEST(ImageParity, CropAtExplicitOffsetsMatchesTorch) {

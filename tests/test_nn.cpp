@@ -556,15 +556,9 @@ TYPED_TEST(LayerParity, ForwardAndGradientsMatchTorch) {
   const std::vector<std::string> cases{"linear",        "linear_nobias",          "conv1d", "conv1d_dilated",
                                        "conv_transpose1d", "conv_transpose1d_plain", "group_norm", "layer_norm",
                                        "mish",          "relu",                   "silu",   "sequential"};
-  double worst = 0;
-  for (const std::string& name : cases) {
-    SCOPED_TRACE(name);
-    const std::string path =
-        std::string(FOREDIFF_GOLDEN_DIR) + "/nn_" + name + (is_float ? "_f32" : "_f64") + ".safetensors";
-    auto module = build<T>(name);
-    worst = std::max(worst, test_support::expect_layer_parity(*module, SafetensorsFile::read(path), tol));
-  }
-  std::printf("[ parity ] %s: worst relative error %.3g\n", is_float ? "float" : "double", worst);
+  const auto nothing_before_the_load = [](UnaryModule<T>&, const SafetensorsFile&) {};
+  test_support::expect_cases_parity<T>(cases, "nn_", build<T>, nothing_before_the_load, tol,
+                                       /*floor_at_input_gradient=*/false, "layers");
 }
 
 }  // namespace
