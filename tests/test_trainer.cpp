@@ -236,35 +236,69 @@ TEST_F(SingleThread, TrainsOnStoredCloudsAndRecordsBothCloudSizes) {
   EXPECT_FLOAT_EQ(stats.max.data()[0], hi);
 }
 
+TrainerOptions quiet_options() {
+  TrainerOptions o;
+  o.progress = ProgressMode::kNone;
+  return o;
+}
+
+// Trains `j` in `run` with `options` until a SIGINT raised before step `at` (a program's handler sets the
+// flag the trainer polls), which saves a resumable state; returns the interrupted run's result.
+TrainResult interrupt_at(const nlohmann::json& j, const std::string& data, const std::string& run, int64_t at,
+                         TrainerOptions options = quiet_options()) {
+  std::signal(SIGINT, on_sigint);
+  g_sigint_seen = 0;
+  options.interrupt_flag = &g_sigint_seen;
+  options.before_step = [at](int64_t step, DiffusionPolicy<float>&) {
+    if (step == at) std::raise(SIGINT);
+  };
+  const TrainResult r = Trainer(TrainConfig::from_json(j), data, run, options).run();
+  EXPECT_TRUE(r.interrupted);
+  std::signal(SIGINT, SIG_DFL);
+  g_sigint_seen = 0;
+  return r;
+}
+
+// interrupt_at, then the run resumed to its end; returns the resumed run's steps.
+int64_t interrupt_then_resume(const nlohmann::json& j, const std::string& data, const std::string& run,
+                              int64_t at, TrainerOptions options = quiet_options()) {
+  interrupt_at(j, data, run, at, std::move(options));
+  return Trainer(TrainConfig::from_json(j), data, run, quiet_options()).run(true).steps;
+}
+
+// A short run of `steps` steps: a small dataset (4 episodes of 24 frames), batches of 16, the run folder.
+struct ShortRun {
+  std::string data, run;
+  nlohmann::json config;
+};
+ShortRun short_run(const std::string& tag, const std::string& policy, int64_t steps) {
+  ShortRun r{write_dataset(tag + "_data", 4, 24), temp_dir(tag + "_run"), small_config(policy, steps)};
+  r.config["training"]["batch_size"] = 16;
+  return r;
+}
+
+// A short ForeDiffusion run to interrupt and resume: one of its 4 episodes held out for validation.
+ShortRun resumable_run(const std::string& tag, int64_t steps) {
+  ShortRun r = short_run(tag, "foresight", steps);
+  r.config["training"]["val_ratio"] = 0.25;
+  return r;
+}
+
 // N steps straight == N/2 steps, SIGINT, resume, N/2 steps: every tensor of the resume state bitwise.
 TEST_F(SingleThread, ResumeAfterSigintIsBitIdentical) {
-  const std::string data = write_dataset("resume_data", 4, 24);
-  nlohmann::json j = small_config("foresight", 14);
-  j["training"]["batch_size"] = 16;
-  j["training"]["val_ratio"] = 0.25;
+  ShortRun r = resumable_run("resume", 14);
+  nlohmann::json& j = r.config;
   j["training"]["checkpoint_every_epochs"] = 2;
   j["training"]["keep_epoch_checkpoints"] = true;
-  TrainerOptions quiet;
-  quiet.progress = ProgressMode::kNone;
-  const std::string a = temp_dir("run_a"), b = temp_dir("run_b");
-  Trainer straight(TrainConfig::from_json(j), data, a, quiet);
-  const TrainResult ra = straight.run();
+  const std::string& data = r.data;
+  const std::string a = r.run, b = temp_dir("resume_b");
+  const TrainResult ra = Trainer(TrainConfig::from_json(j), data, a, quiet_options()).run();
   EXPECT_EQ(ra.steps, 14);
   EXPECT_FALSE(ra.interrupted);
 
-  // A program's SIGINT handler, as forediff-train installs one, sets the flag the trainer polls.
-  std::signal(SIGINT, on_sigint);
-  TrainerOptions stop = quiet;
-  stop.interrupt_flag = &g_sigint_seen;
-  stop.before_step = [](int64_t step, DiffusionPolicy<float>&) {
-    if (step == 6) std::raise(SIGINT);
-  };
-  const TrainResult rb1 = Trainer(TrainConfig::from_json(j), data, b, stop).run();
-  EXPECT_TRUE(rb1.interrupted);
-  EXPECT_EQ(rb1.steps, 7);  // the step running when the signal came finishes, then the state is saved
-  std::signal(SIGINT, SIG_DFL);
-  const TrainResult rb2 = Trainer(TrainConfig::from_json(j), data, b, quiet).run(/*resume=*/true);
-  EXPECT_EQ(rb2.steps, 14);
+  // The step running when the signal came finishes, then the state is saved.
+  EXPECT_EQ(interrupt_at(j, data, b, 6).steps, 7);
+  EXPECT_EQ(Trainer(TrainConfig::from_json(j), data, b, quiet_options()).run(/*resume=*/true).steps, 14);
 
   expect_same_state_files(a, b);
   // The periodic checkpoints are the same files: the interruption, inside an epoch, kept none of its own.
@@ -283,46 +317,18 @@ TEST_F(SingleThread, ResumeAfterSigintIsBitIdentical) {
   // The checkpoint is the EMA policy and loads as an inference checkpoint.
   const LoadedPolicy<float> loaded = load_policy_checkpoint<float>(a + "/checkpoint.safetensors");
   EXPECT_EQ(loaded.policy->config().policy, PolicyKind::kForeDiffusion);
-  EXPECT_THROW(Trainer(TrainConfig::from_json(j), data, temp_dir("run_c"), quiet).run(true), Error);
-}
-
-TrainerOptions quiet_options() {
-  TrainerOptions o;
-  o.progress = ProgressMode::kNone;
-  return o;
-}
-
-// Trains `j` in `run` with `options` until a SIGINT raised before step `at` (a program's handler sets the
-// flag the trainer polls), which saves a resumable state.
-void interrupt_at(const nlohmann::json& j, const std::string& data, const std::string& run, int64_t at,
-                  TrainerOptions options = quiet_options()) {
-  std::signal(SIGINT, on_sigint);
-  g_sigint_seen = 0;
-  options.interrupt_flag = &g_sigint_seen;
-  options.before_step = [at](int64_t step, DiffusionPolicy<float>&) {
-    if (step == at) std::raise(SIGINT);
-  };
-  EXPECT_TRUE(Trainer(TrainConfig::from_json(j), data, run, options).run().interrupted);
-  std::signal(SIGINT, SIG_DFL);
-  g_sigint_seen = 0;
-}
-
-// interrupt_at, then the run resumed to its end; returns the resumed run's steps.
-int64_t interrupt_then_resume(const nlohmann::json& j, const std::string& data, const std::string& run, int64_t at,
-                              TrainerOptions options = quiet_options()) {
-  interrupt_at(j, data, run, at, std::move(options));
-  return Trainer(TrainConfig::from_json(j), data, run, quiet_options()).run(true).steps;
+  EXPECT_THROW(Trainer(TrainConfig::from_json(j), data, temp_dir("resume_c"), quiet_options()).run(true),
+               Error);
 }
 
 // One process with reduction groups: a run resumed after SIGINT is bit-identical to the straight run, the
 // log records the allreduce's and the step's seconds, and several ranks need the groups.
 TEST_F(SingleThread, ReductionGroupsResumeBitIdenticallyAndAreNeededAcrossRanks) {
-  const std::string data = write_dataset("grouped_data", 4, 24);
-  nlohmann::json j = small_config("foresight", 8);
-  j["training"]["batch_size"] = 16;
-  j["training"]["val_ratio"] = 0.25;
+  ShortRun r = resumable_run("grouped", 8);
+  nlohmann::json& j = r.config;
   j["training"]["reduction_groups"] = 4;
-  const std::string a = temp_dir("grouped_a"), b = temp_dir("grouped_b");
+  const std::string& data = r.data;
+  const std::string a = r.run, b = temp_dir("grouped_b");
   const TrainResult ra = Trainer(TrainConfig::from_json(j), data, a, quiet_options()).run();
   EXPECT_EQ(ra.steps, 8);
   EXPECT_TRUE(std::isfinite(ra.last_loss));
@@ -349,17 +355,6 @@ TEST_F(SingleThread, ReductionGroupsResumeBitIdenticallyAndAreNeededAcrossRanks)
     EXPECT_NE(std::string(e.what()).find("2 processes need training.reduction_groups"), std::string::npos)
         << e.what();
   }
-}
-
-// A short run of `steps` steps: a small dataset (4 episodes of 24 frames), batches of 16, the run folder.
-struct ShortRun {
-  std::string data, run;
-  nlohmann::json config;
-};
-ShortRun short_run(const std::string& tag, const std::string& policy, int64_t steps) {
-  ShortRun r{write_dataset(tag + "_data", 4, 24), temp_dir(tag + "_run"), small_config(policy, steps)};
-  r.config["training"]["batch_size"] = 16;
-  return r;
 }
 
 // The resume file's layout, spelled here independently of train/resume_state.hpp (docs/training.md): a
