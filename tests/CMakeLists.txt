@@ -48,12 +48,15 @@ foreach(src ${FOREDIFF_TEST_SOURCES})
   endif()
   forediff_add_test(${name} ${src})
   if(name MATCHES "^test_(cli_.*|envs)$")
-    # Each depends on the tools its source names ("forediff-<tool>"), so a build of some tests builds
+    # Each depends on the tools its source names ("forediff-<tool>"), and on forediff-demos, -train and
+    # -eval where it runs them through tool_runner.hpp's ToolPipeline, so a build of some tests builds
     # only the tools they run.
     file(READ ${src} test_source)
+    string(FIND "${test_source}" "ToolPipeline" uses_pipeline)
     foreach(tool ${FOREDIFF_TOOL_TARGETS})
       string(FIND "${test_source}" "\"${tool}\"" named)
-      if(named GREATER_EQUAL 0)
+      if(named GREATER_EQUAL 0 OR
+         (uses_pipeline GREATER_EQUAL 0 AND tool MATCHES "^forediff-(demos|train|eval)$"))
         add_dependencies(${name} ${tool})
       endif()
     endforeach()

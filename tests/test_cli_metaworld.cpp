@@ -4,17 +4,10 @@
 // reason, where the tools lack the MetaWorld component or the scene files are absent.
 #include <gtest/gtest.h>
 
-#include <cstdio>
-#include <filesystem>
-#include <fstream>
 #include <string>
-
-#include <nlohmann/json.hpp>
 
 #include "scene_files.hpp"
 #include "tool_runner.hpp"
-
-namespace fs = std::filesystem;
 
 namespace {
 
@@ -22,44 +15,28 @@ using forediff_test::run_with_stderr;
 
 TEST(MetaWorldDemos, StoreReadsLikeDp3Demonstrations) {
   if (!forediff_test::have_metaworld_assets()) GTEST_SKIP() << forediff_test::metaworld_assets_missing();
-  const std::string assets = forediff_test::metaworld_assets_dir();
-  const fs::path dir = fs::temp_directory_path() / ("forediff_cli_metaworld_" + std::to_string(::getpid()));
-  fs::create_directories(dir);
-  const std::string store = (dir / "reach.zarr").string();
-  const auto demos = run_with_stderr(forediff_test::tool_path("forediff-demos") +
-                                     " --task metaworld/reach --episodes 2 "
-                                     "--points 1024 --seed 0 --out " +
-                                     store + " --assets " + assets);
-  if (demos.status == 2 && demos.output.find("needs the MetaWorld component") != std::string::npos) {
-    fs::remove_all(dir);
+  const forediff_test::ToolPipeline tools("cli_metaworld", forediff_test::metaworld_assets_dir());
+  const auto demos = tools.demos("--task metaworld/reach --episodes 2 --points 1024 --seed 0");
+  if (forediff_test::built_without(demos, "MetaWorld"))
     GTEST_SKIP() << "the tools were built without MuJoCo: " << demos.output;
-  }
   ASSERT_EQ(demos.status, 0) << demos.output;
   EXPECT_NE(demos.output.find("\"mean_episode_length\":200"), std::string::npos) << demos.output;
   const auto check =
       run_with_stderr(std::string(FOREDIFF_PYTHON) + " " + FOREDIFF_SOURCE_DIR +
-                      "/tests/reference/check_dp3_demos.py " + store + " 2 1024 200 --frame-records");
+                      "/tests/reference/check_dp3_demos.py " + tools.store() + " 2 1024 200 --frame-records");
   EXPECT_EQ(check.status, 0) << check.output;
 
   // DP3's published setting: a policy trained on the stored 1024-point clouds is evaluated on 512.
-  const std::string config = (dir / "train.json").string(), run_dir = (dir / "run").string();
-  {
-    std::ofstream(config) << R"({"policy": {"policy": "dp3", "horizon": 8, "n_action_steps": 4,
+  const auto train = tools.train(R"({"policy": {"policy": "dp3", "horizon": 8, "n_action_steps": 4,
       "encoder_output_dim": 16, "state_mlp_size": [16], "down_dims": [16, 32], "n_groups": 4, "kernel_size": 3,
       "diffusion_step_embed_dim": 8, "num_inference_steps": 2},
-      "training": {"batch_size": 8, "max_steps": 2, "val_ratio": 0.5, "lr_warmup_steps": 1}})";
-  }
-  const auto train = run_with_stderr(forediff_test::tool_path("forediff-train") + " --config " + config +
-                                     " --data " + store + " --out " + run_dir + " --threads 1");
+      "training": {"batch_size": 8, "max_steps": 2, "val_ratio": 0.5, "lr_warmup_steps": 1}})");
   ASSERT_EQ(train.status, 0) << train.output;
-  const auto eval = run_with_stderr(
-      forediff_test::tool_path("forediff-eval") + " --checkpoint " + run_dir +
-      "/checkpoint.safetensors --task metaworld/reach --episodes 1 --threads 1 --assets " + assets);
+  const auto eval = tools.eval("--task metaworld/reach --episodes 1");
   ASSERT_EQ(eval.status, 0) << eval.output;
-  const auto j = nlohmann::json::parse(eval.output.substr(eval.output.rfind('{')));
+  const auto j = forediff_test::last_json(eval);
   EXPECT_EQ(j["train_num_points"], 1024) << eval.output;
   EXPECT_EQ(j["num_points"], 512) << eval.output;
-  fs::remove_all(dir);
 }
 
 // The image policy on MetaWorld: trained on the demonstrations' data/img (128 x 128, resized by area
@@ -67,43 +44,26 @@ TEST(MetaWorldDemos, StoreReadsLikeDp3Demonstrations) {
 // through the same resize, on the module forward (--weights zoo; the planned path refuses the policy).
 TEST(MetaWorldImagePolicy, TrainsOnRecordedImagesAndEvaluatesInClosedLoop) {
   if (!forediff_test::have_metaworld_assets()) GTEST_SKIP() << forediff_test::metaworld_assets_missing();
-  const std::string assets = forediff_test::metaworld_assets_dir();
-  const fs::path dir =
-      fs::temp_directory_path() / ("forediff_cli_metaworld_image_" + std::to_string(::getpid()));
-  fs::create_directories(dir);
-  const std::string store = (dir / "reach.zarr").string();
-  const auto demos = run_with_stderr(forediff_test::tool_path("forediff-demos") +
-                         " --task metaworld/reach --episodes 2 "
-                         "--points 256 --seed 0 --out " +
-                         store + " --assets " + assets);
-  if (demos.status == 2 && demos.output.find("needs the MetaWorld component") != std::string::npos) {
-    fs::remove_all(dir);
+  const forediff_test::ToolPipeline tools("cli_metaworld_image", forediff_test::metaworld_assets_dir());
+  const auto demos = tools.demos("--task metaworld/reach --episodes 2 --points 256 --seed 0");
+  if (forediff_test::built_without(demos, "MetaWorld"))
     GTEST_SKIP() << "the tools were built without MuJoCo: " << demos.output;
-  }
   ASSERT_EQ(demos.status, 0) << demos.output;
-  const std::string config = (dir / "train.json").string(), run_dir = (dir / "run").string();
-  {
-    std::ofstream(config) << R"({"policy": {"policy": "image", "horizon": 8, "n_action_steps": 4,
+  const auto train = tools.train(R"({"policy": {"policy": "image", "horizon": 8, "n_action_steps": 4,
       "down_dims": [16, 32], "n_groups": 4, "kernel_size": 3, "diffusion_step_embed_dim": 8,
       "noise_scheduler": {"type": "ddim"}, "num_inference_steps": 2,
       "image": {"shape": [3, 40, 40], "crop_shape": [36, 36], "num_kp": 8, "feature_dim": 16}},
-      "training": {"batch_size": 4, "max_steps": 2, "val_ratio": 0.5, "lr_warmup_steps": 1}})";
-  }
-  const auto train = run_with_stderr(forediff_test::tool_path("forediff-train") + " --config " + config +
-                                     " --data " + store + " --out " + run_dir + " --threads 1");
+      "training": {"batch_size": 4, "max_steps": 2, "val_ratio": 0.5, "lr_warmup_steps": 1}})");
   ASSERT_EQ(train.status, 0) << train.output;
-  const std::string eval_cmd =
-      forediff_test::tool_path("forediff-eval") + " --checkpoint " + run_dir +
-      "/checkpoint.safetensors --task metaworld/reach --episodes 1 --threads 1 --assets " + assets;
+  const std::string eval_cmd = tools.eval_command("--task metaworld/reach --episodes 1");
   const auto planned = run_with_stderr(eval_cmd);
   EXPECT_EQ(planned.status, 2) << planned.output;
   EXPECT_NE(planned.output.find("--weights zoo"), std::string::npos) << planned.output;
   const auto eval = run_with_stderr(eval_cmd + " --weights zoo");
   ASSERT_EQ(eval.status, 0) << eval.output;
-  const auto j = nlohmann::json::parse(eval.output.substr(eval.output.rfind('{')));
+  const auto j = forediff_test::last_json(eval);
   EXPECT_EQ(j["episodes"], 1) << eval.output;
   EXPECT_TRUE(j["success_rate"].is_number()) << eval.output;
-  fs::remove_all(dir);
 }
 
 TEST(MetaWorldDemos, UnknownTaskAndBadAssetsAreNamed) {
@@ -115,7 +75,7 @@ TEST(MetaWorldDemos, UnknownTaskAndBadAssetsAreNamed) {
   const auto bad = run_with_stderr(
       tool + " --task metaworld/reach --episodes 1 --out /tmp/x.zarr --assets /nonexistent/assets");
   EXPECT_EQ(bad.status, 2) << bad.output;
-  if (bad.output.find("needs the MetaWorld component") == std::string::npos) {
+  if (!forediff_test::built_without(bad, "MetaWorld")) {
     EXPECT_NE(bad.output.find("/nonexistent/assets"), std::string::npos) << bad.output;
   }
 }
