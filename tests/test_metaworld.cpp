@@ -344,6 +344,40 @@ TEST(MetaWorldEnv, ClipPlanesAndFrameRecordRowsAsDp3) {
   EXPECT_NE(error_of([&] { mw::MetaWorldEnv e("push", bad); }).find("zfar"), std::string::npos);
 }
 
+// clouds = false (an image policy's evaluation): the same frames, bit for bit, and no cloud; the registry
+// passes the option on.
+TEST(MetaWorldEnv, FramesWithoutCloudsAreTheCloudsFrames) {
+  REQUIRE_ASSETS();
+  mw::MetaWorldEnvOptions opt;
+  opt.assets_dir = assets_dir();
+  opt.num_points = 128;
+  mw::MetaWorldEnvOptions frames_only = opt;
+  frames_only.clouds = false;
+  mw::MetaWorldEnv with("reach", opt), without("reach", frames_only);
+  auto ow = with.reset(5), oo = without.reset(5);
+  for (int t = 0; t < 3; ++t) {
+    EXPECT_TRUE(ow.point_cloud.defined());
+    EXPECT_FALSE(oo.point_cloud.defined()) << t;
+    EXPECT_EQ(ow.state.to_vector(), oo.state.to_vector()) << t;
+    const auto rw = with.frame_record(), ro = without.frame_record();
+    ASSERT_TRUE(rw && ro);
+    EXPECT_EQ(rw->image, ro->image) << t;
+    EXPECT_EQ(rw->depth, ro->depth) << t;
+    const auto act = *with.expert_action();
+    ow = with.step(act).observation, oo = without.step(act).observation;
+  }
+  mw::register_metaworld_envs(assets_dir());
+  forediff::EnvOptions eo;
+  eo.num_points = 128;
+  eo.clouds = false;
+  auto env = forediff::make_env("metaworld/reach", eo);
+  EXPECT_FALSE(env->reset(5).point_cloud.defined());
+  mw::MetaWorldEnv reference("reach", opt);
+  reference.reset(5);
+  ASSERT_TRUE(env->frame_record().has_value());
+  EXPECT_EQ(env->frame_record()->image, reference.frame_record()->image);
+}
+
 TEST(MetaWorldEnv, EveryTaskRendersAFiniteCroppedCloud) {
   REQUIRE_ASSETS();
   mw::MetaWorldEnvOptions opt;

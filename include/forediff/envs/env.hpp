@@ -17,7 +17,8 @@
 namespace forediff {
 
 // One observation. point_cloud: [num_points, 6] float (xyz metres in the world frame, rgb 0..255), or
-// undefined when the environment was made with num_points = 0 or cloud rendering is switched off.
+// undefined when the environment was made with num_points = 0 or clouds = false, or cloud rendering is
+// switched off.
 // state: [state_dim] float; for the built-in tasks DP3's MetaWorld agent_pos (9 values).
 struct EnvObservation {
   Tensor<float> point_cloud;
@@ -59,6 +60,10 @@ struct EnvOptions {
   // reach's goal grid follows the reset count) episode i of an evaluation differs from a fresh
   // environment's first; environments whose resets depend only on the seed ignore it.
   int64_t episodes_before = 0;
+  // false: environments that render (num_points > 0) render each observation's frame (frame_record) but
+  // compute no cloud from it, for a policy that observes the camera image only; the frame is the one
+  // the cloud would have come from.
+  bool clouds = true;
 };
 
 // An environment. Deterministic: the same seed and actions give the same observations and rewards.

@@ -253,17 +253,18 @@ EvalResult evaluate_policy(const DiffusionPolicy<T>& policy, const std::string& 
   FOREDIFF_CHECK(o.cloud_channels == 3 || o.cloud_channels == 6,
                  "evaluate_policy: cloud_channels must be 3 or 6, got ", o.cloud_channels);
   const bool clouds = cfg.uses_point_cloud(), images = cfg.uses_images();
-  // The image policy's camera comes with the cloud's render (MetaWorld renders both at once); the
-  // environments give one camera.
+  // The image policy's camera is the cloud's render (the environments give one camera); a policy that
+  // observes no cloud has the frame rendered without one.
   const bool render = clouds || images;
   FOREDIFF_CHECK(!images || cfg.image.keys.size() == 1,
                  "evaluate_policy: the environments render one camera, the policy observes ",
                  cfg.image.keys.size(), " (", cfg.image.key_list(), ")");
   FOREDIFF_CHECK(!images || o.num_points > 0,
-                 "evaluate_policy: the image policy's camera is rendered with the cloud; num_points must be ",
-                 "positive, got ", o.num_points);
+                 "evaluate_policy: the environments render the image policy's camera only with clouds on; ",
+                 "num_points must be positive, got ", o.num_points);
   EnvOptions eo;
   eo.num_points = render ? o.num_points : 0;
+  eo.clouds = clouds;
   eo.noise_std = o.noise_std;
   const int64_t E = o.episodes, To = cfg.n_obs_steps, Ta = cfg.n_action_steps, P = o.num_points,
                 C = o.cloud_channels;

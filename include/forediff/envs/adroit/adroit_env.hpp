@@ -24,6 +24,7 @@ struct AdroitEnvOptions {
   std::string assets_dir;    // empty: $FOREDIFF_ADROIT_ASSETS
   std::string experts_dir;   // empty: resolve_experts_dir's order (read at the first expert_action)
   int64_t num_points = 512;  // 0: no clouds, no renderer (state-only, fast)
+  bool clouds = true;        // false: the render's frame only, no cloud (EnvOptions::clouds)
   Fidelity fidelity = Fidelity::dp3();
   CloudOptions cloud;
 };
@@ -146,7 +147,8 @@ class AdroitEnv : public Env {
     const auto ap = sim_->agent_pos();
     o.state = Tensor<float>({HandEnv::kHandJoints});
     for (int k = 0; k < HandEnv::kHandJoints; ++k) o.state.data()[k] = static_cast<float>(ap[size_t(k)]);
-    if (camera_ && render_)
+    if (camera_ && render_ && !opt_.clouds) frame_ = camera_->render(sim_->scene().data());
+    if (camera_ && render_ && opt_.clouds)
       o.point_cloud = camera_->point_cloud(sim_->scene().data(), opt_.num_points, &frame_);
     return o;
   }
@@ -179,6 +181,7 @@ inline void register_adroit_envs(const std::string& assets_dir = "", const std::
           a.assets_dir = assets_dir;
           a.experts_dir = experts_dir;
           a.num_points = o.num_points;
+          a.clouds = o.clouds;
           a.fidelity = fidelity;
           FOREDIFF_CHECK(o.noise_std == 0, "adroit/", task, ": cloud noise is not supported (noise_std ",
                          o.noise_std, ")");

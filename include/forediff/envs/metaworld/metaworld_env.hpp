@@ -24,6 +24,7 @@ namespace metaworld {
 struct MetaWorldEnvOptions {
   std::string assets_dir;        // empty: $FOREDIFF_METAWORLD_ASSETS
   int64_t num_points = 512;      // 0: no clouds, no renderer (state-only, fast)
+  bool clouds = true;            // false: the render's frame only, no cloud (EnvOptions::clouds)
   double noise_std = 0.0;        // Gaussian noise on cloud xyz, metres (not in DP3)
   int64_t episode_length = 200;  // DP3's MetaWorldEnv
   int64_t episodes_before = 0;   // as EnvOptions::episodes_before (reach's goal grid follows it)
@@ -133,7 +134,8 @@ class MetaWorldEnv : public Env {
     const std::array<double, 9> ap = sim_->agent_pos();
     o.state = Tensor<float>({9});
     for (int k = 0; k < 9; ++k) o.state.data()[k] = static_cast<float>(ap[k]);
-    if (renderer_ && render_) {
+    if (renderer_ && render_ && !opt_.clouds) frame_ = renderer_->render(sim_->scene().data());
+    if (renderer_ && render_ && opt_.clouds) {
       o.point_cloud = renderer_->point_cloud(sim_->scene().data(), opt_.num_points, &frame_);
       if (opt_.noise_std > 0) {
         // Seeded by (seed, step) so a cloud does not depend on which earlier steps rendered.
@@ -172,6 +174,7 @@ inline void register_metaworld_envs(const std::string& assets_dir = "", Fidelity
           MetaWorldEnvOptions m;
           m.assets_dir = assets_dir;
           m.num_points = o.num_points;
+          m.clouds = o.clouds;
           m.noise_std = o.noise_std;
           m.episodes_before = o.episodes_before;
           m.fidelity = fidelity;
