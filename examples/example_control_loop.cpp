@@ -56,18 +56,16 @@ void declare_options(forediff::cli::OptionTable& options, Settings& s) {
                s.check_clouds);
 }
 
-// One recorded frame as a camera frame: views into the store's arrays, rows flipped where the record
-// keeps them bottom-up.
+// One recorded frame as a camera frame: views into the store's arrays, each flipped where the calibration
+// says its record keeps the rows bottom-up.
 forediff::vision::CameraFrame camera_frame(const forediff::CameraCalibration& cal, const float* depth,
                                            const uint8_t* rgb) {
   const int w = cal.intrinsics.width, h = cal.intrinsics.height;
   forediff::vision::CameraFrame f;
   f.depth = forediff::vision::DepthImage::from_float(depth, w, h);
   f.color = forediff::vision::ColorImage::from_rgb(rgb, w, h);
-  if (cal.rows_bottom_up) {
-    f.depth = f.depth.flipped_rows();
-    f.color = f.color.flipped_rows();
-  }
+  if (cal.depth_rows_bottom_up) f.depth = f.depth.flipped_rows();
+  if (cal.image_rows_bottom_up) f.color = f.color.flipped_rows();
   f.intrinsics = cal.intrinsics;
   f.camera_to_world = cal.camera_to_world;
   return f;

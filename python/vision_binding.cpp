@@ -102,7 +102,13 @@ std::array<double, 3> xyz(const py::handle& value, const std::string& what) {
 struct Camera {
   CameraFrame frame;
   py::array depth, color;  // what `frame` views: the caller's arrays where their layout allowed, else copies
-  bool bottom_up = false;
+  bool depth_bottom_up = false, color_bottom_up = false;  // the arrays' row orders
+
+  static const char* order(bool bottom_up) { return bottom_up ? "bottom-up" : "top-down"; }
+  // The arrays' shared row order; None where they differ (a calibration may say so).
+  py::object rows() const {
+    return depth_bottom_up == color_bottom_up ? py::object(py::str(order(depth_bottom_up))) : py::none();
+  }
 };
 
 // The byte step between image rows when `a` ([H, W] or [H, W, 3], items of `item` bytes, pixels of
@@ -224,16 +230,15 @@ bool bottom_up_of(const py::handle& rows) {
   return to_choice(rows, "Camera: rows", {"top-down", "bottom-up"}) == "bottom-up";
 }
 
-// The rest of a Camera once its images are set: calibration, row order, and the frame's checks.
+// The rest of a Camera once its images are set: calibration, the arrays' row orders, and the frame's
+// checks.
 void finish(Camera& c, const vision::PinholeIntrinsics& k, const vision::RigidTransform& pose,
-            bool bottom_up) {
+            bool depth_bottom_up, bool color_bottom_up) {
   c.frame.intrinsics = k;
   c.frame.camera_to_world = pose;
-  c.bottom_up = bottom_up;
-  if (bottom_up) {
-    c.frame.depth = c.frame.depth.flipped_rows();
-    if (c.frame.has_color()) c.frame.color = c.frame.color.flipped_rows();
-  }
+  c.depth_bottom_up = depth_bottom_up, c.color_bottom_up = color_bottom_up;
+  if (depth_bottom_up) c.frame.depth = c.frame.depth.flipped_rows();
+  if (color_bottom_up && c.frame.has_color()) c.frame.color = c.frame.color.flipped_rows();
   c.frame.check("Camera");
 }
 
@@ -251,7 +256,8 @@ std::unique_ptr<Camera> make_camera(const py::object& depth, const py::object& i
   set_depth(*c, depth, depth_scale_of(depth_scale));
   set_color(*c, color);
   const vision::PinholeIntrinsics k = intrinsics_of(intrinsics, c->frame.depth.width, c->frame.depth.height);
-  finish(*c, k, pose_of(camera_to_world), bottom_up_of(rows));
+  const bool bottom_up = bottom_up_of(rows);
+  finish(*c, k, pose_of(camera_to_world), bottom_up, bottom_up);
   return c;
 }
 
@@ -282,7 +288,7 @@ std::unique_ptr<Camera> camera_from_calibration(const py::object& depth, const p
   auto c = std::make_unique<Camera>();
   set_depth(*c, depth, depth_scale_of(depth_scale));
   set_color(*c, color);
-  finish(*c, cal.intrinsics, cal.camera_to_world, cal.rows_bottom_up);
+  finish(*c, cal.intrinsics, cal.camera_to_world, cal.depth_rows_bottom_up, cal.image_rows_bottom_up);
   return c;
 }
 
@@ -368,7 +374,7 @@ camera_to_world: the camera's pose, a 4x4 matrix taking optical-frame points (x 
 color: optional uint8 [H, W, 3] RGB image registered to the depth image.
 depth_scale: metres per unit of a uint16 depth image (ignored for float depth).
 rows: "top-down" (row 0 is the image's top) or "bottom-up" (the arrays hold the rows in reverse order,
-      as OpenGL readouts and DP3's recorded data/depth do).
+      as OpenGL readouts and DP3's recorded MetaWorld data/depth do).
 
 uint16 / float32 depth and uint8 colour arrays whose pixels are packed are read in place (no copy), also
 through views with strided or reversed rows: the Camera keeps a reference to them, and writing to them
@@ -499,8 +505,10 @@ void bind_vision(py::module_& m) {
                   R"(A Camera from a recorded frame and the calibration forediff-demos writes.
 
 calibration: a demonstration store's "camera" attribute (a dict, or its JSON text): width, height, fx, fy,
-             cx, cy, camera_to_world (16 numbers, row-major), rows ("bottom-up" or "top-down"), crop_min,
-             crop_max. The crop box is the pipeline's to use: CloudPipeline(crop_min=..., crop_max=...).
+             cx, cy, camera_to_world (16 numbers, row-major), image_rows and depth_rows (each "bottom-up" or
+             "top-down": the row order of color and of depth; a store written before they were per array
+             has one "rows" for both), crop_min, crop_max. The crop box is the pipeline's to use:
+             CloudPipeline(crop_min=..., crop_max=...).
 depth, color: as Camera takes them (color may be None); depth_scale for uint16 depth.)")
       .def_property_readonly(
           "depth", [](const Camera& c) { return c.depth; },
@@ -527,7 +535,15 @@ depth, color: as Camera takes them (color may be None); depth_scale for uint16 d
       .def_property_readonly(
           "camera_to_world", [](const Camera& c) { return pose_matrix(c.frame.camera_to_world); },
           "The pose as a new 4x4 float64 array.")
-      .def_property_readonly("rows", [](const Camera& c) { return c.bottom_up ? "bottom-up" : "top-down"; })
+      .def_property_readonly("rows", &Camera::rows,
+                             "The arrays' row order, \"bottom-up\" or \"top-down\"; None where depth and "
+                             "color differ (see depth_rows, color_rows).")
+      .def_property_readonly(
+          "depth_rows", [](const Camera& c) { return Camera::order(c.depth_bottom_up); },
+          "The depth array's row order.")
+      .def_property_readonly(
+          "color_rows", [](const Camera& c) { return Camera::order(c.color_bottom_up); },
+          "The colour array's row order (as given, also without colour).")
       .def_property_readonly(
           "depth_scale",
           [](const Camera& c) -> std::optional<double> {
@@ -539,8 +555,8 @@ depth, color: as Camera takes them (color may be None); depth_scale for uint16 d
         return "forediff.Camera(" + std::to_string(c.frame.depth.width) + "x" +
                std::to_string(c.frame.depth.height) + ", depth " +
                (c.frame.depth.encoding == vision::DepthEncoding::kUint16 ? "uint16" : "float32") +
-               (c.frame.has_color() ? ", color" : "") + ", rows='" +
-               (c.bottom_up ? "bottom-up" : "top-down") + "')";
+               (c.frame.has_color() ? ", color" : "") + ", depth rows '" + Camera::order(c.depth_bottom_up) +
+               "', color rows '" + Camera::order(c.color_bottom_up) + "')";
       });
 
   py::class_<Pipeline>(m, "CloudPipeline", kPipelineDoc)

@@ -288,6 +288,37 @@ TEST(AdroitEnv, CloudsHave512FinitePointsInsideTheCropBox) {
   }
 }
 
+// DP3's Adroit store keeps data/img bottom-up (its unflipped render) and data/depth top-down (its cloud
+// generator's flipped depth): the frame record follows, and the calibration states each order. Without
+// clouds the same frame comes without a cloud.
+TEST(AdroitEnv, FrameRecordRowsAsDp3) {
+  REQUIRE_ASSETS();
+  ad::AdroitEnvOptions o;
+  o.assets_dir = assets_dir();
+  ad::AdroitEnv env("hammer", o);
+  env.reset(3);
+  const forediff::mujoco::Frame& f = env.last_frame();
+  const forediff::FrameRecord r = *env.frame_record();
+  ASSERT_EQ(r.depth.size(), f.depth.size());
+  EXPECT_EQ(r.depth, f.depth);  // top-down, as rendered
+  const int64_t h = f.height, w = f.width;
+  for (int64_t i = 0; i < h; ++i)
+    for (int64_t j = 0; j < w * 3; ++j) ASSERT_EQ(r.image[i * w * 3 + j], f.rgb[(h - 1 - i) * w * 3 + j]);
+  const forediff::CameraCalibration c = *env.camera_calibration();
+  EXPECT_TRUE(c.image_rows_bottom_up);
+  EXPECT_FALSE(c.depth_rows_bottom_up);
+  const nlohmann::json j = forediff::to_json(c);
+  EXPECT_EQ(j.at("image_rows"), "bottom-up");
+  EXPECT_EQ(j.at("depth_rows"), "top-down");
+
+  ad::AdroitEnvOptions frames_only = o;
+  frames_only.clouds = false;
+  ad::AdroitEnv without("hammer", frames_only);
+  EXPECT_FALSE(without.reset(3).point_cloud.defined());
+  EXPECT_EQ(without.frame_record()->depth, r.depth);
+  EXPECT_EQ(without.frame_record()->image, r.image);
+}
+
 TEST(AdroitEnv, RegistryHook) {
   REQUIRE_ASSETS();
   ad::register_adroit_envs(assets_dir());

@@ -12,6 +12,7 @@
 
 #include "error_text.hpp"
 #include "forediff/core/threading.hpp"
+#include "forediff/envs/camera_calibration.hpp"
 #include "forediff/vision/cloud_pipeline.hpp"
 
 namespace forediff {
@@ -334,6 +335,39 @@ TEST(CloudPipeline, OpenGLCameraPosesConvert) {
         RigidTransform::from_matrix({1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 1, 1});
       },
       {"last row"});
+}
+
+// A store's "camera" attribute states each recorded array's row order (DP3's Adroit store keeps its image
+// bottom-up and its depth top-down); one written before that has a single "rows" for both.
+TEST(CameraCalibration, RowOrdersArePerArrayAndAnOlderSingleOrderReadsForBoth) {
+  CameraCalibration c;
+  c.intrinsics = PinholeIntrinsics::from_fovy(84, 84, 45);
+  c.image_rows_bottom_up = true;
+  c.depth_rows_bottom_up = false;
+  c.crop_max = {1, 1, 1};
+  const nlohmann::json j = to_json(c);
+  EXPECT_EQ(j.at("image_rows"), "bottom-up");
+  EXPECT_EQ(j.at("depth_rows"), "top-down");
+  EXPECT_FALSE(j.contains("rows"));
+  const CameraCalibration back = camera_calibration_from_json(j, "store");
+  EXPECT_TRUE(back.image_rows_bottom_up);
+  EXPECT_FALSE(back.depth_rows_bottom_up);
+
+  nlohmann::json older = j;
+  older.erase("image_rows"), older.erase("depth_rows");
+  older["rows"] = "bottom-up";
+  const CameraCalibration o = camera_calibration_from_json(older, "store");
+  EXPECT_TRUE(o.image_rows_bottom_up && o.depth_rows_bottom_up);
+
+  nlohmann::json half = j;
+  half.erase("depth_rows");
+  expect_error([&] { camera_calibration_from_json(half, "store"); }, {"store", "has no 'depth_rows'"});
+  older.erase("rows");
+  expect_error([&] { camera_calibration_from_json(older, "store"); }, {"has no 'rows'", "'image_rows'"});
+  nlohmann::json bad = j;
+  bad["depth_rows"] = "up";
+  expect_error([&] { camera_calibration_from_json(bad, "store"); },
+               {"'depth_rows' must be \"bottom-up\" or \"top-down\""});
 }
 
 TEST(FarthestPointSampler, MatchesTheSequentialDefinitionOnLargeCloudsWithTies) {

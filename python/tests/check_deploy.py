@@ -202,6 +202,15 @@ class CameraClouds(unittest.TestCase):
             self.assertTrue(np.array_equal(camera.camera_to_world, camera_to_world))
             assert_bitwise_equal(self, pipeline.run(camera), expected, "from_calibration")
         self.assertFalse(forediff.Camera.from_calibration(depth, None, calibration).has_color)
+        # Row orders per array (DP3's Adroit store: colour bottom-up, depth top-down).
+        mixed = {k: v for k, v in calibration.items() if k != "rows"}
+        mixed.update(image_rows="bottom-up", depth_rows="top-down")
+        camera = forediff.Camera.from_calibration(depth[::-1].copy(), color, mixed)
+        self.assertEqual((camera.rows, camera.depth_rows, camera.color_rows), (None, "top-down", "bottom-up"))
+        assert_bitwise_equal(self, pipeline.run(camera), expected, "per-array rows")
+        with self.assertRaises(forediff.Error) as caught:
+            forediff.Camera.from_calibration(depth, color, {k: v for k, v in mixed.items() if k != "depth_rows"})
+        self.assertIn("no 'depth_rows'", str(caught.exception))
 
     def test_intrinsics_as_a_dict(self):
         depth = random_depth(12)

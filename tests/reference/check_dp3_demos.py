@@ -5,7 +5,14 @@ Exits non-zero with a message on any difference (layout, dtypes, chunks, compres
 values). With --frame-records the store must also hold DP3's data/img (uint8, 128x128x3), data/depth
 (float32, metres) and data/full_state (float32, 39 values). --adroit checks DP3's Adroit layout instead:
 state 24, action ACTION_DIM (each in [-1, 1], the clipped action), and with --frame-records 84x84
-images and depth and no full_state."""
+images and depth and no full_state.
+
+With --frame-records the store's "camera" attribute must state each array's row order as DP3 stores it
+(MetaWorld: data/img and data/depth bottom-up; Adroit: data/img bottom-up, data/depth top-down), and the
+recorded frames must give the recorded clouds: the first and last frames' depth, read in the row order
+the attribute states and back-projected with its intrinsics and pose into its crop box, holds every
+recorded point (within 0.1 mm) with the colour of the pixel data/img has there, and as many points as
+the cloud keeps."""
 import sys
 
 import numpy as np
@@ -68,6 +75,38 @@ if frame_records:
         # The agent_pos is read off the full state: hand xyz = full_state[0:3].
         if not np.allclose(rb["data/full_state"][:, :3], rb["data/state"][:, :3], atol=1e-5):
             fail("data/full_state[:, :3] differs from the hand position in data/state")
+if frame_records:
+    cam = root.attrs.get("camera")
+    if cam is None:
+        fail("the store has no 'camera' attribute")
+    want_rows = {"image_rows": "bottom-up", "depth_rows": "top-down" if adroit_action else "bottom-up"}
+    for key, want in want_rows.items():
+        if cam.get(key) != want:
+            fail(f"camera attribute '{key}' is {cam.get(key)!r}, DP3 stores {want}")
+    M = np.array(cam["camera_to_world"], dtype=np.float64).reshape(4, 4)
+    lo, hi = np.array(cam["crop_min"]), np.array(cam["crop_max"])
+    cloud = rb["data/point_cloud"]
+    for t in (0, len(depth) - 1):
+        d = depth[t][::-1] if cam["depth_rows"] == "bottom-up" else depth[t]
+        rgb = img[t][::-1] if cam["image_rows"] == "bottom-up" else img[t]
+        v, u = np.mgrid[0:d.shape[0], 0:d.shape[1]]
+        z = d.astype(np.float64)
+        opt = np.stack([(u - cam["cx"]) / cam["fx"] * z, (v - cam["cy"]) / cam["fy"] * z, z], -1).reshape(-1, 3)
+        world = opt @ M[:3, :3].T + M[:3, 3]
+        keep = (z.reshape(-1) > 0) & np.all((world > lo) & (world < hi), axis=1)
+        pts, cols = world[keep], rgb.reshape(-1, 3)[keep].astype(np.float64)
+        rec = cloud[t].astype(np.float64)
+        rec = rec[np.any(rec != 0, axis=1)]
+        if len(rec) != min(points, len(pts)):
+            fail(f"frame {t}: the cloud keeps {len(rec)} points, its depth gives {len(pts)} inside the crop box")
+        sq = (rec[:, :3] ** 2).sum(1)[:, None] + (pts ** 2).sum(1)[None, :] - 2 * rec[:, :3] @ pts.T
+        near = sq.argmin(axis=1)
+        worst = np.sqrt(max(sq[np.arange(len(rec)), near].max(), 0)) if len(rec) else 0
+        if worst > 1e-4:
+            fail(f"frame {t}: recorded points lie up to {worst} m from the depth's back-projection in the "
+                 "attribute's row order")
+        if not np.array_equal(rec[:, 3:], cols[near]):
+            fail(f"frame {t}: recorded point colours differ from data/img in the attribute's row order")
 ends = rb["meta/episode_ends"][:]
 if list(ends) != [length * (i + 1) for i in range(episodes)]:
     fail(f"episode_ends {list(ends)}, expected every {length} frames")

@@ -115,28 +115,27 @@ class AdroitEnv : public Env {
     CameraCalibration c;
     c.intrinsics = camera_->intrinsics();
     c.camera_to_world = camera_->pose();
-    c.rows_bottom_up = true;
+    c.image_rows_bottom_up = true;   // DP3's unflipped render
+    c.depth_rows_bottom_up = false;  // DP3's cloud generator's flipped depth
     c.crop_min = camera_->crop_min(), c.crop_max = camera_->crop_max();
     return c;
   }
 
-  // DP3's data/img and data/depth for the current observation, from the cloud's own render, both in
-  // bottom-up rows as mujoco-py returns them (the order camera_calibration() states). That is DP3's
-  // order for the image (its unflipped render); DP3 records its cloud generator's top-down depth
+  // DP3's data/img and data/depth for the current observation, from the cloud's own render, in DP3's
+  // row orders (the ones camera_calibration() states): the image bottom-up as mujoco-py returns it (DP3
+  // records its unflipped render), the depth top-down as DP3's cloud generator leaves it after its flip
   // (docs/adroit.md).
   std::optional<FrameRecord> frame_record() const override {
     if (frame_.depth.empty() || !render_) return std::nullopt;
     FrameRecord r;
     r.height = frame_.height, r.width = frame_.width;
     r.image.resize(frame_.rgb.size());
-    r.depth.resize(frame_.depth.size());
+    r.depth = frame_.depth;
     const size_t w = size_t(frame_.width);
     for (int64_t i = 0; i < frame_.height; ++i) {
       const size_t src = size_t(frame_.height - 1 - i), dst = size_t(i);
       std::copy_n(frame_.rgb.begin() + std::ptrdiff_t(src * w * 3), w * 3,
                   r.image.begin() + std::ptrdiff_t(dst * w * 3));
-      std::copy_n(frame_.depth.begin() + std::ptrdiff_t(src * w), w,
-                  r.depth.begin() + std::ptrdiff_t(dst * w));
     }
     return r;
   }

@@ -97,13 +97,13 @@ class MetaWorldEnv : public Env {
   // generator flips the readout, the wrapper flips that back), so both are bottom-up; both come from the
   // cloud's own render (DP3 renders the colour image a second time, with MuJoCo's shadows and
   // reflections on: its pixels can differ slightly, its depth cannot). Without clouds: full_state only.
-  // corner2 as the renderer uses it; the records' rows are bottom-up (frame_record below).
+  // corner2 as the renderer uses it; both records' rows are bottom-up (frame_record below).
   std::optional<CameraCalibration> camera_calibration() const override {
     if (!renderer_) return std::nullopt;
     CameraCalibration c;
     c.intrinsics = renderer_->intrinsics();
     c.camera_to_world = Renderer::camera_pose();
-    c.rows_bottom_up = true;
+    c.image_rows_bottom_up = c.depth_rows_bottom_up = true;
     c.crop_min = opt_.cloud.crop_min, c.crop_max = opt_.cloud.crop_max;
     return c;
   }
