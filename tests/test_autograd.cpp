@@ -1,9 +1,10 @@
 // Tests for reverse-mode autograd: a finite-difference gradcheck (double) of every differentiable op in
 // autograd/functions.hpp, on broadcast and non-contiguous inputs; gradient accumulation, zero_grad,
-// detach, NoGradGuard (thread-local), retain_graph, graph release; gradients at non-smooth points and
-// of a composite graph against torch autograd (tests/reference/gen_ops.py).
+// detach, NoGradGuard (thread-local), retain_graph, graph release, gradient-complete hooks; gradients at
+// non-smooth points and of a composite graph against torch autograd (tests/reference/gen_ops.py).
 #include <gtest/gtest.h>
 
+#include <algorithm>
 #include <cmath>
 #include <functional>
 #include <memory>
@@ -521,6 +522,88 @@ TEST(Autograd, GraphIsReleasedAfterBackward) {
   V m = fd::exp(x);
   fd::sum(m).backward();
   EXPECT_FALSE(m.grad().defined());
+}
+
+// Gradient-complete hooks: each hooked leaf the pass reaches is called once, after its last
+// contribution (its gradient then equals the final one bit for bit, also for a leaf used at two depths
+// and twice by one op), in the order the pass finishes the leaves, the same on every run.
+TEST(Autograd, GradCompleteHooksFireOnceWithTheFinalGradientInPassOrder) {
+  const V x = leaf({4, 3}, 11);
+  V w1 = leaf({3, 5}, 12), w2 = leaf({5, 2}, 13), a = leaf({3, 5}, 14), unused = leaf({2}, 15);
+  V fixed(TD::ones({4, 2}), false);
+  struct Call {
+    std::string name;
+    TD grad;
+  };
+  std::vector<Call> calls;
+  const std::vector<std::pair<std::string, V*>> hooked{
+      {"w1", &w1}, {"w2", &w2}, {"a", &a}, {"unused", &unused}, {"fixed", &fixed}};
+  for (const auto& [name, v] : hooked) {
+    v->set_grad_complete_hook([&calls, name = name](const TD& g) {
+      calls.push_back({name, g.defined() ? g.clone() : TD()});
+    });
+  }
+  // a feeds the first layer beside w1 and, later in the pass, the loss directly (twice to one mul).
+  const auto loss = [&] {
+    const V h = fd::tanh(fd::matmul(x, fd::add(w1, a)));
+    return fd::add(fd::sum(fd::mul(fd::matmul(h, w2), fixed)), fd::sum(fd::mul(a, a)));
+  };
+  loss().backward();
+  const std::vector<std::string> first_order = [&] {
+    std::vector<std::string> names;
+    for (const Call& c : calls) names.push_back(c.name);
+    return names;
+  }();
+  // The loss's own term finishes nothing; w2's matmul comes before the first layer's add of w1 and a.
+  EXPECT_EQ(first_order, (std::vector<std::string>{"w2", "w1", "a"}));
+  for (const Call& c : calls) {
+    const V& v =
+        *std::find_if(hooked.begin(), hooked.end(), [&](const auto& h) { return h.first == c.name; })->second;
+    ASSERT_TRUE(c.grad.defined()) << c.name;
+    EXPECT_EQ(c.grad.to_vector(), v.grad().to_vector()) << c.name << ": called before its final gradient";
+  }
+  // A second pass accumulates; each leaf is called again, once, with the sum, in the same order.
+  const std::vector<double> once = a.grad().to_vector();
+  calls.clear();
+  loss().backward();
+  ASSERT_EQ(calls.size(), 3u);
+  for (size_t i = 0; i < 3; ++i) EXPECT_EQ(calls[i].name, first_order[i]);
+  for (size_t k = 0; k < once.size(); ++k) EXPECT_EQ(calls[2].grad.data()[k], a.grad().data()[k]);
+  // Removed hooks are not called; a hooked leaf as the root is called with its seed.
+  for (const auto& [name, v] : hooked) v->set_grad_complete_hook(nullptr);
+  calls.clear();
+  loss().backward();
+  EXPECT_TRUE(calls.empty());
+  unused.set_grad_complete_hook([&calls](const TD& g) { calls.push_back({"root", g.clone()}); });
+  unused.backward(TD::from_vector({2}, {5.0, 6.0}));
+  ASSERT_EQ(calls.size(), 1u);
+  EXPECT_EQ(calls[0].grad.to_vector(), (std::vector<double>{5.0, 6.0}));
+  // Only leaves have a final gradient.
+  const V r = fd::exp(x);
+  expect_error([&] { V(r).set_grad_complete_hook([](const TD&) {}); }, {"set_grad_complete_hook", "exp"});
+}
+
+// A pass with hooked inputs computes the same gradients: finite differences agree, and the gradients
+// match those of the pass without hooks bit for bit.
+TEST(Autograd, GradCompleteHooksLeaveGradientsUnchanged) {
+  // in[1] at two depths, in[2] broadcast.
+  const auto f = [](const Vs& in) {
+    const V h = fd::mish(fd::add(fd::matmul(in[0], in[1]), in[2]));
+    return fd::add(fd::matmul(h, in[3]), fd::sum(fd::mul(in[1], in[1])));
+  };
+  Vs inputs{leaf({3, 4}, 21), leaf({4, 2}, 22), leaf({1, 2}, 23), leaf({2, 3}, 24)};
+  Vs plain;
+  for (const V& in : inputs) plain.push_back(V(in.value().clone(), true));
+  int calls = 0;
+  for (V& in : inputs) in.set_grad_complete_hook([&calls](const TD&) { ++calls; });
+  check("hooked", f, inputs);
+  EXPECT_GT(calls, 0);
+  for (V& in : inputs) in.zero_grad();
+  const TD cotangent = TD::full({3, 3}, 0.25);
+  f(inputs).backward(cotangent);
+  f(plain).backward(cotangent);
+  for (size_t i = 0; i < inputs.size(); ++i)
+    EXPECT_EQ(inputs[i].grad().to_vector(), plain[i].grad().to_vector()) << "input " << i;
 }
 
 TEST(Autograd, MatmulNeedsMatrices) {

@@ -2,12 +2,15 @@
 // A Variable is shared data (value, grad, requires_grad) plus, for op results, the inputs and a
 // backward closure. backward() walks the records in reverse topological order and frees them as it
 // goes (unless the graph is retained). Broadcasting is undone in one place: accumulate_grad reduces
-// every incoming gradient to the variable's shape.
+// every incoming gradient to the variable's shape. A leaf may carry a hook that backward() calls once
+// per pass as soon as the leaf's gradient is final (data-parallel training starts summing a parameter's
+// gradient over the processes while the rest of the pass still runs).
 #pragma once
 
 #include <functional>
 #include <memory>
 #include <string>
+#include <unordered_map>
 #include <unordered_set>
 #include <utility>
 #include <vector>
@@ -65,6 +68,11 @@ class GradientSink {
 template <class T>
 using BackwardFn = std::function<void(const Tensor<T>& grad_output, GradientSink<T>& sink)>;
 
+// Called with a leaf's gradient (undefined when the pass gave it none) once no later step of the pass can
+// add to it.
+template <class T>
+using GradCompleteHook = std::function<void(const Tensor<T>& grad)>;
+
 template <class T>
 struct VariableNode {
   Tensor<T> value;
@@ -74,6 +82,7 @@ struct VariableNode {
   BackwardFn<T> backward;                                // empty for leaves
   const char* op = "leaf";
   bool is_result = false;  // produced by an op (not a leaf), even after its record is released
+  GradCompleteHook<T> grad_complete_hook;  // leaves only; empty unless set
 
   bool is_leaf() const { return !is_result; }
 
@@ -108,6 +117,28 @@ template <class T>
 void GradientSink<T>::add(size_t input, Tensor<T>&& g) {
   if (needs(input)) node_.inputs[input]->accumulate_grad(std::move(g));
 }
+
+namespace detail {
+// For backward's nodes in topological order (inputs first): per node, the hooked leaves among its inputs
+// that no node processed after it (earlier in `order`) consumes, each once, in input order.
+template <class T>
+std::vector<std::vector<VariableNode<T>*>> leaves_finished_by(
+    const std::vector<std::shared_ptr<VariableNode<T>>>& order) {
+  std::unordered_map<VariableNode<T>*, size_t> last_consumer;  // the lowest index: backward runs downwards
+  for (size_t i = 0; i < order.size(); ++i)
+    for (const auto& in : order[i]->inputs)
+      if (in->is_leaf() && in->requires_grad && in->grad_complete_hook) last_consumer.emplace(in.get(), i);
+  std::vector<std::vector<VariableNode<T>*>> finished(order.size());
+  for (size_t i = 0; i < order.size(); ++i)
+    for (const auto& in : order[i]->inputs) {
+      auto it = last_consumer.find(in.get());
+      if (it == last_consumer.end() || it->second != i) continue;
+      finished[i].push_back(in.get());
+      last_consumer.erase(it);  // a leaf that is the node's input twice is called once
+    }
+  return finished;
+}
+}  // namespace detail
 
 template <class T>
 class Variable {
@@ -156,6 +187,16 @@ class Variable {
     return *this;
   }
   void zero_grad() { node_->grad = Tensor<T>(); }
+  // Sets (or, with an empty function, removes) the hook backward() calls once per pass that reaches this
+  // leaf, right after the pass's last contribution to its gradient: hooked leaves are called in the
+  // order the pass finishes them (the same for the same graph), several finished by one op in that op's
+  // input order, and a leaf the pass does not reach is not called.
+  Variable& set_grad_complete_hook(GradCompleteHook<T> hook) {
+    FOREDIFF_CHECK(node_->is_leaf(), "set_grad_complete_hook: only leaf variables have a final gradient "
+                   "(this is the result of ", node_->op, ")");
+    node_->grad_complete_hook = std::move(hook);
+    return *this;
+  }
   // The same value, cut from the graph.
   Variable detach() const { return Variable(node_->value, false); }
 
@@ -191,10 +232,13 @@ void Variable<T>::backward(const Tensor<T>& cotangent, bool retain_graph) const 
   std::unordered_set<VariableNode<T>*> visited;
   std::vector<std::pair<std::shared_ptr<VariableNode<T>>, size_t>> stack{{node_, 0}};
   visited.insert(node_.get());
+  bool hooked_leaves = false;
   while (!stack.empty()) {
     auto& [n, next] = stack.back();
     if (next < n->inputs.size()) {
       std::shared_ptr<VariableNode<T>> child = n->inputs[next++];
+      if (child->is_leaf())
+        hooked_leaves = hooked_leaves || (child->requires_grad && child->grad_complete_hook);
       if (child->requires_grad && !child->is_leaf() && visited.insert(child.get()).second) {
         FOREDIFF_CHECK(child->backward, "backward: the graph through '", child->op, "' was already freed by an "
                        "earlier backward; pass retain_graph = true to the first call to go through it twice");
@@ -205,16 +249,24 @@ void Variable<T>::backward(const Tensor<T>& cotangent, bool retain_graph) const 
       stack.pop_back();
     }
   }
+  // With hooked leaves: finished[i], the hooked leaves whose last consumer is order[i].
+  const std::vector<std::vector<VariableNode<T>*>> finished =
+      hooked_leaves ? detail::leaves_finished_by(order) : std::vector<std::vector<VariableNode<T>*>>();
   // The root is not a leaf's gradient: clear what an earlier retained pass may have left.
   if (!node_->is_leaf()) node_->grad = Tensor<T>();
   node_->accumulate_grad(std::move(seed));
-  for (auto it = order.rbegin(); it != order.rend(); ++it) {
-    VariableNode<T>* n = it->get();
-    if (n->is_leaf()) continue;  // a leaf root: its grad is the seed
+  for (size_t i = order.size(); i-- > 0;) {
+    VariableNode<T>* n = order[i].get();
+    if (n->is_leaf()) {  // a leaf root: its grad is the seed
+      if (n->grad_complete_hook) n->grad_complete_hook(n->grad);
+      continue;
+    }
     if (n->grad.defined()) {
       GradientSink<T> sink(*n);
       n->backward(n->grad, sink);
     }
+    if (hooked_leaves)
+      for (VariableNode<T>* leaf : finished[i]) leaf->grad_complete_hook(leaf->grad);
     n->grad = Tensor<T>();  // intermediate gradients are not kept
     if (!retain_graph) {
       n->backward = nullptr;
