@@ -1,8 +1,8 @@
 // MpiCommunicator under mpirun (any power-of-two rank count): allreduce_sum gives every rank the same
 // bits, those of the balanced tree over the ranks formed in one process, for buffers shorter than the
-// rank count, of odd lengths and longer than one bucket; broadcast and any agree on every rank; and the
-// grouped reduction of train/gradient_reduction.hpp, split over the ranks, equals the single-process
-// sum of all groups bitwise.
+// rank count, of odd lengths and longer than one bucket, and when started in the background; broadcast
+// and any agree on every rank; and the grouped reduction of train/gradient_reduction.hpp, split over the
+// ranks, equals the single-process sum of all groups bitwise.
 #include <gtest/gtest.h>
 
 #include <cmath>
@@ -57,6 +57,34 @@ TEST(MpiCommunicator, SmallBucketsGiveTheSameBits) {
   small.allreduce_sum(a.data(), a.size());
   g_comm->allreduce_sum(b.data(), b.size());
   EXPECT_TRUE(same_bits(a, b));
+}
+
+// Sums started together (in buckets of seven, more butterflies than their tag slots), moved on by
+// progress() and waited for in order, give the fixed tree's bits.
+TEST(MpiCommunicator, StartedSumsAreTheFixedTree) {
+  MpiCommunicator small(nullptr, nullptr, 7 * sizeof(double));
+  const int k = g_comm->size();
+  const size_t sums = 100;
+  std::vector<std::vector<double>> expected(sums);
+  for (size_t i = 0; i < sums; ++i) {
+    std::vector<std::vector<double>> all;
+    for (int r = 0; r < k; ++r) all.push_back(values_of(r * 1000 + static_cast<int64_t>(i), 1 + i % 40));
+    for (size_t e = 0; e < all[0].size(); ++e) expected[i].push_back(tree_sum(all, 0, all.size(), e));
+  }
+  for (MpiCommunicator* comm : {&small, g_comm}) {
+    std::vector<std::vector<double>> mine;
+    mine.reserve(sums);  // the buffers stay where their sums were started
+    std::vector<Communicator::Request> requests;
+    for (size_t i = 0; i < sums; ++i) {
+      mine.push_back(values_of(g_comm->rank() * 1000 + static_cast<int64_t>(i), 1 + i % 40));
+      requests.push_back(comm->start_allreduce_sum(mine.back().data(), mine.back().size()));
+      if (i % 3 == 0) comm->progress();
+    }
+    for (Communicator::Request r : requests) comm->wait(r);
+    for (size_t i = 0; i < sums; ++i) EXPECT_TRUE(same_bits(mine[i], expected[i])) << "sum " << i;
+  }
+  std::vector<double> empty;
+  g_comm->wait(g_comm->start_allreduce_sum(empty.data(), 0));
 }
 
 TEST(MpiCommunicator, BroadcastAndAnyAgree) {

@@ -1,5 +1,6 @@
 // The communicator data-parallel training runs on: the ranks of a job (rank, size), broadcast of bytes
-// from one rank, the sum of one contiguous buffer of doubles over the ranks, a logical OR, a barrier.
+// from one rank, the sum of one contiguous buffer of doubles over the ranks (at once, or started and
+// waited for so that it runs beside other work), a logical OR, a barrier.
 // The library holds the interface and the single-process implementation; the MPI one is its own header
 // (train/mpi_communicator.hpp), so that only a program that includes it links MPI.
 #pragma once
@@ -27,6 +28,19 @@ class Communicator {
   // the result is bitwise the same on every rank and is the same tree's sum however the ranks' buffers
   // were formed. size() is a power of two.
   virtual void allreduce_sum(double* data, size_t count) = 0;
+
+  // allreduce_sum in the background: starts the same sum (the same bits) and returns its request, to be
+  // passed to wait(); data[0, count) must be left alone until then. Every rank starts the same sums in
+  // the same order. progress() lets started sums advance (call it now and then while working: the
+  // transfers move only inside the communicator's calls). The default completes the sum at once.
+  using Request = uint64_t;
+  virtual Request start_allreduce_sum(double* data, size_t count) {
+    allreduce_sum(data, count);
+    return 0;
+  }
+  virtual void progress() {}
+  // Returns once the sum of `request` is in its buffer.
+  virtual void wait(Request) {}
   // Whether `flag` is set on any rank (every rank gets the same answer).
   virtual bool any(bool flag) = 0;
   virtual void barrier() = 0;

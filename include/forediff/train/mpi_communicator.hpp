@@ -3,7 +3,11 @@
 // MPI_Allreduce, whose bracketing the MPI standard leaves to the implementation: at distance 1, 2, 4, ...
 // each pair of ranks swaps halves of its current segment and adds, so every element is summed as the
 // balanced tree over the ranks in rank order, and each rank moves 2 (size - 1) / size of the buffer, as
-// a ring allreduce does. The buffer goes in buckets, so the scratch space stays one bucket.
+// a ring allreduce does. The buffer goes in buckets, each its own butterfly on nonblocking messages
+// that moves a stage on whenever its messages have arrived: start_allreduce_sum returns at once, and
+// progress() / wait() move the started sums on (MPI_Iallreduce is not used: its bracketing is the
+// implementation's too). The bracketing, and so the bits, are the same however the stages interleave
+// with other work; the scratch space is half of what is in flight.
 #pragma once
 
 #include <mpi.h>
@@ -12,6 +16,7 @@
 #include <climits>
 #include <cstdint>
 #include <cstdlib>
+#include <list>
 #include <vector>
 
 #include "forediff/core/error.hpp"
@@ -49,7 +54,6 @@ class MpiCommunicator final : public Communicator {
       fail("MpiCommunicator: ", size_,
            " processes; the deterministic reduction needs a power of two (1, 2, 4, 8, ...)");
     }
-    scratch_.resize(bucket_ / 2 + 1);
   }
   ~MpiCommunicator() override {
     if (owns_mpi_) MPI_Finalize();
@@ -72,8 +76,41 @@ class MpiCommunicator final : public Communicator {
     }
   }
 
-  void allreduce_sum(double* data, size_t count) override {
-    for (size_t at = 0; at < count; at += bucket_) reduce_bucket(data + at, std::min(bucket_, count - at));
+  void allreduce_sum(double* data, size_t count) override { wait(start_allreduce_sum(data, count)); }
+
+  Request start_allreduce_sum(double* data, size_t count) override {
+    const Request request = next_request_++;
+    for (size_t at = 0; at < count; at += bucket_) {
+      // A butterfly's messages are told apart by its serial's tag slot: one whose slot comes round again
+      // is finished first.
+      if (!in_flight_.empty() && next_serial_ - in_flight_.front().serial >= kTagSlots) {
+        advance(in_flight_.front(), true);
+        retire(in_flight_.begin());
+      }
+      Butterfly& b = in_flight_.emplace_back();
+      b.request = request;
+      b.serial = next_serial_++;
+      b.data = data + at;
+      b.whole = {0, std::min(bucket_, count - at)};
+      b.scratch = take_scratch(b.whole.hi);
+      advance(b, false);
+    }
+    return request;
+  }
+
+  void progress() override {
+    for (auto it = in_flight_.begin(); it != in_flight_.end();) it = advance(*it, false) ? retire(it) : ++it;
+  }
+
+  void wait(Request request) override {
+    for (auto it = in_flight_.begin(); it != in_flight_.end();) {
+      if (it->request != request) {
+        ++it;
+        continue;
+      }
+      advance(*it, true);
+      it = retire(it);
+    }
   }
 
   bool any(bool flag) override {
@@ -93,38 +130,104 @@ class MpiCommunicator final : public Communicator {
  private:
   static constexpr uint64_t kMaxMessage = uint64_t(1) << 30;
 
+  // Tags: kTagSlots butterflies in flight at most, each of at most kStages stages (2 log2 size).
+  static constexpr uint64_t kTagSlots = 256;
+  static constexpr int kStages = 64;
+
   struct Segment {
     size_t lo, hi;
   };
 
-  // The butterfly on data[0, n): n is at most one bucket, so every message fits an int count.
-  void reduce_bucket(double* data, size_t n) {
+  // One bucket's butterfly on data[0, n) (n at most one bucket, so every message fits an int count), a
+  // stage at a time: stages [0, levels) halve (partner at distance 1, 2, 4, ...), stages
+  // [levels, 2 levels) double back (distance size / 2, ..., 1).
+  struct Butterfly {
+    Request request = 0;
+    uint64_t serial = 0;
+    double* data = nullptr;
+    Segment whole{0, 0}, seg{0, 0}, keep{0, 0};
     std::vector<Segment> held;  // the segment before each halving, to gather back in reverse
-    Segment seg{0, n};
-    for (int d = 1; d < size_; d <<= 1) {
-      const int partner = rank_ ^ d;
-      const size_t mid = seg.lo + (seg.hi - seg.lo) / 2;
+    int stage = 0;
+    bool posted = false;
+    MPI_Request requests[2] = {MPI_REQUEST_NULL, MPI_REQUEST_NULL};
+    std::vector<double> scratch;
+  };
+
+  int levels() const {
+    int l = 0;
+    while ((1 << l) < size_) ++l;
+    return l;
+  }
+
+  void post(Butterfly& b) {
+    const int tag = static_cast<int>((b.serial % kTagSlots) * kStages) + b.stage;
+    if (b.stage == 0) b.seg = b.whole;
+    if (b.stage < levels()) {
+      const int d = 1 << b.stage, partner = rank_ ^ d;
+      const size_t mid = b.seg.lo + (b.seg.hi - b.seg.lo) / 2;
       const bool lower = (rank_ & d) == 0;
-      const Segment keep = lower ? Segment{seg.lo, mid} : Segment{mid, seg.hi};
-      const Segment give = lower ? Segment{mid, seg.hi} : Segment{seg.lo, mid};
-      MPI_Sendrecv(data + give.lo, count_of(give), MPI_DOUBLE, partner, 0, scratch_.data(), count_of(keep),
-                   MPI_DOUBLE, partner, 0, MPI_COMM_WORLD, MPI_STATUS_IGNORE);
+      b.keep = lower ? Segment{b.seg.lo, mid} : Segment{mid, b.seg.hi};
+      const Segment give = lower ? Segment{mid, b.seg.hi} : Segment{b.seg.lo, mid};
+      MPI_Irecv(b.scratch.data(), count_of(b.keep), MPI_DOUBLE, partner, tag, MPI_COMM_WORLD, &b.requests[0]);
+      MPI_Isend(b.data + give.lo, count_of(give), MPI_DOUBLE, partner, tag, MPI_COMM_WORLD, &b.requests[1]);
+    } else {
+      const int partner = rank_ ^ (size_ >> (b.stage - levels() + 1));
+      const Segment whole = b.held.back();
+      const Segment other = b.seg.lo == whole.lo ? Segment{b.seg.hi, whole.hi} : Segment{whole.lo, b.seg.lo};
+      MPI_Irecv(b.data + other.lo, count_of(other), MPI_DOUBLE, partner, tag, MPI_COMM_WORLD, &b.requests[0]);
+      MPI_Isend(b.data + b.seg.lo, count_of(b.seg), MPI_DOUBLE, partner, tag, MPI_COMM_WORLD, &b.requests[1]);
+    }
+    b.posted = true;
+  }
+
+  void finish_stage(Butterfly& b) {
+    if (b.stage < levels()) {
       // IEEE addition is commutative, so both partners form the same sum of the two subtrees.
-      double* mine = data + keep.lo;
-      const double* theirs = scratch_.data();
-      for (size_t k = 0; k < keep.hi - keep.lo; ++k) mine[k] = mine[k] + theirs[k];
-      held.push_back(seg);
-      seg = keep;
+      double* mine = b.data + b.keep.lo;
+      const double* theirs = b.scratch.data();
+      for (size_t k = 0; k < b.keep.hi - b.keep.lo; ++k) mine[k] = mine[k] + theirs[k];
+      b.held.push_back(b.seg);
+      b.seg = b.keep;
+    } else {
+      b.seg = b.held.back();
+      b.held.pop_back();
     }
-    for (int d = size_ >> 1; d >= 1; d >>= 1) {
-      const int partner = rank_ ^ d;
-      const Segment whole = held.back();
-      held.pop_back();
-      const Segment other = seg.lo == whole.lo ? Segment{seg.hi, whole.hi} : Segment{whole.lo, seg.lo};
-      MPI_Sendrecv(data + seg.lo, count_of(seg), MPI_DOUBLE, partner, 1, data + other.lo, count_of(other),
-                   MPI_DOUBLE, partner, 1, MPI_COMM_WORLD, MPI_STATUS_IGNORE);
-      seg = whole;
+    ++b.stage;
+    b.posted = false;
+  }
+
+  // Runs b's stages as far as its messages allow (with `block`, to the end); whether it is done.
+  bool advance(Butterfly& b, bool block) {
+    while (true) {
+      if (!b.posted) {
+        if (b.stage == 2 * levels()) return true;
+        post(b);
+      }
+      if (block) {
+        MPI_Waitall(2, b.requests, MPI_STATUSES_IGNORE);
+      } else {
+        int done = 0;
+        MPI_Testall(2, b.requests, &done, MPI_STATUSES_IGNORE);
+        if (!done) return false;
+      }
+      finish_stage(b);
     }
+  }
+
+  std::list<Butterfly>::iterator retire(std::list<Butterfly>::iterator it) {
+    spare_scratch_.push_back(std::move(it->scratch));
+    return in_flight_.erase(it);
+  }
+
+  // Room for the larger half of a butterfly of n.
+  std::vector<double> take_scratch(size_t n) {
+    std::vector<double> s;
+    if (!spare_scratch_.empty()) {
+      s = std::move(spare_scratch_.back());
+      spare_scratch_.pop_back();
+    }
+    s.resize(n / 2 + 1);
+    return s;
   }
 
   static int count_of(const Segment& s) { return static_cast<int>(s.hi - s.lo); }
@@ -132,7 +235,10 @@ class MpiCommunicator final : public Communicator {
   int rank_ = 0, size_ = 1;
   bool owns_mpi_ = false;
   size_t bucket_;
-  std::vector<double> scratch_;
+  Request next_request_ = 0;
+  uint64_t next_serial_ = 0;
+  std::list<Butterfly> in_flight_;  // in the order started
+  std::vector<std::vector<double>> spare_scratch_;
 };
 
 }  // namespace forediff
