@@ -38,7 +38,7 @@ std::unique_ptr<forediff::MpiCommunicator> g_mpi;
 
 struct Settings {
   std::string config, data, out;
-  bool resume = false;
+  bool resume = false, allreduce_after_backward = false;
   int64_t threads = 0;
 };
 
@@ -50,6 +50,11 @@ void declare_options(forediff::cli::OptionTable& options, Settings& s) {
   options.add("--out", "RUN_DIR", "run folder: checkpoint.safetensors, resume.safetensors, log.jsonl", s.out)
       .required();
   options.flag("--resume", "continue the run in --out from its resume.safetensors", s.resume);
+  options.flag(
+      "--allreduce-after-backward",
+      "under MPI: sum the gradient over the processes after the last backward pass instead of during "
+      "it (the same bits; to measure what the overlap saves)",
+      s.allreduce_after_backward);
   forediff::cli::add_threads_option(options, s.threads);
 }
 
@@ -66,6 +71,7 @@ int run(const Settings& s) {
   // A bar redrawn in place on a terminal; plain lines into a file or a pipe.
   options.progress = isatty(STDOUT_FILENO) ? forediff::ProgressMode::kBar : forediff::ProgressMode::kPlain;
   options.interrupt_flag = &g_interrupted;
+  options.overlap_allreduce = !s.allreduce_after_backward;
   std::signal(SIGINT, on_sigint);
 #ifdef FOREDIFF_HAVE_MPI
   if (forediff::launched_by_mpi()) {

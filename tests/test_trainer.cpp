@@ -20,6 +20,7 @@
 #include "error_text.hpp"
 #include "forediff/models/checkpoint.hpp"
 #include "forediff/train/gradient_reduction.hpp"
+#include "forediff/train/overlapped_reduction.hpp"
 #include "forediff/train/trainer.hpp"
 #include "scratch_dir.hpp"
 #include "synthetic_dataset.hpp"
@@ -179,6 +180,46 @@ TEST(GradientReduction, LeavesSumAsTheBalancedTreeIntoTheGradients) {
   EXPECT_THROW(rank_reduction_groups(0, 4, 2), Error);
 }
 
+// A last leaf added in ranges (as the overlapped reduction does while a backward pass runs) leaves the
+// same bits as push(); the buckets are whole parameters from the last one back, each at least the
+// asked size (the first parameter's bucket excepted).
+TEST(GradientReduction, LeafAddedInRangesSumsLikePushAndBucketsRunBackwards) {
+  const size_t n = 11;
+  PairwiseTreeSum pushed(n), ranged(n);
+  Generator gen(3);
+  for (int leaf = 0; leaf < 8; ++leaf) {
+    std::vector<double> v(n);
+    for (double& x : v) x = gen.normal() * std::pow(10.0, static_cast<double>(gen.randint(-8, 9)));
+    pushed.next_leaf() = v;
+    pushed.push();
+    ranged.next_leaf() = v;
+    if (leaf < 7) {
+      ranged.push();
+      continue;
+    }
+    double* out = nullptr;
+    for (const auto& [lo, hi] : {std::pair<size_t, size_t>{6, 11}, {0, 2}, {2, 6}})
+      out = ranged.add_range(lo, hi);
+    EXPECT_THROW(ranged.sum(), Error);  // not committed yet
+    ranged.push_added();
+    EXPECT_EQ(out, ranged.sum().data());
+  }
+  EXPECT_EQ(std::memcmp(pushed.sum().data(), ranged.sum().data(), n * sizeof(double)), 0);
+  ranged.reset();
+  ranged.next_leaf();
+  ranged.add_range(0, 5);
+  EXPECT_THROW(ranged.push_added(), Error);  // six elements never added
+
+  NamedParameters<float> params;
+  for (int64_t size : {4, 1, 3, 2, 6})
+    params.push_back({"p" + std::to_string(size), Variable<float>(Tensor<float>::zeros({size}), true)});
+  const FlatGradientLayout layout(params, 2);
+  const OverlappedReduction plan(layout, 5);
+  std::vector<std::pair<size_t, size_t>> buckets;
+  for (const auto& b : plan.buckets()) buckets.push_back({b.first, b.last});
+  EXPECT_EQ(buckets, (std::vector<std::pair<size_t, size_t>>{{4, 5}, {2, 4}, {0, 2}}));
+}
+
 // A communicator of two ranks that only answers its size: the trainer's checks come before any
 // collective.
 struct TwoRanksForChecks final : Communicator {
@@ -326,6 +367,8 @@ TEST_F(SingleThread, ReductionGroupsResumeBitIdenticallyAndAreNeededAcrossRanks)
   const TrainResult ra = Trainer(TrainConfig::from_json(j), data, a, quiet_options()).run();
   EXPECT_EQ(ra.steps, 8);
   EXPECT_TRUE(std::isfinite(ra.last_loss));
+  // With a communicator the last group is summed while its backward pass runs
+  // (train/overlapped_reduction.hpp): the same bits as without one.
   TrainerOptions alone_options = quiet_options();
   SingleProcessCommunicator alone;
   alone_options.communicator = &alone;
@@ -349,6 +392,73 @@ TEST_F(SingleThread, ReductionGroupsResumeBitIdenticallyAndAreNeededAcrossRanks)
     EXPECT_NE(std::string(e.what()).find("2 processes need training.reduction_groups"), std::string::npos)
         << e.what();
   }
+}
+
+// One process that records the sums the trainer starts: their lengths, and how many parameters' hooks
+// (each calls progress()) had run by then.
+struct RecordingCommunicator final : Communicator {
+  struct Start {
+    size_t count;
+    int64_t progress_calls;
+  };
+  std::vector<Start> started;
+  std::vector<Request> waited;
+  int64_t progress_calls = 0, blocking_sums = 0;
+
+  int rank() const override { return 0; }
+  int size() const override { return 1; }
+  void broadcast(std::vector<uint8_t>&, int) override {}
+  void allreduce_sum(double*, size_t) override { ++blocking_sums; }
+  Request start_allreduce_sum(double*, size_t count) override {
+    started.push_back({count, progress_calls});
+    return started.size();
+  }
+  void progress() override { ++progress_calls; }
+  void wait(Request r) override { waited.push_back(r); }
+  bool any(bool flag) override { return flag; }
+  void barrier() override {}
+};
+
+// With a communicator the last group's buckets are started while its backward pass runs: in every step
+// the first starts before the last parameter's gradient is complete, the buckets and the tail cover the
+// buffer, and every start is waited for. With overlap_allreduce off the sum comes after the pass.
+TEST_F(SingleThread, TheLastGroupsBucketsAreStartedDuringItsBackwardPass) {
+  const std::string data = write_dataset("overlap_data", 4, 24);
+  nlohmann::json j = small_config("dp3", 2);
+  j["training"]["batch_size"] = 16;
+  j["training"]["reduction_groups"] = 2;
+  RecordingCommunicator recorder;
+  TrainerOptions options = quiet_options();
+  options.communicator = &recorder;
+  size_t parameters = 0, length = 0;
+  options.before_step = [&](int64_t, DiffusionPolicy<float>& policy) {
+    const NamedParameters<float> params = policy.named_parameters();
+    parameters = params.size();
+    length = params.size() + 3;
+    for (const auto& [name, p] : params) length += static_cast<size_t>(p.numel());
+  };
+  Trainer(TrainConfig::from_json(j), data, temp_dir("overlap_run"), options).run();
+  ASSERT_EQ(recorder.progress_calls, static_cast<int64_t>(2 * parameters));
+  ASSERT_EQ(recorder.started.size() % 2, 0u);
+  const size_t per_step = recorder.started.size() / 2;
+  EXPECT_GE(per_step, 3u) << "buckets and the tail";
+  for (size_t step = 0; step < 2; ++step) {
+    const int64_t step_begin = static_cast<int64_t>(step * parameters);
+    EXPECT_LT(recorder.started[step * per_step].progress_calls, step_begin + static_cast<int64_t>(parameters))
+        << "step " << step << ": no bucket started during the backward pass";
+    size_t covered = 0;
+    for (size_t s = 0; s < per_step; ++s) covered += recorder.started[step * per_step + s].count;
+    EXPECT_EQ(covered, length) << "step " << step;
+  }
+  EXPECT_EQ(recorder.waited.size(), recorder.started.size());
+  EXPECT_EQ(recorder.blocking_sums, 0);
+
+  RecordingCommunicator after;
+  options.communicator = &after;
+  options.overlap_allreduce = false;
+  Trainer(TrainConfig::from_json(j), data, temp_dir("after_run"), options).run();
+  EXPECT_TRUE(after.started.empty());
+  EXPECT_EQ(after.blocking_sums, 2);
 }
 
 // A short run of `steps` steps: a small dataset (4 episodes of 24 frames), batches of 16, the run folder.

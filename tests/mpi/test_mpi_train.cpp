@@ -1,8 +1,9 @@
 // forediff-train as an MPI job (mpirun -n K): with training.reduction_groups the run does not depend on
-// K: 2 and 4 ranks write checkpoints and resume states bitwise identical to one plain process's, and a
-// run resumed with another K continues bit for bit. A failing rank ends the job and leaves the last
-// checkpoint whole; Ctrl-C on mpirun stops every rank with a resumable state; a process count that is
-// not a power of two, or several ranks without reduction groups, are refused with the reason.
+// K: 2 and 4 ranks write checkpoints and resume states bitwise identical to one plain process's, whether
+// the gradient is summed during the last backward pass or after it, and a run resumed with another K
+// continues bit for bit. A failing rank ends the job and leaves the last checkpoint whole; Ctrl-C on
+// mpirun stops every rank with a resumable state; a process count that is not a power of two, or several
+// ranks without reduction groups, are refused with the reason.
 #include <sys/wait.h>
 #include <unistd.h>
 
@@ -110,6 +111,32 @@ TEST(MpiTrain, TwoAndFourRanksMatchOneProcessBitwise) {
     ASSERT_EQ(r.status, 0) << r.output;
     EXPECT_NE(r.output.find("finished: 7 steps"), std::string::npos) << r.output;
     expect_same_run(dir / "alone", run);
+  }
+}
+
+// The gradient summed while the last group's backward pass runs (the default) against summed after it
+// (--allreduce-after-backward), on 2 and 4 ranks: the same files. Batches of 13 leave a last batch of 2,
+// whose groups 1 and 3 are empty (ranks whose last group has no backward pass).
+TEST(MpiTrain, OverlappedAllreduceMatchesTheOneAfterBackwardBitwise) {
+  const forediff_test::ScratchDir dir("mpi_train_overlap");
+  const std::string data = dir / "data.zarr";
+  forediff_test::write_circle_dataset(data, 4, 24);
+  nlohmann::json j = config("foresight", 5);
+  j["training"]["batch_size"] = 13;
+  const std::string cfg = write_config(dir, "train.json", j);
+  const auto alone = forediff_test::run_command(train_args(cfg, data, dir / "alone") + " 2>&1");
+  ASSERT_EQ(alone.status, 0) << alone.output;
+  for (int k : {2, 4}) {
+    const std::string overlapped = dir / ("overlapped" + std::to_string(k)),
+                      after = dir / ("after" + std::to_string(k));
+    auto r = forediff_test::run_command(mpirun(k) + train_args(cfg, data, overlapped) + " 2>&1");
+    ASSERT_EQ(r.status, 0) << r.output;
+    r = forediff_test::run_command(mpirun(k) + train_args(cfg, data, after) +
+                                   " --allreduce-after-backward 2>&1");
+    ASSERT_EQ(r.status, 0) << r.output;
+    EXPECT_NE(r.output.find("finished: 5 steps"), std::string::npos) << r.output;
+    expect_same_run(overlapped, after);
+    expect_same_run(dir / "alone", overlapped);
   }
 }
 

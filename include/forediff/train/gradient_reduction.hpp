@@ -49,17 +49,42 @@ class PairwiseTreeSum {
     leaf.assign(length_, 0.0);
     return leaf;
   }
+  // The leaf next_leaf() gave, not yet pushed.
+  std::vector<double>& pending_leaf() {
+    FOREDIFF_CHECK(!spare_.empty() && spare_.back().size() == length_, "PairwiseTreeSum: no pending leaf");
+    return spare_.back();
+  }
   void push() {
-    FOREDIFF_CHECK(!spare_.empty() && spare_.back().size() == length_,
-                   "PairwiseTreeSum::push: no leaf to push");
+    add_range(0, length_);
+    push_added();
+  }
+
+  // push() in parts, for a leaf that fills in piece by piece: add_range(lo, hi) forms in [lo, hi) the
+  // sums push() forms there (the same additions in the same order) and returns the buffer they end in,
+  // which is sum()'s when this leaf completes the tree; push_added() then commits the leaf once disjoint
+  // ranges have covered it.
+  double* add_range(size_t lo, size_t hi) {
+    FOREDIFF_CHECK(!spare_.empty() && spare_.back().size() == length_ && lo <= hi && hi <= length_,
+                   "PairwiseTreeSum::add_range: [", lo, ", ", hi, ") of a leaf of ", length_, ", or no leaf");
+    double* right = spare_.back().data();
+    int64_t leaves = 1;
+    for (size_t j = stack_.size(); j-- > 0 && stack_[j].leaves == leaves; leaves *= 2) {
+      double* left = stack_[j].sum.data();
+      add_into(left + lo, right + lo, static_cast<int64_t>(hi - lo));
+      right = left;
+    }
+    added_ += hi - lo;
+    return right;
+  }
+  void push_added() {
+    FOREDIFF_CHECK(!spare_.empty() && spare_.back().size() == length_ && added_ == length_,
+                   "PairwiseTreeSum::push_added: ", added_, " of the leaf's ", length_, " elements added");
+    added_ = 0;
     stack_.push_back({1, std::move(spare_.back())});
     spare_.pop_back();
     while (stack_.size() >= 2 && stack_[stack_.size() - 1].leaves == stack_[stack_.size() - 2].leaves) {
-      Subtree& right = stack_.back();
-      Subtree& left = stack_[stack_.size() - 2];
-      add_into(left.sum, right.sum);
-      left.leaves *= 2;
-      spare_.push_back(std::move(right.sum));
+      stack_[stack_.size() - 2].leaves *= 2;
+      spare_.push_back(std::move(stack_.back().sum));
       stack_.pop_back();
     }
   }
@@ -73,14 +98,12 @@ class PairwiseTreeSum {
   void reset() {
     for (Subtree& s : stack_) spare_.push_back(std::move(s.sum));
     stack_.clear();
+    added_ = 0;
   }
 
   // a[k] = a[k] + b[k]: a lone addition (no multiply for the compiler to fuse it with), so a sum of two
   // subtrees has the same bits wherever it is formed.
-  static void add_into(std::vector<double>& a, const std::vector<double>& b) {
-    const int64_t n = static_cast<int64_t>(a.size());
-    double* ap = a.data();
-    const double* bp = b.data();
+  static void add_into(double* ap, const double* bp, int64_t n) {
 #pragma omp parallel for schedule(static) if (n > (int64_t(1) << 16))
     for (int64_t k = 0; k < n; ++k) ap[k] = ap[k] + bp[k];
   }
@@ -91,6 +114,7 @@ class PairwiseTreeSum {
     std::vector<double> sum;
   };
   size_t length_;
+  size_t added_ = 0;  // of the pending leaf, by add_range
   std::vector<Subtree> stack_;
   std::vector<std::vector<double>> spare_;
 };
@@ -118,18 +142,25 @@ class FlatGradientLayout {
   // One group's leaf: weight * gradient of every parameter (zero where undefined) and its flag.
   void write_leaf(const NamedParameters<float>& params, double weight, std::vector<double>& leaf) const {
     check(params, leaf, "FlatGradientLayout::write_leaf");
-    for (size_t i = 0; i < params.size(); ++i) {
-      const Variable<float>& p = params[i].second;
-      if (!p.grad().defined()) continue;
-      detail::check_param_grad(params[i].first, p, "FlatGradientLayout::write_leaf");
-      const Tensor<float> g = detail::contiguous_grad(p);
-      const float* gp = g.data();
-      double* out = leaf.data() + offsets_[i];
-      const int64_t n = g.numel();
-      for (int64_t k = 0; k < n; ++k) out[k] = weight * static_cast<double>(gp[k]);
-      leaf[flags_ + i] = 1.0;
-    }
+    for (size_t i = 0; i < params.size(); ++i) write_parameter(params, i, weight, leaf);
   }
+  // Parameter i's part of write_leaf (for a leaf written as the parameters' gradients complete).
+  void write_parameter(const NamedParameters<float>& params, size_t i, double weight,
+                       std::vector<double>& leaf) const {
+    const Variable<float>& p = params[i].second;
+    if (!p.grad().defined()) return;
+    detail::check_param_grad(params[i].first, p, "FlatGradientLayout::write_leaf");
+    const Tensor<float> g = detail::contiguous_grad(p);
+    const float* gp = g.data();
+    double* out = leaf.data() + offsets_[i];
+    const int64_t n = g.numel();
+    for (int64_t k = 0; k < n; ++k) out[k] = weight * static_cast<double>(gp[k]);
+    leaf[flags_ + i] = 1.0;
+  }
+
+  size_t parameter_count() const { return offsets_.size(); }
+  // Where parameter i's gradient starts (i = parameter_count(): where the flags start).
+  size_t parameter_offset(size_t i) const { return i < offsets_.size() ? offsets_[i] : flags_; }
 
   // Sets every parameter's gradient from a summed buffer (rounded to float); a parameter that no group
   // gave a gradient keeps none, as after a single backward.

@@ -41,6 +41,7 @@
 #include "forediff/optim/optimizer.hpp"
 #include "forediff/train/communicator.hpp"
 #include "forediff/train/gradient_reduction.hpp"
+#include "forediff/train/overlapped_reduction.hpp"
 #include "forediff/train/progress.hpp"
 #include "forediff/train/resume_state.hpp"
 #include "forediff/train/train_config.hpp"
@@ -63,6 +64,9 @@ struct TrainerOptions {
   // The ranks to train across (data-parallel, training.reduction_groups); null: this process alone. Only
   // rank 0 writes the run folder and the progress; the others need no access to it.
   Communicator* communicator = nullptr;
+  // With a communicator: sum each rank's last reduction group over the ranks while its backward pass
+  // runs (train/overlapped_reduction.hpp) rather than after it; the same bits either way.
+  bool overlap_allreduce = true;
 };
 
 struct TrainResult {
@@ -233,6 +237,11 @@ class Trainer {
                    ": each process needs at least one group");
     layout_ = FlatGradientLayout(optim_->parameters(), kReducedLossTerms);
     tree_ = PairwiseTreeSum(layout_.length());
+    // Buckets of an eighth of the gradient, so the one the pass finishes last (whose sum cannot overlap
+    // it) is small; at least 32 KB, below which a message's latency outweighs its transfer, and at most
+    // the communicator's bucket (in doubles).
+    const size_t bucket = std::clamp<size_t>(layout_.gradient_length() / 8, size_t(1) << 12, size_t(1) << 23);
+    overlap_ = OverlappedReduction(layout_, bucket);
   }
 
   double fake_score_lr() const { return cfg_.training.distill_fake_score_lr.value_or(cfg_.training.lr); }
@@ -381,12 +390,17 @@ class Trainer {
         rank_reduction_groups(opt_.communicator ? opt_.communicator->rank() : 0,
                               opt_.communicator ? opt_.communicator->size() : 1, groups);
     const uint64_t step_seed = train_gen_.next_u64();
-    double beta = 0;
+    const bool overlap = opt_.communicator && opt_.overlap_allreduce;
+    double beta = 0, allreduce_seconds = 0;
     tree_.reset();
     for (int64_t g = first; g < last; ++g) {
       std::vector<double>& leaf = tree_.next_leaf();
       const int64_t begin = reduction_group_begin(g, m, groups),
                     end = reduction_group_begin(g + 1, m, groups);
+      const double weight = static_cast<double>(end - begin) / static_cast<double>(m);
+      // The last group's hooks sum its buckets over the ranks as its backward pass finishes them.
+      std::optional<OverlappedReduction::Pass> pass;
+      if (overlap && g + 1 == last) pass.emplace(overlap_, params, weight, tree_, *opt_.communicator);
       if (end > begin) {
         policy_->zero_grad();
         Generator gen(step_seed + 0x9E3779B97F4A7C15ULL * static_cast<uint64_t>(g + 1));
@@ -395,20 +409,29 @@ class Trainer {
         LossTerms<float> terms = loss_of(batch, gen);
         // A non-finite loss is found in the reduced sum, by every rank alike.
         terms.loss.backward();
-        const double weight = static_cast<double>(end - begin) / static_cast<double>(m);
-        layout_.write_leaf(params, weight, leaf);
+        if (!pass) layout_.write_leaf(params, weight, leaf);
         double* extras = leaf.data() + layout_.extras_offset();
         extras[0] = weight * static_cast<double>(terms.loss.value().item());
         extras[1] = weight * static_cast<double>(terms.diffusion_loss);
         extras[2] = weight * static_cast<double>(terms.consistency_loss);
         beta = terms.beta;
       }
-      tree_.push();
+      if (!pass) {
+        tree_.push();
+        continue;
+      }
+      // allreduce_seconds: what the step waits for the sum after the pass.
+      const auto reduce_start = Clock::now();
+      pass->end_backward();
+      pass->wait();
+      allreduce_seconds = std::chrono::duration<double>(Clock::now() - reduce_start).count();
     }
     std::vector<double>& sum = tree_.sum();
-    const auto reduce_start = Clock::now();
-    if (opt_.communicator) opt_.communicator->allreduce_sum(sum.data(), sum.size());
-    const double allreduce_seconds = std::chrono::duration<double>(Clock::now() - reduce_start).count();
+    if (opt_.communicator && !overlap) {
+      const auto reduce_start = Clock::now();
+      opt_.communicator->allreduce_sum(sum.data(), sum.size());
+      allreduce_seconds = std::chrono::duration<double>(Clock::now() - reduce_start).count();
+    }
     const double* extras = sum.data() + layout_.extras_offset();
     const double loss = extras[0], diffusion_loss = extras[1], consistency_loss = extras[2];
     if (!std::isfinite(loss) || !std::isfinite(diffusion_loss) || !std::isfinite(consistency_loss))
@@ -646,6 +669,7 @@ class Trainer {
   std::optional<double> last_val_;
   FlatGradientLayout layout_;  // with training.reduction_groups
   PairwiseTreeSum tree_;
+  OverlappedReduction overlap_;
 };
 
 }  // namespace forediff
