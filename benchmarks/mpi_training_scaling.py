@@ -3,9 +3,12 @@
 threads (mpirun), on the small and the full-size DP3 policy, with the same reduction groups so both runs
 compute the same bits (checked on the checkpoints). Reads the trainer's log: per step `step_seconds` and
 `allreduce_seconds`; reports samples per second (batch / median step time after the warm-up steps) and
-the allreduce's share of a step (median of allreduce_seconds / step_seconds).
+the allreduce's share of a step (median of allreduce_seconds / step_seconds: the time a step waits for
+the sum after its last backward pass). With --compare-overlap the K-process layout runs a second time
+with --allreduce-after-backward (the sum started only after the backward pass, not during it).
 
     benchmarks/mpi_training_scaling.py --build build --data DATASET.zarr [--steps 20] [--policy small full]
+        [--compare-overlap]
 
 Standard library only. docs/training.md, "Training on several processes", states the method.
 """
@@ -92,6 +95,8 @@ def main():
     p.add_argument("--groups", type=int, default=0, help="reduction groups (default: K)")
     p.add_argument("--mpirun", default="mpirun")
     p.add_argument("--keep", help="keep the run folders here")
+    p.add_argument("--compare-overlap", action="store_true",
+                   help="also run the K-process layout with the allreduce after the backward pass")
     args = p.parse_args()
     args.groups = args.groups or args.processes
     if args.threads % args.processes or args.warmup >= args.steps:
@@ -106,27 +111,30 @@ def main():
     print("| policy | processes x threads | samples/s | step (s) | allreduce share |")
     print("| --- | --- | --- | --- | --- |")
     per_rank = args.threads // args.processes
-    layouts = [("1 x %d" % args.threads, [], args.threads),
-               ("%d x %d" % (args.processes, per_rank),
-                [args.mpirun, "-n", str(args.processes), "--bind-to", "core", "--map-by", "core"], per_rank)]
+    mpirun = [args.mpirun, "-n", str(args.processes), "--bind-to", "core", "--map-by", "core"]
+    layouts = [("1 x %d" % args.threads, [], args.threads, []),
+               ("%d x %d" % (args.processes, per_rank), mpirun, per_rank, [])]
+    if args.compare_overlap:
+        layouts.append(("%d x %d, allreduce after backward" % (args.processes, per_rank), mpirun, per_rank,
+                        ["--allreduce-after-backward"]))
     try:
         for policy in args.policy:
             cfg = os.path.join(scratch, policy + ".json")
             with open(cfg, "w") as f:
                 json.dump(config(policy, args), f)
             checkpoints = []
-            for name, launcher, threads in layouts:
-                run_dir = os.path.join(scratch, "%s_%s" % (policy, name.replace(" ", "")))
+            for name, launcher, threads, flags in layouts:
+                run_dir = os.path.join(scratch, "%s_%s" % (policy, "".join(c for c in name if c.isalnum())))
                 shutil.rmtree(run_dir, ignore_errors=True)
                 run(launcher + [tool, "--config", cfg, "--data", args.data, "--out", run_dir, "--threads",
-                                str(threads)], env)
+                                str(threads)] + flags, env)
                 m = measure(run_dir, args.warmup, args.batch_size)
                 print("| %s | %s | %.2f | %.3f | %.1f %% |" %
                       (policy, name, m["samples_per_s"], m["step_s"], 100 * m["allreduce_share"]))
                 with open(os.path.join(run_dir, "checkpoint.safetensors"), "rb") as f:
                     checkpoints.append(f.read())
-            if checkpoints[0] != checkpoints[1]:
-                sys.exit("%s: the two layouts' checkpoints differ" % policy)
+            if any(c != checkpoints[0] for c in checkpoints):
+                sys.exit("%s: the layouts' checkpoints differ" % policy)
     finally:
         if not args.keep:
             shutil.rmtree(scratch, ignore_errors=True)
