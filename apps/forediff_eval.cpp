@@ -127,6 +127,7 @@ int run(const Settings& s) {
       forediff::Observation<float> padded;
       padded.point_cloud = pad_batch(obs.point_cloud, episodes);
       padded.agent_pos = pad_batch(obs.agent_pos, episodes);
+      for (const auto& [key, images] : obs.images) padded.images[key] = pad_batch(images, episodes);
       const auto& full = plan->predict(padded, so);
       return forediff::PolicyOutput<float>{full.action.narrow(0, 0, b).contiguous(),
                                            full.action_pred.narrow(0, 0, b).contiguous()};

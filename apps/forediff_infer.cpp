@@ -26,7 +26,7 @@ const char* kAbout =
     "Runs the policy on the observations (point_cloud [B, n_obs_steps, N, C], agent_pos [B, n_obs_steps, D], "
     "for the image policy one tensor per camera key [B, n_obs_steps, C, H, W] of pixel values in [0, 255], "
     "optional noise [B, horizon, action_dim]) and writes action and action_pred. Without noise the initial "
-    "sample is drawn from --seed. The image policy runs on --weights zoo (it has no planned path).";
+    "sample is drawn from --seed.";
 
 struct Settings {
   std::string checkpoint, obs, out;

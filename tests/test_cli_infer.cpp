@@ -233,32 +233,30 @@ std::string image_golden(const std::string& name) {
 
 }  // namespace
 
-// The image policy runs on its module forward (--weights zoo) and gives the twin's actions within 1e-4 of the
-// action scale; the planned path refuses it by name, and a missing camera is named.
-TEST(InferCliImagePolicy, ReproducesThePyTorchTwinOnTheModuleForward) {
+// The image policy gives the twin's actions within 1e-4 of the action scale on the planned path (the
+// default, f32) and on its module forward (--weights zoo); a missing camera and a NaN pixel are named.
+TEST(InferCliImagePolicy, ReproducesThePyTorchTwin) {
   const fs::path dir = fs::temp_directory_path() / ("forediff_cli_infer_image_" + std::to_string(::getpid()));
   fs::create_directories(dir);
   const std::string out = (dir / "actions.safetensors").string();
   const std::string base =
       "--checkpoint " + image_golden("checkpoint") + " --obs " + image_golden("obs") + " --out " + out;
-  const auto r = run_tool(base + " --weights zoo");
-  ASSERT_EQ(r.status, 0) << r.output;
-  const SafetensorsFile got = SafetensorsFile::read(out),
-                        want = SafetensorsFile::read(image_golden("expected"));
-  const Tensor<float> a = got.get<float>("action_pred"), b = want.get<float>("action_pred");
-  ASSERT_EQ(a.shape(), b.shape());
-  float scale = 0, err = 0;
-  for (int64_t i = 0; i < b.numel(); ++i) {
-    scale = std::max(scale, std::abs(b.data()[i]));
-    err = std::max(err, std::abs(a.data()[i] - b.data()[i]));
+  const SafetensorsFile want = SafetensorsFile::read(image_golden("expected"));
+  for (const std::string weights : {"", " --weights f32", " --weights zoo"}) {
+    SCOPED_TRACE(weights);
+    const auto r = run_tool(base + weights);
+    ASSERT_EQ(r.status, 0) << r.output;
+    const SafetensorsFile got = SafetensorsFile::read(out);
+    const Tensor<float> a = got.get<float>("action_pred"), b = want.get<float>("action_pred");
+    ASSERT_EQ(a.shape(), b.shape());
+    float scale = 0, err = 0;
+    for (int64_t i = 0; i < b.numel(); ++i) {
+      scale = std::max(scale, std::abs(b.data()[i]));
+      err = std::max(err, std::abs(a.data()[i] - b.data()[i]));
+    }
+    EXPECT_LE(err, 1e-4f * scale);
+    fs::remove(out);
   }
-  EXPECT_LE(err, 1e-4f * scale);
-  fs::remove(out);
-
-  const auto planned = run_tool(base);
-  EXPECT_EQ(planned.status, 2) << planned.output;
-  EXPECT_NE(planned.output.find("policy 'image' has no planned path"), std::string::npos) << planned.output;
-  EXPECT_FALSE(fs::exists(out));
 
   const SafetensorsFile obs = SafetensorsFile::read(image_golden("obs"));
   SafetensorsWriter w;
@@ -266,9 +264,21 @@ TEST(InferCliImagePolicy, ReproducesThePyTorchTwinOnTheModuleForward) {
   w.add("noise", obs.get<float>("noise"));
   const std::string no_camera = (dir / "no_camera.safetensors").string();
   w.write(no_camera);
-  const auto missing = run_tool("--checkpoint " + image_golden("checkpoint") + " --obs " + no_camera +
-                                " --out " + out + " --weights zoo");
+  const auto missing =
+      run_tool("--checkpoint " + image_golden("checkpoint") + " --obs " + no_camera + " --out " + out);
   EXPECT_EQ(missing.status, 2) << missing.output;
   EXPECT_NE(missing.output.find("has no 'image' tensor"), std::string::npos) << missing.output;
+  Tensor<float> image = obs.get<float>("image").clone();
+  image.data()[5] = std::numeric_limits<float>::quiet_NaN();
+  SafetensorsWriter n;
+  n.add("agent_pos", obs.get<float>("agent_pos"));
+  n.add("image", image);
+  const std::string nan_pixel = (dir / "nan_pixel.safetensors").string();
+  n.write(nan_pixel);
+  const auto nan =
+      run_tool("--checkpoint " + image_golden("checkpoint") + " --obs " + nan_pixel + " --out " + out);
+  EXPECT_EQ(nan.status, 2) << nan.output;
+  EXPECT_NE(nan.output.find("images 'image'"), std::string::npos) << nan.output;
+  EXPECT_FALSE(fs::exists(out));
   fs::remove_all(dir);
 }

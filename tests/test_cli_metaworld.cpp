@@ -64,7 +64,8 @@ TEST(MetaWorldDemos, StoreReadsLikeDp3Demonstrations) {
 
 // The image policy on MetaWorld: trained on the demonstrations' data/img (128 x 128, resized by area
 // averaging to the policy's 40 x 40 once, at load), evaluated for one episode on the renderer's colour image
-// through the same resize, on the module forward (--weights zoo; the planned path refuses the policy).
+// through the same resize, on the planned path (the default; two episodes, so the batch is padded once one
+// ends) and on the module forward (--weights zoo).
 TEST(MetaWorldImagePolicy, TrainsOnRecordedImagesAndEvaluatesInClosedLoop) {
   if (!forediff_test::have_metaworld_assets()) GTEST_SKIP() << forediff_test::metaworld_assets_missing();
   const std::string assets = forediff_test::metaworld_assets_dir();
@@ -92,17 +93,16 @@ TEST(MetaWorldImagePolicy, TrainsOnRecordedImagesAndEvaluatesInClosedLoop) {
   const auto train = run_with_stderr(forediff_test::tool_path("forediff-train") + " --config " + config +
                                      " --data " + store + " --out " + run_dir + " --threads 1");
   ASSERT_EQ(train.status, 0) << train.output;
-  const std::string eval_cmd =
-      forediff_test::tool_path("forediff-eval") + " --checkpoint " + run_dir +
-      "/checkpoint.safetensors --task metaworld/reach --episodes 1 --threads 1 --assets " + assets;
-  const auto planned = run_with_stderr(eval_cmd);
-  EXPECT_EQ(planned.status, 2) << planned.output;
-  EXPECT_NE(planned.output.find("--weights zoo"), std::string::npos) << planned.output;
-  const auto eval = run_with_stderr(eval_cmd + " --weights zoo");
-  ASSERT_EQ(eval.status, 0) << eval.output;
-  const auto j = nlohmann::json::parse(eval.output.substr(eval.output.rfind('{')));
-  EXPECT_EQ(j["episodes"], 1) << eval.output;
-  EXPECT_TRUE(j["success_rate"].is_number()) << eval.output;
+  const std::string eval_cmd = forediff_test::tool_path("forediff-eval") + " --checkpoint " + run_dir +
+                               "/checkpoint.safetensors --task metaworld/reach --threads 1 --assets " +
+                               assets;
+  for (const std::string mode : {" --episodes 2", " --episodes 1 --weights zoo"}) {
+    const auto eval = run_with_stderr(eval_cmd + mode);
+    ASSERT_EQ(eval.status, 0) << mode << ": " << eval.output;
+    const auto j = nlohmann::json::parse(eval.output.substr(eval.output.rfind('{')));
+    EXPECT_EQ(j["episodes"], mode == " --episodes 2" ? 2 : 1) << eval.output;
+    EXPECT_TRUE(j["success_rate"].is_number()) << eval.output;
+  }
   fs::remove_all(dir);
 }
 

@@ -155,6 +155,17 @@ TEST(PolicyRunner, BadCallsGetNamedErrors) {
   cloud.data()[7] = std::numeric_limits<float>::infinity();
   EXPECT_NE(error_of([&] { runner.observe_cloud(cloud, s); }).find("cloud"), std::string::npos);
   EXPECT_NE(error_of([&] { PolicyRunner r(nullptr, o); }).find("no policy"), std::string::npos);
+  // The image policy observes camera images, not the runner's clouds: refused by name.
+  Generator gen(2);
+  const auto image = std::make_shared<DiffusionPolicy<float>>(
+      PolicyConfig::from_json({{"policy", "image"},
+                               {"down_dims", {16, 32}},
+                               {"n_groups", 4},
+                               {"diffusion_step_embed_dim", 8},
+                               {"image", {{"shape", {3, 36, 36}}, {"crop_shape", {32, 32}}}}}),
+      gen);
+  EXPECT_NE(error_of([&] { PolicyRunner r(image, o); }).find("policy 'image' observes camera images"),
+            std::string::npos);
 }
 
 }  // namespace

@@ -12,6 +12,7 @@
 #include <cstring>
 #include <filesystem>
 #include <limits>
+#include <memory>
 #include <string>
 #include <vector>
 
@@ -296,8 +297,9 @@ TEST(ImagePolicy, CheckpointRoundTripsAndIgnoresRobomimicAliases) {
 }
 
 // The twin's files in `dir` (tests/reference/gen_image_policy.py): its checkpoint loaded by name and run on
-// its observations give its actions within 1e-4 of the action scale.
-void expect_twins_actions(const std::string& dir) {
+// its observations give its actions within 1e-4 of the action scale, on the module forward or on the
+// planned path (float32 weights).
+void expect_twins_actions(const std::string& dir, bool planned = false) {
   const auto loaded = load_policy_checkpoint<float>(dir + "/image_policy_checkpoint.safetensors");
   EXPECT_FALSE(loaded.report.ignored.empty());  // robomimic's pool. aliases
   const SafetensorsFile obs_file = SafetensorsFile::read(dir + "/image_policy_obs.safetensors");
@@ -309,7 +311,13 @@ void expect_twins_actions(const std::string& dir) {
   check_observation(*loaded.policy, obs, &noise, "obs");
   SampleOptions<float> so;
   so.initial_noise = &noise;
-  const PolicyOutput<float> out = loaded.policy->predict_action(obs, so);
+  std::unique_ptr<infer::InferencePlan> plan;
+  if (planned) {
+    infer::PlanOptions po;
+    po.batch = obs.agent_pos.size(0);
+    plan = std::make_unique<infer::InferencePlan>(*loaded.policy, po);
+  }
+  const PolicyOutput<float> out = plan ? plan->predict(obs, so) : loaded.policy->predict_action(obs, so);
   const Tensor<float> want = expected.get<float>("action_pred");
   float scale = 0;
   for (int64_t i = 0; i < want.numel(); ++i) scale = std::max(scale, std::abs(want.data()[i]));
@@ -330,16 +338,13 @@ TEST(ImagePolicy, ReproducesTheFullSizePyTorchTwinsActions) {
         << "set FOREDIFF_IMAGE_POLICY_FULL_DIR to a folder written by tests/reference/gen_image_policy.py "
            "--full";
   expect_twins_actions(dir);
+  expect_twins_actions(dir, /*planned=*/true);
 }
 
-// The planned inference path has no lowering of the image encoder: it refuses the policy by name.
-TEST(ImagePolicy, PlannedPathRefusesItNamingTheModulePath) {
-  const auto p = tiny_policy();
-  infer::PlanOptions po;
-  po.batch = 1;
-  const std::string e = error_of([&] { infer::InferencePlan plan(*p, po); });
-  EXPECT_NE(e.find("policy 'image' has no planned path"), std::string::npos) << e;
-  EXPECT_NE(e.find("--weights zoo"), std::string::npos) << e;
+// The planned inference path (infer::InferencePlan) gives the twin's actions as the module forward does
+// (tests/test_image_plan.cpp compares the two on both encoders).
+TEST_F(ImagePolicyInference, PlannedPathReproducesThePyTorchTwinsActions) {
+  expect_twins_actions(FOREDIFF_GOLDEN_DIR, /*planned=*/true);
 }
 
 TEST(ImageResize, MatchesTorchAreaInterpolation) {

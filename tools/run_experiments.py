@@ -100,8 +100,6 @@ VARIANT_LABELS = {
     "image-dp": "Image DP (8 DDIM steps)", "image-dp-avgpool": "Image DP avg-pool (8 DDIM steps)",
     "image-dp-ddpm": "Image DP (100 DDPM steps)",
 }
-# The image policy has no planned inference path: forediff-eval runs it on its module forward.
-MODULE_FORWARD_POLICIES = {"image"}
 
 # --budget presets; any flag given on the command line wins over its preset value.
 BUDGETS = {
@@ -332,9 +330,8 @@ class Runner:
         if os.path.exists(out_json):
             return read_json(out_json)
         self.check_stop()
-        weights = ["--weights", "zoo"] if VARIANTS[variant]["policy"] in MODULE_FORWARD_POLICIES else []
         out = self.cmd([self.tool("forediff-eval"), "--checkpoint", ckpt, "--task", task, "--episodes",
-                        str(episodes), "--seed", str(seed), "--threads", str(self.a.threads)] + weights +
+                        str(episodes), "--seed", str(seed), "--threads", str(self.a.threads)] +
                        self.assets_args(task))
         res = json.loads(out.strip().splitlines()[-1])
         write_json(out_json, res)

@@ -91,7 +91,9 @@ def image_range_field():
             "input_stats.std": torch.tensor([np.sqrt(1 / 12)], dtype=torch.float32)}
 
 
-def write_policy(out, cfg, seed):
+def write_policy(out, cfg, seed, b=2):
+    """Writes the twin's checkpoint, observations (batch b) and actions into `out`; returns the twin and its
+    inputs (images, agent_pos, noise) for callers that run it again (benchmarks/compare_image_policy.py)."""
     torch.manual_seed(seed)
     policy = ImagePolicy(cfg)
     perturb_affine(policy)
@@ -100,7 +102,6 @@ def write_policy(out, cfg, seed):
     to, ds, da, h = cfg["n_obs_steps"], cfg["state_dim"], cfg["action_dim"], cfg["horizon"]
     policy.normalizer = {"agent_pos": tp.fit_limits(torch.randn(64, ds, generator=gen) * 0.5 + 0.2),
                          "action": tp.fit_limits(torch.rand(64, da, generator=gen) * 2.4 - 1.2)}
-    b = 2
     c, ih, iw = cfg["image"]["shape"]
     images = {k: torch.randint(0, 256, (b, to, c, ih, iw), generator=gen).float() for k in cfg["image"]["keys"]}
     agent_pos = torch.randn(b, to, ds, generator=gen) * 0.5 + 0.2
@@ -122,6 +123,7 @@ def write_policy(out, cfg, seed):
     save_safetensors(os.path.join(out, "image_policy_obs.safetensors"), obs)
     save_safetensors(os.path.join(out, "image_policy_expected.safetensors"),
                      {"action": action, "action_pred": action_pred})
+    return policy, images, agent_pos, noise
 
 
 def write_resize(out):

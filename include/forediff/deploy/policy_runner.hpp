@@ -48,6 +48,9 @@ class PolicyRunner {
       : policy_(std::move(policy)), opt_(std::move(options)), generator_(opt_.seed) {
     FOREDIFF_CHECK(policy_ != nullptr, "PolicyRunner: no policy");
     const PolicyConfig& cfg = policy_->config();
+    FOREDIFF_CHECK(!cfg.uses_images(),
+                   "PolicyRunner: policy 'image' observes camera images, which the runner ",
+                   "does not take (its frames are depth clouds); run it through infer::InferencePlan");
     if (cfg.uses_point_cloud()) {
       opt_.cloud.color = cfg.use_pc_color;
       pipeline_ = std::make_unique<vision::CloudPipeline>(opt_.cloud);

@@ -56,14 +56,16 @@ struct Program {
 
 // Points every GEMM of a program on weights in panels (AMX tiles or AVX-512 panel kernels) at its part of
 // one staging area in the arena for its converted columns: the GEMMs of one phase side by side; phases
-// reuse it, since a phase stages its columns after the barrier ending the previous one.
+// reuse it, since a phase stages its columns after the barrier ending the previous one. A task whose
+// columns are already staged (GemmTask::columns_staged) keeps its own.
 inline void point_staged_columns(Program& program, PlanArena& arena) {
   size_t need = 0;
   for (std::vector<Phase>* phases : {&program.prologue, &program.denoiser})
     for (const Phase& ph : *phases) {
       size_t bytes = 0;
       for (const GemmTask& g : ph.gemms)
-        if (g.w->panels) bytes += static_cast<size_t>(staging_bytes(g));  // multiples of 64 bytes
+        if (g.w->panels && !g.columns_staged)
+          bytes += static_cast<size_t>(staging_bytes(g));  // 64-byte multiples
       need = std::max(need, bytes);
     }
   if (need == 0) return;
@@ -72,7 +74,7 @@ inline void point_staged_columns(Program& program, PlanArena& arena) {
     for (Phase& ph : *phases) {
       size_t offset = 0;
       for (GemmTask& g : ph.gemms) {
-        if (!g.w->panels) continue;
+        if (!g.w->panels || g.columns_staged) continue;
         g.staged = base + offset;
         offset += static_cast<size_t>(staging_bytes(g));
       }
@@ -154,7 +156,7 @@ class Executor {
     } else {
       bool staged = false;  // the same on every thread: the phase decides
       for (const GemmTask& g : ph.gemms)
-        if (g.staged) stage_columns(g, tid, nt), staged = true;
+        if (g.staged && !g.columns_staged) stage_columns(g, tid, nt), staged = true;
       if (staged) barrier(nt);
       for (const GemmTask& g : ph.gemms) {
         int64_t r0, r1;

@@ -28,6 +28,7 @@
 #include "forediff/infer/arena.hpp"
 #include "forediff/infer/executor.hpp"
 #include "forediff/infer/kernels.hpp"
+#include "forediff/infer/panels.hpp"
 #include "forediff/models/image_encoder.hpp"
 #include "forediff/models/resnet.hpp"
 
@@ -63,10 +64,18 @@ class ImageLowering {
                 bool fma_weights_in_panels)
       : arena_(arena), weights_(weights), panels_(fma_weights_in_panels) {}
 
+  // Where frame f's features go (a policy's plan points them into its global condition).
+  using FrameOutput = std::function<float*(int64_t frame)>;
+
   // robomimic's VisualCore: frame f's feature_dim features (ReLU'd when feature_relu, as the
-  // RobomimicObsEncoder's feature activation) at out + f * out_ld.
+  // RobomimicObsEncoder's feature activation) at out + f * out_ld, or at out(f).
   LoweredImageEncoder visual_core(const VisualCore<float>& core, const ImageShape& in, float* out,
                                   int64_t out_ld, bool feature_relu) {
+    return visual_core(
+        core, in, [out, out_ld](int64_t f) { return out + f * out_ld; }, feature_relu);
+  }
+  LoweredImageEncoder visual_core(const VisualCore<float>& core, const ImageShape& in, const FrameOutput& out,
+                                  bool feature_relu) {
     const VisualCoreOptions& o = core.options();
     FOREDIFF_CHECK(
         in.channels == o.input_channels && in.height == o.height && in.width == o.width && in.frames > 0,
@@ -96,11 +105,12 @@ class ImageLowering {
     const int64_t rows = w.size(0);
     GemmTask g;
     g.w = pack(
-        rows, feat_ld, [&](int64_t co, int64_t j) { return j < D ? w.data()[co * D + j] : 0.0f; },
+        rows, feat_ld,
+        [&](int64_t co, float* row) { std::copy(w.data() + co * D, w.data() + (co + 1) * D, row); },
         head->bias.value());
     for (int64_t f = 0; f < in.frames; ++f) {
       g.in.push_back(feat + f * feat_ld);
-      g.out.push_back(out + f * out_ld);
+      g.out.push_back(out(f));
     }
     g.relu = feature_relu;
     account(g, D);
@@ -111,9 +121,14 @@ class ImageLowering {
     return r;
   }
 
-  // torchvision's ResNet18 with fc = Identity: frame f's 512 averaged features at out + f * out_ld.
+  // torchvision's ResNet18 with fc = Identity: frame f's 512 averaged features at out + f * out_ld, or
+  // at out(f).
   LoweredImageEncoder resnet18_pooled(const ResNet18<float>& net, const ImageShape& in, float* out,
                                       int64_t out_ld) {
+    return resnet18_pooled(net, in, [out, out_ld](int64_t f) { return out + f * out_ld; });
+  }
+  LoweredImageEncoder resnet18_pooled(const ResNet18<float>& net, const ImageShape& in,
+                                      const FrameOutput& out) {
     FOREDIFF_CHECK(
         in.channels == net.options().input_channels && in.frames > 0 && in.height > 0 && in.width > 0,
         "ImageLowering: ResNet18 takes ", net.options().input_channels, "-channel images, not ", in.frames,
@@ -125,13 +140,16 @@ class ImageLowering {
     const int64_t P = h.H * h.W, C = h.C;
     const float* src = h.base;
     const int64_t ld = h.ld;
+    std::vector<float*> dst;
+    for (int64_t f = 0; f < in.frames; ++f) dst.push_back(out(f));
     Phase ph;
-    ph.loops.push_back(RowLoop{in.frames, [src, out, out_ld, P, C, ld](int64_t f0, int64_t f1, int) {
+    ph.loops.push_back(RowLoop{in.frames, [src, dst, P, C, ld](int64_t f0, int64_t f1, int) {
                                  for (int64_t f = f0; f < f1; ++f)
                                    for (int64_t c = 0; c < C; ++c) {
                                      double s = 0;
                                      for (int64_t p = 0; p < P; ++p) s += src[(f * P + p) * ld + c];
-                                     out[f * out_ld + c] = static_cast<float>(s / static_cast<double>(P));
+                                     dst[static_cast<size_t>(f)][c] =
+                                         static_cast<float>(s / static_cast<double>(P));
                                    }
                                }});
     r.phases.push_back(std::move(ph));
@@ -150,11 +168,12 @@ class ImageLowering {
     return ImageActivation{arena_.floats(frames * H * W * ld), frames, H, W, C, ld};
   }
 
-  PackedWeights* pack(int64_t rows, int64_t depth, const std::function<float(int64_t, int64_t)>& value,
-                      const Tensor<float>& bias) {
+  // fill_row(r, row) writes weight row r (depth values, zeroed before), as PackedWeights::pack_rows takes it.
+  template <class FillRow>
+  PackedWeights* pack(int64_t rows, int64_t depth, FillRow fill_row, const Tensor<float>& bias) {
     weights_.push_back(std::make_unique<PackedWeights>());
     PackedWeights* w = weights_.back().get();
-    w->pack(rows, depth, WeightType::kFloat32, value, panels_);
+    w->pack_rows(rows, depth, WeightType::kFloat32, fill_row, panels_);
     if (bias.defined()) {
       const Tensor<float> b = bias.contiguous();
       for (int64_t r = 0; r < rows; ++r) w->bias[static_cast<size_t>(r)] = b.data()[r];
@@ -271,21 +290,40 @@ class ImageLowering {
     GemmTask g;
     if (k == 1 && p == 0 && x.ld % kDepthAlign == 0) {
       g.w = pack(
-          cout, x.ld, [&](int64_t co, int64_t j) { return j < cin ? pw[co * cin + j] : 0.0f; },
+          cout, x.ld, [&](int64_t co, float* row) { std::copy(pw + co * cin, pw + (co + 1) * cin, row); },
           layer.bias.value());
       for (int64_t f = 0; f < x.frames; ++f)
         for (int64_t oh = 0; oh < Ho; ++oh)
           for (int64_t ow = 0; ow < Wo; ++ow) g.in.push_back(x.at(f, oh * s, ow * s));
     } else {
       const int64_t used = k * k * cin, depth = round_up(used, kDepthAlign);
-      float* col = arena_.floats(y.positions() * depth);  // the padding depths stay zero
+      g.w = pack(
+          cout, depth,
+          [&](int64_t co, float* row) {  // row[(kh * k + kw) * cin + ci] = W[co, ci, kh, kw]
+            for (int64_t ci = 0; ci < cin; ++ci)
+              for (int64_t tap = 0; tap < k * k; ++tap)
+                row[tap * cin + ci] = pw[(co * cin + ci) * k * k + tap];
+          },
+          layer.bias.value());
+      // On weights in panels the columns are gathered straight into the layout the panel kernels read
+      // (infer/panels.hpp's staged columns: float copies at the staged stride), so the GEMM stages nothing;
+      // on the row kernels they are packed at the depth.
+      const bool in_place = g.w->panels && !stages_columns(g.w->type);
+      const int64_t stride = in_place ? staged_column_stride_bytes(*g.w) / int64_t(sizeof(float)) : depth;
+      // The padding depths (and the staged layout's padding columns) stay zero.
+      float* col = arena_.floats(in_place ? staged_column_tiles(y.positions()) * kStagedTileColumns * stride
+                                          : y.positions() * depth);
+      if (in_place) {
+        g.staged = reinterpret_cast<unsigned char*>(col);
+        g.columns_staged = true;
+      }
       Phase gather;
       gather.loops.push_back(RowLoop{
-          x.frames * Ho, [x, col, depth, k, s, p, Ho, Wo](int64_t i0, int64_t i1, int) {
+          x.frames * Ho, [x, col, stride, k, s, p, Ho, Wo](int64_t i0, int64_t i1, int) {
             for (int64_t i = i0; i < i1; ++i) {
               const int64_t f = i / Ho, oh = i % Ho;
               for (int64_t ow = 0; ow < Wo; ++ow) {
-                float* dst = col + (i * Wo + ow) * depth;
+                float* dst = col + (i * Wo + ow) * stride;
                 // Per kernel row, the valid taps in one copy where the input's rows are
                 // packed (ld == C: consecutive positions are adjacent), zeros elsewhere.
                 const int64_t kw_lo = std::clamp<int64_t>(p - ow * s, 0, k);
@@ -311,15 +349,7 @@ class ImageLowering {
             }
           }});
       phases.push_back(std::move(gather));
-      g.w = pack(
-          cout, depth,
-          [&](int64_t co, int64_t j) {
-            if (j >= used) return 0.0f;
-            const int64_t tap = j / cin, ci = j % cin;
-            return pw[((co * cin + ci) * k + tap / k) * k + tap % k];
-          },
-          layer.bias.value());
-      for (int64_t c = 0; c < y.positions(); ++c) g.in.push_back(col + c * depth);
+      for (int64_t c = 0; c < y.positions(); ++c) g.in.push_back(col + c * stride);
     }
     for (int64_t c = 0; c < y.positions(); ++c) g.out.push_back(y.base + c * y.ld);
     g.col_tile = kColumnTile;

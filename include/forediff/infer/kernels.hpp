@@ -244,38 +244,76 @@ struct PackedWeights {
   // bfloat16 weights in panels when `in_panels` (the other types always are).
   template <class F>
   void pack(int64_t r, int64_t d, WeightType t, F value, bool in_panels = false) {
+    pack_rows(
+        r, d, t,
+        [&value, d](int64_t i, float* row) {
+          for (int64_t j = 0; j < d; ++j) row[j] = value(i, j);
+        },
+        in_panels);
+  }
+  // Packs row by row: fill_row(i, row) writes row i's d values into `row` (zeroed before each call), and
+  // each row goes into its layout in one pass without an index computation per value (a full-size
+  // U-Net or ResNet holds tens of millions of weights).
+  template <class FillRow>
+  void pack_rows(int64_t r, int64_t d, WeightType t, FillRow fill_row, bool in_panels = false) {
     FOREDIFF_CHECK(d % kDepthAlign == 0 && r > 0, "PackedWeights::pack: depth ", d, " must be a multiple of ",
                    kDepthAlign, " and rows ", r, " positive");
     rows = r, depth = d, type = t;
     panels = in_panels || stages_columns(t);
     bias.assign(static_cast<size_t>(r), 0.0f);
-    if (t == WeightType::kFloat32 && panels) {
+    std::vector<float> row(static_cast<size_t>(d));
+    const bool f32_rows = t == WeightType::kFloat32 && !panels,
+               f32_panels = t == WeightType::kFloat32 && panels;
+    const bool b16_rows = t == WeightType::kBFloat16 && !panels;
+    const bool b16_panels = !f32_rows && !f32_panels && !b16_rows && !int8_columns(t);
+    if (f32_rows) f32 = AlignedBuffer<float>(static_cast<size_t>(r * d));
+    if (f32_panels)
       f32 = AlignedBuffer<float>(static_cast<size_t>(round_up(r, kAmxRows) * round_up(d, kPanelF32Depth)));
-      for (int64_t i = 0; i < r; ++i)
-        for (int64_t j = 0; j < d; ++j) f32.data()[panel_f32_storage_index(d, i, j)] = value(i, j);
-    } else if (t == WeightType::kFloat32) {
-      f32 = AlignedBuffer<float>(static_cast<size_t>(r * d));
-      for (int64_t i = 0; i < r; ++i)
-        for (int64_t j = 0; j < d; ++j) f32.data()[i * d + j] = value(i, j);
-    } else if (t == WeightType::kBFloat16 && !panels) {
-      b16 = AlignedBuffer<uint16_t>(static_cast<size_t>(r * d));
-      for (int64_t i = 0; i < r; ++i)
-        for (int64_t j = 0; j < d; ++j)
-          b16.data()[i * d + bf16_storage_index(d, j)] = float_to_bf16(value(i, j));
-    } else if (t == WeightType::kBFloat16 || bf16_columns(t)) {
+    if (b16_rows) b16 = AlignedBuffer<uint16_t>(static_cast<size_t>(r * d));
+    if (b16_panels)
       b16 = AlignedBuffer<uint16_t>(static_cast<size_t>(round_up(r, kAmxRows) * round_up(d, kAmxDepth)));
-      for (int64_t i = 0; i < r; ++i)
-        for (int64_t j = 0; j < d; ++j) b16.data()[amx_storage_index(d, i, j)] = float_to_bf16(value(i, j));
-    } else {
+    if (int8_columns(t)) {
       i8 = AlignedBuffer<int8_t>(static_cast<size_t>(round_up(r, kAmxRows) * round_up(d, kAmxInt8Depth)));
       row_scale.assign(static_cast<size_t>(r), 0.0f);
-      std::vector<float> row(static_cast<size_t>(d));
-      for (int64_t i = 0; i < r; ++i) {
-        for (int64_t j = 0; j < d; ++j) row[static_cast<size_t>(j)] = value(i, j);
-        const float scale = int8_scale(row.data(), d), inv = int8_inverse_scale(scale);
+    }
+    for (int64_t i = 0; i < r; ++i) {
+      std::fill(row.begin(), row.end(), 0.0f);
+      fill_row(i, row.data());
+      const float* v = row.data();
+      // Panel p = i / kAmxRows holds row i at lane n = i % kAmxRows of each of its tiles (kernels.hpp's
+      // storage indices, walked in order).
+      const int64_t p = i / kAmxRows, n = i % kAmxRows;
+      if (f32_rows) {
+        std::memcpy(f32.data() + i * d, v, static_cast<size_t>(d) * sizeof(float));
+      } else if (f32_panels) {
+        const int64_t chunks = round_up(d, kPanelF32Depth) / kPanelF32Depth;
+        float* dst = f32.data() + p * chunks * 256 + n;
+        for (int64_t k = 0; k < chunks; ++k)
+          for (int64_t q = 0; q < kPanelF32Depth && k * kPanelF32Depth + q < d; ++q)
+            dst[k * 256 + q * 16] = v[k * kPanelF32Depth + q];
+      } else if (b16_rows) {
+        uint16_t* dst = b16.data() + i * d;
+        int64_t j = 0;
+        for (; j + kBf16Chunk <= d; j += kBf16Chunk)
+          for (int64_t k = 0; k < detail::kVL; ++k) {
+            dst[j + 2 * k] = float_to_bf16(v[j + k]);
+            dst[j + 2 * k + 1] = float_to_bf16(v[j + detail::kVL + k]);
+          }
+        for (; j < d; ++j) dst[j] = float_to_bf16(v[j]);  // the in-order tail
+      } else if (b16_panels) {
+        const int64_t chunks = round_up(d, kAmxDepth) / kAmxDepth;
+        uint16_t* dst = b16.data() + p * chunks * 512 + 2 * n;
+        for (int64_t k = 0; k < chunks; ++k)
+          for (int64_t q = 0; q < kAmxDepth && k * kAmxDepth + q < d; ++q)
+            dst[k * 512 + q / 2 * 32 + q % 2] = float_to_bf16(v[k * kAmxDepth + q]);
+      } else {
+        const float scale = int8_scale(v, d), inv = int8_inverse_scale(scale);
         row_scale[static_cast<size_t>(i)] = scale;
-        for (int64_t j = 0; j < d; ++j)
-          i8.data()[amx_int8_storage_index(d, i, j)] = quantize_int8(row[static_cast<size_t>(j)], inv);
+        const int64_t chunks = round_up(d, kAmxInt8Depth) / kAmxInt8Depth;
+        int8_t* dst = i8.data() + p * chunks * 1024 + 4 * n;
+        for (int64_t k = 0; k < chunks; ++k)
+          for (int64_t q = 0; q < kAmxInt8Depth && k * kAmxInt8Depth + q < d; ++q)
+            dst[k * 1024 + q / 4 * 64 + q % 4] = quantize_int8(v[k * kAmxInt8Depth + q], inv);
       }
     }
   }
@@ -315,6 +353,9 @@ struct GemmTask {
   // int8 with their scales (stage_columns; staging_bytes bytes, 64-byte aligned, infer/panels.hpp). The
   // plan points it into its arena.
   unsigned char* staged = nullptr;
+  // The columns already lie at `staged` in its layout (an im2col phase gathered them there, and in[c]
+  // points at column c of it), so the executor stages nothing for this task.
+  bool columns_staged = false;
 };
 
 namespace detail {

@@ -1,6 +1,7 @@
 // Lowering: a DiffusionPolicy<float> turned into the Program of an inference plan by walking its module
 // tree: the U-Net's stages and residual blocks, each block's convolutions, GroupNorms and FiLM Linear,
-// the layers of the observation encoder and of the foresight head. Shapes, strides, paddings, condition
+// the layers of the observation encoder (DP3's, or the image policy's per camera through
+// image_lowering.hpp) and of the foresight head. Shapes, strides, paddings, condition
 // widths and norm settings come from the modules themselves, so a U-Net of any depth and any MLP of
 // Linear / LayerNorm / ReLU layers lower without naming a parameter. The sampler enters only through its
 // SamplingSchedule (the step-embedding part of FiLM and the update phase), so a new sampler needs no
@@ -22,8 +23,10 @@
 #include "forediff/diffusion/reverse_step.hpp"
 #include "forediff/infer/arena.hpp"
 #include "forediff/infer/executor.hpp"
+#include "forediff/infer/image_lowering.hpp"
 #include "forediff/infer/kernels.hpp"
 #include "forediff/models/diffusion_policy.hpp"
+#include "forediff/ops/crop.hpp"
 
 namespace forediff {
 namespace infer {
@@ -68,10 +71,27 @@ struct LoweringOptions {
   bool fma_weights_in_panels = false;  // float32 / bfloat16 weights packed for the AVX-512 panel kernels
 };
 
+// One camera of the image policy: where the plan stages its frames for the lowered encoder, and how.
+// Frame t of batch element b of the observed images [B, >= n_obs_steps, C, height, width] goes to
+// images + (b * n_obs_steps + t) * C * crop_h * crop_w as the module path takes it: its centre crop_h x
+// crop_w window from (top, left) (the evaluation crop), mapped from [0, 255] to [-1, 1]
+// (image_range_value), then ImageNet-normalised where `imagenet`.
+struct CameraInput {
+  std::string key;
+  float* images = nullptr;
+  int64_t channels = 0, height = 0, width = 0;
+  int64_t crop_h = 0, crop_w = 0, top = 0, left = 0;
+  bool imagenet = false;
+};
+
 // Where the plan stages its inputs and finds its result (all in the arena).
 struct PlanBuffers {
-  float* state = nullptr;  // [B * n_obs_steps][state_ld]: normalised agent_pos, for an observation encoder
-  int64_t state_ld = 0;
+  // Frame t of batch element b's normalised agent_pos goes to state + b * state_batch_ld + t * state_ld:
+  // rows [B * n_obs_steps][state_ld] for a point-cloud encoder, or straight into G (low-dim: G is the
+  // states; image: beside the cameras' features).
+  float* state = nullptr;
+  int64_t state_ld = 0, state_batch_ld = 0;
+  std::vector<CameraInput> cameras;  // the image policy's, in the encoder's key order
   float* points = nullptr;  // [B * n_obs_steps * N][points_ld]: normalised point channels
   int64_t points_ld = 0;
   float* condition = nullptr;  // [B][condition_ld]: G, then G_hat where the foresight head runs
@@ -156,11 +176,13 @@ class Lowering {
   }
 
   // ---- GEMMs ----
-  PackedWeights* pack(int64_t rows, int64_t depth, WeightType type, const std::function<float(int64_t, int64_t)>& value,
+  // fill_row(r, row) writes weight row r (depth values, zeroed before) as PackedWeights::pack_rows takes it.
+  template <class FillRow>
+  PackedWeights* pack(int64_t rows, int64_t depth, WeightType type, FillRow fill_row,
                       const Variable<float>& bias) {
     weights_.push_back(std::make_unique<PackedWeights>());
     PackedWeights* w = weights_.back().get();
-    w->pack(rows, depth, type, value, opt_.fma_weights_in_panels);
+    w->pack_rows(rows, depth, type, fill_row, opt_.fma_weights_in_panels);
     if (bias.value().defined()) {
       const Tensor<float> b = bias.value().contiguous();
       for (int64_t r = 0; r < rows; ++r) w->bias[static_cast<size_t>(r)] = b.data()[r];
@@ -185,8 +207,10 @@ class Lowering {
     const float* pw = w.data();
     const int64_t off = s.weight_offset;
     GemmTask g;
-    g.w = pack(rows, in.depth, s.weights, [&](int64_t r, int64_t j) { return j < use ? pw[r * cin + off + j] : 0.0f; },
-               layer.bias);
+    g.w = pack(
+        rows, in.depth, s.weights,
+        [&](int64_t r, float* row) { std::copy(pw + r * cin + off, pw + r * cin + off + use, row); },
+        layer.bias);
     for (int64_t c = 0; c < in.count; ++c) {
       g.in.push_back(in.at(c));
       g.out.push_back(out(c));
@@ -211,12 +235,13 @@ class Lowering {
     const int64_t ld = in.ld;
     const float* pw = w.data();
     GemmTask g;
-    g.w = pack(cout, K * ld, opt_.unet_weights,
-               [&](int64_t co, int64_t j) {
-                 const int64_t k = j / ld, ci = j % ld;
-                 return ci < cin ? pw[(co * cin + ci) * K + k] : 0.0f;
-               },
-               layer.bias);
+    g.w = pack(
+        cout, K * ld, opt_.unet_weights,
+        [&](int64_t co, float* row) {  // row[k * ld + ci] = W[co, ci, k]
+          for (int64_t ci = 0; ci < cin; ++ci)
+            for (int64_t k = 0; k < K; ++k) row[k * ld + ci] = pw[(co * cin + ci) * K + k];
+        },
+        layer.bias);
     for (int64_t b = 0; b < B_; ++b)
       for (int64_t l = 0; l < L; ++l) {
         g.in.push_back(in.row(b, l * o.stride - o.padding));
@@ -244,13 +269,15 @@ class Lowering {
     for (int parity = 0; parity < 2; ++parity) {
       const int k_first = parity == 0 ? 3 : 2, k_second = parity == 0 ? 1 : 0;
       GemmTask g;
-      g.w = pack(cout, 2 * ld, opt_.unet_weights,
-                 [&](int64_t co, int64_t j) {
-                   const int64_t ci = j % ld;
-                   const int k = j < ld ? k_first : k_second;
-                   return ci < cin ? pw[(ci * cout + co) * 4 + k] : 0.0f;
-                 },
-                 layer.bias);
+      g.w = pack(
+          cout, 2 * ld, opt_.unet_weights,
+          [&](int64_t co, float* row) {
+            for (int64_t ci = 0; ci < cin; ++ci) {
+              row[ci] = pw[(ci * cout + co) * 4 + k_first];
+              row[ld + ci] = pw[(ci * cout + co) * 4 + k_second];
+            }
+          },
+          layer.bias);
       for (int64_t b = 0; b < B_; ++b)
         for (int64_t m = 0; m < in.L; ++m) {
           g.in.push_back(in.row(b, parity == 0 ? m - 1 : m));
@@ -371,17 +398,91 @@ class Lowering {
   void lower_observation(const PolicyConfig& cfg) {
     const int64_t BT = B_ * cfg.n_obs_steps;
     switch (cfg.parts().observation) {
-      case ObservationKind::kLowDim:
-        break;  // the plan stages the normalised states straight into G
+      case ObservationKind::kLowDim:  // the plan stages the normalised states straight into G
+        buffers.state = buffers.condition;
+        buffers.state_ld = cfg.state_dim;
+        buffers.state_batch_ld = buffers.condition_ld;
+        break;
       case ObservationKind::kPointCloud:
         FOREDIFF_CHECK(policy_.obs_encoder, "InferencePlan: the policy has no observation encoder");
         buffers.state_ld = round_up(cfg.state_dim, kDepthAlign);
+        buffers.state_batch_ld = cfg.n_obs_steps * buffers.state_ld;
         buffers.state = arena_.floats(BT * buffers.state_ld);
         lower_point_cloud_encoder(*policy_.obs_encoder, cfg.n_obs_steps);
         break;
-      case ObservationKind::kImage:  // InferencePlan refuses the image policy before lowering
-        fail("InferencePlan: the image encoder has no lowering");
+      case ObservationKind::kImage:
+        FOREDIFF_CHECK(policy_.image_encoder, "InferencePlan: the image policy has no image encoder");
+        lower_image_encoder(*policy_.image_encoder, cfg);
+        break;
     }
+  }
+
+  // The image policy's encoder (models/image_encoder.hpp) on the B * n_obs_steps frames: per camera its
+  // trunk lowered by image_lowering.hpp (robomimic's VisualCore with its ReLU feature activation, or the
+  // average-pooled ResNet18), the cameras side by side; frame t of batch element b writes its feature
+  // [the keys' features in the encoder's order] to G at b, t * f, agent_pos's normalised values staged
+  // there directly (the encoders append them as they are).
+  void lower_image_encoder(const ImageObsEncoder<float>& enc, const PolicyConfig& cfg) {
+    const int64_t frames = cfg.n_obs_steps, BT = B_ * frames, f = cfg.frame_feature_dim();
+    float* g = buffers.condition;
+    const int64_t ldc = buffers.condition_ld;
+    auto feature = [g, ldc, frames, f](int64_t offset) {
+      return [g, ldc, frames, f, offset](int64_t bt) {
+        return g + (bt / frames) * ldc + (bt % frames) * f + offset;
+      };
+    };
+    ImageLowering low(arena_, weights_, opt_.fma_weights_in_panels);
+    std::vector<Phase> phases;
+    int64_t offset = 0;
+    // One camera: its staging and the shape its trunk sees (cropped where crop_h > 0).
+    auto camera = [&](const RgbKey& k, int64_t crop_h, int64_t crop_w, bool imagenet) {
+      CameraInput c;
+      c.key = k.name, c.channels = k.channels, c.height = k.height, c.width = k.width, c.imagenet = imagenet;
+      c.crop_h = crop_h > 0 ? crop_h : k.height, c.crop_w = crop_h > 0 ? crop_w : k.width;
+      c.top = center_crop_offset(k.height, c.crop_h), c.left = center_crop_offset(k.width, c.crop_w);
+      buffers.cameras.push_back(c);
+      return ImageShape{BT, k.channels, c.crop_h, c.crop_w};
+    };
+    auto add = [&](LoweredImageEncoder&& lowered) {
+      buffers.cameras.back().images = lowered.images;
+      phases = side_by_side(std::move(phases), std::move(lowered.phases));
+      offset += lowered.feature_dim;
+    };
+    auto state = [&](const LowDimKey& k) {
+      FOREDIFF_CHECK(k.name == DiffusionPolicy<float>::kImageStateKey && k.dim == cfg.state_dim,
+                     "InferencePlan: the image encoder's low-dim key '", k.name, "' is not agent_pos of ",
+                     cfg.state_dim, " values");
+      buffers.state = g + offset, buffers.state_ld = f, buffers.state_batch_ld = ldc;
+      offset += k.dim;
+    };
+    if (const auto* rm = dynamic_cast<const RobomimicObsEncoder<float>*>(&enc)) {
+      const RobomimicObsEncoderOptions& o = rm->options();
+      for (const std::string& name : o.order) {
+        const auto is = [&name](const auto& k) { return k.name == name; };
+        const auto rgb = std::find_if(o.rgb.begin(), o.rgb.end(), is);
+        if (rgb == o.rgb.end()) {
+          state(*std::find_if(o.low_dim.begin(), o.low_dim.end(), is));  // the encoder checked its order
+          continue;
+        }
+        const ImageShape in = camera(*rgb, o.crop_h, o.crop_w, false);
+        add(low.visual_core(*rm->obs_nets->at(name), in, feature(offset), o.feature_activation));
+      }
+    } else if (const auto* mi = dynamic_cast<const MultiImageObsEncoder<float>*>(&enc)) {
+      const MultiImageObsEncoderOptions& o = mi->options();  // keys sorted, rgb first
+      for (const RgbKey& k : o.rgb) {
+        const ImageShape in = camera(k, o.crop_h, o.crop_w, o.imagenet_norm);
+        add(low.resnet18_pooled(*mi->key_model_map->at(k.name), in, feature(offset)));
+      }
+      for (const LowDimKey& k : o.low_dim) state(k);
+    } else {
+      fail("InferencePlan: cannot plan the image encoder ", enc.type_name());
+    }
+    FOREDIFF_CHECK(offset == f && buffers.state, "InferencePlan: the image encoder gives ", offset,
+                   " features per frame (agent_pos ", buffers.state ? "included" : "missing",
+                   "), the config ", f);
+    for (Phase& ph : phases) program.prologue.push_back(std::move(ph));
+    cost.action_flops += low.flops;
+    cost.action_bytes += low.weight_bytes;
   }
 
   // DP3's encoder: PointNet per point, max over points, projection, LayerNorm; beside it the state MLP.

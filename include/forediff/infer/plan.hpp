@@ -1,15 +1,17 @@
 // InferencePlan: DiffusionPolicy<float>::predict_action compiled once per (policy, batch size, point
 // count). Its pieces, each in its own header:
 //   - lowering.hpp walks the policy's modules into a Program of phases (weights prepacked for the GEMM
-//     kernels, in the U-Net's numeric mode as PlanOptions::weights names, float32 for the encoder, the
-//     foresight head and the FiLM projections; rows for the FMA kernels of kernels.hpp or panels for the
-//     AVX-512 and AMX kernels of avx512_panels.hpp and amx.hpp);
+//     kernels, in the U-Net's numeric mode as PlanOptions::weights names, float32 for the encoder (DP3's,
+//     or the image policy's per camera through image_lowering.hpp), the foresight head and the FiLM
+//     projections; rows for the FMA kernels of kernels.hpp or panels for the AVX-512 and AMX kernels of
+//     avx512_panels.hpp and amx.hpp);
 //   - arena.hpp holds every activation, so predict allocates nothing after construction;
 //   - executor.hpp runs the phases on one thread team per call, with a barrier between phases and an
 //     optional per-phase profile;
 //   - the sampler's part is the policy's SamplingSchedule: its step-embedding times (lowered into FiLM)
 //     and its update, applied here through reverse_step_value, the same function the schedulers use.
-// Inputs are normalised and outputs unnormalised through the policy's normaliser fields.
+// Inputs are normalised and outputs unnormalised through the policy's normaliser fields; the image
+// policy's cameras are cropped and mapped to [-1, 1] here as its module path does in evaluation.
 #pragma once
 
 #include <memory>
@@ -48,10 +50,8 @@ class InferencePlan {
       : cfg_(policy.config()),
         opt_(options),
         schedule_(std::move(schedule)),
-        executor_(options.threads > 0 ? options.threads : get_num_threads(), options.reference, options.profile) {
-    FOREDIFF_CHECK(!cfg_.uses_images(),
-                   "InferencePlan: policy 'image' has no planned path yet; it runs on its module forward ",
-                   "(DiffusionPolicy::predict_action; --weights zoo in forediff-infer and forediff-eval)");
+        executor_(options.threads > 0 ? options.threads : get_num_threads(), options.reference,
+                  options.profile) {
     FOREDIFF_CHECK(opt_.batch > 0, "InferencePlan: batch must be positive, got ", opt_.batch);
     FOREDIFF_CHECK(schedule_.size() > 0 && schedule_.factors.size() == schedule_.size(),
                    "InferencePlan: the sampling schedule has ", schedule_.times.size(), " times and ",
@@ -133,13 +133,11 @@ class InferencePlan {
                    "InferencePlan::predict: agent_pos ", ap.defined() ? to_string(ap.shape()) : "undefined",
                    " must be [", B, ", >= ", To, ", ", Ds, "]");
     FOREDIFF_CHECK(ap.is_contiguous(), "InferencePlan::predict: agent_pos must be contiguous");
-    const bool encoded = cfg_.parts().observation != ObservationKind::kLowDim;
     for (int64_t b = 0; b < B; ++b)
-      for (int64_t t = 0; t < To; ++t) {
-        float* dst = encoded ? buffers_.state + (b * To + t) * buffers_.state_ld
-                             : buffers_.condition + b * buffers_.condition_ld + t * Ds;  // G = the states
-        state_field_.normalize_row(ap.data() + (b * ap.size(1) + t) * Ds, dst, Ds);
-      }
+      for (int64_t t = 0; t < To; ++t)
+        state_field_.normalize_row(ap.data() + (b * ap.size(1) + t) * Ds,
+                                   buffers_.state + b * buffers_.state_batch_ld + t * buffers_.state_ld, Ds);
+    for (const CameraInput& camera : buffers_.cameras) stage_camera(camera, obs);
     if (cfg_.uses_point_cloud()) {
       const Tensor<float>& pc = obs.point_cloud;
       const int64_t ch = cfg_.use_pc_color ? 6 : 3, N = opt_.num_points;
@@ -174,6 +172,35 @@ class InferencePlan {
     }
     FOREDIFF_CHECK(so.generator || !schedule_.draws_noise(),
                    "InferencePlan::predict: the sampling steps draw noise and need a generator");
+  }
+
+  // A camera's frames [0, n_obs_steps) into its encoder's input (CameraInput says how).
+  void stage_camera(const CameraInput& c, const Observation<float>& obs) {
+    const int64_t B = opt_.batch, To = cfg_.n_obs_steps, C = c.channels, H = c.height, W = c.width;
+    const auto it = obs.images.find(c.key);
+    FOREDIFF_CHECK(it != obs.images.end() && it->second.defined(),
+                   "InferencePlan::predict: the observation has no images '", c.key,
+                   "' (the policy's cameras: ", cfg_.image.key_list(), ")");
+    const Tensor<float>& im = it->second;
+    FOREDIFF_CHECK(im.dim() == 5 && im.size(0) == B && im.size(1) >= To && im.size(2) == C &&
+                       im.size(3) == H && im.size(4) == W,
+                   "InferencePlan::predict: images '", c.key, "' ", to_string(im.shape()), " must be [", B,
+                   ", >= ", To, ", ", C, ", ", H, ", ", W, "] (the plan's batch and config.image.shape)");
+    FOREDIFF_CHECK(im.is_contiguous(), "InferencePlan::predict: images '", c.key, "' must be contiguous");
+    for (int64_t b = 0; b < B; ++b)
+      for (int64_t t = 0; t < To; ++t)
+        for (int64_t ch = 0; ch < C; ++ch) {
+          const float mean = static_cast<float>(kImageNetMean[c.imagenet ? ch : 0]);
+          const float stdv = static_cast<float>(kImageNetStd[c.imagenet ? ch : 0]);
+          for (int64_t y = 0; y < c.crop_h; ++y) {
+            const float* src = im.data() + (((b * im.size(1) + t) * C + ch) * H + c.top + y) * W + c.left;
+            float* dst = c.images + (((b * To + t) * C + ch) * c.crop_h + y) * c.crop_w;
+            if (c.imagenet)
+              for (int64_t x = 0; x < c.crop_w; ++x) dst[x] = (image_range_value(src[x]) - mean) / stdv;
+            else
+              for (int64_t x = 0; x < c.crop_w; ++x) dst[x] = image_range_value(src[x]);
+          }
+        }
   }
 
   // The sampler's update of the trajectory after step `step`'s U-Net output, element by element in

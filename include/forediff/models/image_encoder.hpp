@@ -28,9 +28,17 @@ namespace forediff {
 // diffusion_policy's image range: the dataset divides by 255, the normaliser maps [0, 1] to [-1, 1]
 // (scale 2, offset -1), in that order. x is [..., C, H, W] of values in [0, 255].
 template <class T>
-Tensor<T> normalize_image_range(const Tensor<T>& x) {
-  return unary_map(x, [](T v) { return (v / T(255)) * T(2) + T(-1); });
+T image_range_value(T v) {
+  return (v / T(255)) * T(2) + T(-1);
 }
+template <class T>
+Tensor<T> normalize_image_range(const Tensor<T>& x) {
+  return unary_map(x, [](T v) { return image_range_value(v); });
+}
+
+// torchvision's ImageNet normalisation, (x - mean) / std per channel (MultiImageObsEncoder).
+inline constexpr double kImageNetMean[3] = {0.485, 0.456, 0.406};
+inline constexpr double kImageNetStd[3] = {0.229, 0.224, 0.225};
 
 // uint8 images [N, H, W, C] (as zarr's data/img) -> [N, C, H, W] in [-1, 1].
 template <class T>
@@ -399,12 +407,14 @@ class MultiImageObsEncoder : public ImageObsEncoder<T> {
   std::shared_ptr<ModuleDict<T, UnaryModule<T>>> key_transform_map;  // the crops (parameter-free)
 
  private:
-  // torchvision.transforms.Normalize(mean=[0.485, 0.456, 0.406], std=[0.229, 0.224, 0.225]) on 3 channels.
+  // torchvision.transforms.Normalize(mean=kImageNetMean, std=kImageNetStd) on 3 channels.
   static Variable<T> imagenet_normalize(const Variable<T>& x) {
     FOREDIFF_CHECK(x.size(1) == 3, "MultiImageObsEncoder: ImageNet normalisation needs 3 channels, got ",
                    to_string(x.shape()));
-    const Tensor<T> mean = Tensor<T>::from_vector({1, 3, 1, 1}, {T(0.485), T(0.456), T(0.406)});
-    const Tensor<T> stdv = Tensor<T>::from_vector({1, 3, 1, 1}, {T(0.229), T(0.224), T(0.225)});
+    const Tensor<T> mean =
+        Tensor<T>::from_vector({1, 3, 1, 1}, {T(kImageNetMean[0]), T(kImageNetMean[1]), T(kImageNetMean[2])});
+    const Tensor<T> stdv =
+        Tensor<T>::from_vector({1, 3, 1, 1}, {T(kImageNetStd[0]), T(kImageNetStd[1]), T(kImageNetStd[2])});
     return (x - Variable<T>(mean)) / Variable<T>(stdv);
   }
   MultiImageObsEncoderOptions options_;
