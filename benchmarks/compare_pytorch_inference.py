@@ -82,24 +82,54 @@ def run_json(cmd):
     return out.stdout
 
 
+def compare_predict_action(infer, checkpoint, obs_path, workdir, weight_types, threads, repeats, torch_action,
+                           torch_action_ms, result):
+    """forediff-infer's predict_action (--benchmark REPEATS) on PyTorch's checkpoint and observations in each
+    weight type: its median time and speed-up over PyTorch's torch_action_ms, and its largest action error
+    against torch_action, printed and added to `result` (with action_scale, the largest |action|)."""
+    scale = float(torch_action.abs().max())
+    for wt in weight_types:
+        out_path = os.path.join(workdir, f"actions_{wt}.safetensors")
+        line = run_json([infer, "--checkpoint", checkpoint, "--obs", obs_path, "--out", out_path, "--weights", wt,
+                         "--threads", str(threads), "--benchmark", str(repeats)]).strip().splitlines()[-1]
+        timing = json.loads(line)
+        actions, _ = load_safetensors(out_path)
+        err = float((torch.from_numpy(actions["action"].copy()) - torch_action).abs().max())
+        ms = timing["ms_per_action_median"]
+        result[f"forediff_predict_action_{wt}_ms"] = ms
+        result[f"max_abs_action_error_{wt}"] = err
+        print(f"  forediff predict_action {wt:8s} {ms:9.1f} ms  speed-up over PyTorch "
+              f"{torch_action_ms / ms:6.1f}x;  max |action - PyTorch's| {err:.2e} (actions up to {scale:.2f})")
+    result["action_scale"] = scale
+
+
+def common_arguments(ap):
+    """The options both comparisons take (this one and compare_image_policy.py)."""
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--batch", type=int, default=1)
+    ap.add_argument("--workdir")
+
+
+def work_folder(a, prefix):
+    """The work folder (--workdir, made if missing, else a temporary one) and its TemporaryDirectory (None
+    for --workdir), after setting PyTorch's thread count to --threads."""
+    torch.set_num_threads(a.threads)
+    if a.workdir:
+        os.makedirs(a.workdir, exist_ok=True)
+        return a.workdir, None
+    tmp = tempfile.TemporaryDirectory(prefix=prefix)
+    return tmp.name, tmp
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("bench")
     ap.add_argument("infer")
-    ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--batch", type=int, default=1)
     ap.add_argument("--policy", choices=["dp3", "foresight"], default="dp3")
-    ap.add_argument("--workdir")
+    common_arguments(ap)
     a = ap.parse_args()
-    torch.set_num_threads(a.threads)
-    tmp = None
-    if a.workdir:
-        os.makedirs(a.workdir, exist_ok=True)
-        workdir = a.workdir
-    else:
-        tmp = tempfile.TemporaryDirectory(prefix="forediff-compare-")
-        workdir = tmp.name
+    workdir, tmp = work_folder(a, "forediff-compare-")
     policy, cfg, obs, checkpoint, obs_path, params = write_inputs(workdir, a.policy, a.batch)
 
     # ---- PyTorch
@@ -142,20 +172,8 @@ def main():
               f"speed-up over PyTorch {torch_unet_ms / r['ms']:6.1f}x")
 
     # ---- forediff: predict_action on the same checkpoint and observations
-    scale = float(torch_action.abs().max())
-    for wt in weight_types:
-        out_path = os.path.join(workdir, f"actions_{wt}.safetensors")
-        line = run_json([a.infer, "--checkpoint", checkpoint, "--obs", obs_path, "--out", out_path, "--weights", wt,
-                         "--threads", str(a.threads), "--benchmark", str(a.repeats)]).strip().splitlines()[-1]
-        timing = json.loads(line)
-        actions, _ = load_safetensors(out_path)
-        err = float((torch.from_numpy(actions["action"].copy()) - torch_action).abs().max())
-        ms = timing["ms_per_action_median"]
-        result[f"forediff_predict_action_{wt}_ms"] = ms
-        result[f"max_abs_action_error_{wt}"] = err
-        print(f"  forediff predict_action {wt:8s} {ms:9.1f} ms  speed-up over PyTorch "
-              f"{torch_action_ms / ms:6.1f}x;  max |action - PyTorch's| {err:.2e} (actions up to {scale:.2f})")
-    result["action_scale"] = scale
+    compare_predict_action(a.infer, checkpoint, obs_path, workdir, weight_types, a.threads, a.repeats, torch_action,
+                           torch_action_ms, result)
     print(json.dumps(result))
     if tmp:
         tmp.cleanup()
