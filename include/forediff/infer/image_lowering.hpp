@@ -4,7 +4,8 @@
 //
 // Activations are channel-last, one row of ld floats per position (frame, row, column). A convolution is
 // one GEMM on the plan's kernels (kernels.hpp / avx512_panels.hpp) whose column for an output position is
-// its receptive field, gathered by an im2col phase into rows of (kh, kw, channel) values; a 1x1
+// its receptive field, gathered by an im2col phase into rows of (kh, kw, channel) values (on weights in
+// panels straight into the staged layout the panel kernels read, so the GEMM copies nothing more); a 1x1
 // convolution without padding reads its input rows in place. GroupNorm is one pass with the ReLU and the
 // residual add of a BasicBlock fused in; the stem's GroupNorm + ReLU is followed by the max pool. A
 // block's shortcut convolution and its norm run in the phases of the block's first convolution. All
