@@ -64,8 +64,8 @@ TEST(MetaWorldDemos, StoreReadsLikeDp3Demonstrations) {
 
 // The image policy on MetaWorld: trained on the demonstrations' data/img (128 x 128, resized by area
 // averaging to the policy's 40 x 40 once, at load), evaluated for one episode on the renderer's colour image
-// through the same resize, on the planned path (the default; two episodes, so the batch is padded once one
-// ends) and on the module forward (--weights zoo).
+// through the same resize, on the planned path (the default; two episodes batched in one plan) and on the
+// module forward (--weights zoo).
 TEST(MetaWorldImagePolicy, TrainsOnRecordedImagesAndEvaluatesInClosedLoop) {
   if (!forediff_test::have_metaworld_assets()) GTEST_SKIP() << forediff_test::metaworld_assets_missing();
   const std::string assets = forediff_test::metaworld_assets_dir();

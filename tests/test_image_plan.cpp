@@ -283,7 +283,8 @@ TEST_P(ImagePolicyPlan, PredictAllocatesNothing) {
   }
 }
 
-INSTANTIATE_TEST_SUITE_P(Encoders, ImagePolicyPlan, ::testing::Values("robomimic", "multi_image"));
+INSTANTIATE_TEST_SUITE_P(Encoders, ImagePolicyPlan, ::testing::Values("robomimic", "multi_image"),
+                         [](const ::testing::TestParamInfo<std::string>& p) { return p.param; });
 
 // Wrong observations are clear errors through the planned path, as through the module path: a missing
 // camera, a camera of the wrong size or batch, and (at the trust boundary, check_observation, which
