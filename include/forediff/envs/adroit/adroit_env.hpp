@@ -24,6 +24,7 @@ struct AdroitEnvOptions {
   std::string assets_dir;    // empty: $FOREDIFF_ADROIT_ASSETS
   std::string experts_dir;   // empty: resolve_experts_dir's order (read at the first expert_action)
   int64_t num_points = 512;  // 0: no clouds, no renderer (state-only, fast)
+  bool clouds = true;        // false: the render's frame only, no cloud (EnvOptions::clouds)
   Fidelity fidelity = Fidelity::dp3();
   CloudOptions cloud;
 };
@@ -114,28 +115,27 @@ class AdroitEnv : public Env {
     CameraCalibration c;
     c.intrinsics = camera_->intrinsics();
     c.camera_to_world = camera_->pose();
-    c.rows_bottom_up = true;
+    c.image_rows_bottom_up = true;   // DP3's unflipped render
+    c.depth_rows_bottom_up = false;  // DP3's cloud generator's flipped depth
     c.crop_min = camera_->crop_min(), c.crop_max = camera_->crop_max();
     return c;
   }
 
-  // DP3's data/img and data/depth for the current observation, from the cloud's own render, both in
-  // bottom-up rows as mujoco-py returns them (the order camera_calibration() states). That is DP3's
-  // order for the image (its unflipped render); DP3 records its cloud generator's top-down depth
+  // DP3's data/img and data/depth for the current observation, from the cloud's own render, in DP3's
+  // row orders (the ones camera_calibration() states): the image bottom-up as mujoco-py returns it (DP3
+  // records its unflipped render), the depth top-down as DP3's cloud generator leaves it after its flip
   // (docs/adroit.md).
   std::optional<FrameRecord> frame_record() const override {
     if (frame_.depth.empty() || !render_) return std::nullopt;
     FrameRecord r;
     r.height = frame_.height, r.width = frame_.width;
     r.image.resize(frame_.rgb.size());
-    r.depth.resize(frame_.depth.size());
+    r.depth = frame_.depth;
     const size_t w = size_t(frame_.width);
     for (int64_t i = 0; i < frame_.height; ++i) {
       const size_t src = size_t(frame_.height - 1 - i), dst = size_t(i);
       std::copy_n(frame_.rgb.begin() + std::ptrdiff_t(src * w * 3), w * 3,
                   r.image.begin() + std::ptrdiff_t(dst * w * 3));
-      std::copy_n(frame_.depth.begin() + std::ptrdiff_t(src * w), w,
-                  r.depth.begin() + std::ptrdiff_t(dst * w));
     }
     return r;
   }
@@ -146,7 +146,8 @@ class AdroitEnv : public Env {
     const auto ap = sim_->agent_pos();
     o.state = Tensor<float>({HandEnv::kHandJoints});
     for (int k = 0; k < HandEnv::kHandJoints; ++k) o.state.data()[k] = static_cast<float>(ap[size_t(k)]);
-    if (camera_ && render_)
+    if (camera_ && render_ && !opt_.clouds) frame_ = camera_->render(sim_->scene().data());
+    if (camera_ && render_ && opt_.clouds)
       o.point_cloud = camera_->point_cloud(sim_->scene().data(), opt_.num_points, &frame_);
     return o;
   }
@@ -179,6 +180,7 @@ inline void register_adroit_envs(const std::string& assets_dir = "", const std::
           a.assets_dir = assets_dir;
           a.experts_dir = experts_dir;
           a.num_points = o.num_points;
+          a.clouds = o.clouds;
           a.fidelity = fidelity;
           FOREDIFF_CHECK(o.noise_std == 0, "adroit/", task, ": cloud noise is not supported (noise_std ",
                          o.noise_std, ")");

@@ -24,6 +24,7 @@ namespace metaworld {
 struct MetaWorldEnvOptions {
   std::string assets_dir;        // empty: $FOREDIFF_METAWORLD_ASSETS
   int64_t num_points = 512;      // 0: no clouds, no renderer (state-only, fast)
+  bool clouds = true;            // false: the render's frame only, no cloud (EnvOptions::clouds)
   double noise_std = 0.0;        // Gaussian noise on cloud xyz, metres (not in DP3)
   int64_t episode_length = 200;  // DP3's MetaWorldEnv
   int64_t episodes_before = 0;   // as EnvOptions::episodes_before (reach's goal grid follows it)
@@ -96,13 +97,13 @@ class MetaWorldEnv : public Env {
   // generator flips the readout, the wrapper flips that back), so both are bottom-up; both come from the
   // cloud's own render (DP3 renders the colour image a second time, with MuJoCo's shadows and
   // reflections on: its pixels can differ slightly, its depth cannot). Without clouds: full_state only.
-  // corner2 as the renderer uses it; the records' rows are bottom-up (frame_record below).
+  // corner2 as the renderer uses it; both records' rows are bottom-up (frame_record below).
   std::optional<CameraCalibration> camera_calibration() const override {
     if (!renderer_) return std::nullopt;
     CameraCalibration c;
     c.intrinsics = renderer_->intrinsics();
     c.camera_to_world = Renderer::camera_pose();
-    c.rows_bottom_up = true;
+    c.image_rows_bottom_up = c.depth_rows_bottom_up = true;
     c.crop_min = opt_.cloud.crop_min, c.crop_max = opt_.cloud.crop_max;
     return c;
   }
@@ -133,7 +134,8 @@ class MetaWorldEnv : public Env {
     const std::array<double, 9> ap = sim_->agent_pos();
     o.state = Tensor<float>({9});
     for (int k = 0; k < 9; ++k) o.state.data()[k] = static_cast<float>(ap[k]);
-    if (renderer_ && render_) {
+    if (renderer_ && render_ && !opt_.clouds) frame_ = renderer_->render(sim_->scene().data());
+    if (renderer_ && render_ && opt_.clouds) {
       o.point_cloud = renderer_->point_cloud(sim_->scene().data(), opt_.num_points, &frame_);
       if (opt_.noise_std > 0) {
         // Seeded by (seed, step) so a cloud does not depend on which earlier steps rendered.
@@ -172,6 +174,7 @@ inline void register_metaworld_envs(const std::string& assets_dir = "", Fidelity
           MetaWorldEnvOptions m;
           m.assets_dir = assets_dir;
           m.num_points = o.num_points;
+          m.clouds = o.clouds;
           m.noise_std = o.noise_std;
           m.episodes_before = o.episodes_before;
           m.fidelity = fidelity;
