@@ -41,7 +41,8 @@ TEST(MetaWorldDemos, StoreReadsLikeDp3Demonstrations) {
 
 // The image policy on MetaWorld: trained on the demonstrations' data/img (128 x 128, resized by area
 // averaging to the policy's 40 x 40 once, at load), evaluated for one episode on the renderer's colour image
-// through the same resize, on the module forward (--weights zoo; the planned path refuses the policy).
+// through the same resize, on the planned path (the default; two episodes batched in one plan) and on the
+// module forward (--weights zoo).
 TEST(MetaWorldImagePolicy, TrainsOnRecordedImagesAndEvaluatesInClosedLoop) {
   if (!forediff_test::have_metaworld_assets()) GTEST_SKIP() << forediff_test::metaworld_assets_missing();
   const forediff_test::ToolPipeline tools("cli_metaworld_image", forediff_test::metaworld_assets_dir());
@@ -55,15 +56,13 @@ TEST(MetaWorldImagePolicy, TrainsOnRecordedImagesAndEvaluatesInClosedLoop) {
       "image": {"shape": [3, 40, 40], "crop_shape": [36, 36], "num_kp": 8, "feature_dim": 16}},
       "training": {"batch_size": 4, "max_steps": 2, "val_ratio": 0.5, "lr_warmup_steps": 1}})");
   ASSERT_EQ(train.status, 0) << train.output;
-  const std::string eval_cmd = tools.eval_command("--task metaworld/reach --episodes 1");
-  const auto planned = run_with_stderr(eval_cmd);
-  EXPECT_EQ(planned.status, 2) << planned.output;
-  EXPECT_NE(planned.output.find("--weights zoo"), std::string::npos) << planned.output;
-  const auto eval = run_with_stderr(eval_cmd + " --weights zoo");
-  ASSERT_EQ(eval.status, 0) << eval.output;
-  const auto j = forediff_test::last_json(eval);
-  EXPECT_EQ(j["episodes"], 1) << eval.output;
-  EXPECT_TRUE(j["success_rate"].is_number()) << eval.output;
+  for (const std::string mode : {" --episodes 2", " --episodes 1 --weights zoo"}) {
+    const auto eval = tools.eval("--task metaworld/reach" + mode);
+    ASSERT_EQ(eval.status, 0) << mode << ": " << eval.output;
+    const auto j = forediff_test::last_json(eval);
+    EXPECT_EQ(j["episodes"], mode == " --episodes 2" ? 2 : 1) << eval.output;
+    EXPECT_TRUE(j["success_rate"].is_number()) << eval.output;
+  }
 }
 
 TEST(MetaWorldDemos, UnknownTaskAndBadAssetsAreNamed) {
