@@ -21,6 +21,7 @@
 #include "forediff/core/aligned_buffer.hpp"
 #include "forediff/core/error.hpp"
 #include "forediff/core/float16.hpp"
+#include "forediff/kernels/prefetch.hpp"
 
 namespace forediff {
 namespace infer {
@@ -444,16 +445,8 @@ inline int64_t sweep_rows(int64_t n) {
 // kPrefetchBytes ahead: more requests in flight than the hardware prefetcher keeps, which the weight
 // stream of a batch-1 GEMM needs to reach the memory bandwidth. A prefetch is a hint and never faults.
 constexpr uintptr_t kPrefetchBytes = 1024;
-// A prefetch of p + ahead bytes, with GCC's locality hint (3: into L1, 2: into L2).
-template <int kLocality, class WT>
-inline void prefetch(const WT* p, uintptr_t ahead) {
-#if defined(__GNUC__) || defined(__clang__)
-  // Address arithmetic on integers: the target may lie past the end of the buffer.
-  __builtin_prefetch(reinterpret_cast<const void*>(reinterpret_cast<uintptr_t>(p) + ahead), 0, kLocality);
-#else
-  (void)p, (void)ahead;
-#endif
-}
+// The prefetch hint of the kernel layer (kernels/prefetch.hpp).
+using kernels::prefetch;
 
 // The bf16 shapes with fewer rows than the compact one (mid, wide) keep few weight streams in flight, so
 // they also fetch the same position of the next row block into L2: twice the streams, and the next call

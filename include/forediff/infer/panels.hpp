@@ -11,6 +11,7 @@
 #include <cstring>
 
 #include "forediff/infer/kernels.hpp"
+#include "forediff/kernels/avx512_panel_kernel.hpp"
 
 namespace forediff {
 namespace infer {
@@ -98,8 +99,8 @@ inline void stage_columns(const GemmTask& t, int tid, int nthreads) {
 
 namespace panel_detail {
 
-// Weight tiles are kTileBytes, a panel `chunks` of them.
-constexpr int64_t kTileBytes = 1024;
+// Weight tiles are kTileBytes (the micro-kernel's tile), a panel `chunks` of them.
+constexpr int64_t kTileBytes = kernels::kPanelTileBytes;
 
 // One result tile of a GEMM on weights in panels (columns [c0, c0 + ncols), ncols <= 16, x rows
 // [r0, r0 + 16) clipped to the task's rows; value (column m, row n) at tile[16 m + n], float sums or, for

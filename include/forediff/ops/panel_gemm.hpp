@@ -1,6 +1,6 @@
-// A float GEMM for the training kernels on the AVX-512 panel micro-kernel of the inference plan
-// (infer/avx512_panels.hpp), chosen at run time where the CPU has AVX-512; elsewhere, and for double, the
-// Eigen tiles of gemm_tiled. C = beta C + op(A) op(B), beta 0 or 1.
+// A float GEMM for the training kernels on the AVX-512 panel micro-kernel that the inference plan also
+// runs (kernels/avx512_panel_kernel.hpp), chosen at run time where the CPU has AVX-512; elsewhere, and for
+// double, the Eigen tiles of gemm_tiled. C = beta C + op(A) op(B), beta 0 or 1.
 //
 // The micro-kernel multiplies panels (16 values of one depth per 64-byte line) by broadcast scalars of
 // columns contiguous in depth. Here the panels hold B (16 output columns of C per line, so a result
@@ -21,7 +21,8 @@
 
 #include "forediff/core/aligned_buffer.hpp"
 #include "forediff/core/threading.hpp"
-#include "forediff/infer/avx512_panels.hpp"
+#include "forediff/kernels/avx512_panel_kernel.hpp"
+#include "forediff/kernels/cpu_features.hpp"
 #include "forediff/ops/linear.hpp"
 
 namespace forediff {
@@ -34,7 +35,7 @@ inline constexpr int64_t kPanelGemmMaxCols = 256;
 // Whether float GEMMs run on the panel kernels on this CPU.
 inline bool panel_gemm_available() {
 #if defined(FOREDIFF_AVX512_PANELS_COMPILED)
-  return infer::avx512_features().foundation;
+  return kernels::avx512_features().foundation;
 #else
   return false;
 #endif
@@ -46,8 +47,8 @@ template <int kNP = 2>
 inline void panel_gemm_impl(bool trans_a, bool trans_b, int64_t M, int64_t N, int64_t K, const float* A,
                             int64_t lda, const float* B, int64_t ldb, float beta, float* C, int64_t ldc,
                             int64_t kc = kPanelGemmDepthBlock) {
-  using infer::panel_detail::block_columns;
-  using infer::panel_detail::Float32Kernel;
+  using kernels::block_columns;
+  using kernels::Float32Kernel;
   constexpr int64_t kLane = 16, kPairCols = kNP * kLane;
   constexpr size_t kLineBytes = kLane * sizeof(float);
   constexpr int kRowsPerCall = 8;
@@ -58,7 +59,7 @@ inline void panel_gemm_impl(bool trans_a, bool trans_b, int64_t M, int64_t N, in
     return;
   }
   // A's rows, padded with zeros to whole depth chunks.
-  const int64_t Kp = infer::round_up(K, kLane);
+  const int64_t Kp = (K + kLane - 1) / kLane * kLane;
   AlignedBuffer<float> a_rows(static_cast<size_t>(M * Kp), Uninitialized{});
   parallel_for_each(
       M, 16,
@@ -74,9 +75,10 @@ inline void panel_gemm_impl(bool trans_a, bool trans_b, int64_t M, int64_t N, in
 
   // Tiles: columns in blocks of whole panel pairs, enough of them to feed the threads; rows split as
   // gemm_tiled does when the column blocks are few.
-  const int64_t nb = std::min(
-      kPanelGemmMaxCols / kPairCols * kPairCols,
-      std::max<int64_t>(2 * kPairCols, infer::round_up((N + kTileTarget - 1) / kTileTarget, kPairCols)));
+  const int64_t nb =
+      std::min(kPanelGemmMaxCols / kPairCols * kPairCols,
+               std::max<int64_t>(2 * kPairCols, ((N + kTileTarget - 1) / kTileTarget + kPairCols - 1) /
+                                                    kPairCols * kPairCols));
   const int64_t col_tiles = (N + nb - 1) / nb;
   const int64_t mb = tile_row_block(M, col_tiles);
   const int64_t row_tiles = (M + mb - 1) / mb;
