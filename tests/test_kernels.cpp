@@ -21,6 +21,7 @@
 #include "forediff/ops/linear.hpp"
 #include "forediff/ops/loss.hpp"
 #include "forediff/ops/norm.hpp"
+#include "forediff/ops/panel_gemm.hpp"
 #include "gradcheck_cases.hpp"
 
 using namespace forediff;
@@ -493,6 +494,67 @@ TEST(ThreadDeterminism, LinearAndNorms) {
     auto a = fleaf({64, 100}, 13), t = fleaf({64, 100}, 14);
     return outputs_and_grads(mse_loss(a, t), {a, t}, 15);
   }, "mse_loss");
+}
+
+// The float kernels' GEMMs on the AVX-512 panel kernel (gemm_fast, where the CPU has it) against the same
+// kernels on the Eigen path (EigenGemmGuard): output and every gradient of conv1d (groups, stride,
+// dilation, several batch blocks), conv_transpose1d and linear (3-D input with bias; a depth of 3 without
+// bias, as the point encoder's first layer), within float rounding of the largest value; and the panel
+// path bitwise the same for one and two threads.
+TEST(PanelGemmPath, FloatKernelsMatchTheEigenPathAndAreThreadIndependent) {
+  if (!detail::panel_gemm_available()) GTEST_SKIP() << "no AVX-512 on this CPU: the float kernels run gemm_tiled";
+  const std::vector<std::pair<std::string, Recorder>> cases{
+      {"conv1d 64->128 k5",
+       [] {
+         auto x = fleaf({8, 64, 16}, 1), w = fleaf({128, 64, 5}, 2), b = fleaf({128}, 3);
+         return outputs_and_grads(conv1d(x, w, b, 1, 2), {x, w, b}, 4);
+       }},
+      {"conv1d groups 3, stride 2, dilation 2",
+       [] {
+         auto x = fleaf({5, 12, 23}, 5), w = fleaf({18, 4, 3}, 6), b = fleaf({18}, 7);
+         return outputs_and_grads(conv1d(x, w, b, 2, 2, 2, 3), {x, w, b}, 8);
+       }},
+      {"conv1d in two batch blocks",
+       [] {
+         auto x = fleaf({45, 32, 1024}, 9), w = fleaf({16, 32, 3}, 10), b = fleaf({16}, 11);
+         return outputs_and_grads(conv1d(x, w, b, 1, 1), {x, w, b}, 12);
+       }},
+      {"conv_transpose1d k4 s2 p1",
+       [] {
+         auto x = fleaf({8, 128, 8}, 13), w = fleaf({128, 64, 4}, 14), b = fleaf({64}, 15);
+         return outputs_and_grads(conv_transpose1d(x, w, b, 2, 1), {x, w, b}, 16);
+       }},
+      {"linear 3-D with bias",
+       [] {
+         auto x = fleaf({4, 33, 70}, 17), w = fleaf({130, 70}, 18), b = fleaf({130}, 19);
+         return outputs_and_grads(linear(x, w, b), {x, w, b}, 20);
+       }},
+      {"linear depth 3 without bias",
+       [] {
+         auto x = fleaf({1000, 3}, 21), w = fleaf({64, 3}, 22);
+         return outputs_and_grads(linear(x, w, Variable<float>()), {x, w}, 23);
+       }},
+  };
+  for (const auto& [what, run] : cases) {
+    expect_thread_independent(run, what + " (panel path)");
+    const std::vector<Tensor<float>> panel = run();
+    std::vector<Tensor<float>> eigen;
+    {
+      EigenGemmGuard guard;
+      eigen = run();
+    }
+    ASSERT_EQ(panel.size(), eigen.size()) << what;
+    for (size_t i = 0; i < panel.size(); ++i) {
+      ASSERT_EQ(panel[i].shape(), eigen[i].shape()) << what << " tensor " << i;
+      double worst = 0, scale = 0;
+      const std::vector<float> p = panel[i].to_vector(), e = eigen[i].to_vector();
+      for (size_t j = 0; j < p.size(); ++j) {
+        worst = std::max(worst, std::fabs(static_cast<double>(p[j]) - e[j]));
+        scale = std::max(scale, std::fabs(static_cast<double>(e[j])));
+      }
+      EXPECT_LE(worst, 1e-5 * std::max(1.0, scale)) << what << " tensor " << i;
+    }
+  }
 }
 
 TEST(ThreadDeterminism, MatmulAndSum) {

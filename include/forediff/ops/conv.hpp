@@ -1,6 +1,8 @@
 // 1-D convolution kernels on plain tensors: conv1d and conv_transpose1d (PyTorch's layouts and
-// output-length rules) with their backward passes, built on im2col / col2im and tiled GEMM. Batches are
-// processed in fixed blocks laid side by side as GEMM columns, so short sequences still give big GEMMs.
+// output-length rules) with their backward passes, built on im2col / col2im and gemm_fast
+// (ops/panel_gemm.hpp: float on the AVX-512 panel kernel where the CPU has it, else the tiled Eigen
+// GEMM). Batches are processed in fixed blocks laid side by side as GEMM columns, so short sequences
+// still give big GEMMs.
 #pragma once
 
 #include <algorithm>
@@ -11,6 +13,7 @@
 #include "forediff/core/tensor.hpp"
 #include "forediff/ops/gemm.hpp"
 #include "forediff/ops/linear.hpp"
+#include "forediff/ops/panel_gemm.hpp"
 
 namespace forediff {
 
@@ -217,7 +220,7 @@ Tensor<T> conv1d(const Tensor<T>& x, const Tensor<T>& W, const Tensor<T>& b = Te
     const int64_t nb = std::min(nbmax, B - b0), N = nb * Lout;
     detail::im2col(xc.data(), Cin, 0, Cin, b0, nb, geo, col.get());
     for (int64_t g = 0; g < G; ++g)
-      detail::gemm_tiled<T>(false, false, Og, N, Cg * K, T(1), Wc.data() + g * Og * Cg * K, Cg * K,
+      detail::gemm_fast<T>(false, false, Og, N, Cg * K, Wc.data() + g * Og * Cg * K, Cg * K,
                             col.get() + g * Cg * K * N, N, T(0), res.get() + g * Og * N, N);
     detail::columns_to_batch(res.get(), Cout, Lout, b0, nb, bc.defined() ? bc.data() : nullptr, out.data());
   }
@@ -249,15 +252,15 @@ void conv1d_backward(const Tensor<T>& g, const Tensor<T>& x, const Tensor<T>& W,
       // dW_g += G_g [Og, N] col_g^T; batch blocks are added in order (beta = 1 after the first).
       detail::im2col(xc.data(), Cin, 0, Cin, b0, nb, geo, col.get());
       for (int64_t g = 0; g < G; ++g)
-        detail::gemm_tiled<T>(false, true, Og, Cg * K, N, T(1), gcol.get() + g * Og * N, N,
-                              col.get() + g * Cg * K * N, N, b0 == 0 ? T(0) : T(1), dW->data() + g * Og * Cg * K,
-                              Cg * K);
+        detail::gemm_fast<T>(false, true, Og, Cg * K, N, gcol.get() + g * Og * N, N,
+                             col.get() + g * Cg * K * N, N, b0 == 0 ? T(0) : T(1), dW->data() + g * Og * Cg * K,
+                             Cg * K);
     }
     if (dx) {
       // dcol_g = W_g^T G_g, scattered back onto the input positions.
       for (int64_t g = 0; g < G; ++g)
-        detail::gemm_tiled<T>(true, false, Cg * K, N, Og, T(1), Wc.data() + g * Og * Cg * K, Cg * K,
-                              gcol.get() + g * Og * N, N, T(0), col.get() + g * Cg * K * N, N);
+        detail::gemm_fast<T>(true, false, Cg * K, N, Og, Wc.data() + g * Og * Cg * K, Cg * K,
+                             gcol.get() + g * Og * N, N, T(0), col.get() + g * Cg * K * N, N);
       detail::col2im(col.get(), Cin, 0, Cin, b0, nb, geo, dx->data());
     }
   }
@@ -312,7 +315,7 @@ Tensor<T> conv_transpose1d(const Tensor<T>& x, const Tensor<T>& W, const Tensor<
     detail::batch_to_columns(xc.data(), Cin, L, b0, nb, xcol.get());
     // col_g [Og*K, N] = W_g^T, with W_g stored [Cg, Og*K].
     for (int64_t g = 0; g < G; ++g)
-      detail::gemm_tiled<T>(true, false, Og * K, N, Cg, T(1), Wc.data() + g * Cg * Og * K, Og * K,
+      detail::gemm_fast<T>(true, false, Og * K, N, Cg, Wc.data() + g * Cg * Og * K, Og * K,
                             xcol.get() + g * Cg * N, N, T(0), col.get() + g * Og * K * N, N);
     detail::col2im(col.get(), Cout, 0, Cout, b0, nb, geo, out.data());
   }
@@ -355,16 +358,16 @@ void conv_transpose1d_backward(const Tensor<T>& g, const Tensor<T>& x, const Ten
     if (dx) {
       // dx_g [Cg, N] = W_g [Cg, Og*K] col_g.
       for (int64_t g = 0; g < G; ++g)
-        detail::gemm_tiled<T>(false, false, Cg, N, Og * K, T(1), Wc.data() + g * Cg * Og * K, Og * K,
-                              col.get() + g * Og * K * N, N, T(0), xcol.get() + g * Cg * N, N);
+        detail::gemm_fast<T>(false, false, Cg, N, Og * K, Wc.data() + g * Cg * Og * K, Og * K,
+                             col.get() + g * Og * K * N, N, T(0), xcol.get() + g * Cg * N, N);
       detail::columns_to_batch<T>(xcol.get(), Cin, L, b0, nb, nullptr, dx->data());
     }
     if (dW) {
       detail::batch_to_columns(xc.data(), Cin, L, b0, nb, xcol.get());
       for (int64_t g = 0; g < G; ++g)
-        detail::gemm_tiled<T>(false, true, Cg, Og * K, N, T(1), xcol.get() + g * Cg * N, N,
-                              col.get() + g * Og * K * N, N, b0 == 0 ? T(0) : T(1), dW->data() + g * Cg * Og * K,
-                              Og * K);
+        detail::gemm_fast<T>(false, true, Cg, Og * K, N, xcol.get() + g * Cg * N, N,
+                             col.get() + g * Og * K * N, N, b0 == 0 ? T(0) : T(1), dW->data() + g * Cg * Og * K,
+                             Og * K);
     }
   }
 }

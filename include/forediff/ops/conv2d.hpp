@@ -103,21 +103,6 @@ void col2im2d(const T* col, int64_t C, int64_t b0, int64_t nb, const Conv2dGeome
   }, static_cast<double>(nb * C * g.taps()) * static_cast<double>(P));
 }
 
-// The two work buffers of conv2d and conv2d_backward (the columns and the GEMM's result), kept by the
-// calling thread between calls and grown as needed: a training step runs the same convolutions every
-// step, and buffers of this size freshly allocated are fresh pages each call, which the OS zeroes on
-// first touch at a cost comparable to the GEMMs (each is at most a few times kConvColumnBudget
-// elements). Every element is written before it is read. conv2d is not re-entered while they are in
-// use (the parallel loops inside only read and write through the pointers).
-template <class T>
-T* conv2d_scratch(int slot, int64_t n) {
-  thread_local AlignedBuffer<T> buffers[2];
-  AlignedBuffer<T>& b = buffers[slot];
-  const size_t need = static_cast<size_t>(std::max<int64_t>(1, n));
-  if (b.size() < need) b = AlignedBuffer<T>(need, Uninitialized{});
-  return b.data();
-}
-
 // A 1x1 kernel at stride 1 without padding needs no im2col: the columns are the input planes.
 inline bool is_pointwise(const Conv2dGeometry& g) {
   return g.taps() == 1 && g.h.stride == 1 && g.w.stride == 1 && g.h.padding == 0 && g.w.padding == 0;
@@ -165,8 +150,8 @@ Tensor<T> conv2d(const Tensor<T>& x, const Tensor<T>& W, const Tensor<T>& b = Te
   Tensor<T> out = Tensor<T>::uninitialized({B, Cout, geo.h.cols, geo.w.cols});  // every value is written below
   if (B == 0 || Cout == 0 || P == 0) return out;
   const int64_t nbmax = detail::conv_batch_block(B, R * P);
-  T* col = detail::conv2d_scratch<T>(0, R * nbmax * P);
-  T* res = detail::conv2d_scratch<T>(1, Cout * nbmax * P);
+  T* col = detail::kernel_scratch<T>(detail::kScratchConvColumns, R * nbmax * P);
+  T* res = detail::kernel_scratch<T>(detail::kScratchConvResult, Cout * nbmax * P);
   for (int64_t b0 = 0; b0 < B; b0 += nbmax) {
     const int64_t nb = std::min(nbmax, B - b0), N = nb * P;
     if (detail::is_pointwise(geo))
@@ -199,8 +184,8 @@ void conv2d_backward(const Tensor<T>& g, const Tensor<T>& x, const Tensor<T>& W,
   if (B == 0 || P == 0) return;
   const bool pointwise = detail::is_pointwise(geo);
   const int64_t nbmax = detail::conv_batch_block(B, R * P);
-  T* col = detail::conv2d_scratch<T>(0, R * nbmax * P);
-  T* gcol = detail::conv2d_scratch<T>(1, Cout * nbmax * P);
+  T* col = detail::kernel_scratch<T>(detail::kScratchConvColumns, R * nbmax * P);
+  T* gcol = detail::kernel_scratch<T>(detail::kScratchConvResult, Cout * nbmax * P);
   for (int64_t b0 = 0; b0 < B; b0 += nbmax) {
     const int64_t nb = std::min(nbmax, B - b0), N = nb * P;
     detail::batch_to_columns(gc.data(), Cout, P, b0, nb, gcol);

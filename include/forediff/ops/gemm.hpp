@@ -1,5 +1,6 @@
-// Matrix products: a raw row-major GEMM on Eigen (the workhorse of linear and conv layers) and a
-// batched matmul with broadcasting over leading dims. Work is split over output columns in fixed
+// Matrix products: a raw row-major GEMM on Eigen, gemm_tiled (that GEMM over a fixed 2-D tile grid: the
+// Eigen path of the linear and conv layers, ops/panel_gemm.hpp) and a batched matmul with broadcasting
+// over leading dims. Work is split over output columns in fixed
 // chunks (and over batches), never by thread count, so every element is computed the same way for
 // any number of threads.
 #pragma once
@@ -62,6 +63,41 @@ void gemm(bool trans_a, bool trans_b, int64_t M, int64_t N, int64_t K, T alpha, 
 }
 
 namespace detail {
+
+inline constexpr int64_t kTileCols = 256;     // gemm's own column chunk
+inline constexpr int64_t kTileMinRows = 64;   // never split M below this
+inline constexpr int64_t kTileTarget = 16;    // enough tiles to feed a many-core machine
+
+// Rows per tile of a GEMM's (row block, column block) grid: all M rows, unless the col_tiles column
+// blocks alone are too few to feed the threads; then blocks of at least kTileMinRows, a multiple of 16.
+inline int64_t tile_row_block(int64_t M, int64_t col_tiles) {
+  if (col_tiles >= kTileTarget || M <= kTileMinRows) return M;
+  const int64_t want_rows = (kTileTarget + col_tiles - 1) / col_tiles;
+  return std::max<int64_t>(kTileMinRows, ((M + want_rows - 1) / want_rows + 15) / 16 * 16);
+}
+
+// gemm with the work split over a fixed grid of (row block, column block) tiles; each tile is one
+// serial Eigen product. Row blocks are only used when the column blocks alone are too few (the DP3
+// U-Net has short sequences, so N is often small while M is large). The grid depends on M, N only.
+template <class T>
+void gemm_tiled(bool trans_a, bool trans_b, int64_t M, int64_t N, int64_t K, T alpha, const T* A, int64_t lda,
+                const T* B, int64_t ldb, T beta, T* C, int64_t ldc) {
+  if (M == 0 || N == 0) return;
+  const int64_t col_tiles = (N + kTileCols - 1) / kTileCols;
+  const int64_t mb = tile_row_block(M, col_tiles);
+  const int64_t row_tiles = (M + mb - 1) / mb;
+  parallel_for_chunks(row_tiles * col_tiles, 1, [&](int64_t t0, int64_t t1) {
+    for (int64_t t = t0; t < t1; ++t) {
+      const int64_t m0 = (t / col_tiles) * mb, n0 = (t % col_tiles) * kTileCols;
+      const int64_t m = std::min(mb, M - m0), n = std::min(kTileCols, N - n0);
+      const T* a = trans_a ? A + m0 : A + m0 * lda;
+      const T* b = trans_b ? B + n0 * ldb : B + n0;
+      gemm<T>(trans_a, trans_b, m, n, K, alpha, a, lda, b, ldb, beta, C + m0 * ldc + n0, ldc, /*parallel=*/false);
+    }
+  }, 2.0 * static_cast<double>(M) * static_cast<double>(N) * static_cast<double>(K));
+}
+
+
 // A 2-D matrix view of the last two dims usable by gemm: contiguous rows, or a transposed contiguous
 // block. Returns a (possibly copied) tensor and whether it is transposed, with its leading dimension.
 template <class T>

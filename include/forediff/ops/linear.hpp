@@ -1,6 +1,6 @@
 // Fully connected layer kernels on plain tensors: linear(x, W, b) = x W^T + b and its backward
-// (dx, dW, db), plus gemm_tiled, the 2-D tiled GEMM driver that linear and conv layers share. Tiles are
-// chosen from the matrix sizes only, so results are bitwise identical for any thread count.
+// (dx, dW, db). Their GEMMs run on gemm_fast (ops/panel_gemm.hpp: the AVX-512 panel kernel for float
+// where the CPU has it, else gemm_tiled), so results are bitwise identical for any thread count.
 #pragma once
 
 #include <algorithm>
@@ -8,44 +8,12 @@
 
 #include "forediff/core/tensor.hpp"
 #include "forediff/ops/gemm.hpp"
+#include "forediff/ops/panel_gemm.hpp"
 #include "forediff/ops/reduce.hpp"
 
 namespace forediff {
 
 namespace detail {
-
-inline constexpr int64_t kTileCols = 256;     // gemm's own column chunk
-inline constexpr int64_t kTileMinRows = 64;   // never split M below this
-inline constexpr int64_t kTileTarget = 16;    // enough tiles to feed a many-core machine
-
-// Rows per tile of a GEMM's (row block, column block) grid: all M rows, unless the col_tiles column
-// blocks alone are too few to feed the threads; then blocks of at least kTileMinRows, a multiple of 16.
-inline int64_t tile_row_block(int64_t M, int64_t col_tiles) {
-  if (col_tiles >= kTileTarget || M <= kTileMinRows) return M;
-  const int64_t want_rows = (kTileTarget + col_tiles - 1) / col_tiles;
-  return std::max<int64_t>(kTileMinRows, ((M + want_rows - 1) / want_rows + 15) / 16 * 16);
-}
-
-// gemm with the work split over a fixed grid of (row block, column block) tiles; each tile is one
-// serial Eigen product. Row blocks are only used when the column blocks alone are too few (the DP3
-// U-Net has short sequences, so N is often small while M is large). The grid depends on M, N only.
-template <class T>
-void gemm_tiled(bool trans_a, bool trans_b, int64_t M, int64_t N, int64_t K, T alpha, const T* A, int64_t lda,
-                const T* B, int64_t ldb, T beta, T* C, int64_t ldc) {
-  if (M == 0 || N == 0) return;
-  const int64_t col_tiles = (N + kTileCols - 1) / kTileCols;
-  const int64_t mb = tile_row_block(M, col_tiles);
-  const int64_t row_tiles = (M + mb - 1) / mb;
-  parallel_for_chunks(row_tiles * col_tiles, 1, [&](int64_t t0, int64_t t1) {
-    for (int64_t t = t0; t < t1; ++t) {
-      const int64_t m0 = (t / col_tiles) * mb, n0 = (t % col_tiles) * kTileCols;
-      const int64_t m = std::min(mb, M - m0), n = std::min(kTileCols, N - n0);
-      const T* a = trans_a ? A + m0 : A + m0 * lda;
-      const T* b = trans_b ? B + n0 * ldb : B + n0;
-      gemm<T>(trans_a, trans_b, m, n, K, alpha, a, lda, b, ldb, beta, C + m0 * ldc + n0, ldc, /*parallel=*/false);
-    }
-  }, 2.0 * static_cast<double>(M) * static_cast<double>(N) * static_cast<double>(K));
-}
 
 // out[j] (+)= sum over rows r of g[r * ld + j], for r in [0, rows), accumulated in double for float:
 // fixed blocks of rows (sized from cols only) each sum in row order, then the block sums are added in
@@ -110,8 +78,8 @@ Tensor<T> linear(const Tensor<T>& x, const Tensor<T>& W, const Tensor<T>& b = Te
       for (int64_t r = r0; r < r1; ++r) std::copy(bp, bp + outf, y + r * outf);
     }, static_cast<double>(rows) * static_cast<double>(outf));
   }
-  detail::gemm_tiled<T>(false, true, rows, outf, in, T(1), xc.data(), in, Wc.data(), in, b.defined() ? T(1) : T(0),
-                        y, outf);
+  detail::gemm_fast<T>(false, true, rows, outf, in, xc.data(), in, Wc.data(), in, b.defined() ? T(1) : T(0), y,
+                       outf);
   return out;
 }
 
@@ -131,14 +99,14 @@ void linear_backward(const Tensor<T>& g, const Tensor<T>& x, const Tensor<T>& W,
     Shape xs = g.shape();
     xs.back() = in;
     *dx = Tensor<T>::uninitialized(xs);  // beta = 0 overwrites
-    detail::gemm_tiled<T>(false, false, rows, in, outf, T(1), gc.data(), outf, Wc.data(), in, T(0), dx->data(), in);
+    detail::gemm_fast<T>(false, false, rows, in, outf, gc.data(), outf, Wc.data(), in, T(0), dx->data(), in);
   }
   if (dW) {
     FOREDIFF_CHECK(x.defined(), "linear_backward: the weight gradient needs the input");
     const int64_t in = x.size(-1);
     const Tensor<T> xc = x.contiguous();
     *dW = Tensor<T>::uninitialized({outf, in});  // beta = 0 overwrites
-    detail::gemm_tiled<T>(true, false, outf, in, rows, T(1), gc.data(), outf, xc.data(), in, T(0), dW->data(), in);
+    detail::gemm_fast<T>(true, false, outf, in, rows, gc.data(), outf, xc.data(), in, T(0), dW->data(), in);
   }
   if (db) {
     *db = Tensor<T>({outf});

@@ -6,7 +6,7 @@
 // columns contiguous in depth. Here the panels hold B (16 output columns of C per line, so a result
 // vector is 16 consecutive values of a row of C) and the broadcast columns are A's rows. A is packed once
 // per call into rows padded to whole depth chunks (the weight of a convolution: packed once, not once
-// per tile); each task packs its own block of B, a depth block at a time, into panels that stay in cache
+// per tile), or read in place where its rows are whole chunks and not transposed; each task packs its own block of B, a depth block at a time, into panels that stay in cache
 // while every row of A streams past them.
 //
 // Tasks are (row block, column block) tiles fixed by the shapes; each output value is summed over the
@@ -15,6 +15,7 @@
 #pragma once
 
 #include <algorithm>
+#include <atomic>
 #include <cstdint>
 #include <cstring>
 #include <type_traits>
@@ -23,7 +24,7 @@
 #include "forediff/core/threading.hpp"
 #include "forediff/kernels/avx512_panel_kernel.hpp"
 #include "forediff/kernels/cpu_features.hpp"
-#include "forediff/ops/linear.hpp"
+#include "forediff/ops/gemm.hpp"
 
 namespace forediff {
 namespace detail {
@@ -31,6 +32,31 @@ namespace detail {
 // Depth of one block of B packed by a task, and the most output columns a task takes.
 inline constexpr int64_t kPanelGemmDepthBlock = 256;
 inline constexpr int64_t kPanelGemmMaxCols = 256;
+
+// The work buffers of the training kernels, kept by the calling thread between calls and grown as
+// needed, one per slot: a training step runs the same convolutions and GEMMs every step, and buffers of
+// this size freshly allocated are fresh pages each call, which the OS zeroes on first touch at a cost
+// comparable to the GEMMs. So each thread holds, per slot, the largest buffer it has needed (conv2d's
+// are at most a few times kConvColumnBudget elements; the panel GEMM's A rows are its largest A, its
+// panels kPanelGemmDepthBlock x kPanelGemmMaxCols floats). Every element is written before it is read.
+// A slot is not re-entered while in use: conv2d (slots kScratchConvColumns, kScratchConvResult) calls
+// the panel GEMM (kScratchGemmRows on the calling thread, kScratchGemmPanels in each task), and the
+// parallel loops inside only read and write through the pointers.
+enum KernelScratchSlot {
+  kScratchConvColumns,
+  kScratchConvResult,
+  kScratchGemmRows,
+  kScratchGemmPanels,
+  kScratchSlots
+};
+template <class T>
+T* kernel_scratch(KernelScratchSlot slot, int64_t n) {
+  thread_local AlignedBuffer<T> buffers[kScratchSlots];
+  AlignedBuffer<T>& b = buffers[slot];
+  const size_t need = static_cast<size_t>(std::max<int64_t>(1, n));
+  if (b.size() < need) b = AlignedBuffer<T>(need, Uninitialized{});
+  return b.data();
+}
 
 // Whether float GEMMs run on the panel kernels on this CPU.
 inline bool panel_gemm_available() {
@@ -58,20 +84,27 @@ inline void panel_gemm_impl(bool trans_a, bool trans_b, int64_t M, int64_t N, in
       for (int64_t m = 0; m < M; ++m) std::fill(C + m * ldc, C + m * ldc + N, 0.0f);
     return;
   }
-  // A's rows, padded with zeros to whole depth chunks.
+  // A's rows, padded with zeros to whole depth chunks. A transposed A is read 16 rows at a time, one
+  // run of 16 contiguous values per depth (a weight gradient's A is the cotangent, deep and tall: read
+  // row by row, each of its cache lines would be fetched once per row instead of once).
   const int64_t Kp = (K + kLane - 1) / kLane * kLane;
-  AlignedBuffer<float> a_rows(static_cast<size_t>(M * Kp), Uninitialized{});
-  parallel_for_each(
-      M, 16,
-      [&](int64_t m) {
-        float* dst = a_rows.data() + m * Kp;
-        if (trans_a)
-          for (int64_t k = 0; k < K; ++k) dst[k] = A[k * lda + m];
-        else
-          std::memcpy(dst, A + m * lda, static_cast<size_t>(K) * sizeof(float));
-        std::fill(dst + K, dst + Kp, 0.0f);
-      },
-      static_cast<double>(M) * static_cast<double>(K));
+  // Rows of A whole depth chunks long and not transposed are read in place.
+  const bool a_in_place = !trans_a && K == Kp;
+  float* a_rows = a_in_place ? nullptr : kernel_scratch<float>(kScratchGemmRows, M * Kp);
+  if (!a_in_place)
+    parallel_for_chunks(
+        M, kLane,
+        [&](int64_t m0, int64_t m1) {
+          if (trans_a) {
+            for (int64_t k = 0; k < K; ++k)
+              for (int64_t m = m0; m < m1; ++m) a_rows[m * Kp + k] = A[k * lda + m];
+          } else {
+            for (int64_t m = m0; m < m1; ++m)
+              std::memcpy(a_rows + m * Kp, A + m * lda, static_cast<size_t>(K) * sizeof(float));
+          }
+          for (int64_t m = m0; m < m1; ++m) std::fill(a_rows + m * Kp + K, a_rows + (m + 1) * Kp, 0.0f);
+        },
+        static_cast<double>(M) * static_cast<double>(K));
 
   // Tiles: columns in blocks of whole panel pairs, enough of them to feed the threads; rows split as
   // gemm_tiled does when the column blocks are few.
@@ -85,7 +118,8 @@ inline void panel_gemm_impl(bool trans_a, bool trans_b, int64_t M, int64_t N, in
   parallel_for_chunks(
       row_tiles * col_tiles, 1,
       [&](int64_t t0, int64_t t1) {
-        AlignedBuffer<float> panels(static_cast<size_t>(kc * nb), Uninitialized{});
+        float* const panels = kernel_scratch<float>(
+            kScratchGemmPanels, std::min(kc, Kp) * std::min(nb, (N + kLane - 1) / kLane * kLane));
         alignas(64) float result[kLane * 24];
         for (int64_t t = t0; t < t1; ++t) {
           const int64_t m0 = (t / col_tiles) * mb, n0 = (t % col_tiles) * nb;
@@ -96,7 +130,7 @@ inline void panel_gemm_impl(bool trans_a, bool trans_b, int64_t M, int64_t N, in
             const int64_t panel_floats = chunks * kLane * kLane;
             // B[k0 .. k0 + kb) x [n0, n0 + n) into panels: line k of panel p holds columns 16 p .. 16 p + 15.
             for (int64_t p = 0; p < npanels; ++p) {
-              float* dst = panels.data() + p * panel_floats;
+              float* dst = panels + p * panel_floats;
               const int64_t c0 = n0 + p * kLane, valid = std::min(kLane, n0 + n - c0);
               if (valid < kLane || kb < chunks * kLane) std::fill(dst, dst + panel_floats, 0.0f);
               if (trans_b) {
@@ -113,14 +147,14 @@ inline void panel_gemm_impl(bool trans_a, bool trans_b, int64_t M, int64_t N, in
               }
             }
             const bool overwrite = k0 == 0 && beta == 0.0f;
-            const auto* cols = reinterpret_cast<const unsigned char*>(a_rows.data() + k0);
+            const auto* cols = reinterpret_cast<const unsigned char*>((a_in_place ? A : a_rows) + k0);
             // Rows in the fewest calls of near-equal width (64 rows as 8 x 8, not 5 x 12 + 4).
             const int64_t calls = (m1 - m0 + kRowsPerCall - 1) / kRowsPerCall;
-            const int64_t row_bytes = Kp * static_cast<int64_t>(sizeof(float)),
+            const int64_t row_bytes = (a_in_place ? lda : Kp) * static_cast<int64_t>(sizeof(float)),
                           panel_bytes = panel_floats * 4;
             for (int64_t p = 0; p < npanels; p += kNP) {
               const int np = static_cast<int>(std::min<int64_t>(kNP, npanels - p));
-              const auto* w = reinterpret_cast<const unsigned char*>(panels.data() + p * panel_floats);
+              const auto* w = reinterpret_cast<const unsigned char*>(panels + p * panel_floats);
               for (int64_t call = 0; call < calls; ++call) {
                 const int64_t r = m0 + (m1 - m0) * call / calls;
                 const int nc = static_cast<int>(m0 + (m1 - m0) * (call + 1) / calls - r);
@@ -172,14 +206,40 @@ inline void panel_gemm(bool trans_a, bool trans_b, int64_t M, int64_t N, int64_t
 }
 #endif
 
-// C = beta C + op(A) op(B) (beta 0 or 1) for the training kernels: float on the panel kernels where the
-// CPU has AVX-512, else (and for double) gemm_tiled.
+// Whether gemm_fast may take the panel kernels: true unless an EigenGemmGuard is alive, so tests and
+// benchmarks can run the float path on gemm_tiled on an AVX-512 CPU to compare the two.
+inline std::atomic<bool>& panel_gemm_enabled() {
+  static std::atomic<bool> enabled{true};
+  return enabled;
+}
+
+}  // namespace detail
+
+// While alive, the training kernels' float GEMMs run on gemm_tiled (Eigen) even where the CPU has
+// AVX-512, in every thread; the previous setting is restored at the end of the scope.
+class EigenGemmGuard {
+ public:
+  EigenGemmGuard() : previous_(detail::panel_gemm_enabled().exchange(false)) {}
+  ~EigenGemmGuard() { detail::panel_gemm_enabled() = previous_; }
+  EigenGemmGuard(const EigenGemmGuard&) = delete;
+  EigenGemmGuard& operator=(const EigenGemmGuard&) = delete;
+
+ private:
+  bool previous_;
+};
+
+namespace detail {
+
+// C = beta C + op(A) op(B) (beta 0 or 1) for the training kernels (conv1d, conv_transpose1d, conv2d,
+// linear; forward and both gradients): float on the panel kernels where the CPU has AVX-512, else (and
+// for double, or under an EigenGemmGuard) gemm_tiled.
 template <class T>
 void gemm_fast(bool trans_a, bool trans_b, int64_t M, int64_t N, int64_t K, const T* A, int64_t lda,
                const T* B, int64_t ldb, T beta, T* C, int64_t ldc) {
 #if defined(FOREDIFF_AVX512_PANELS_COMPILED)
   if constexpr (std::is_same_v<T, float>) {
-    if (panel_gemm_available()) return panel_gemm(trans_a, trans_b, M, N, K, A, lda, B, ldb, beta, C, ldc);
+    if (panel_gemm_available() && panel_gemm_enabled().load(std::memory_order_relaxed))
+      return panel_gemm(trans_a, trans_b, M, N, K, A, lda, B, ldb, beta, C, ldc);
   }
 #endif
   gemm_tiled<T>(trans_a, trans_b, M, N, K, T(1), A, lda, B, ldb, beta, C, ldc);
