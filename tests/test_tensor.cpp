@@ -13,6 +13,7 @@
 #include <utility>
 #include <vector>
 
+#include "forediff/core/heap_retention.hpp"
 #include "forediff/core/tensor.hpp"
 #include "forediff/io/safetensors.hpp"
 
@@ -265,6 +266,27 @@ TEST(AlignedBuffer, AlignsSmallBuffersToCacheLinesAndLargeOnesToHugePages) {
   const fd::AlignedBuffer<float> empty;
   EXPECT_EQ(empty.data(), nullptr);
   EXPECT_EQ(empty.size(), 0u);
+}
+
+// core/heap_retention.hpp: after the call a large tensor's storage comes from the heap, not from a
+// mapping of its own, and once freed the heap keeps it for the next one (the heap does not grow again).
+TEST(HeapRetention, LargeStorageComesFromTheHeapAndIsReusedAfterTheCall) {
+#if !defined(__GLIBC__)
+  GTEST_SKIP() << "not glibc: retain_freed_heap_memory changes nothing";
+#else
+  ASSERT_TRUE(fd::retain_freed_heap_memory());
+  const int64_t n = int64_t(40) << 18;  // 40 MiB of floats: above glibc's largest mmap threshold
+  const size_t mapped_blocks = mallinfo2().hblks;
+  size_t heap_after_first = 0;
+  {
+    const Tensor<float> first = Tensor<float>::uninitialized({n});
+    EXPECT_EQ(mallinfo2().hblks, mapped_blocks);
+    heap_after_first = mallinfo2().arena;
+  }
+  const Tensor<float> second = Tensor<float>::uninitialized({n});
+  EXPECT_EQ(mallinfo2().hblks, mapped_blocks);
+  EXPECT_EQ(mallinfo2().arena, heap_after_first);
+#endif
 }
 
 TEST(AlignedBuffer, ZeroFillsUnlessAskedNotToAndThenPoisonsInTests) {
