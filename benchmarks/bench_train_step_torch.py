@@ -24,7 +24,7 @@ CONFIG = {
     "policy": "foresight", "horizon": H, "n_obs_steps": TO, "n_action_steps": 8, "action_dim": DA, "state_dim": DS,
     "use_pc_color": False, "encoder_output_dim": 64, "state_mlp_size": [64, 64], "down_dims": [64, 128, 256],
     "kernel_size": 5, "n_groups": 8, "diffusion_step_embed_dim": 128, "num_inference_steps": 10,
-    "noise_scheduler": {"type": "ddim", "num_train_timesteps": 100},
+    "noise_scheduler": {"type": "ddim", "num_train_timesteps": 100, "prediction_type": "sample", "clip_sample": True},
     "foresight": {"injection": "early", "beta": 0.1, "detach_target": False},
 }
 
