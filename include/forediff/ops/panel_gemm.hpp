@@ -6,8 +6,8 @@
 // columns contiguous in depth. Here the panels hold B (16 output columns of C per line, so a result
 // vector is 16 consecutive values of a row of C) and the broadcast columns are A's rows. A is packed once
 // per call into rows padded to whole depth chunks (the weight of a convolution: packed once, not once
-// per tile), or read in place where its rows are whole chunks and not transposed; each task packs its own block of B, a depth block at a time, into panels that stay in cache
-// while every row of A streams past them.
+// per tile), or read in place where its rows are whole chunks and not transposed; each task packs its own
+// block of B, a depth block at a time, into panels that stay in cache while every row of A streams past them.
 //
 // Tasks are (row block, column block) tiles fixed by the shapes; each output value is summed over the
 // depth in order, a depth block after the other, by one task: results are bitwise identical for any
