@@ -502,7 +502,8 @@ TEST(ThreadDeterminism, LinearAndNorms) {
 // bias, as the point encoder's first layer), within float rounding of the largest value; and the panel
 // path bitwise the same for one and two threads.
 TEST(PanelGemmPath, FloatKernelsMatchTheEigenPathAndAreThreadIndependent) {
-  if (!detail::panel_gemm_available()) GTEST_SKIP() << "no AVX-512 on this CPU: the float kernels run gemm_tiled";
+  if (!detail::panel_gemm_available())
+    GTEST_SKIP() << "no AVX-512 on this CPU: the float kernels run gemm_tiled";
   const std::vector<std::pair<std::string, Recorder>> cases{
       {"conv1d 64->128 k5",
        [] {

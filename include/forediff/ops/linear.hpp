@@ -78,8 +78,8 @@ Tensor<T> linear(const Tensor<T>& x, const Tensor<T>& W, const Tensor<T>& b = Te
       for (int64_t r = r0; r < r1; ++r) std::copy(bp, bp + outf, y + r * outf);
     }, static_cast<double>(rows) * static_cast<double>(outf));
   }
-  detail::gemm_fast<T>(false, true, rows, outf, in, xc.data(), in, Wc.data(), in, b.defined() ? T(1) : T(0), y,
-                       outf);
+  detail::gemm_fast<T>(false, true, rows, outf, in, xc.data(), in, Wc.data(), in, b.defined() ? T(1) : T(0),
+                       y, outf);
   return out;
 }
 
