@@ -150,7 +150,7 @@ const std::vector<ToolContract> kTools{
      "--checkpoint c --obs o --out a --threads many",
      "option --threads expects an integer, got 'many'"},
     {"forediff-train",
-     {"--config", "--data", "--out", "--resume", "--threads"},
+     {"--config", "--data", "--out", "--resume", "--allreduce-after-backward", "--threads"},
      "--config",
      "--config c --data d --out o --threads 0",
      "option --threads must be from 1 to 1024, got 0"},

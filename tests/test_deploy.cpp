@@ -162,7 +162,7 @@ TEST(PolicyRunner, BadCallsGetNamedErrors) {
                                {"down_dims", {16, 32}},
                                {"n_groups", 4},
                                {"diffusion_step_embed_dim", 8},
-                               {"image", {{"shape", {3, 36, 36}}, {"crop_shape", {32, 32}}}}}),
+                               {"image", {{"shape", {3, 40, 40}}, {"crop_shape", {36, 36}}}}}),
       gen);
   EXPECT_NE(error_of([&] { PolicyRunner r(image, o); }).find("policy 'image' observes camera images"),
             std::string::npos);
