@@ -13,7 +13,6 @@
 
 #include "cli/run_tool.hpp"
 #include "cli/threads_option.hpp"
-#include "forediff/core/heap_retention.hpp"
 #include "forediff/io/json.hpp"
 #include "forediff/train/trainer.hpp"
 #ifdef FOREDIFF_HAVE_MPI
@@ -92,9 +91,6 @@ int run(const Settings& s) {
 }  // namespace
 
 int main(int argc, char** argv) {
-  // The steps free and reallocate the same large activations: kept in the heap, they are not fresh
-  // zero-filled pages every step (core/heap_retention.hpp says how the heap stays bounded).
-  forediff::retain_freed_heap_memory();
   const int status = forediff::cli::run_tool("forediff-train", kAbout, argc, argv, declare_options, run);
 #ifdef FOREDIFF_HAVE_MPI
   // A failed rank ends every rank of the job (the others may be waiting for it in a collective); rank 0

@@ -269,23 +269,26 @@ TEST(AlignedBuffer, AlignsSmallBuffersToCacheLinesAndLargeOnesToHugePages) {
 }
 
 // core/heap_retention.hpp: after the call a large tensor's storage comes from the heap, not from a
-// mapping of its own, and once freed the heap keeps it for the next one (the heap does not grow again).
-TEST(HeapRetention, LargeStorageComesFromTheHeapAndIsReusedAfterTheCall) {
+// mapping of its own. What the header states about the bound is measured too: in a loop that frees and
+// allocates the same huge-page-aligned block, the heap grows by at most one block (plus its alignment)
+// per round (glibc 2.36 grows it by about one block every round: docs/training.md, "Speed").
+TEST(HeapRetention, LargeStorageComesFromTheHeapWhichGrowsByAtMostABlockPerRound) {
 #if !defined(__GLIBC__)
   GTEST_SKIP() << "not glibc: retain_freed_heap_memory changes nothing";
 #else
   ASSERT_TRUE(fd::retain_freed_heap_memory());
   const int64_t n = int64_t(40) << 18;  // 40 MiB of floats: above glibc's largest mmap threshold
+  const size_t block = size_t(n) * sizeof(float), slack = fd::kHugePageBytes + (size_t(1) << 20);
   const size_t mapped_blocks = mallinfo2().hblks;
-  size_t heap_after_first = 0;
-  {
-    const Tensor<float> first = Tensor<float>::uninitialized({n});
-    EXPECT_EQ(mallinfo2().hblks, mapped_blocks);
-    heap_after_first = mallinfo2().arena;
+  std::vector<size_t> heap_after_round;
+  heap_after_round.reserve(5);  // no allocation inside the loop but the tensors'
+  for (int round = 0; round < 5; ++round) {
+    const Tensor<float> step_activation = Tensor<float>::uninitialized({n});
+    EXPECT_EQ(mallinfo2().hblks, mapped_blocks) << "round " << round << ": a mapping of its own";
+    heap_after_round.push_back(mallinfo2().arena);
   }
-  const Tensor<float> second = Tensor<float>::uninitialized({n});
-  EXPECT_EQ(mallinfo2().hblks, mapped_blocks);
-  EXPECT_EQ(mallinfo2().arena, heap_after_first);
+  for (size_t round = 1; round < heap_after_round.size(); ++round)
+    EXPECT_LE(heap_after_round[round] - heap_after_round[round - 1], block + slack) << "round " << round;
 #endif
 }
 

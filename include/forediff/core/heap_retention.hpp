@@ -15,11 +15,12 @@ namespace forediff {
 // Tells glibc's malloc to keep what the program frees for its next allocations: no block is served by
 // its own mmap (M_MMAP_MAX 0: large blocks come from the heap, where freed ones are reused) and free
 // memory at the top of a heap is returned to the OS only beyond INT_MAX bytes (M_TRIM_THRESHOLD, the
-// most mallopt takes). The bound: the heap stays at the program's high-water mark, no higher; freed
-// blocks are coalesced and reused, so a loop whose steps allocate alike plateaus at one step's peak
-// (plus fragmentation), and nothing freed goes back to the OS until exit. Where the heap cannot grow,
-// glibc still falls back to mmap. Call it once, early (forediff-train does); it changes the whole
-// process. Returns false, changing nothing, where the C library is not glibc or glibc refuses.
+// most mallopt takes). Not bounded: nothing freed goes back to the OS until exit, and glibc's memalign
+// asks its free lists for the block plus its alignment, so a freed huge-page-aligned tensor block is
+// too small for the next one of the same size, which extends the heap instead (test_tensor's
+// HeapRetention test shows the heap growing by one block per round). Opt-in for short runs and
+// measurements (benchmarks/side_by_side.py's --keep-heap); forediff-train does not call it. Returns
+// false, changing nothing, where the C library is not glibc or glibc refuses.
 inline bool retain_freed_heap_memory() {
 #if defined(__GLIBC__)
   return mallopt(M_MMAP_MAX, 0) == 1 && mallopt(M_TRIM_THRESHOLD, INT_MAX) == 1;
