@@ -65,13 +65,25 @@ class ImagePolicy(torch.nn.Module):
                                           cfg["n_groups"])
         self.normalizer = {}
 
+    def condition(self, images, agent_pos):
+        """The global condition [B, n_obs_steps * frame features] of pixel values and raw agent_pos."""
+        to, b = self.cfg["n_obs_steps"], agent_pos.shape[0]
+        obs = {k: (v[:, :to] / 255.0 * 2.0 - 1.0).reshape(b * to, *v.shape[2:]) for k, v in images.items()}
+        obs["agent_pos"] = tp.normalize(self.normalizer["agent_pos"], agent_pos[:, :to]).reshape(b * to, -1)
+        return self.obs_encoder(obs).reshape(b, -1)
+
+    def compute_loss(self, images, agent_pos, action, noise, timesteps):
+        """diffusion_policy's training loss: the U-Net's epsilon prediction against the noise (MSE). The
+        twin crops at the centre (it models no random crop, which costs the same)."""
+        traj = tp.normalize(self.normalizer["action"], action)
+        noisy = tp.DDIM(self.cfg["noise_scheduler"]["num_train_timesteps"]).add_noise(traj, noise, timesteps)
+        return F.mse_loss(self.model(noisy, timesteps, self.condition(images, agent_pos)), noise)
+
     def predict_action(self, images, agent_pos, noise):
         cfg = self.cfg
         to, b = cfg["n_obs_steps"], agent_pos.shape[0]
         with torch.no_grad():
-            obs = {k: (v[:, :to] / 255.0 * 2.0 - 1.0).reshape(b * to, *v.shape[2:]) for k, v in images.items()}
-            obs["agent_pos"] = tp.normalize(self.normalizer["agent_pos"], agent_pos[:, :to]).reshape(b * to, -1)
-            g = self.obs_encoder(obs).reshape(b, -1)
+            g = self.condition(images, agent_pos)
             ns = cfg["noise_scheduler"]
             sched = tp.DDIM(ns["num_train_timesteps"], False, ns["prediction_type"], ns["clip_sample"])
             sched.set_timesteps(cfg["num_inference_steps"])
