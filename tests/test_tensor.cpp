@@ -276,7 +276,8 @@ TEST(HeapRetention, LargeStorageComesFromTheHeapWhichGrowsByAtMostABlockPerRound
 #if !defined(__GLIBC__)
   GTEST_SKIP() << "not glibc: retain_freed_heap_memory changes nothing";
 #else
-  ASSERT_TRUE(fd::retain_freed_heap_memory());
+  // False where glibc's malloc is not the one in use (a sanitizer's replaces it) or refuses.
+  if (!fd::retain_freed_heap_memory()) GTEST_SKIP() << "malloc is not glibc's: mallopt refused";
   const int64_t n = int64_t(40) << 18;  // 40 MiB of floats: above glibc's largest mmap threshold
   const size_t block = size_t(n) * sizeof(float), slack = fd::kHugePageBytes + (size_t(1) << 20);
   const size_t mapped_blocks = mallinfo2().hblks;
